@@ -1,0 +1,70 @@
+"""Compile `generated/` into a shared library (stdlib only: the runtime may call this).
+
+Flags are strict on purpose: warnings are errors. The library is build output under
+`.build/`, never committed; a stamp beside it records the manifest's model hash it was built
+from, so a loader can tell a stale library without loading it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+from .paths import BUILD_DIR, GENERATED_DIR
+
+CFLAGS = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O2", "-fPIC", "-shared"]
+
+
+class BuildError(RuntimeError):
+    """The C compiler is missing or rejected the generated sources."""
+
+
+def library_path(build_dir: Path = BUILD_DIR, name: str = "safecoop_planner") -> Path:
+    suffix = ".dylib" if sys.platform == "darwin" else ".so"
+    return build_dir / f"lib{name}{suffix}"
+
+
+def compiler() -> str:
+    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    if not cc:
+        raise BuildError("no C compiler found: install gcc (or set CC) to build the generated library")
+    return cc
+
+
+def build(generated_dir: Path = GENERATED_DIR, build_dir: Path = BUILD_DIR) -> Path:
+    """Compile the glue source named in the manifest; returns the library path."""
+    manifest_path = generated_dir / "manifest.json"
+    if not manifest_path.exists():
+        raise BuildError(f"{manifest_path} is missing: run `safecoop generate` first")
+    manifest = json.loads(manifest_path.read_text())
+    source = generated_dir / manifest["glue"]["source"]
+    target = library_path(build_dir, manifest["library"])
+    build_dir.mkdir(parents=True, exist_ok=True)
+    # Compile to a temporary name and rename, so a concurrent loader never sees half a file.
+    fd, tmp = tempfile.mkstemp(dir=build_dir, suffix=target.suffix)
+    os.close(fd)
+    cmd = [compiler(), *CFLAGS, "-I", str(generated_dir), str(source), "-o", tmp, "-lm"]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    if proc.returncode != 0:
+        os.unlink(tmp)
+        raise BuildError(f"compiling {source} failed ({' '.join(cmd)}):\n{proc.stderr.strip()}")
+    os.replace(tmp, target)
+    _stamp(target).write_text(manifest["model_hash"] + "\n")
+    return target
+
+
+def _stamp(library: Path) -> Path:
+    return library.with_name(library.name + ".model-hash")
+
+
+def built_hash(library: Path) -> str | None:
+    """The model hash the library at `library` was built from, or None if it is not built."""
+    stamp = _stamp(library)
+    if not (library.exists() and stamp.exists()):
+        return None
+    return stamp.read_text().strip()

@@ -1,0 +1,260 @@
+"""Scenario files: two agents on a rod, their goals, circular obstacles, planner overrides.
+
+A scenario is a TOML file in `models/scenarios/` (referred to by name) or anywhere (by path):
+
+    name = "paper-3"
+    [rod]
+    length = 1.0                      # [m]
+    [[agents]]                        # exactly two; agent 1 first
+    start = [0.0, 0.0]                # [m]
+    goal = [4.0, 0.5]                 # [m]
+    [[obstacles]]
+    center = [1.5, 0.7]               # [m]
+    radius = 0.3                      # [m]
+    [planner]                         # optional; keys and defaults: PlannerConfig
+    alpha_agent = 0.1
+
+Every problem is reported as one `InputError` naming the file, the field and what is allowed.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+
+SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
+ROD_ROWS = ("sampled-data", "paper")
+# Start/goal must satisfy | ||p1 - p2|| - L | <= this; the paper's band is ±ε/2·L ≈ 2.5e-5 m.
+ROD_LENGTH_TOLERANCE = 1e-6  # [m]
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """Planner parameters; defaults are the paper's (Sec. V-A) unless noted."""
+
+    rate_hz: float = 200.0  # planner rate [Hz]
+    gain: float = 0.1  # k_d(φ) = gain·(goal − φ) [1/s]
+    weight: float = 0.5  # P_s = weight·I₄ [-]
+    alpha_agent: float = 0.1  # agent CBFs [1/s]
+    alpha_co: float = 0.1  # coordination CBFs [1/s]
+    # holonomic pair [1/s]; None → 0.001 (paper rows) or 40 (sampled-data rows, see below)
+    alpha_hc: float | None = None
+    epsilon: float = 5e-5  # ISSf relaxation ε [-]
+    # "sampled-data" (default): the rod pair with the Δt²‖w‖² margin, exact under the planner's
+    # zero-order hold; "paper": the continuous-time rows of the paper, which drift under Euler.
+    rod_rows: str = "sampled-data"
+    tangential_speed_max: float = 0.5  # |tᵀ(u₁−u₂)| bound of the sampled-data rows [m/s]
+    solver: str = "piqp"  # "piqp" (direct, in-place updates) or any qpsolvers backend name
+    deadlock_resolution: bool = True  # detect stalls, follow an SE(2) waypoint path out
+    deadlock_window_s: float = 4.0  # stall detector window [s]
+    deadlock_progress: float = 0.2  # stalled if moved < this fraction of the nominal [-]
+    path_speed: float = 0.2  # nominal speed while following a waypoint path [m/s]
+    path_clearance: float = 0.12  # preferred rod clearance of waypoint paths [m]
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / self.rate_hz
+
+    @property
+    def alpha_hc_value(self) -> float:
+        if self.alpha_hc is not None:
+            return self.alpha_hc
+        return 40.0 if self.rod_rows == "sampled-data" else 0.001
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    center: tuple[float, float]  # [m]
+    radius: float  # [m]
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    rod_length: float  # [m]
+    starts: np.ndarray  # φ₀ = (x1, y1, x2, y2) [m]
+    goals: np.ndarray  # (x1, y1, x2, y2) [m]
+    obstacles: tuple[Obstacle, ...]
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    source: str = "<memory>"
+
+    @property
+    def psi(self) -> float:
+        """Squared rod length ψ [m²]."""
+        return self.rod_length**2
+
+    def obstacle_array(self) -> np.ndarray:
+        """Obstacles as rows (qx, qy, r), the layout of the generated library."""
+        return np.array([[*o.center, o.radius] for o in self.obstacles], dtype=float).reshape(-1, 3)
+
+    def with_planner(self, **overrides) -> "Scenario":
+        return replace(self, planner=replace(self.planner, **overrides))
+
+
+def resolve(name_or_path: str) -> Path:
+    """A scenario name (`paper-3`) or a path to a TOML file."""
+    path = Path(name_or_path)
+    if path.suffix == ".toml" or path.exists() or "/" in name_or_path:
+        return path
+    return SCENARIO_DIR / f"{name_or_path}.toml"
+
+
+def available() -> list[str]:
+    return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
+
+
+def load(name_or_path: str) -> Scenario:
+    path = resolve(name_or_path)
+    src = str(path)
+    if not path.is_file():
+        raise InputError(src, None, f"no such scenario file (known names: {', '.join(available())})")
+    try:
+        data = tomllib.loads(path.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(src, None, f"not valid TOML: {exc}") from None
+    return parse(data, src)
+
+
+def parse(data: dict, src: str = "<memory>") -> Scenario:
+    """Validate a scenario's TOML data and build the `Scenario`."""
+    _known(data, {"name", "description", "rod", "agents", "obstacles", "planner"}, src, "")
+    name = _string(data, "name", src, "")
+    rod = _table(data, "rod", src, "", required=True)
+    _known(rod, {"length"}, src, "rod.")
+    length = _number(rod, "length", src, "rod.", positive=True)
+
+    agents = data.get("agents")
+    if not isinstance(agents, list) or len(agents) != 2 or not all(isinstance(a, dict) for a in agents):
+        raise InputError(src, "agents", "must be exactly two [[agents]] tables (agent 1, agent 2)")
+    starts, goals = [], []
+    for k, agent in enumerate(agents):
+        prefix = f"agents[{k}]."
+        _known(agent, {"start", "goal"}, src, prefix)
+        starts.append(_point(agent, "start", src, prefix))
+        goals.append(_point(agent, "goal", src, prefix))
+
+    obstacles_data = data.get("obstacles", [])
+    if not isinstance(obstacles_data, list) or not all(isinstance(o, dict) for o in obstacles_data):
+        raise InputError(src, "obstacles", "must be a list of [[obstacles]] tables")
+    obstacles = []
+    for k, ob in enumerate(obstacles_data):
+        prefix = f"obstacles[{k}]."
+        _known(ob, {"center", "radius"}, src, prefix)
+        obstacles.append(Obstacle(_point(ob, "center", src, prefix),
+                                  _number(ob, "radius", src, prefix, positive=True)))
+
+    planner = _planner(_table(data, "planner", src, "", required=False), src)
+    scenario = Scenario(name=name, rod_length=length, starts=np.array(starts[0] + starts[1]),
+                        goals=np.array(goals[0] + goals[1]), obstacles=tuple(obstacles),
+                        planner=planner, source=src)
+    _check_geometry(scenario, src)
+    return scenario
+
+
+def _planner(table: dict, src: str) -> PlannerConfig:
+    allowed = {f.name: f for f in fields(PlannerConfig)}
+    _known(table, set(allowed), src, "planner.")
+    values = {}
+    for key, value in table.items():
+        where = f"planner.{key}"
+        default = getattr(PlannerConfig, key)
+        if isinstance(default, bool):
+            if not isinstance(value, bool):
+                raise InputError(src, where, f"{value!r} is not allowed: expected true or false")
+        elif isinstance(default, str):
+            if key == "rod_rows" and value not in ROD_ROWS:
+                raise InputError(src, where, f"{value!r} is not allowed: one of {', '.join(ROD_ROWS)}")
+            if not isinstance(value, str) or not value:
+                raise InputError(src, where, f"{value!r} is not allowed: expected a non-empty string")
+        else:  # numbers, all strictly positive
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise InputError(src, where, f"{value!r} is not allowed: expected a number")
+            if value <= 0:
+                raise InputError(src, where, f"{value!r} is not allowed: must be > 0")
+            value = float(value)
+        values[key] = value
+    config = PlannerConfig(**values)
+    if config.epsilon >= 1:
+        raise InputError(src, "planner.epsilon", f"{config.epsilon!r} is not allowed: must be in (0, 1)")
+    if config.alpha_hc_value * config.dt > 1 or max(config.alpha_agent, config.alpha_co) * config.dt > 1:
+        raise InputError(src, "planner", "every alpha·dt must be ≤ 1 (alpha [1/s], dt = 1/rate_hz [s])")
+    return config
+
+
+def _check_geometry(s: Scenario, src: str) -> None:
+    for which, phi in (("start", s.starts), ("goal", s.goals)):
+        d = float(np.linalg.norm(phi[0:2] - phi[2:4]))
+        if abs(d - s.rod_length) > ROD_LENGTH_TOLERANCE:
+            raise InputError(src, f"agents[*].{which}",
+                             f"agents are {d:.6f} m apart but rod.length = {s.rod_length} m "
+                             f"(must agree within {ROD_LENGTH_TOLERANCE} m)")
+        for k, ob in enumerate(s.obstacles):
+            for gamma in np.linspace(0.0, 1.0, 11):
+                p = (1 - gamma) * phi[0:2] + gamma * phi[2:4]
+                if np.linalg.norm(p - np.array(ob.center)) <= ob.radius:
+                    what = {0.0: "agent 1", 1.0: "agent 2"}.get(float(gamma), "the rod")
+                    raise InputError(src, f"obstacles[{k}]",
+                                     f"{what} at the {which} is inside this obstacle "
+                                     f"(center {list(ob.center)}, radius {ob.radius} m)")
+    p = s.planner
+    if p.rod_rows == "sampled-data":
+        need = p.dt * p.tangential_speed_max**2
+        have = p.alpha_hc_value * 2 * s.psi * p.epsilon
+        if have < need:
+            raise InputError(src, "planner.alpha_hc",
+                             f"sampled-data rod rows infeasible: need alpha_hc·2ψε ≥ dt·W², i.e. "
+                             f"alpha_hc ≥ {need / (2 * s.psi * p.epsilon):.3g} 1/s for W = "
+                             f"{p.tangential_speed_max} m/s")
+
+
+def _known(table: dict, allowed: set, src: str, prefix: str) -> None:
+    for key in table:
+        if key not in allowed:
+            raise InputError(src, f"{prefix}{key}",
+                             f"unknown key (allowed: {', '.join(sorted(allowed))})")
+
+
+def _table(data: dict, key: str, src: str, prefix: str, required: bool) -> dict:
+    if key not in data:
+        if required:
+            raise InputError(src, f"{prefix}{key}", "missing table")
+        return {}
+    if not isinstance(data[key], dict):
+        raise InputError(src, f"{prefix}{key}", f"must be a table, got {type(data[key]).__name__}")
+    return data[key]
+
+
+def _string(data: dict, key: str, src: str, prefix: str) -> str:
+    value = data.get(key)
+    if not isinstance(value, str) or not value:
+        raise InputError(src, f"{prefix}{key}", f"{value!r} is not allowed: expected a non-empty string")
+    return value
+
+
+def _number(data: dict, key: str, src: str, prefix: str, positive: bool = False) -> float:
+    if key not in data:
+        raise InputError(src, f"{prefix}{key}", "missing value")
+    value = data[key]
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise InputError(src, f"{prefix}{key}", f"{value!r} is not allowed: expected a finite number")
+    if positive and value <= 0:
+        raise InputError(src, f"{prefix}{key}", f"{value!r} is not allowed: must be > 0")
+    return float(value)
+
+
+def _point(data: dict, key: str, src: str, prefix: str) -> tuple[float, float]:
+    if key not in data:
+        raise InputError(src, f"{prefix}{key}", "missing value")
+    value = data[key]
+    ok = (isinstance(value, list) and len(value) == 2
+          and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+                  for v in value))
+    if not ok:
+        raise InputError(src, f"{prefix}{key}", f"{value!r} is not allowed: expected [x, y] in meters")
+    return (float(value[0]), float(value[1]))

@@ -1,0 +1,127 @@
+"""Load the compiled planner library through ctypes (no CasADi, no Pinocchio).
+
+The library is rebuilt when it is missing or was built from another `generated/manifest.json`
+(its model-hash stamp differs; a stale library is never loaded); the build step (`safecoop.codegen.build`) is
+stdlib-only, so loading never pulls in CasADi.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from safecoop.codegen import build as c_build
+from safecoop.codegen.paths import BUILD_DIR, GENERATED_DIR
+from safecoop.models.errors import SafecoopError
+
+_dptr = ctypes.POINTER(ctypes.c_double)
+
+
+class LibraryError(SafecoopError):
+    """The generated library cannot be built or loaded."""
+
+
+@dataclass(frozen=True)
+class PlannerLibrary:
+    """The planner's generated C API and the manifest that describes it."""
+
+    lib: ctypes.CDLL
+    manifest: dict
+    path: Path
+
+    @property
+    def eta(self) -> int:
+        return self.manifest["options"]["eta"]
+
+    @property
+    def rows_per_obstacle(self) -> int:
+        return 2 + self.eta
+
+    def n_rows(self, n_obstacles: int, sampled_data: bool) -> int:
+        return self.lib.safecoop_planner_n_rows(n_obstacles, int(sampled_data))
+
+    def gains_layout(self) -> list[str]:
+        return self.manifest["layouts"]["gains"]
+
+
+def _declare(lib: ctypes.CDLL) -> None:
+    lib.safecoop_planner_model_hash.restype = ctypes.c_char_p
+    lib.safecoop_planner_model_hash.argtypes = []
+    lib.safecoop_planner_n_rows.restype = ctypes.c_int
+    lib.safecoop_planner_n_rows.argtypes = [ctypes.c_int, ctypes.c_int]
+    # Pointers go in as plain integers (ndarray.ctypes.data) captured once: no per-call conversion.
+    lib.safecoop_planner_rows.restype = ctypes.c_int
+    lib.safecoop_planner_rows.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int,
+                                          ctypes.c_void_p, ctypes.c_int, ctypes.c_void_p,
+                                          ctypes.c_void_p, ctypes.c_void_p]
+
+
+def _read_manifest(generated_dir: Path) -> dict:
+    path = generated_dir / "manifest.json"
+    if not path.exists():
+        raise LibraryError(f"{path} is missing: run `safecoop generate` to create generated/")
+    return json.loads(path.read_text())
+
+
+def load_planner_library(generated_dir: Path = GENERATED_DIR, build_dir: Path = BUILD_DIR,
+                         rebuild: bool = True) -> PlannerLibrary:
+    """Load (building first if needed) the planner library matching `generated/`."""
+    manifest = _read_manifest(generated_dir)
+    path = c_build.library_path(build_dir, manifest["library"])
+    if c_build.built_hash(path) != manifest["model_hash"]:
+        if not rebuild:
+            raise LibraryError(f"{path} is missing or was built from another model than "
+                               "generated/manifest.json: run `safecoop build`")
+        _build(generated_dir, build_dir)
+    lib = ctypes.CDLL(str(path))
+    _declare(lib)
+    embedded = lib.safecoop_planner_model_hash().decode()
+    if embedded != manifest["model_hash"]:
+        raise LibraryError(f"{path} embeds model hash {embedded[:12]}… but generated/manifest.json "
+                           f"says {manifest['model_hash'][:12]}…: run `safecoop build`")
+    return PlannerLibrary(lib, manifest, path)
+
+
+def _build(generated_dir: Path, build_dir: Path) -> None:
+    try:
+        c_build.build(generated_dir, build_dir)
+    except c_build.BuildError as exc:
+        raise LibraryError(str(exc)) from None
+
+
+class RowsCall:
+    """One preallocated call of `safecoop_planner_rows` for a fixed obstacle set.
+
+    G is Fortran-ordered (m × 4) so solvers that want column-major data take it without copy.
+    """
+
+    def __init__(self, library: PlannerLibrary, obstacles: np.ndarray, gains: np.ndarray,
+                 sampled_data: bool):
+        self.library = library
+        self.obstacles = np.ascontiguousarray(obstacles, dtype=float).reshape(-1, 3).copy()
+        self.n_obstacles = self.obstacles.shape[0]
+        self.gains = np.ascontiguousarray(gains, dtype=float).copy()
+        expected = len(library.gains_layout())
+        if self.gains.shape != (expected,):
+            raise ValueError(f"gains must have {expected} entries ({library.gains_layout()})")
+        self.sampled_data = int(sampled_data)
+        self.m = library.n_rows(self.n_obstacles, sampled_data)
+        self.phi = np.zeros(4)
+        self.G = np.zeros((self.m, 4), order="F")
+        self.b = np.zeros(self.m)
+        self.h = np.zeros(self.n_obstacles * library.rows_per_obstacle + 2)
+        self._fn = library.lib.safecoop_planner_rows
+        self._args = (self.phi.ctypes.data, self.obstacles.ctypes.data, self.n_obstacles,
+                      self.gains.ctypes.data, self.sampled_data, self.G.ctypes.data,
+                      self.b.ctypes.data, self.h.ctypes.data)
+
+    def __call__(self, phi: np.ndarray) -> None:
+        """Evaluate at `phi`; results land in self.G, self.b, self.h (overwritten each call)."""
+        self.phi[:] = phi
+        status = self._fn(*self._args)
+        if status != 0:
+            raise LibraryError(f"safecoop_planner_rows failed with status {status}")

@@ -1,0 +1,140 @@
+"""The safety-critical planner (paper Sec. III-A): a CBF-QP on the planar pair, 200 Hz.
+
+At configuration φ = (x1, y1, x2, y2) [m] each tick solves
+
+    φ̇_s = argmin_u (u − k_d)ᵀ P_s (u − k_d)      P_s = w·I₄, k_d = gain·(goal − φ) [m/s]
+          s.t.  G(φ) u ≤ b(φ)
+
+i.e. ½ uᵀ(2P_s)u − (2P_s k_d)ᵀu, where the rows G u ≤ b are ∇h(φ)ᵀu ≥ −α h(φ) for every
+agent and coordination CBF of every obstacle and for the holonomic pair (see
+`safecoop.codegen.planner_model` for the CBFs and the sampled-data rod rows). G, b and the
+CBF values come from the generated C library in one call; the QP is PIQP, set up once and
+updated in place, or any qpsolvers backend by name.
+
+Fallback: a solve that is not "solved" (infeasible, inaccurate, iteration limit, numerics)
+is never used. The planner commands zero velocity for that tick — under the planner's
+zero-order hold φ⁺ = φ, so every h keeps its value and the safe set stays invariant — and
+counts the failure.
+
+Deadlocks: when enabled, a stall detector (`deadlock.StallDetector`) watches progress
+against the nominal; on a stall the nominal switches to following an SE(2) waypoint path
+of the rod (`rod_path.plan`) to the goal, and the CBFs keep guarding every step.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from safecoop.models.scenario import Scenario
+
+from . import rod_path
+from .deadlock import StallDetector
+from .library import PlannerLibrary, RowsCall, load_planner_library
+from .qp import make_solver
+
+GOAL_TOLERANCE = 0.05  # [m] per agent
+
+
+@dataclass
+class PlannerStats:
+    ticks: int = 0
+    qp_failures: int = 0
+    failure_statuses: dict = field(default_factory=dict)
+    deadlocks_detected: int = 0
+    deadlocks_resolved: int = 0
+    path_plans_failed: int = 0
+    events: list = field(default_factory=list)  # (tick, text)
+
+
+class Planner:
+    """Stateful CBF-QP planner for one scenario; `step(phi)` returns the safe velocity."""
+
+    def __init__(self, scenario: Scenario, library: PlannerLibrary | None = None):
+        cfg = scenario.planner
+        self.scenario, self.config = scenario, cfg
+        self.library = library or load_planner_library()
+        self.sampled_data = cfg.rod_rows == "sampled-data"
+        gains = {"alpha_agent": cfg.alpha_agent, "alpha_co": cfg.alpha_co,
+                 "alpha_hc": cfg.alpha_hc_value, "psi": scenario.psi, "eps": cfg.epsilon,
+                 "dt": cfg.dt, "w_max": cfg.tangential_speed_max}
+        self.rows = RowsCall(self.library, scenario.obstacle_array(),
+                             np.array([gains[k] for k in self.library.gains_layout()]),
+                             self.sampled_data)
+        self._two_ps = 2.0 * cfg.weight
+        self.solver = make_solver(cfg.solver, self._two_ps * np.eye(4), self.rows.m)
+        self.goal = scenario.goals.copy()
+        self.stats = PlannerStats()
+        self.u = np.zeros(4)
+        self._q = np.zeros(4)
+        self._kd = np.zeros(4)
+        self._path: rod_path.PathFollower | None = None
+        self._stall_origin: np.ndarray | None = None
+        self._detector = (StallDetector(cfg.dt, cfg.deadlock_window_s, cfg.deadlock_progress)
+                          if cfg.deadlock_resolution else None)
+
+    # -- nominal ---------------------------------------------------------------------------
+    def nominal(self, phi: np.ndarray) -> np.ndarray:
+        """k_d(φ): the paper's gain·(goal − φ), or the waypoint follower after a deadlock."""
+        if self._path is not None:
+            return self._path.nominal(phi)
+        np.subtract(self.goal, phi, out=self._kd)
+        self._kd *= self.config.gain
+        return self._kd
+
+    def goal_error(self, phi: np.ndarray) -> float:
+        """max_i ‖φ_i − goal_i‖ [m]."""
+        e = phi - self.goal
+        return float(max(np.hypot(e[0], e[1]), np.hypot(e[2], e[3])))
+
+    # -- one tick --------------------------------------------------------------------------
+    def step(self, phi: np.ndarray) -> np.ndarray:
+        """Safe velocity φ̇_s [m/s] at φ; zero velocity (counted) if the QP fails."""
+        self.rows(phi)
+        kd = self.nominal(phi)
+        np.multiply(kd, -self._two_ps, out=self._q)
+        sol = self.solver.solve(self._q, self.rows.G, self.rows.b)
+        self.stats.ticks += 1
+        if sol.ok:
+            self.u[:] = sol.x
+        else:
+            self.u[:] = 0.0
+            self.stats.qp_failures += 1
+            self.stats.failure_statuses[sol.status] = self.stats.failure_statuses.get(sol.status, 0) + 1
+        if self._detector is not None:
+            self._watch_deadlock(phi, kd)
+        return self.u
+
+    @property
+    def h(self) -> np.ndarray:
+        """CBF values at the last `step`'s φ (layout: manifest's obstacle rows, then h_hc)."""
+        return self.rows.h
+
+    # -- deadlocks -------------------------------------------------------------------------
+    def _watch_deadlock(self, phi: np.ndarray, kd: np.ndarray) -> None:
+        if self._stall_origin is not None:
+            center = 0.5 * (phi[0:2] + phi[2:4])
+            if np.linalg.norm(center - self._stall_origin) > rod_path.ESCAPE_DISTANCE:
+                self.stats.deadlocks_resolved += 1
+                self._stall_origin = None
+                self.stats.events.append((self.stats.ticks, "deadlock resolved"))
+        if not self._detector.update(phi, kd) or self.goal_error(phi) <= GOAL_TOLERANCE:
+            return
+        self.stats.deadlocks_detected += 1
+        t0 = time.perf_counter()
+        path = rod_path.plan(phi, self.goal, self.scenario.obstacle_array(),
+                             self.scenario.rod_length, self.config.path_clearance)
+        took = time.perf_counter() - t0
+        if path is None:
+            self.stats.path_plans_failed += 1
+            self.stats.events.append((self.stats.ticks, f"deadlock: no SE(2) path found ({took:.2f} s)"))
+            return
+        self._path = rod_path.PathFollower(path, self.config.path_speed)
+        if self._stall_origin is None:
+            self._stall_origin = 0.5 * (phi[0:2] + phi[2:4])
+        self.stats.events.append(
+            (self.stats.ticks, f"deadlock: following a {len(path)}-waypoint SE(2) path "
+                               f"({took:.2f} s to plan)"))
+        self._detector.reset()

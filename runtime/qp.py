@@ -1,0 +1,133 @@
+"""Small dense QPs behind one interface:  minimise ½ xᵀP x + qᵀx  subject to  G x ≤ b.
+
+`PiqpDense` keeps one PIQP solver set up and updates q, G, b in place each tick (P fixed);
+`QpsolversBackend` routes through `qpsolvers.solve_problem` to any installed backend by name.
+Every solve returns a `QPSolution` with an explicit status; a solution whose primal residual
+exceeds the tolerance is reported as "inaccurate" whatever the solver said, and callers treat
+anything but "solved" as a failure.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import nnls
+
+from safecoop.models.errors import SafecoopError
+
+PRIMAL_TOLERANCE = 1e-7  # accepted max(Gx − b), in the rows' units
+
+
+class SolverError(SafecoopError):
+    """Unknown solver name or a solver that is not installed."""
+
+
+@dataclass
+class QPSolution:
+    x: np.ndarray | None
+    status: str  # "solved", "infeasible", "max_iter", "numerics", "inaccurate", "failed"
+    solver: str
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "solved"
+
+
+def _accept(x, G, b, status: str, solver: str) -> QPSolution:
+    if status == "solved" and (x is None or not np.all(np.isfinite(x))
+                               or float(np.max(G @ x - b, initial=0.0)) > PRIMAL_TOLERANCE):
+        status = "inaccurate"
+    return QPSolution(x if status == "solved" else None, status, solver)
+
+
+class PiqpDense:
+    """PIQP's dense interior-point solver, set up once, updated in place."""
+
+    name = "piqp"
+
+    def __init__(self, P: np.ndarray, m: int):
+        import piqp
+
+        self._piqp = piqp
+        self._P = np.asfortranarray(P, dtype=float)
+        self._n, self._m = P.shape[0], m
+        self._solver = piqp.DenseSolver()
+        s = self._solver.settings
+        s.verbose = False
+        s.compute_timings = False
+        s.eps_abs, s.eps_rel = 1e-9, 1e-10
+        self._set_up = False
+        self._status = {
+            piqp.PIQP_SOLVED: "solved",
+            piqp.PIQP_PRIMAL_INFEASIBLE: "infeasible",
+            piqp.PIQP_DUAL_INFEASIBLE: "infeasible",
+            piqp.PIQP_MAX_ITER_REACHED: "max_iter",
+            piqp.PIQP_NUMERICS: "numerics",
+        }
+
+    def solve(self, q: np.ndarray, G: np.ndarray, b: np.ndarray) -> QPSolution:
+        """G must be Fortran-ordered (m × n); it is read, not copied, on update."""
+        if not self._set_up:
+            self._solver.setup(self._P, q, None, None, G, None, b)
+            self._set_up = True
+        else:
+            self._solver.update(c=q, G=G, h_u=b)
+        status = self._status.get(self._solver.solve(), "failed")
+        return _accept(self._solver.result.x, G, b, status, self.name)
+
+
+class QpsolversBackend:
+    """Any `qpsolvers` backend by name (no warm start; a fresh problem every call)."""
+
+    def __init__(self, name: str, P: np.ndarray, m: int):
+        import qpsolvers
+
+        if name not in qpsolvers.available_solvers:
+            raise SolverError(f"solver {name!r} is not available; installed: "
+                              f"piqp (direct), {', '.join(sorted(qpsolvers.available_solvers))}")
+        self._qpsolvers = qpsolvers
+        self.name = name
+        self._P = np.ascontiguousarray(P, dtype=float)
+
+    def solve(self, q: np.ndarray, G: np.ndarray, b: np.ndarray) -> QPSolution:
+        problem = self._qpsolvers.Problem(self._P, q, np.ascontiguousarray(G), b)
+        try:
+            sol = self._qpsolvers.solve_problem(problem, solver=self.name)
+        except Exception as exc:  # a backend's own error is a failed solve, never a crash
+            return QPSolution(None, f"failed: {type(exc).__name__}", self.name)
+        return _accept(sol.x, G, b, "solved" if sol.found else "infeasible", self.name)
+
+
+def make_solver(name: str, P: np.ndarray, m: int):
+    """`"piqp"` → the in-place PIQP solver; any other name → that qpsolvers backend."""
+    return PiqpDense(P, m) if name == "piqp" else QpsolversBackend(name, P, m)
+
+
+@dataclass
+class KKTResiduals:
+    stationarity: float  # ‖P x + q + Gᵀμ‖∞
+    primal: float  # max(G x − b, 0)
+    complementarity: float  # max |μ_i (G x − b)_i|
+    multipliers: np.ndarray  # μ ≥ 0 by construction
+
+
+def kkt_residuals(P, q, G, b, x, active_tol: float = 1e-6) -> KKTResiduals:
+    """KKT residuals at x, with multipliers estimated independently of any solver.
+
+    μ is the non-negative least-squares fit of −(P x + q) by the near-active rows
+    (b − G x ≤ active_tol); inactive rows get μ = 0, so dual feasibility holds by
+    construction and optimality shows as small stationarity and complementarity.
+    """
+    slack = b - G @ x
+    active = slack <= active_tol
+    grad = P @ x + q
+    mu = np.zeros(len(b))
+    if np.any(active):
+        mu[active], _ = nnls(G[active].T, -grad)
+    return KKTResiduals(
+        stationarity=float(np.max(np.abs(grad + G.T @ mu))),
+        primal=float(max(0.0, np.max(-slack, initial=0.0))),
+        complementarity=float(np.max(np.abs(mu * slack), initial=0.0)),
+        multipliers=mu,
+    )

@@ -1,0 +1,148 @@
+"""Waypoint paths for the rod over its SE(2) configuration, used to leave CBF-QP deadlocks.
+
+The pair is a rigid rod of length L: centre c = (p₁ + p₂)/2 [m] and heading
+θ = atan2(d_y, d_x), d = p₁ − p₂, so p₁,₂ = c ± (L/2)(cos θ, sin θ). `plan` runs A* on a
+lattice over (c_x, c_y, θ) with step RESOLUTION [m] and N_THETA headings; a move costs the
+distance it makes the agents travel, √(Δc² + (L/2·Δθ)²) [m], times a penalty that grows as
+the rod's clearance (minimum over points along it of ‖point − q‖ − r) falls below the
+preferred clearance; configurations whose clearance is ≤ 0 are blocked. The heuristic is the
+same metric without obstacles, so it is admissible.
+
+The path only replaces the nominal velocity; the CBF-QP still filters every step.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+
+import numpy as np
+
+RESOLUTION = 0.1  # lattice step of the rod centre [m]
+N_THETA = 36  # headings (10° apart)
+ROD_SAMPLES = 11  # points along the rod checked for clearance (agents included)
+PENALTY = 20.0  # cost multiplier at zero clearance [-]
+LOOKAHEAD = 3  # waypoints ahead the follower aims at
+ESCAPE_DISTANCE = 0.5  # rod-centre travel that counts a deadlock as resolved [m]
+MARGIN = 1.5  # lattice extends this far beyond starts, goals and obstacles [m]
+
+
+def config_of(phi: np.ndarray) -> tuple[float, float, float]:
+    c = 0.5 * (phi[0:2] + phi[2:4])
+    d = phi[0:2] - phi[2:4]
+    return float(c[0]), float(c[1]), math.atan2(d[1], d[0])
+
+
+def phi_of(cx: np.ndarray, cy: np.ndarray, theta: np.ndarray, length: float) -> np.ndarray:
+    """Agent positions (…, 4) of rod configurations."""
+    hx, hy = 0.5 * length * np.cos(theta), 0.5 * length * np.sin(theta)
+    return np.stack([cx + hx, cy + hy, cx - hx, cy - hy], axis=-1)
+
+
+def clearance(cx, cy, theta, obstacles: np.ndarray, length: float) -> np.ndarray:
+    """Minimum over rod points and obstacles of ‖point − q‖ − r [m], broadcast over inputs."""
+    s = np.linspace(-0.5 * length, 0.5 * length, ROD_SAMPLES)
+    px = np.asarray(cx)[..., None] + s * np.cos(theta)[..., None]
+    py = np.asarray(cy)[..., None] + s * np.sin(theta)[..., None]
+    best = np.full(np.broadcast(px, py).shape[:-1], np.inf)
+    for qx, qy, r in obstacles:
+        best = np.minimum(best, (np.hypot(px - qx, py - qy) - r).min(axis=-1))
+    return best
+
+
+def plan(phi: np.ndarray, goal: np.ndarray, obstacles: np.ndarray, length: float,
+         preferred_clearance: float) -> np.ndarray | None:
+    """Waypoints (K × 4, agent positions) from φ to the goal, or None if none exists."""
+    start, target = config_of(phi), config_of(goal)
+    pts = np.vstack([phi.reshape(2, 2), goal.reshape(2, 2), obstacles[:, :2]])
+    lo = pts.min(axis=0) - MARGIN - obstacles[:, 2].max(initial=0.0)
+    hi = pts.max(axis=0) + MARGIN + obstacles[:, 2].max(initial=0.0)
+    xs = np.arange(lo[0], hi[0] + RESOLUTION, RESOLUTION)
+    ys = np.arange(lo[1], hi[1] + RESOLUTION, RESOLUTION)
+    ths = np.arange(N_THETA) * (2 * math.pi / N_THETA)
+    nx, ny, nt = len(xs), len(ys), N_THETA
+    clr = clearance(xs[:, None, None], ys[None, :, None], ths[None, None, :], obstacles, length)
+    step_factor = np.where(clr <= 0, np.inf,
+                           1.0 + PENALTY * np.clip(1.0 - clr / preferred_clearance, 0.0, 1.0)).ravel()
+
+    def node(c):
+        i = int(np.clip(round((c[0] - lo[0]) / RESOLUTION), 0, nx - 1))
+        j = int(np.clip(round((c[1] - lo[1]) / RESOLUTION), 0, ny - 1))
+        k = round(c[2] / (2 * math.pi / N_THETA)) % nt
+        return (i * ny + j) * nt + k
+
+    half = 0.5 * length
+    dth = 2 * math.pi / N_THETA
+    moves = [(di, dj, dk, math.sqrt((di * RESOLUTION) ** 2 + (dj * RESOLUTION) ** 2 + (dk * dth * half) ** 2))
+             for di in (-1, 0, 1) for dj in (-1, 0, 1) for dk in (-1, 0, 1) if (di, dj, dk) != (0, 0, 0)]
+    s, g = node(start), node(target)
+    gi, gj, gk = g // (ny * nt), (g // nt) % ny, g % nt
+
+    def heuristic(i, j, k):
+        dk = abs(k - gk) % nt
+        dk = min(dk, nt - dk)
+        return math.sqrt(((i - gi) * RESOLUTION) ** 2 + ((j - gj) * RESOLUTION) ** 2 + (dk * dth * half) ** 2)
+
+    cost = {s: 0.0}
+    parent = {s: -1}
+    si, sj, sk = s // (ny * nt), (s // nt) % ny, s % nt
+    frontier = [(heuristic(si, sj, sk), s)]
+    closed = set()
+    while frontier:
+        _, u = heapq.heappop(frontier)
+        if u in closed:
+            continue
+        if u == g:
+            break
+        closed.add(u)
+        ui, uj, uk = u // (ny * nt), (u // nt) % ny, u % nt
+        cu = cost[u]
+        for di, dj, dk, step in moves:
+            i, j = ui + di, uj + dj
+            if not (0 <= i < nx and 0 <= j < ny):
+                continue
+            k = (uk + dk) % nt
+            v = (i * ny + j) * nt + k
+            factor = step_factor[v]
+            if factor == np.inf or v in closed:
+                continue
+            cv = cu + step * factor
+            if cv < cost.get(v, np.inf):
+                cost[v] = cv
+                parent[v] = u
+                heapq.heappush(frontier, (cv + heuristic(i, j, k), v))
+    if g not in parent:
+        return None
+    chain = [g]
+    while parent[chain[-1]] != -1:
+        chain.append(parent[chain[-1]])
+    chain.reverse()
+    idx = np.array(chain)
+    cx, cy = xs[idx // (ny * nt)], ys[(idx // nt) % ny]
+    theta = np.unwrap(ths[idx % nt])
+    path = phi_of(cx, cy, theta, length)
+    path[0], path[-1] = phi, goal
+    return path
+
+
+class PathFollower:
+    """Nominal velocity along a waypoint path: aim LOOKAHEAD waypoints past the nearest one."""
+
+    def __init__(self, path: np.ndarray, speed: float):
+        self.path = path
+        self.index = 0
+        self.gain = speed / (LOOKAHEAD * RESOLUTION)  # [1/s]
+        self.speed_cap = 2.0 * speed  # per agent [m/s]
+        self._kd = np.zeros(4)
+
+    def nominal(self, phi: np.ndarray) -> np.ndarray:
+        ahead = self.path[self.index:self.index + 4 * LOOKAHEAD]
+        self.index += int(np.argmin(np.linalg.norm(ahead - phi, axis=1)))
+        target = self.path[min(self.index + LOOKAHEAD, len(self.path) - 1)]
+        np.subtract(target, phi, out=self._kd)
+        self._kd *= self.gain
+        for a in (slice(0, 2), slice(2, 4)):
+            speed = np.linalg.norm(self._kd[a])
+            if speed > self.speed_cap:
+                self._kd[a] *= self.speed_cap / speed
+        return self._kd

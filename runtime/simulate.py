@@ -1,0 +1,117 @@
+"""Closed loop of the planner on its reduced-order model (paper Sec. V-A).
+
+The plant is the planner's own kinematic model under a zero-order hold at the planner rate:
+φ_{k+1} = φ_k + Δt (φ̇_s,k + n_k), with optional white input noise n_k. `noise_db` = X sets
+the noise power per velocity component to 10^(X/10) (m/s)² (awgn with a 0 dB reference), so
+−43 dB is σ ≈ 7.1 mm/s — the same order as the paper's ε = 5·10⁻⁵.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from safecoop.models.scenario import Scenario
+
+from .planner import GOAL_TOLERANCE, Planner, PlannerStats
+
+
+@dataclass
+class Run:
+    scenario: Scenario
+    t: np.ndarray  # (T,) [s]
+    phi: np.ndarray  # (T, 4) [m], φ_k at t_k
+    u: np.ndarray  # (T, 4) [m/s], commanded safe velocity at t_k
+    h: np.ndarray  # (T, n_h) CBF values at φ_k (obstacle blocks, then h_hc^1, h_hc^2)
+    tick_ns: np.ndarray  # (T,) wall time of each planner tick [ns]
+    stats: PlannerStats
+    noise_db: float | None
+    rows_per_obstacle: int
+
+
+def noise_sigma(noise_db: float) -> float:
+    """σ [m/s] per component of white noise with power 10^(X/10) (m/s)²."""
+    return float(np.sqrt(10.0 ** (noise_db / 10.0)))
+
+
+def run(scenario: Scenario, duration: float = 120.0, noise_db: float | None = None,
+        seed: int = 0, planner: Planner | None = None, progress=None) -> Run:
+    """Simulate `duration` seconds; `progress(k, n)` is called now and then if given."""
+    planner = planner or Planner(scenario)
+    dt = scenario.planner.dt
+    n = int(round(duration / dt)) + 1
+    phi = scenario.starts.astype(float).copy()
+    rng = np.random.default_rng(seed)
+    sigma = noise_sigma(noise_db) if noise_db is not None else 0.0
+    noise = rng.normal(0.0, sigma, size=(n, 4)) if sigma > 0 else np.zeros((n, 4))
+    out_phi, out_u = np.empty((n, 4)), np.empty((n, 4))
+    out_h = np.empty((n, planner.rows.h.size))
+    tick_ns = np.empty(n, dtype=np.int64)
+    clock = time.perf_counter_ns
+    for k in range(n):
+        t0 = clock()
+        u = planner.step(phi)
+        tick_ns[k] = clock() - t0
+        out_phi[k], out_u[k], out_h[k] = phi, u, planner.h
+        phi = phi + dt * (u + noise[k])
+        if progress is not None and k % 2000 == 0:
+            progress(k, n)
+    return Run(scenario, np.arange(n) * dt, out_phi, out_u, out_h, tick_ns, planner.stats,
+               noise_db, planner.library.rows_per_obstacle)
+
+
+def rod_safe_band(scenario: Scenario) -> tuple[float, float]:
+    """The paper's safe set for the rod length: √((1−ε)ψ) ≤ ‖p₁ − p₂‖ ≤ √((1+ε)ψ) [m]."""
+    eps, psi = scenario.planner.epsilon, scenario.psi
+    return float(np.sqrt((1 - eps) * psi)), float(np.sqrt((1 + eps) * psi))
+
+
+def summary(r: Run) -> dict:
+    """The `summary.json` contract of `safecoop plan`."""
+    s, rows = r.scenario, r.rows_per_obstacle
+    n_obs = len(s.obstacles)
+    blocks = r.h[:, :n_obs * rows].reshape(len(r.t), n_obs, rows)
+    distance = np.linalg.norm(r.phi[:, 0:2] - r.phi[:, 2:4], axis=1)
+    err = r.phi[-1] - s.goals
+    goal_error = float(max(np.hypot(*err[0:2]), np.hypot(*err[2:4])))
+    lo, hi = rod_safe_band(s)
+    us = r.tick_ns / 1e3
+    inf = float("inf")
+    return {
+        "scenario": s.name,
+        "duration_s": float(r.t[-1]),
+        "noise_db": r.noise_db,
+        "rod_rows": s.planner.rod_rows,
+        "deadlock_resolution": s.planner.deadlock_resolution,
+        "solver": s.planner.solver,
+        "reached_goal": goal_error <= GOAL_TOLERANCE,
+        "goal_error_m": goal_error,
+        "time_to_goal_s": _time_to_goal(r),
+        "min_agent_h": float(blocks[:, :, 0:2].min()) if n_obs else inf,
+        "min_coordination_h": float(blocks[:, :, 2:].min()) if n_obs and rows > 2 else inf,
+        "min_rod_h": float(r.h[:, -2:].min()),
+        "distance_min_m": float(distance.min()),
+        "distance_max_m": float(distance.max()),
+        "rod_safe_set_m": [lo, hi],
+        "rod_in_safe_set": bool(distance.min() >= lo and distance.max() <= hi),
+        "qp_failures": r.stats.qp_failures,
+        "qp_failure_statuses": r.stats.failure_statuses,
+        "deadlocks_detected": r.stats.deadlocks_detected,
+        "deadlocks_resolved": r.stats.deadlocks_resolved,
+        "events": [{"t_s": k * s.planner.dt, "event": e} for k, e in r.stats.events],
+        "ticks": int(len(r.t)),
+        "solve_time_us": {"median": float(np.median(us)), "p99": float(np.percentile(us, 99)),
+                          "max": float(us.max())},
+    }
+
+
+def _time_to_goal(r: Run) -> float | None:
+    err = r.phi - r.scenario.goals
+    e = np.maximum(np.hypot(err[:, 0], err[:, 1]), np.hypot(err[:, 2], err[:, 3]))
+    inside = e <= GOAL_TOLERANCE
+    if not inside[-1]:
+        return None
+    last_out = np.flatnonzero(~inside)
+    return float(r.t[last_out[-1] + 1]) if last_out.size else 0.0
