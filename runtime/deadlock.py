@@ -12,6 +12,7 @@ It samples φ every `SAMPLE_PERIOD` only, so a tick costs one norm.
 
 from __future__ import annotations
 
+import math
 from collections import deque
 
 import numpy as np
@@ -34,7 +35,7 @@ class StallDetector:
 
     def update(self, phi: np.ndarray, kd: np.ndarray) -> bool:
         """Feed one tick; True when the window is full and progress is below the threshold."""
-        self._asked += float(np.linalg.norm(kd)) * self._dt
+        self._asked += math.sqrt(kd.dot(kd)) * self._dt
         self._tick += 1
         if self._tick % self._every:
             return False

@@ -28,12 +28,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from safecoop.models.errors import InputError
 from safecoop.models.scenario import Scenario
 
 from . import rod_path
 from .deadlock import StallDetector
 from .library import PlannerLibrary, RowsCall, load_planner_library
-from .qp import make_solver
+from .qp import SolverError, make_solver
 
 GOAL_TOLERANCE = 0.05  # [m] per agent
 
@@ -64,7 +65,10 @@ class Planner:
                              np.array([gains[k] for k in self.library.gains_layout()]),
                              self.sampled_data)
         self._two_ps = 2.0 * cfg.weight
-        self.solver = make_solver(cfg.solver, self._two_ps * np.eye(4), self.rows.m)
+        try:
+            self.solver = make_solver(cfg.solver, self._two_ps * np.eye(4), self.rows.m)
+        except SolverError as exc:
+            raise InputError(scenario.source, "planner.solver", str(exc)) from None
         self.goal = scenario.goals.copy()
         self.stats = PlannerStats()
         self.u = np.zeros(4)

@@ -9,6 +9,7 @@ anything but "solved" as a failure.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,8 +36,8 @@ class QPSolution:
 
 
 def _accept(x, G, b, status: str, solver: str) -> QPSolution:
-    if status == "solved" and (x is None or not np.all(np.isfinite(x))
-                               or float(np.max(G @ x - b, initial=0.0)) > PRIMAL_TOLERANCE):
+    # (G x − b).max() is NaN-propagating, so a non-finite x fails the test too.
+    if status == "solved" and (x is None or not (G @ x - b).max() <= PRIMAL_TOLERANCE):
         status = "inaccurate"
     return QPSolution(x if status == "solved" else None, status, solver)
 
@@ -57,6 +58,11 @@ class PiqpDense:
         s.verbose = False
         s.compute_timings = False
         s.eps_abs, s.eps_rel = 1e-9, 1e-10
+        # Also require a small duality gap: without it PIQP stops with near-active rows whose
+        # multipliers are still ~1e-4, and stationarity is off by as much.
+        s.check_duality_gap = True
+        s.eps_duality_gap_abs, s.eps_duality_gap_rel = 1e-10, 1e-10
+        s.preconditioner_iter = 0  # rows are unit-scale CBF gradients; Ruiz scaling costs ~5 µs
         self._set_up = False
         self._status = {
             piqp.PIQP_SOLVED: "solved",
@@ -93,7 +99,9 @@ class QpsolversBackend:
     def solve(self, q: np.ndarray, G: np.ndarray, b: np.ndarray) -> QPSolution:
         problem = self._qpsolvers.Problem(self._P, q, np.ascontiguousarray(G), b)
         try:
-            sol = self._qpsolvers.solve_problem(problem, solver=self.name)
+            with warnings.catch_warnings():  # format conversions and exit notes; status says it all
+                warnings.simplefilter("ignore")
+                sol = self._qpsolvers.solve_problem(problem, solver=self.name)
         except Exception as exc:  # a backend's own error is a failed solve, never a crash
             return QPSolution(None, f"failed: {type(exc).__name__}", self.name)
         return _accept(sol.x, G, b, "solved" if sol.found else "infeasible", self.name)

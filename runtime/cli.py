@@ -1,0 +1,193 @@
+"""`safecoop` command line: generate, build, plan, reproduce, bench, scenarios.
+
+Only `generate` (and the bench's naive baseline) import CasADi, lazily; running the planner
+needs the compiled library, numpy and a QP solver.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+from safecoop.models import scenario as scenarios
+from safecoop.models.errors import InputError, SafecoopError
+
+OUTPUT_MARKER = ".safecoop-output"
+
+
+def _prepare_out(path: Path, force: bool) -> Path:
+    """Create DIR; refuse to write into a non-empty directory safecoop did not make."""
+    if path.exists() and not path.is_dir():
+        raise InputError(str(path), "--out", "exists and is not a directory")
+    if path.exists() and any(path.iterdir()) and not (path / OUTPUT_MARKER).exists() and not force:
+        raise InputError(str(path), "--out", "is a non-empty directory safecoop did not create; "
+                                             "choose another --out or pass --force")
+    path.mkdir(parents=True, exist_ok=True)
+    (path / OUTPUT_MARKER).write_text("written by safecoop; files here are overwritten by reruns\n")
+    return path
+
+
+def _positive(name):
+    def parse(text):
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
+        if not math.isfinite(value) or value <= 0:
+            raise argparse.ArgumentTypeError(f"{name} must be > 0, got {text!r}")
+        return value
+    return parse
+
+
+def _finite(text):
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return value
+
+
+def _seed(text):
+    if not text.isdigit():
+        raise argparse.ArgumentTypeError(f"seed must be a non-negative integer, got {text!r}")
+    return int(text)
+
+
+def _load_scenario(args) -> scenarios.Scenario:
+    s = scenarios.load(args.scenario)
+    overrides = {}
+    if getattr(args, "paper_plain", False):
+        overrides.update(rod_rows="paper", deadlock_resolution=False)
+    if getattr(args, "solver", None):
+        overrides["solver"] = args.solver
+    return s.with_planner(**overrides) if overrides else s
+
+
+# -- commands ------------------------------------------------------------------------------
+def cmd_generate(args) -> int:
+    from safecoop.codegen import emitter  # CasADi lives here
+
+    options = emitter.GenerationOptions(eta=args.eta) if args.eta is not None \
+        else emitter.options_from_manifest()
+    if args.check:
+        stale = emitter.stale_files(options=options)
+        if stale:
+            print(f"generated/ is stale: {', '.join(stale)} differ from the models; "
+                  "run `safecoop generate`", file=sys.stderr)
+            return 1
+        print("generated/ matches the models")
+        return 0
+    changed = emitter.generate(options=options)
+    print(f"generated/: {len(changed)} file(s) changed" + (f": {', '.join(changed)}" if changed else ""))
+    return cmd_build(args)
+
+
+def cmd_build(args) -> int:
+    from safecoop.codegen import build
+
+    try:
+        path = build.build()
+    except build.BuildError as exc:
+        raise SafecoopError(str(exc)) from None
+    print(f"built {path}")
+    return 0
+
+
+def cmd_plan(args) -> int:
+    from . import outputs
+
+    s = _load_scenario(args)
+    out = _prepare_out(Path(args.out), args.force)
+    summary = outputs.plan(s, out, duration=args.duration, noise_db=args.noise_db, seed=args.seed)
+    print(outputs.one_line(summary))
+    print(f"wrote {out}/summary.json, trajectory.csv, trajectory.png, rod_length.png")
+    return 0
+
+
+def cmd_reproduce(args) -> int:
+    from . import outputs
+
+    out = _prepare_out(Path(args.out), args.force)
+    outputs.reproduce(out, duration=args.duration, seed=args.seed, log=print)
+    print(f"wrote {out}/summary.md, summary.json, fig8_trajectories.png, fig9_rod_length.png, "
+          "rod_length_paper_vs_sampled.png")
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from . import bench
+
+    result = bench.planner(ticks=args.ticks, scenario_name=args.scenario)
+    print(json.dumps(result, indent=2) if args.json else bench.format_table(result))
+    return 0
+
+
+def cmd_scenarios(args) -> int:
+    for name in scenarios.available():
+        s = scenarios.load(name)
+        print(f"{name:12s} {len(s.obstacles)} obstacles, rod {s.rod_length} m  ({s.source})")
+    return 0
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="safecoop", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="command", required=True)
+
+    g = sub.add_parser("generate", help="regenerate generated/ from the CasADi models, then build")
+    g.add_argument("--check", action="store_true", help="exit 1 and name stale files instead of writing")
+    g.add_argument("--eta", type=int, default=None, help="rod points with a coordination CBF (default: as in manifest, else 4)")
+    g.set_defaults(fn=cmd_generate)
+
+    b = sub.add_parser("build", help="compile generated/ into .build/")
+    b.set_defaults(fn=cmd_build)
+
+    pl = sub.add_parser("plan", help="run the planner on a scenario and write summary, CSV and plots")
+    pl.add_argument("scenario", help=f"a name ({', '.join(scenarios.available())}) or a .toml path")
+    pl.add_argument("--out", required=True, help="output directory")
+    pl.add_argument("--duration", type=_positive("--duration"), default=120.0, help="simulated seconds (default 120)")
+    pl.add_argument("--noise-db", type=_finite, default=None, help="input noise power in dB, e.g. -43")
+    pl.add_argument("--seed", type=_seed, default=0, help="noise seed (default 0)")
+    pl.add_argument("--paper-plain", action="store_true",
+                    help="the paper's continuous-time rod rows and no deadlock resolution")
+    pl.add_argument("--solver", default=None, help="piqp (default) or any qpsolvers backend")
+    pl.add_argument("--force", action="store_true", help="write into a non-empty foreign --out")
+    pl.set_defaults(fn=cmd_plan)
+
+    r = sub.add_parser("reproduce", help="the paper's Sec. V-A: all scenarios, with/without noise, figures")
+    r.add_argument("--out", default="results", help="output directory (default results/)")
+    r.add_argument("--duration", type=_positive("--duration"), default=120.0)
+    r.add_argument("--seed", type=_seed, default=0)
+    r.add_argument("--force", action="store_true")
+    r.set_defaults(fn=cmd_reproduce)
+
+    be = sub.add_parser("bench", help="benchmarks (median/p99 against a baseline in the same run)")
+    be.add_argument("target", choices=["planner"])
+    be.add_argument("--json", action="store_true")
+    be.add_argument("--ticks", type=int, default=4000, help="recorded ticks to time (≥ 2000)")
+    be.add_argument("--scenario", default="paper-4")
+    be.set_defaults(fn=cmd_bench)
+
+    sc = sub.add_parser("scenarios", help="list the bundled scenarios")
+    sc.set_defaults(fn=cmd_scenarios)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    try:
+        return args.fn(args)
+    except SafecoopError as exc:
+        print(f"safecoop: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print("safecoop: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,105 @@
+"""What `safecoop plan` and `safecoop reproduce` write: summary.json, trajectory.csv, figures."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from safecoop.models import scenario as scenarios
+
+from . import plots, simulate
+
+PAPER_NOISE_DB = -43.0
+PAPER_SCENARIOS = ("paper-2", "paper-3", "paper-4")
+
+
+def write_trajectory_csv(path: Path, run: simulate.Run) -> None:
+    np.savetxt(path, np.column_stack([run.t, run.phi]), delimiter=",", fmt="%.9g",
+               header="t,x1,y1,x2,y2", comments="")
+
+
+def _rod_band(run: simulate.Run) -> dict:
+    d = np.linalg.norm(run.phi[:, 0:2] - run.phi[:, 2:4], axis=1)
+    return {"noise_db": run.noise_db, "distance_min_m": float(d.min()),
+            "distance_max_m": float(d.max())}
+
+
+def plan(s: scenarios.Scenario, out: Path, duration: float, noise_db: float | None,
+         seed: int) -> dict:
+    """Run the scenario as asked, plus its noise counterpart for the rod-length figure."""
+    main = simulate.run(s, duration, noise_db=noise_db, seed=seed)
+    other_db = PAPER_NOISE_DB if noise_db is None else None
+    other = simulate.run(s, duration, noise_db=other_db, seed=seed)
+    summary = simulate.summary(main)
+    summary["seed"] = seed
+    summary["rod_length_comparison"] = _rod_band(other)
+    write_trajectory_csv(out / "trajectory.csv", main)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    plots.save_trajectory(out / "trajectory.png", main)
+    noisy, clean = (main, other) if noise_db is not None else (other, main)
+    plots.save_rod_length(out / "rod_length.png",
+                          [(f"input noise {noisy.noise_db:g} dB", noisy), ("noise-free", clean)])
+    return summary
+
+
+def one_line(summary: dict) -> str:
+    return (f"{summary['scenario']}: reached_goal={summary['reached_goal']} "
+            f"goal_error={summary['goal_error_m']:.4f} m  min h agent/co="
+            f"{summary['min_agent_h']:.4f}/{summary['min_coordination_h']:.4f} m  rod "
+            f"[{summary['distance_min_m']:.7f}, {summary['distance_max_m']:.7f}] m  "
+            f"qp_failures={summary['qp_failures']} deadlocks={summary['deadlocks_resolved']}/"
+            f"{summary['deadlocks_detected']}  tick median/p99="
+            f"{summary['solve_time_us']['median']:.1f}/{summary['solve_time_us']['p99']:.1f} µs")
+
+
+def reproduce(out: Path, duration: float, seed: int, log=print) -> dict:
+    """The paper's Sec. V-A: each scenario noise-free and at −43 dB, safecoop's planner and
+    the paper's plain formulation; Fig. 8, Fig. 9 and a comparison of the rod rows."""
+    results: dict = {}
+    runs: dict = {}
+    variants = {"safecoop": {}, "paper-plain": {"rod_rows": "paper", "deadlock_resolution": False}}
+    for name in PAPER_SCENARIOS:
+        for variant, overrides in variants.items():
+            s = scenarios.load(name).with_planner(**overrides)
+            for noise in (None, PAPER_NOISE_DB):
+                run = simulate.run(s, duration, noise_db=noise, seed=seed)
+                summary = simulate.summary(run)
+                key = f"{name}/{variant}/{'noise-free' if noise is None else f'{noise:g}dB'}"
+                results[key], runs[key] = summary, run
+                log(f"[{len(results):2d}/12] {key:34s} {one_line(summary)}")
+    (out / "summary.json").write_text(json.dumps(results, indent=2) + "\n")
+    plots.save_panels(out / "fig8_trajectories.png",
+                      [(runs[f"{n}/safecoop/noise-free"], f"({chr(97 + k)}) {n}")
+                       for k, n in enumerate(PAPER_SCENARIOS)], plots.draw_trajectory)
+    plots.save_panels(out / "fig9_rod_length.png",
+                      [([("−43 dB input noise", runs[f"{n}/safecoop/-43dB"]),
+                         ("noise-free", runs[f"{n}/safecoop/noise-free"])], f"({chr(97 + k)}) {n}")
+                       for k, n in enumerate(PAPER_SCENARIOS)], plots.draw_rod_length)
+    plots.save_panels(out / "rod_length_paper_vs_sampled.png",
+                      [([("paper rows", runs[f"{n}/paper-plain/noise-free"]),
+                         ("sampled-data rows", runs[f"{n}/safecoop/noise-free"])], n)
+                       for n in PAPER_SCENARIOS], plots.draw_rod_length)
+    (out / "summary.md").write_text(_markdown(results))
+    return results
+
+
+def _markdown(results: dict) -> str:
+    lines = ["# safecoop: the paper's planner scenarios (Sec. V-A)", "",
+             "| run | goal | goal error [m] | t to goal [s] | min h agent [m] | min h co [m] | "
+             "rod min [m] | rod max [m] | in paper band | QP failures | deadlocks resolved/detected |"
+             " tick median/p99 [µs] |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for key, s in results.items():
+        ttg = "—" if s["time_to_goal_s"] is None else f"{s['time_to_goal_s']:.1f}"
+        lines.append(
+            f"| {key} | {'yes' if s['reached_goal'] else 'no'} | {s['goal_error_m']:.4f} | {ttg} | "
+            f"{s['min_agent_h']:.4f} | {s['min_coordination_h']:.4f} | {s['distance_min_m']:.7f} | "
+            f"{s['distance_max_m']:.7f} | {'yes' if s['rod_in_safe_set'] else 'no'} | "
+            f"{s['qp_failures']} | {s['deadlocks_resolved']}/{s['deadlocks_detected']} | "
+            f"{s['solve_time_us']['median']:.1f}/{s['solve_time_us']['p99']:.1f} |")
+    lo, hi = next(iter(results.values()))["rod_safe_set_m"]
+    lines += ["", f"Paper safe set for the rod length: [{lo:.7f}, {hi:.7f}] m "
+                  "(ε = 5·10⁻⁵, ψ = 1 m²).", ""]
+    return "\n".join(lines)

@@ -1,0 +1,78 @@
+"""Figures in the style of the paper's Fig. 8 (paths, rod at intervals) and Fig. 9 (rod length)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # files only; never needs a display
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from .simulate import Run, rod_safe_band  # noqa: E402
+
+ROD_EVERY_S = 2.0  # draw the rod every this many seconds [s]
+
+
+def draw_trajectory(ax, run: Run, title: str | None = None) -> None:
+    s = run.scenario
+    for ob in s.obstacles:
+        ax.add_patch(plt.Circle(ob.center, ob.radius, color="0.6", alpha=0.6, lw=0))
+    every = max(1, int(round(ROD_EVERY_S / s.planner.dt)))
+    for k in range(0, len(run.t), every):
+        x1, y1, x2, y2 = run.phi[k]
+        ax.plot([x1, x2], [y1, y2], "k-", lw=0.8, alpha=0.7)
+    ax.plot(run.phi[:, 0], run.phi[:, 1], "-", color="tab:blue", lw=1.5, label="agent 1")
+    ax.plot(run.phi[:, 2], run.phi[:, 3], "-", color="tab:red", lw=1.5, label="agent 2")
+    ax.plot(s.starts[[0, 2]], s.starts[[1, 3]], "ko", ms=4, label="start")
+    ax.plot(s.goals[[0, 2]], s.goals[[1, 3]], "k*", ms=8, label="goal")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.grid(alpha=0.3)
+    ax.set_title(title or s.name)
+
+
+def draw_rod_length(ax, runs: list[tuple[str, Run]], title: str | None = None) -> None:
+    lo, hi = rod_safe_band(runs[0][1].scenario)
+    for label, run in runs:
+        d = np.linalg.norm(run.phi[:, 0:2] - run.phi[:, 2:4], axis=1)
+        ax.plot(run.t, d, lw=1.0, label=label)
+    ax.axhline(lo, color="k", ls="--", lw=0.8, label="paper safe set")
+    ax.axhline(hi, color="k", ls="--", lw=0.8)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("‖p₁ − p₂‖ [m]")
+    ax.grid(alpha=0.3)
+    ax.ticklabel_format(axis="y", useOffset=False)
+    ax.set_title(title or runs[0][1].scenario.name)
+
+
+def save_trajectory(path: Path, run: Run) -> None:
+    fig, ax = plt.subplots(figsize=(6, 4))
+    draw_trajectory(ax, run)
+    ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def save_rod_length(path: Path, runs: list[tuple[str, Run]]) -> None:
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    draw_rod_length(ax, runs)
+    ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def save_panels(path: Path, panels: list, draw, ncols: int | None = None) -> None:
+    """One row of panels, `draw(ax, *panel_args)` each (the paper's (a), (b), (c) layout)."""
+    n = len(panels)
+    fig, axes = plt.subplots(1, ncols or n, figsize=(5.2 * n, 4), squeeze=False)
+    for ax, args in zip(axes[0], panels):
+        draw(ax, *args)
+    axes[0][0].legend(loc="best", fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
