@@ -24,7 +24,7 @@ class SolverError(SafecoopError):
     """Unknown solver name or a solver that is not installed."""
 
 
-@dataclass
+@dataclass(slots=True)
 class QPSolution:
     x: np.ndarray | None
     status: str  # "solved", "infeasible", "max_iter", "numerics", "inaccurate", "failed"
@@ -35,10 +35,17 @@ class QPSolution:
         return self.status == "solved"
 
 
-def _accept(x, G, b, status: str, solver: str) -> QPSolution:
-    # (G x − b).max() is NaN-propagating, so a non-finite x fails the test too.
-    if status == "solved" and (x is None or not (G @ x - b).max() <= PRIMAL_TOLERANCE):
-        status = "inaccurate"
+def _accept(x, G, b, status: str, solver: str, buf: np.ndarray | None = None) -> QPSolution:
+    """Keep "solved" only if max(G x − b) ≤ PRIMAL_TOLERANCE (NaN-propagating: a non-finite x
+    fails too); `buf` (length m) avoids allocating on the hot path."""
+    if status == "solved":
+        if x is None:
+            status = "inaccurate"
+        else:
+            r = np.dot(G, x, out=buf) if buf is not None else G @ x
+            r -= b
+            if not r.max() <= PRIMAL_TOLERANCE:
+                status = "inaccurate"
     return QPSolution(x if status == "solved" else None, status, solver)
 
 
@@ -62,8 +69,10 @@ class PiqpDense:
         # multipliers are still ~1e-4, and stationarity is off by as much.
         s.check_duality_gap = True
         s.eps_duality_gap_abs, s.eps_duality_gap_rel = 1e-10, 1e-10
+        s.tau = 0.995  # fraction-to-boundary; saves ~one iteration on these well-posed QPs
         s.preconditioner_iter = 0  # rows are unit-scale CBF gradients; Ruiz scaling costs ~5 µs
         self._set_up = False
+        self._residual = np.empty(m)
         self._status = {
             piqp.PIQP_SOLVED: "solved",
             piqp.PIQP_PRIMAL_INFEASIBLE: "infeasible",
@@ -80,7 +89,7 @@ class PiqpDense:
         else:
             self._solver.update(c=q, G=G, h_u=b)
         status = self._status.get(self._solver.solve(), "failed")
-        return _accept(self._solver.result.x, G, b, status, self.name)
+        return _accept(self._solver.result.x, G, b, status, self.name, self._residual)
 
 
 class QpsolversBackend:

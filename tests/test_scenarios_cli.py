@@ -1,0 +1,138 @@
+"""Scenario files, bad-input errors, and the `safecoop` command line as a user runs it."""
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from safecoop.models import scenario as scenarios
+from safecoop.models.errors import InputError
+
+GOOD = """name = "t"
+[rod]
+length = 1.0
+[[agents]]
+start = [0.0, 0.0]
+goal = [4.0, 0.5]
+[[agents]]
+start = [0.0, -1.0]
+goal = [4.0, -0.5]
+[[obstacles]]
+center = [1.5, 0.7]
+radius = 0.3
+"""
+
+
+def run_cli(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "safecoop.runtime.cli", *map(str, args)],
+                          capture_output=True, text=True, cwd=cwd, timeout=600)
+
+
+def test_paper_scenarios_match_the_paper():
+    s = scenarios.load("paper-4")
+    assert s.starts.tolist() == [0.0, 0.0, 0.0, -1.0]
+    assert s.goals.tolist() == [4.0, 0.5, 4.0, -0.5]
+    assert [(o.center, o.radius) for o in s.obstacles] == [
+        ((1.5, 0.7), 0.3), ((1.5, -0.5), 0.3), ((2.5, 0.1), 0.5), ((3.5, 1.3), 0.4)]
+    assert len(scenarios.load("paper-2").obstacles) == 2 and len(scenarios.load("paper-3").obstacles) == 3
+    cfg = s.planner
+    assert (cfg.gain, cfg.weight, cfg.alpha_agent, cfg.alpha_co, cfg.epsilon, cfg.rate_hz) == \
+        (0.1, 0.5, 0.1, 0.1, 5e-5, 200.0)
+    assert s.with_planner(rod_rows="paper").planner.alpha_hc_value == 0.001
+
+
+BAD = [
+    ("unknown top-level key", "colour = 1\n" + GOOD, "colour", "unknown key"),
+    ("unknown obstacle key", GOOD.replace("radius = 0.3", "radius = 0.3\nheight = 2"), "obstacles[0].height", "unknown key"),
+    ("wrong type", GOOD.replace("length = 1.0", 'length = "long"'), "rod.length", "expected a finite number"),
+    ("negative radius", GOOD.replace("radius = 0.3", "radius = -0.3"), "obstacles[0].radius", "must be > 0"),
+    ("start inside obstacle", GOOD.replace("center = [1.5, 0.7]", "center = [0.1, 0.1]"), "obstacles[0]", "agent 1 at the start is inside"),
+    ("goal inside obstacle", GOOD.replace("center = [1.5, 0.7]", "center = [4.0, 0.0]"), "obstacles[0]", "the rod at the goal is inside"),
+    ("start vs rod length", GOOD.replace("start = [0.0, -1.0]", "start = [0.0, -1.2]"), "agents[*].start", "rod.length = 1.0"),
+    ("one agent", GOOD.split("[[agents]]\nstart = [0.0, -1.0]")[0], "agents", "exactly two"),
+    ("bad point", GOOD.replace("goal = [4.0, 0.5]", "goal = [4.0]"), "agents[0].goal", "expected [x, y]"),
+    ("unknown planner key", GOOD + "[planner]\nalpha = 0.1\n", "planner.alpha", "unknown key"),
+    ("bad rod rows", GOOD + '[planner]\nrod_rows = "exact"\n', "planner.rod_rows", "sampled-data, paper"),
+    ("bad bool", GOOD + "[planner]\ndeadlock_resolution = 1\n", "planner.deadlock_resolution", "true or false"),
+    ("infeasible sampled rows", GOOD + "[planner]\nalpha_hc = 1.0\n", "planner.alpha_hc", "alpha_hc ≥"),
+    ("not toml", "name = \n", None, "not valid TOML"),
+]
+
+
+@pytest.mark.parametrize("label,text,field,message", BAD, ids=[b[0] for b in BAD])
+def test_bad_scenarios_name_file_field_and_rule(tmp_path, label, text, field, message):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(InputError) as info:
+        scenarios.load(str(path))
+    text = str(info.value)
+    assert str(path) in text and message in text, text
+    if field:
+        assert info.value.field == field
+
+
+def test_cli_bad_input_is_one_line_exit_2(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(GOOD.replace("radius = 0.3", "radius = -0.3"))
+    for args in [("plan", bad, "--out", tmp_path / "o"), ("plan", tmp_path / "missing.toml", "--out", tmp_path / "o"),
+                 ("plan", "no-such-scenario", "--out", tmp_path / "o")]:
+        r = run_cli(*args)
+        assert r.returncode == 2, r.stderr
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
+    r = run_cli("plan", "paper-2", "--out", tmp_path / "o", "--duration", "-1")
+    assert r.returncode == 2 and "--duration must be > 0" in r.stderr
+
+
+def test_cli_refuses_to_write_into_a_foreign_directory(tmp_path):
+    (tmp_path / "notes.txt").write_text("mine")
+    r = run_cli("plan", "paper-2", "--out", tmp_path, "--duration", "1")
+    assert r.returncode == 2 and "did not create" in r.stderr
+    assert (tmp_path / "notes.txt").read_text() == "mine"
+
+
+def test_cli_plan_writes_the_contract(tmp_path):
+    out = tmp_path / "run"
+    r = run_cli("plan", "paper-3", "--out", out, "--duration", "60", "--seed", "3")
+    assert r.returncode == 0, r.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    for key in ["reached_goal", "goal_error_m", "min_agent_h", "min_coordination_h", "distance_min_m",
+                "distance_max_m", "qp_failures", "deadlocks_resolved", "solve_time_us"]:
+        assert key in summary, key
+    assert set(summary["solve_time_us"]) >= {"median", "p99"}
+    assert summary["rod_length_comparison"]["noise_db"] == -43.0
+    with open(out / "trajectory.csv") as f:
+        rows = list(csv.reader(f))
+    assert rows[0] == ["t", "x1", "y1", "x2", "y2"]
+    assert len(rows) - 1 == summary["ticks"] == 60 * 200 + 1
+    assert float(rows[2][0]) == pytest.approx(0.005)
+    for png in ("trajectory.png", "rod_length.png"):
+        assert (out / png).stat().st_size > 10_000
+    # rerunning into its own output directory is fine
+    assert run_cli("plan", "paper-3", "--out", out, "--duration", "1").returncode == 0
+
+
+def test_cli_generate_check_passes_on_the_committed_tree():
+    r = run_cli("generate", "--check")
+    assert r.returncode == 0, r.stderr
+
+
+def test_running_the_planner_never_imports_casadi_or_pinocchio():
+    code = ("import sys; from safecoop.models import scenario; from safecoop.runtime import simulate;"
+            "simulate.run(scenario.load('paper-2'), 1.0);"
+            "bad = [m for m in sys.modules if m.split('.')[0] in ('casadi', 'pinocchio')];"
+            "print(bad); sys.exit(1 if bad else 0)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_runtime_sources_do_not_import_casadi_at_module_level():
+    runtime = Path(__file__).resolve().parent.parent / "runtime"
+    for path in runtime.glob("*.py"):
+        for line in path.read_text().splitlines():
+            if line.startswith(("import ", "from ")):
+                assert "casadi" not in line and "pinocchio" not in line and "codegen import" not in line \
+                    or "codegen import build" in line, f"{path.name}: {line}"
