@@ -45,7 +45,8 @@ class PlannerStats:
     qp_failures: int = 0
     failure_statuses: dict = field(default_factory=dict)
     deadlocks_detected: int = 0
-    deadlocks_resolved: int = 0
+    deadlocks_resolved: int = 0  # episodes after which the rod centre moved ESCAPE_DISTANCE
+    path_replans: int = 0  # stalls again while escaping
     path_plans_failed: int = 0
     events: list = field(default_factory=list)  # (tick, text)
 
@@ -126,19 +127,21 @@ class Planner:
                 self.stats.events.append((self.stats.ticks, "deadlock resolved"))
         if not self._detector.update(phi, kd) or self.goal_error(phi) <= GOAL_TOLERANCE:
             return
-        self.stats.deadlocks_detected += 1
+        if self._stall_origin is None:  # a new episode; a stall while escaping is a replan
+            self.stats.deadlocks_detected += 1
+            self._stall_origin = 0.5 * (phi[0:2] + phi[2:4])
+        else:
+            self.stats.path_replans += 1
         t0 = time.perf_counter()
         path = rod_path.plan(phi, self.goal, self.scenario.obstacle_array(),
                              self.scenario.rod_length, self.config.path_clearance)
         took = time.perf_counter() - t0
+        self._detector.reset()
         if path is None:
             self.stats.path_plans_failed += 1
-            self.stats.events.append((self.stats.ticks, f"deadlock: no SE(2) path found ({took:.2f} s)"))
+            self.stats.events.append((self.stats.ticks, f"stall: no SE(2) path found ({took:.2f} s)"))
             return
         self._path = rod_path.PathFollower(path, self.config.path_speed)
-        if self._stall_origin is None:
-            self._stall_origin = 0.5 * (phi[0:2] + phi[2:4])
         self.stats.events.append(
-            (self.stats.ticks, f"deadlock: following a {len(path)}-waypoint SE(2) path "
+            (self.stats.ticks, f"stall: following a {len(path)}-waypoint SE(2) path "
                                f"({took:.2f} s to plan)"))
-        self._detector.reset()

@@ -136,13 +136,14 @@ class PathFollower:
         self._kd = np.zeros(4)
 
     def nominal(self, phi: np.ndarray) -> np.ndarray:
-        ahead = self.path[self.index:self.index + 4 * LOOKAHEAD]
-        self.index += int(np.argmin(np.linalg.norm(ahead - phi, axis=1)))
+        ahead = self.path[self.index:self.index + 4 * LOOKAHEAD] - phi
+        self.index += int(np.einsum("ij,ij->i", ahead, ahead).argmin())
         target = self.path[min(self.index + LOOKAHEAD, len(self.path) - 1)]
-        np.subtract(target, phi, out=self._kd)
-        self._kd *= self.gain
-        for a in (slice(0, 2), slice(2, 4)):
-            speed = np.linalg.norm(self._kd[a])
+        kd = self._kd
+        np.subtract(target, phi, out=kd)
+        kd *= self.gain
+        for i in (0, 2):
+            speed = math.hypot(kd[i], kd[i + 1])
             if speed > self.speed_cap:
-                self._kd[a] *= self.speed_cap / speed
-        return self._kd
+                kd[i:i + 2] *= self.speed_cap / speed
+        return kd

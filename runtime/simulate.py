@@ -100,6 +100,8 @@ def summary(r: Run) -> dict:
         "qp_failure_statuses": r.stats.failure_statuses,
         "deadlocks_detected": r.stats.deadlocks_detected,
         "deadlocks_resolved": r.stats.deadlocks_resolved,
+        "path_replans": r.stats.path_replans,
+        "path_plans_failed": r.stats.path_plans_failed,
         "events": [{"t_s": k * s.planner.dt, "event": e} for k, e in r.stats.events],
         "ticks": int(len(r.t)),
         "solve_time_us": {"median": float(np.median(us)), "p99": float(np.percentile(us, 99)),
