@@ -36,14 +36,18 @@ def compiler() -> str:
     return cc
 
 
-def build(generated_dir: Path = GENERATED_DIR, build_dir: Path = BUILD_DIR) -> Path:
-    """Compile the glue source named in the manifest; returns the library path."""
+def build(generated_dir: Path = GENERATED_DIR, build_dir: Path = BUILD_DIR,
+          library: str = "safecoop_planner") -> Path:
+    """Compile one library's glue source (named in the manifest); returns the library path."""
     manifest_path = generated_dir / "manifest.json"
     if not manifest_path.exists():
         raise BuildError(f"{manifest_path} is missing: run `safecoop generate` first")
-    manifest = json.loads(manifest_path.read_text())
-    source = generated_dir / manifest["glue"]["source"]
-    target = library_path(build_dir, manifest["library"])
+    libraries = json.loads(manifest_path.read_text()).get("libraries", {})
+    if library not in libraries:
+        raise BuildError(f"{manifest_path} has no library {library!r}: run `safecoop generate`")
+    entry = libraries[library]
+    source = generated_dir / entry["glue"]["source"]
+    target = library_path(build_dir, library)
     build_dir.mkdir(parents=True, exist_ok=True)
     # Compile to a temporary name and rename, so a concurrent loader never sees half a file.
     fd, tmp = tempfile.mkstemp(dir=build_dir, suffix=target.suffix)
@@ -54,8 +58,16 @@ def build(generated_dir: Path = GENERATED_DIR, build_dir: Path = BUILD_DIR) -> P
         os.unlink(tmp)
         raise BuildError(f"compiling {source} failed ({' '.join(cmd)}):\n{proc.stderr.strip()}")
     os.replace(tmp, target)
-    _stamp(target).write_text(manifest["model_hash"] + "\n")
+    _stamp(target).write_text(entry["model_hash"] + "\n")
     return target
+
+
+def build_all(generated_dir: Path = GENERATED_DIR, build_dir: Path = BUILD_DIR) -> list[Path]:
+    manifest_path = generated_dir / "manifest.json"
+    if not manifest_path.exists():
+        raise BuildError(f"{manifest_path} is missing: run `safecoop generate` first")
+    names = sorted(json.loads(manifest_path.read_text()).get("libraries", {}))
+    return [build(generated_dir, build_dir, name) for name in names]
 
 
 def _stamp(library: Path) -> Path:

@@ -1,9 +1,10 @@
 """Emit `generated/` from the symbolic models: CasADi C + jinja2 glue + manifest.json.
 
-`generate()` reads as its stages: build the CasADi functions, emit them with
-`casadi.CodeGenerator`, render the glue templates, write the manifest. Output is a pure
-function of the model sources, the templates, the generation-time options and the CasADi
-version (no dates), so regenerating unchanged models gives byte-identical files.
+Each library (the planner's CBFs, the SRB dynamics) goes through the same stages in
+`render`: build its CasADi functions, emit them with `casadi.CodeGenerator`, render its glue
+templates, describe it in the manifest. Output is a pure function of the model sources, the
+templates, the generation-time options and the CasADi version (no dates), so regenerating
+unchanged models gives byte-identical files.
 """
 
 from __future__ import annotations
@@ -13,19 +14,18 @@ import json
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import casadi as ca
 import jinja2
 
-from . import planner_model
+from . import planner_model, srb_model
 from .paths import GENERATED_DIR, TEMPLATE_DIR
 
-GENERATOR_VERSION = 1
-CASADI_SOURCE = "planner_cbf.c"
-GLUE_SOURCE = "safecoop_planner.c"
-GLUE_HEADER = "safecoop_planner.h"
+GENERATOR_VERSION = 2
 MANIFEST = "manifest.json"
-GAINS_LAYOUT = ["alpha_agent", "alpha_co", "alpha_hc", "psi", "eps", "dt", "w_max"]
+PLANNER_GAINS = ["alpha_agent", "alpha_co", "alpha_hc", "psi", "eps", "dt", "w_max"]
+MPC_HORIZON_MAX = 32  # the SRB glue linearizes at most this many steps per call
 
 
 @dataclass(frozen=True)
@@ -39,11 +39,96 @@ class GenerationOptions:
             raise ValueError(f"eta must be an integer in 0..64, got {self.eta!r}")
 
 
-def model_hash(options: GenerationOptions) -> str:
-    """sha256 over the model definition, the templates, the options and the CasADi version."""
+@dataclass(frozen=True)
+class Library:
+    """One generated library: its model, CasADi source, glue templates and manifest extras."""
+
+    name: str
+    model: object  # the codegen module defining it (hashed)
+    casadi_source: str
+    build_functions: Callable[[GenerationOptions], list]
+    context: Callable[[list, GenerationOptions], dict]  # template context and manifest layouts
+
+    @property
+    def templates(self) -> tuple[str, str]:
+        return (f"{self.name}.h.j2", f"{self.name}.c.j2")
+
+
+def _planner_context(functions, options):
+    rows = {
+        "obstacle_rows": ["h_agent1", "h_agent2"] + [f"h_co{c}" for c in range(1, options.eta + 1)],
+        "rod_rows_plain": ["h_hc1", "h_hc2"],
+        "rod_rows_sampled": ["h_hc1", "h_hc2_margin", "tangential_pos", "tangential_neg"],
+    }
+    layouts = {"phi": planner_model.PHI_LAYOUT, "obstacle": planner_model.OBSTACLE_LAYOUT,
+               "rod": planner_model.ROD_LAYOUT, "sampled": planner_model.SAMPLED_LAYOUT,
+               "gains": PLANNER_GAINS, **rows}
+    template = {"eta": options.eta, "rows_per_obstacle": 2 + options.eta,
+                "phi_layout": planner_model.PHI_LAYOUT,
+                "obstacle_layout": planner_model.OBSTACLE_LAYOUT, "gains_layout": PLANNER_GAINS,
+                "max_jac": max(f.sparsity_out(i).numel() for f in functions for i in range(f.n_out())),
+                **rows}
+    extra = {"options": {"eta": options.eta},
+             "coordination_weights": planner_model.coordination_weights(options.eta)}
+    return template, layouts, extra
+
+
+def _srb_context(functions, options):
+    by_name = {f.name(): f for f in functions}
+
+    def segments(f, names):
+        """Where each sparse output of `f` lands in one step's flat value block."""
+        out, offset = [], 0
+        for name in names:
+            nnz = f.sparsity_out(name).nnz()
+            out.append({"name": name, "index": f.index_out(name), "offset": offset, "nnz": nnz})
+            offset += nnz
+        return out, offset
+
+    pair = by_name["srb_pair_discrete"]
+    single = by_name["srb_single_discrete"]
+    pair_vals, pair_step = segments(pair, ["A", "B", "C", "Lx", "Lf", "Llam"])
+    pair_rhs, pair_rhs_step = segments(pair, ["e", "beta"])
+    single_vals, single_step = segments(single, ["A", "B"])
+    single_rhs, single_rhs_step = segments(single, ["e"])
+    agent = srb_model.AGENT_STATE
+    layouts = {
+        "agent_state": agent,
+        "pair_state": [f"a1.{s}" for s in agent] + [f"a2.{s}" for s in agent],
+        "feet": [f"{leg}.{c}" for leg in srb_model.LEGS for c in "xyz"],
+        "legs": srb_model.LEGS,
+        "params": srb_model.PARAMS,
+        "R_op": "per agent, 3x3 column-major (numpy order='F')",
+        "pair_step_values": pair_vals, "pair_step_rhs": pair_rhs,
+        "single_step_values": single_vals, "single_step_rhs": single_rhs,
+    }
+    template = {"pair_vals": pair_vals, "pair_step": pair_step, "pair_rhs": pair_rhs,
+                "pair_rhs_step": pair_rhs_step, "single_vals": single_vals,
+                "single_step": single_step, "single_rhs": single_rhs,
+                "single_rhs_step": single_rhs_step, "horizon_max": MPC_HORIZON_MAX,
+                "n_params": srb_model.N_PARAMS, "params_layout": srb_model.PARAMS,
+                "pair_n_res": pair.n_out(), "single_n_res": single.n_out()}
+    patterns = {}
+    for f in (pair, single):
+        for i in range(f.n_out()):
+            sp = f.sparsity_out(i)
+            patterns[f"{f.name()}.{f.name_out(i)}"] = {
+                "shape": [sp.size1(), sp.size2()], "colind": list(sp.colind()), "row": list(sp.row())}
+    return template, layouts, {"sparsity": patterns, "horizon_max": MPC_HORIZON_MAX}
+
+
+LIBRARIES = [
+    Library("safecoop_planner", planner_model, "planner_cbf.c",
+            lambda o: planner_model.build_functions(o.eta), _planner_context),
+    Library("safecoop_srb", srb_model, "srb_dynamics.c",
+            lambda o: srb_model.build_functions(), _srb_context),
+]
+
+
+def model_hash(library: Library, options: GenerationOptions) -> str:
+    """sha256 over the model definition, the emitter, the templates, options and CasADi version."""
     digest = hashlib.sha256()
-    sources = [Path(planner_model.__file__), Path(__file__)] + sorted(TEMPLATE_DIR.glob("*.j2"))
-    for path in sources:
+    for path in [Path(library.model.__file__), Path(__file__)] + [TEMPLATE_DIR / t for t in library.templates]:
         digest.update(path.name.encode())
         digest.update(path.read_bytes())
     digest.update(json.dumps({"eta": options.eta, "casadi": ca.__version__,
@@ -53,58 +138,21 @@ def model_hash(options: GenerationOptions) -> str:
 
 def _function_spec(f: ca.Function) -> dict:
     def shapes(n, name, sparsity):
-        return [{"name": name(i), "shape": [sparsity(i).size1(), sparsity(i).size2()]}
-                for i in range(n)]
+        return [{"name": name(i), "shape": [sparsity(i).size1(), sparsity(i).size2()],
+                 "nnz": sparsity(i).nnz()} for i in range(n)]
 
     return {
         "name": f.name(),
         "inputs": shapes(f.n_in(), f.name_in, f.sparsity_in),
         "outputs": shapes(f.n_out(), f.name_out, f.sparsity_out),
-        "storage": "column-major, dense",
+        "storage": "column-major nonzeros (dense where nnz = rows x cols)",
         "work": {"sz_arg": f.sz_arg(), "sz_res": f.sz_res(), "sz_iw": f.sz_iw(), "sz_w": f.sz_w()},
     }
 
 
-def _row_layouts(eta: int) -> dict:
-    per_obstacle = ["h_agent1", "h_agent2"] + [f"h_co{c}" for c in range(1, eta + 1)]
-    return {
-        "obstacle_rows": per_obstacle,
-        "rod_rows_plain": ["h_hc1", "h_hc2"],
-        "rod_rows_sampled": ["h_hc1", "h_hc2_margin", "tangential_pos", "tangential_neg"],
-    }
-
-
-def _render_glue(functions: list[ca.Function], options: GenerationOptions, digest: str) -> dict:
-    env = jinja2.Environment(loader=jinja2.FileSystemLoader(TEMPLATE_DIR),
-                             undefined=jinja2.StrictUndefined, keep_trailing_newline=True)
-    rows = _row_layouts(options.eta)
-    context = {
-        "model_source": "codegen/planner_model.py",
-        "model_hash": digest,
-        "casadi_source": CASADI_SOURCE,
-        "eta": options.eta,
-        "rows_per_obstacle": 2 + options.eta,
-        "phi_layout": planner_model.PHI_LAYOUT,
-        "obstacle_layout": planner_model.OBSTACLE_LAYOUT,
-        "gains_layout": GAINS_LAYOUT,
-        "max_iw": max(1, *(f.sz_iw() for f in functions)),
-        "max_w": max(1, *(f.sz_w() for f in functions)),
-        "max_arg": max(f.sz_arg() for f in functions),
-        "max_res": max(f.sz_res() for f in functions),
-        "max_jac": max(f.sparsity_out(i).numel() for f in functions for i in range(f.n_out())),
-        **rows,
-    }
-    out = {}
-    for name in (GLUE_HEADER, GLUE_SOURCE):
-        text = env.get_template(name + ".j2").render(context)
-        if "{{" in text or "{%" in text:
-            raise RuntimeError(f"template {name}.j2 left unrendered jinja2 markup")
-        out[name] = text
-    return out
-
-
-def _emit_casadi(functions: list[ca.Function]) -> dict:
-    cg = ca.CodeGenerator(CASADI_SOURCE, {"with_header": True, "prefix": "safecoop_"})
+def _emit_casadi(source: str, functions: list) -> dict:
+    prefix = Path(source).stem + "_"
+    cg = ca.CodeGenerator(source, {"with_header": True, "prefix": prefix})
     for f in functions:
         cg.add(f)
     with tempfile.TemporaryDirectory() as tmp:
@@ -112,43 +160,50 @@ def _emit_casadi(functions: list[ca.Function]) -> dict:
         return {p.name: p.read_text() for p in sorted(Path(tmp).iterdir())}
 
 
-def _manifest(functions, options: GenerationOptions, digest: str, files: dict) -> str:
-    manifest = {
-        "library": "safecoop_planner",
-        "model_hash": digest,
-        "generator_version": GENERATOR_VERSION,
-        "casadi_version": ca.__version__,
-        "options": {"eta": options.eta},
-        "coordination_weights": planner_model.coordination_weights(options.eta),
-        "layouts": {
-            "phi": planner_model.PHI_LAYOUT,
-            "obstacle": planner_model.OBSTACLE_LAYOUT,
-            "rod": planner_model.ROD_LAYOUT,
-            "sampled": planner_model.SAMPLED_LAYOUT,
-            "gains": GAINS_LAYOUT,
-            **_row_layouts(options.eta),
-        },
-        "functions": [_function_spec(f) for f in functions],
-        "glue": {
-            "source": GLUE_SOURCE,
-            "header": GLUE_HEADER,
-            "api": ["safecoop_planner_model_hash", "safecoop_planner_n_rows",
-                    "safecoop_planner_rows"],
-        },
-        "files": {name: hashlib.sha256(text.encode()).hexdigest()
-                  for name, text in sorted(files.items())},
+def _render_library(env: jinja2.Environment, library: Library, options: GenerationOptions):
+    functions = library.build_functions(options)
+    digest = model_hash(library, options)
+    template_ctx, layouts, extra = library.context(functions, options)
+    files = _emit_casadi(library.casadi_source, functions)
+    context = {
+        "library": library.name, "model_source": f"codegen/{Path(library.model.__file__).name}",
+        "model_hash": digest, "casadi_source": library.casadi_source,
+        "max_iw": max(1, *(f.sz_iw() for f in functions)),
+        "max_w": max(1, *(f.sz_w() for f in functions)),
+        "max_arg": max(f.sz_arg() for f in functions),
+        "max_res": max(f.sz_res() for f in functions),
+        **template_ctx,
     }
-    return json.dumps(manifest, indent=2, sort_keys=True) + "\n"
+    for template in library.templates:
+        text = env.get_template(template).render(context)
+        if "{{" in text or "{%" in text:
+            raise RuntimeError(f"template {template} left unrendered jinja2 markup")
+        files[template[:-3]] = text
+    header, source = (t[:-3] for t in library.templates)
+    entry = {
+        "model_hash": digest,
+        "model_source": context["model_source"],
+        "layouts": layouts,
+        "functions": [_function_spec(f) for f in functions],
+        "glue": {"source": source, "header": header},
+        "files": {name: hashlib.sha256(text.encode()).hexdigest() for name, text in sorted(files.items())},
+        **extra,
+    }
+    return files, entry
 
 
 def render(options: GenerationOptions | None = None) -> dict[str, str]:
     """All files of `generated/`, name → text, without touching the disk."""
     options = options or GenerationOptions()
-    digest = model_hash(options)
-    functions = planner_model.build_functions(options.eta)
-    files = _emit_casadi(functions)
-    files.update(_render_glue(functions, options, digest))
-    files[MANIFEST] = _manifest(functions, options, digest, files)
+    env = jinja2.Environment(loader=jinja2.FileSystemLoader(TEMPLATE_DIR),
+                             undefined=jinja2.StrictUndefined, keep_trailing_newline=True)
+    files, libraries = {}, {}
+    for library in LIBRARIES:
+        lib_files, libraries[library.name] = _render_library(env, library, options)
+        files.update(lib_files)
+    manifest = {"generator_version": GENERATOR_VERSION, "casadi_version": ca.__version__,
+                "options": {"eta": options.eta}, "libraries": libraries}
+    files[MANIFEST] = json.dumps(manifest, indent=2, sort_keys=True) + "\n"
     return files
 
 
@@ -170,8 +225,7 @@ def stale_files(out_dir: Path = GENERATED_DIR, options: GenerationOptions | None
     files = render(options)
     stale = [name for name, text in files.items()
              if not (out_dir / name).exists() or (out_dir / name).read_text() != text]
-    known = set(files) | {".gitignore", "README.md"}
-    extra = [p.name for p in out_dir.glob("*") if p.is_file() and p.name not in known]
+    extra = [p.name for p in out_dir.glob("*") if p.is_file() and p.name not in files]
     return sorted(stale + extra)
 
 

@@ -71,9 +71,9 @@ int rod_rows_sampled_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_i
 #define rod_rows_sampled_SZ_RES 2
 #define rod_rows_sampled_SZ_IW 0
 #define rod_rows_sampled_SZ_W 0
-void safecoop__casadi_version(int* major, int* minor, int* patch);
-int safecoop__casadi_int_size(void);
-int safecoop__casadi_real_size(void);
+void planner_cbf__casadi_version(int* major, int* minor, int* patch);
+int planner_cbf__casadi_int_size(void);
+int planner_cbf__casadi_real_size(void);
 #ifdef __cplusplus
 } /* extern "C" */
 #endif

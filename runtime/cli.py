@@ -91,10 +91,10 @@ def cmd_build(args) -> int:
     from safecoop.codegen import build
 
     try:
-        path = build.build()
+        paths = build.build_all()
     except build.BuildError as exc:
         raise SafecoopError(str(exc)) from None
-    print(f"built {path}")
+    print("built " + ", ".join(str(p) for p in paths))
     return 0
 
 

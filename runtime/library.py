@@ -1,4 +1,4 @@
-"""Load the compiled planner library through ctypes (no CasADi, no Pinocchio).
+"""Load the compiled libraries of `generated/` through ctypes (no CasADi, no Pinocchio).
 
 The library is rebuilt when it is missing or was built from another `generated/manifest.json`
 (its model-hash stamp differs; a stale library is never loaded); the build step (`safecoop.codegen.build`) is
@@ -18,7 +18,6 @@ from safecoop.codegen import build as c_build
 from safecoop.codegen.paths import BUILD_DIR, GENERATED_DIR
 from safecoop.models.errors import SafecoopError
 
-_dptr = ctypes.POINTER(ctypes.c_double)
 
 
 class LibraryError(SafecoopError):
@@ -26,16 +25,27 @@ class LibraryError(SafecoopError):
 
 
 @dataclass(frozen=True)
-class PlannerLibrary:
-    """The planner's generated C API and the manifest that describes it."""
+class GeneratedLibrary:
+    """A compiled library of `generated/` and its manifest entry."""
 
+    name: str
     lib: ctypes.CDLL
+    entry: dict  # manifest["libraries"][name]
     manifest: dict
     path: Path
 
     @property
+    def layouts(self) -> dict:
+        return self.entry["layouts"]
+
+
+@dataclass(frozen=True)
+class PlannerLibrary(GeneratedLibrary):
+    """The planner's generated C API."""
+
+    @property
     def eta(self) -> int:
-        return self.manifest["options"]["eta"]
+        return self.entry["options"]["eta"]
 
     @property
     def rows_per_obstacle(self) -> int:
@@ -45,12 +55,10 @@ class PlannerLibrary:
         return self.lib.safecoop_planner_n_rows(n_obstacles, int(sampled_data))
 
     def gains_layout(self) -> list[str]:
-        return self.manifest["layouts"]["gains"]
+        return self.layouts["gains"]
 
 
-def _declare(lib: ctypes.CDLL) -> None:
-    lib.safecoop_planner_model_hash.restype = ctypes.c_char_p
-    lib.safecoop_planner_model_hash.argtypes = []
+def _declare_planner(lib: ctypes.CDLL) -> None:
     lib.safecoop_planner_n_rows.restype = ctypes.c_int
     lib.safecoop_planner_n_rows.argtypes = [ctypes.c_int, ctypes.c_int]
     # Pointers go in as plain integers (ndarray.ctypes.data) captured once: no per-call conversion.
@@ -60,37 +68,62 @@ def _declare(lib: ctypes.CDLL) -> None:
                                           ctypes.c_void_p, ctypes.c_void_p]
 
 
+def _declare_srb(lib: ctypes.CDLL) -> None:
+    p, d, i = ctypes.c_void_p, ctypes.c_double, ctypes.c_int
+    lib.safecoop_srb_pair_horizon.restype = i
+    lib.safecoop_srb_pair_horizon.argtypes = [p, p, p, p, p, p, p, d, i, p, p]
+    lib.safecoop_srb_single_horizon.restype = i
+    lib.safecoop_srb_single_horizon.argtypes = [p, p, p, p, p, p, d, i, p, p]
+
+
 def _read_manifest(generated_dir: Path) -> dict:
     path = generated_dir / "manifest.json"
     if not path.exists():
         raise LibraryError(f"{path} is missing: run `safecoop generate` to create generated/")
-    return json.loads(path.read_text())
+    manifest = json.loads(path.read_text())
+    if "libraries" not in manifest:
+        raise LibraryError(f"{path} is from an older safecoop: run `safecoop generate`")
+    return manifest
+
+
+def load_library(name: str, generated_dir: Path = GENERATED_DIR, build_dir: Path = BUILD_DIR,
+                 rebuild: bool = True, kind=GeneratedLibrary) -> GeneratedLibrary:
+    """Load (building first if needed) the library `name` matching `generated/`."""
+    manifest = _read_manifest(generated_dir)
+    if name not in manifest["libraries"]:
+        raise LibraryError(f"generated/manifest.json has no library {name!r}: run `safecoop generate`")
+    entry = manifest["libraries"][name]
+    path = c_build.library_path(build_dir, name)
+    if c_build.built_hash(path) != entry["model_hash"]:
+        if not rebuild:
+            raise LibraryError(f"{path} is missing or was built from another model than "
+                               "generated/manifest.json: run `safecoop build`")
+        try:
+            c_build.build(generated_dir, build_dir, name)
+        except c_build.BuildError as exc:
+            raise LibraryError(str(exc)) from None
+    lib = ctypes.CDLL(str(path))
+    model_hash = getattr(lib, f"{name}_model_hash")
+    model_hash.restype, model_hash.argtypes = ctypes.c_char_p, []
+    embedded = model_hash().decode()
+    if embedded != entry["model_hash"]:
+        raise LibraryError(f"{path} embeds model hash {embedded[:12]}… but generated/manifest.json "
+                           f"says {entry['model_hash'][:12]}…: run `safecoop build`")
+    return kind(name, lib, entry, manifest, path)
 
 
 def load_planner_library(generated_dir: Path = GENERATED_DIR, build_dir: Path = BUILD_DIR,
                          rebuild: bool = True) -> PlannerLibrary:
-    """Load (building first if needed) the planner library matching `generated/`."""
-    manifest = _read_manifest(generated_dir)
-    path = c_build.library_path(build_dir, manifest["library"])
-    if c_build.built_hash(path) != manifest["model_hash"]:
-        if not rebuild:
-            raise LibraryError(f"{path} is missing or was built from another model than "
-                               "generated/manifest.json: run `safecoop build`")
-        _build(generated_dir, build_dir)
-    lib = ctypes.CDLL(str(path))
-    _declare(lib)
-    embedded = lib.safecoop_planner_model_hash().decode()
-    if embedded != manifest["model_hash"]:
-        raise LibraryError(f"{path} embeds model hash {embedded[:12]}… but generated/manifest.json "
-                           f"says {manifest['model_hash'][:12]}…: run `safecoop build`")
-    return PlannerLibrary(lib, manifest, path)
+    library = load_library("safecoop_planner", generated_dir, build_dir, rebuild, PlannerLibrary)
+    _declare_planner(library.lib)
+    return library
 
 
-def _build(generated_dir: Path, build_dir: Path) -> None:
-    try:
-        c_build.build(generated_dir, build_dir)
-    except c_build.BuildError as exc:
-        raise LibraryError(str(exc)) from None
+def load_srb_library(generated_dir: Path = GENERATED_DIR, build_dir: Path = BUILD_DIR,
+                     rebuild: bool = True) -> GeneratedLibrary:
+    library = load_library("safecoop_srb", generated_dir, build_dir, rebuild)
+    _declare_srb(library.lib)
+    return library
 
 
 class RowsCall:

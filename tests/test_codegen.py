@@ -1,6 +1,7 @@
 """Generated C against its symbolic CasADi source; determinism; staleness detection; build."""
 
 import ctypes
+import hashlib
 import json
 import shutil
 
@@ -98,17 +99,19 @@ def test_render_is_deterministic_and_matches_committed_files():
 
 def test_manifest_describes_functions_layouts_and_hash():
     manifest = json.loads((GENERATED_DIR / "manifest.json").read_text())
-    assert manifest["model_hash"] == emitter.model_hash(emitter.GenerationOptions(**manifest["options"]))
-    names = [f["name"] for f in manifest["functions"]]
-    assert names == ["cbf_obstacle", "cbf_rod", "rod_rows_sampled"]
+    options = emitter.GenerationOptions(**manifest["options"])
+    assert set(manifest["libraries"]) == {lib.name for lib in emitter.LIBRARIES}
+    for library in emitter.LIBRARIES:
+        entry = manifest["libraries"][library.name]
+        assert entry["model_hash"] == emitter.model_hash(library, options)
+        for name, digest in entry["files"].items():
+            assert hashlib.sha256((GENERATED_DIR / name).read_bytes()).hexdigest() == digest, name
+    planner = manifest["libraries"]["safecoop_planner"]
+    assert [f["name"] for f in planner["functions"]] == ["cbf_obstacle", "cbf_rod", "rod_rows_sampled"]
     eta = manifest["options"]["eta"]
-    obstacle = manifest["functions"][0]
-    assert obstacle["outputs"][1]["shape"] == [2 + eta, 4]
-    assert manifest["layouts"]["phi"] == ["x1", "y1", "x2", "y2"]
-    assert len(manifest["layouts"]["obstacle_rows"]) == 2 + eta
-    for name, digest in manifest["files"].items():
-        import hashlib
-        assert hashlib.sha256((GENERATED_DIR / name).read_bytes()).hexdigest() == digest, name
+    assert planner["functions"][0]["outputs"][1]["shape"] == [2 + eta, 4]
+    assert planner["layouts"]["phi"] == ["x1", "y1", "x2", "y2"]
+    assert len(planner["layouts"]["obstacle_rows"]) == 2 + eta
 
 
 def test_check_names_stale_and_foreign_files(tmp_path):
@@ -139,10 +142,10 @@ def test_stale_library_is_rebuilt_or_reported(tmp_path):
         load_planner_library(gen, build_dir, rebuild=False)
     lib = load_planner_library(gen, build_dir)  # builds on demand
     assert lib.path.exists()
-    assert build.built_hash(lib.path) == lib.manifest["model_hash"]
+    assert build.built_hash(lib.path) == lib.entry["model_hash"]
     # A manifest from another model makes the built library stale.
     manifest = json.loads((gen / "manifest.json").read_text())
-    manifest["model_hash"] = "0" * 64
+    manifest["libraries"]["safecoop_planner"]["model_hash"] = "0" * 64
     (gen / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(LibraryError, match="safecoop build"):
         load_planner_library(gen, build_dir, rebuild=False)

@@ -1,0 +1,132 @@
+"""Interconnected single-rigid-body (SRB) dynamics of the two A1s on a rod (paper Sec. III-B).
+
+Per agent i the state is x_i = (p_i, v_i, ξ_i, ω_i) ∈ R¹²: COM position [m] and velocity
+[m/s] in the world frame, the variational rotation coordinate ξ_i [rad] with
+
+    R_i = R_i^op (I + [ξ_i]×)                      (first-order expansion of R^op exp([ξ]×))
+
+and the body angular velocity ω_i [rad/s]. Inputs: the four foot forces f_i = (f_i^FL, f_i^FR,
+f_i^RL, f_i^RR) [N] (world frame), foot contact flags c_i^ℓ ∈ {0, 1} and foot positions
+r_i^ℓ [m] (inputs, not constants: the gait moves them), and the rod's Lagrange multiplier
+λ [N/m]. The rod joins the mount points p_i^m = p_i + R_i b (b: body-frame offset [m]); by
+virtual work it pushes agent i with (p_i^m − p_j^m) λ and agent j with the opposite force.
+
+    ṗ_i = v_i
+    v̇_i = (Σ_ℓ c^ℓ f^ℓ + (p_i^m − p_j^m) λ) / m + g
+    ξ̇_i = ω_i + ½ ξ_i × ω_i                        (J_r(ξ)⁻¹ ω to first order; = ω at ξ = 0)
+    ω̇_i = I⁻¹ (R_iᵀ τ_i − ω_i × I ω_i),  τ_i = Σ_ℓ c^ℓ (r^ℓ − p_i) × f^ℓ + (p_i^m − p_i) × (p_i^m − p_j^m) λ
+
+with mass m [kg], body inertia I [kg m²] about the COM and g = (0, 0, −g). The holonomic
+constraint is Λ(x) = ‖p_1^m − p_2^m‖ = √ψ; along solutions Λ̈(x, f, λ) = 0, and Λ̈ is affine
+in (f, λ) because Λ depends on positions and ξ only.
+
+The MPC linearizes at the operating point (x̄, f̄, λ̄) and discretizes with forward Euler at
+step Δt (paper eqs. for the LTV model and the linearized constraint):
+
+    x_{k+1} = A x_k + B f_k + C λ_k + e,   A = I + Δt Γ_x, B = Δt Γ_f, C = Δt Γ_λ,
+                                           e = Δt (Γ̄ − Γ_x x̄ − Γ_f f̄ − Γ_λ λ̄)     (= ε_op)
+    L_x x_k + L_f f_k + L_λ λ_k + β = 0,   L_• = ∂Λ̈/∂•, β = Λ̈̄ − L_x x̄ − L_f f̄ − L_λ λ̄   (= β_op)
+
+A single-agent variant (one robot, no rod, no λ) serves single-robot work.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+
+AGENT_STATE = ["px", "py", "pz", "vx", "vy", "vz", "xi_x", "xi_y", "xi_z", "wx", "wy", "wz"]
+LEGS = ["FL", "FR", "RL", "RR"]
+PARAMS = ["mass", "Ixx", "Iyy", "Izz", "Ixy", "Ixz", "Iyz", "gravity", "mount_x", "mount_y", "mount_z"]
+N_PARAMS = len(PARAMS)
+
+
+def skew(w):
+    return ca.vertcat(ca.horzcat(0, -w[2], w[1]), ca.horzcat(w[2], 0, -w[0]), ca.horzcat(-w[1], w[0], 0))
+
+
+def _inertia(params):
+    Ixx, Iyy, Izz, Ixy, Ixz, Iyz = (params[k] for k in range(1, 7))
+    return ca.vertcat(ca.horzcat(Ixx, Ixy, Ixz), ca.horzcat(Ixy, Iyy, Iyz), ca.horzcat(Ixz, Iyz, Izz))
+
+
+def _rotation(R_op_flat, xi):
+    R_op = ca.reshape(R_op_flat, 3, 3)  # column-major, like numpy's order="F"
+    return R_op @ (ca.SX.eye(3) + skew(xi))
+
+
+def mount_point(x_i, R_op_flat, params):
+    """p^m = p + R b [m]."""
+    R = _rotation(R_op_flat, x_i[6:9])
+    return x_i[0:3] + R @ params[8:11]
+
+
+def agent_rates(x_i, f_i, feet_i, contact_i, R_op_flat, params, extra_force, extra_point):
+    """ẋ_i for one SRB under foot forces and an extra force applied at `extra_point` [m]."""
+    p, v, xi, w = x_i[0:3], x_i[3:6], x_i[6:9], x_i[9:12]
+    m, g = params[0], params[7]
+    I = _inertia(params)
+    R = _rotation(R_op_flat, xi)
+    force = extra_force
+    torque = ca.cross(extra_point - p, extra_force)
+    for leg in range(4):
+        f = contact_i[leg] * f_i[3 * leg:3 * leg + 3]
+        force = force + f
+        torque = torque + ca.cross(feet_i[3 * leg:3 * leg + 3] - p, f)
+    v_dot = force / m + ca.vertcat(0, 0, -g)
+    xi_dot = w + 0.5 * ca.cross(xi, w)
+    w_dot = ca.solve(I, R.T @ torque - ca.cross(w, I @ w))
+    return ca.vertcat(v, v_dot, xi_dot, w_dot)
+
+
+def pair_dynamics(x, f, lam, feet, contact, R_op, params):
+    """Γ(x, f, λ) ∈ R²⁴ and (Λ, Λ̇, Λ̈) of the interconnected pair."""
+    x1, x2 = x[0:12], x[12:24]
+    m1 = mount_point(x1, R_op[0:9], params)
+    m2 = mount_point(x2, R_op[9:18], params)
+    d = m1 - m2
+    gamma = ca.vertcat(
+        agent_rates(x1, f[0:12], feet[0:12], contact[0:4], R_op[0:9], params, d * lam, m1),
+        agent_rates(x2, f[12:24], feet[12:24], contact[4:8], R_op[9:18], params, -d * lam, m2))
+    Lam = ca.norm_2(d)
+    Lam_dot = ca.jtimes(Lam, x, gamma)  # depends on x only: Λ sees positions and ξ
+    Lam_ddot = ca.jtimes(Lam_dot, x, gamma)
+    return gamma, Lam, Lam_dot, Lam_ddot
+
+
+def single_dynamics(x, f, feet, contact, R_op, params):
+    zero = ca.SX.zeros(3)
+    return agent_rates(x, f, feet, contact, R_op, params, zero, x[0:3])
+
+
+def build_functions() -> list[ca.Function]:
+    x, f, lam = ca.SX.sym("x", 24), ca.SX.sym("f", 24), ca.SX.sym("lam", 1)
+    feet, contact = ca.SX.sym("feet", 24), ca.SX.sym("contact", 8)
+    R_op, params, dt = ca.SX.sym("R_op", 18), ca.SX.sym("params", N_PARAMS), ca.SX.sym("dt", 1)
+    gamma, Lam, Lam_dot, Lam_ddot = pair_dynamics(x, f, lam, feet, contact, R_op, params)
+    Gx, Gf, Gl = (ca.jacobian(gamma, v) for v in (x, f, lam))
+    Lx, Lf, Ll = (ca.jacobian(Lam_ddot, v) for v in (x, f, lam))
+    A = ca.SX.eye(24) + dt * Gx
+    B, C = dt * Gf, dt * Gl
+    e = dt * (gamma - Gx @ x - Gf @ f - Gl @ lam)
+    beta = Lam_ddot - Lx @ x - Lf @ f - Ll @ lam
+    args, names = [x, f, lam, feet, contact, R_op, params], ["x", "f", "lam", "feet", "contact", "R_op", "params"]
+
+    xs, fs = ca.SX.sym("x", 12), ca.SX.sym("f", 12)
+    feet_s, contact_s, R_op_s = ca.SX.sym("feet", 12), ca.SX.sym("contact", 4), ca.SX.sym("R_op", 9)
+    gamma_s = single_dynamics(xs, fs, feet_s, contact_s, R_op_s, params)
+    Gx_s, Gf_s = ca.jacobian(gamma_s, xs), ca.jacobian(gamma_s, fs)
+    args_s = [xs, fs, feet_s, contact_s, R_op_s, params]
+    names_s = ["x", "f", "feet", "contact", "R_op", "params"]
+    return [
+        ca.Function("srb_pair_dynamics", args, [gamma, Lam, Lam_dot, Lam_ddot, Gl, Ll], names,
+                    ["xdot", "Lambda", "Lambda_dot", "Lambda_ddot", "dxdot_dlam", "dLddot_dlam"]),
+        ca.Function("srb_pair_jacobians", args, [Gx, Gf, Gl, Lx, Lf, Ll], names,
+                    ["dxdot_dx", "dxdot_df", "dxdot_dlam", "dLddot_dx", "dLddot_df", "dLddot_dlam"]),
+        # The MPC's discrete LTV step; sparse outputs (structural pattern in manifest.json).
+        ca.Function("srb_pair_discrete", args + [dt], [A, B, C, e, Lx, Lf, Ll, beta], names + ["dt"],
+                    ["A", "B", "C", "e", "Lx", "Lf", "Llam", "beta"]),
+        ca.Function("srb_single_dynamics", args_s, [gamma_s], names_s, ["xdot"]),
+        ca.Function("srb_single_discrete", args_s + [dt],
+                    [ca.SX.eye(12) + dt * Gx_s, dt * Gf_s, dt * (gamma_s - Gx_s @ xs - Gf_s @ fs)],
+                    names_s + ["dt"], ["A", "B", "e"]),
+    ]
