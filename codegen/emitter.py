@@ -19,7 +19,7 @@ from typing import Callable
 import casadi as ca
 import jinja2
 
-from . import planner_model, srb_model
+from . import a1_properties, planner_model, srb_model
 from .paths import GENERATED_DIR, TEMPLATE_DIR
 
 GENERATOR_VERSION = 2
@@ -48,6 +48,7 @@ class Library:
     casadi_source: str
     build_functions: Callable[[GenerationOptions], list]
     context: Callable[[list, GenerationOptions], dict]  # template context and manifest layouts
+    data: Callable[[], dict] | None = None  # model data (e.g. from the URDF): hashed, in manifest
 
     @property
     def templates(self) -> tuple[str, str]:
@@ -109,7 +110,7 @@ def _srb_context(functions, options):
                 "n_params": srb_model.N_PARAMS, "params_layout": srb_model.PARAMS,
                 "pair_n_res": pair.n_out(), "single_n_res": single.n_out()}
     patterns = {}
-    for f in (pair, single):
+    for f in functions:
         for i in range(f.n_out()):
             sp = f.sparsity_out(i)
             patterns[f"{f.name()}.{f.name_out(i)}"] = {
@@ -121,13 +122,16 @@ LIBRARIES = [
     Library("safecoop_planner", planner_model, "planner_cbf.c",
             lambda o: planner_model.build_functions(o.eta), _planner_context),
     Library("safecoop_srb", srb_model, "srb_dynamics.c",
-            lambda o: srb_model.build_functions(), _srb_context),
+            lambda o: srb_model.build_functions(), _srb_context, a1_properties.srb_properties),
 ]
 
 
-def model_hash(library: Library, options: GenerationOptions) -> str:
-    """sha256 over the model definition, the emitter, the templates, options and CasADi version."""
+def model_hash(library: Library, options: GenerationOptions, data: dict | None = None) -> str:
+    """sha256 over the model definition and data, the emitter, the templates, the options and
+    the CasADi version."""
     digest = hashlib.sha256()
+    if data is not None:
+        digest.update(json.dumps(data, sort_keys=True).encode())
     for path in [Path(library.model.__file__), Path(__file__)] + [TEMPLATE_DIR / t for t in library.templates]:
         digest.update(path.name.encode())
         digest.update(path.read_bytes())
@@ -162,7 +166,8 @@ def _emit_casadi(source: str, functions: list) -> dict:
 
 def _render_library(env: jinja2.Environment, library: Library, options: GenerationOptions):
     functions = library.build_functions(options)
-    digest = model_hash(library, options)
+    data = library.data() if library.data else None
+    digest = model_hash(library, options, data)
     template_ctx, layouts, extra = library.context(functions, options)
     files = _emit_casadi(library.casadi_source, functions)
     context = {
@@ -189,6 +194,8 @@ def _render_library(env: jinja2.Environment, library: Library, options: Generati
         "files": {name: hashlib.sha256(text.encode()).hexdigest() for name, text in sorted(files.items())},
         **extra,
     }
+    if data is not None:
+        entry["robot"] = data
     return files, entry
 
 

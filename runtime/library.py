@@ -158,3 +158,45 @@ class RowsCall:
         status = self._fn(*self._args)
         if status != 0:
             raise LibraryError(f"safecoop_planner_rows failed with status {status}")
+
+
+class FunctionCall:
+    """A preallocated call of one CasADi-generated function by name (dense column-major I/O).
+
+    `inputs[i]` and `outputs[i]` are numpy buffers in the manifest's shapes; write the inputs,
+    call, read the outputs (overwritten each call). Sparse outputs are scattered to dense.
+    """
+
+    def __init__(self, library: GeneratedLibrary, name: str):
+        spec = next((f for f in library.entry["functions"] if f["name"] == name), None)
+        if spec is None:
+            raise LibraryError(f"{library.name} has no generated function {name!r}")
+        self._fn = getattr(library.lib, name)
+        self._fn.restype = ctypes.c_int
+        self.inputs = [np.zeros(io["shape"][0] * io["shape"][1]) for io in spec["inputs"]]
+        self._out_nz = [np.zeros(io["nnz"]) for io in spec["outputs"]]
+        self.outputs = [np.zeros(tuple(io["shape"]), order="F") for io in spec["outputs"]]
+        self._dense = [io["nnz"] == io["shape"][0] * io["shape"][1] for io in spec["outputs"]]
+        work = spec["work"]
+        self._arg = (ctypes.c_void_p * max(1, work["sz_arg"]))(*[a.ctypes.data for a in self.inputs])
+        res = [o.ctypes.data if dense else nz.ctypes.data
+               for o, nz, dense in zip(self.outputs, self._out_nz, self._dense)]
+        self._res = (ctypes.c_void_p * max(1, work["sz_res"]))(*res)
+        self._iw = (ctypes.c_longlong * max(1, work["sz_iw"]))()
+        self._w = (ctypes.c_double * max(1, work["sz_w"]))()
+        self._scatter = []
+        for k, (io, dense) in enumerate(zip(spec["outputs"], self._dense)):
+            if not dense:
+                sp = library.entry.get("sparsity", {}).get(f"{name}.{io['name']}")
+                if sp is None:
+                    raise LibraryError(f"manifest lacks the sparsity of {name}.{io['name']}")
+                cols = np.repeat(np.arange(sp["shape"][1]), np.diff(sp["colind"]))
+                self._scatter.append((k, np.ravel_multi_index((np.array(sp["row"], dtype=int), cols),
+                                                              sp["shape"], order="F")))
+
+    def __call__(self) -> list[np.ndarray]:
+        if self._fn(self._arg, self._res, self._iw, self._w, 0) != 0:
+            raise LibraryError("a generated function reported an error")
+        for k, flat in self._scatter:
+            self.outputs[k].reshape(-1, order="F")[flat] = self._out_nz[k]
+        return self.outputs

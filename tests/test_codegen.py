@@ -103,7 +103,7 @@ def test_manifest_describes_functions_layouts_and_hash():
     assert set(manifest["libraries"]) == {lib.name for lib in emitter.LIBRARIES}
     for library in emitter.LIBRARIES:
         entry = manifest["libraries"][library.name]
-        assert entry["model_hash"] == emitter.model_hash(library, options)
+        assert entry["model_hash"] == emitter.model_hash(library, options, entry.get("robot"))
         for name, digest in entry["files"].items():
             assert hashlib.sha256((GENERATED_DIR / name).read_bytes()).hexdigest() == digest, name
     planner = manifest["libraries"]["safecoop_planner"]

@@ -1,0 +1,309 @@
+"""The MPC layer (paper Sec. III-B): LTV MPC over the interconnected SRB dynamics, 200 Hz.
+
+Decision variables, per step k = 0 … N−1 (N = 6): the foot forces f_k [N] (12 per agent), the
+rod multiplier λ_k [N/m] (pair only) and the next state x_{k+1} (12 per agent); for the pair
+49 · 6 = 294. With the operating point (x̄, f̄, λ̄) = (x_t, f*_{t−1}, λ*_{t−1}) (ξ̄ = 0 because
+R_op = R_t) and the generated discrete model (codegen/srb_model.py):
+
+    min  Σ_{k=1}^{N−1} ‖x_k − x_k^des‖²_Q + ‖x_N − x_N^des‖²_P + Σ_{k=0}^{N−1} ‖f_k‖²_{R_f} + R_λ λ_k²
+    s.t. x_{k+1} = A_k x_k + B_k f_k + C_k λ_k + e_k                 (x_0 = x_t)
+         L_{x,k} x_k + L_{f,k} f_k + L_{λ,k} λ_k + β_k = 0           (linearized Λ̈ = 0)
+         |f_x|, |f_y| ≤ μ f_z,  0 ≤ f_z ≤ f_max on stance feet,  f = 0 on swing feet
+
+with Q = diag(Q_p, Q_v, Q_ξ, Q_ω) per agent, P = 0.1 Q (paper Sec. V-B). Each step's model
+uses that step's foot positions and contact flags (the gait's schedule and footholds).
+
+The QP keeps one sparsity pattern: the equality matrix is assembled once and its values are
+rewritten in place each tick (one generated call linearizes the whole horizon, one `take`
+scatters the nonzeros); the friction pyramid is constant; contacts only change bounds. PIQP
+(sparse) is set up once and updated. A failed or inaccurate solve is never used: the MPC then
+applies the previous solution shifted by one step (forces zeroed on feet now in swing), and
+counts the failure.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from .library import GeneratedLibrary, LibraryError
+from .srb import SrbParams
+
+EQ_TOLERANCE = 1e-6  # accepted ‖A z − b‖∞ [state units]
+INEQ_TOLERANCE = 1e-6  # accepted friction-cone / bound violation [N]
+
+
+@dataclass(frozen=True)
+class MpcWeights:
+    """Paper Sec. V-B."""
+
+    position: tuple = (3e5, 3e7, 3e6)  # Q_φCOM = 10⁵·diag(3, 300, 30)
+    velocity: float = 1e4  # Q_φ̇COM
+    rotation: float = 1e8  # Q_ξ
+    angular_velocity: float = 5e3  # Q_ω
+    terminal: float = 0.1  # P = terminal · Q
+    force: float = 1e-2  # R_f
+    multiplier: float = 1e4  # R_λ
+
+    def agent_state(self) -> np.ndarray:
+        return np.concatenate([self.position, [self.velocity] * 3, [self.rotation] * 3,
+                               [self.angular_velocity] * 3])
+
+
+@dataclass
+class MpcSolution:
+    status: str  # "solved" or why not (then the values are the shifted fallback)
+    f: np.ndarray  # forces to apply now [N], (12·n,)
+    lam: float  # rod multiplier now [N/m] (0 for one agent)
+    x_next: np.ndarray  # predicted x_{t+1}
+    z: np.ndarray | None  # the whole solution vector when solved
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "solved"
+
+
+class SrbMpc:
+    def __init__(self, library: GeneratedLibrary, params: SrbParams, n_agents: int,
+                 horizon: int = 6, dt: float = 0.005, mu: float = 0.6, f_max: float = 250.0,
+                 weights: MpcWeights = MpcWeights()):
+        if n_agents not in (1, 2):
+            raise ValueError("the MPC handles one agent or the pair")
+        if not 1 <= horizon <= library.entry["horizon_max"]:
+            raise ValueError(f"horizon must be in 1..{library.entry['horizon_max']}")
+        self.library, self.params, self.n = library, params, n_agents
+        self.N, self.dt, self.mu, self.f_max = horizon, dt, mu, f_max
+        self.nx = self.nf = 12 * n_agents
+        self.nl = 1 if n_agents == 2 else 0
+        self.nb = self.nf + self.nl + self.nx  # variables per step
+        self.nr = self.nx + self.nl  # equality rows per step
+        self.nz = self.N * self.nb
+        kind = "pair" if n_agents == 2 else "single"
+        layouts = library.layouts
+        self._segments = {s["name"]: s for s in layouts[f"{kind}_step_values"]}
+        self._rhs_segments = {s["name"]: s for s in layouts[f"{kind}_step_rhs"]}
+        self._step_values = sum(s["nnz"] for s in self._segments.values())
+        self._step_rhs = sum(s["nnz"] for s in self._rhs_segments.values())
+        self._patterns = {name: library.entry["sparsity"][f"srb_{kind}_discrete.{name}"]
+                          for name in self._segments}
+        self._horizon_fn = getattr(library.lib, f"safecoop_srb_{kind}_horizon")
+
+        # Buffers the generated call writes into; one trailing 1.0 for the identity blocks.
+        self._vals = np.zeros(self.N * self._step_values + 1)
+        self._vals[-1] = 1.0
+        self._rhs = np.zeros(self.N * self._step_rhs)
+        self._x_op = np.zeros(self.nx)
+        self._f_op = np.zeros(self.nf)
+        self._lam_op = np.zeros(1)
+        self._feet = np.zeros((self.N, self.nf))
+        self._contact = np.zeros((self.N, 4 * n_agents))
+        self._R_op = np.zeros(9 * n_agents)
+        self._params = params.vector()
+
+        self._build_structure(weights)
+        self._solver = None
+        self._previous: np.ndarray | None = None
+        self.failures = 0
+
+    # -- fixed structure ---------------------------------------------------------------------
+    def _f(self, k):
+        return k * self.nb
+
+    def _lam(self, k):
+        return k * self.nb + self.nf
+
+    def _x(self, k):
+        """Column of x_k (k ≥ 1); x_0 is not a variable."""
+        return (k - 1) * self.nb + self.nf + self.nl
+
+    def _block(self, name, k, row0, col0, sign, rows, cols, src, signs):
+        pat = self._patterns[name]
+        colind, row = np.array(pat["colind"]), np.array(pat["row"], dtype=int)
+        col = np.repeat(np.arange(pat["shape"][1]), np.diff(colind))
+        base = k * self._step_values + self._segments[name]["offset"]
+        rows.append(row0 + row)
+        cols.append(col0 + col)
+        src.append(base + np.arange(len(row)))
+        signs.append(np.full(len(row), sign))
+
+    def _build_structure(self, weights: MpcWeights):
+        rows, cols, src, signs = [], [], [], []
+        one = len(self._vals) - 1
+        for k in range(self.N):
+            r0 = k * self.nr
+            rows.append(r0 + np.arange(self.nx))
+            cols.append(self._x(k + 1) + np.arange(self.nx))
+            src.append(np.full(self.nx, one))
+            signs.append(np.ones(self.nx))
+            self._block("B", k, r0, self._f(k), -1.0, rows, cols, src, signs)
+            if self.nl:
+                self._block("C", k, r0, self._lam(k), -1.0, rows, cols, src, signs)
+                self._block("Lf", k, r0 + self.nx, self._f(k), 1.0, rows, cols, src, signs)
+                self._block("Llam", k, r0 + self.nx, self._lam(k), 1.0, rows, cols, src, signs)
+            if k >= 1:
+                self._block("A", k, r0, self._x(k), -1.0, rows, cols, src, signs)
+                if self.nl:
+                    self._block("Lx", k, r0 + self.nx, self._x(k), 1.0, rows, cols, src, signs)
+        rows, cols = np.concatenate(rows), np.concatenate(cols)
+        src, signs = np.concatenate(src), np.concatenate(signs)
+        ids = np.arange(1, len(rows) + 1, dtype=float)
+        A = sp.coo_matrix((ids, (rows, cols)), shape=(self.N * self.nr, self.nz)).tocsc()
+        order = A.data.astype(int) - 1
+        self._A = A
+        self._A_src, self._A_sign = src[order], signs[order]
+        self._b = np.zeros(self.N * self.nr)
+
+        # x_0 enters only the right-hand side of step 0: sparse views over the value buffer.
+        def view(name):
+            pat = self._patterns[name]
+            seg = self._segments[name]
+            m = sp.csc_matrix((np.zeros(seg["nnz"]), np.array(pat["row"]), np.array(pat["colind"])),
+                              shape=tuple(pat["shape"]))
+            m.data = self._vals[seg["offset"]:seg["offset"] + seg["nnz"]]  # a view, not a copy
+            assert np.shares_memory(m.data, self._vals)
+            return m
+
+        self._A0 = view("A")
+        self._Lx0 = view("Lx") if self.nl else None
+
+        # Cost: ½ zᵀ P z + cᵀ z with P = 2 diag(w), c = −2 w ⊙ z_des.
+        w_state = np.tile(weights.agent_state(), self.n)
+        w = np.zeros(self.nz)
+        for k in range(self.N):
+            w[self._f(k):self._f(k) + self.nf] = weights.force
+            if self.nl:
+                w[self._lam(k)] = weights.multiplier
+            scale = weights.terminal if k == self.N - 1 else 1.0
+            w[self._x(k + 1):self._x(k + 1) + self.nx] = scale * w_state
+        self._w = w
+        self._P = sp.diags(2.0 * w, format="csc")
+        self._c = np.zeros(self.nz)
+        self._z_des = np.zeros(self.nz)
+
+        # Friction pyramid on every foot of every step (constant); contacts change bounds only.
+        pyramid = np.array([[1, 0, -self.mu], [-1, 0, -self.mu], [0, 1, -self.mu], [0, -1, -self.mu]])
+        g_rows, g_cols, g_vals = [], [], []
+        n_feet = 4 * self.n
+        for k in range(self.N):
+            for foot in range(n_feet):
+                r0 = (k * n_feet + foot) * 4
+                c0 = self._f(k) + 3 * foot
+                for i in range(4):
+                    for j in range(3):
+                        if pyramid[i, j]:
+                            g_rows.append(r0 + i), g_cols.append(c0 + j), g_vals.append(pyramid[i, j])
+        self._G = sp.csc_matrix((g_vals, (g_rows, g_cols)), shape=(self.N * n_feet * 4, self.nz))
+        self._h_u = np.zeros(self._G.shape[0])
+        self._x_l = np.full(self.nz, -np.inf)
+        self._x_u = np.full(self.nz, np.inf)
+        self._fz = np.array([self._f(k) + 3 * foot + 2 for k in range(self.N) for foot in range(n_feet)])
+        self._fxy = np.array([self._f(k) + 3 * foot + a for k in range(self.N)
+                              for foot in range(n_feet) for a in (0, 1)])
+
+    # -- one tick ------------------------------------------------------------------------------
+    def gravity_forces(self, contact: np.ndarray) -> np.ndarray:
+        """Equal vertical forces on the stance feet carrying the weight (initial operating point)."""
+        f = np.zeros(self.nf)
+        for i in range(self.n):
+            c = contact[4 * i:4 * i + 4]
+            if c.sum():
+                f[12 * i + 2:12 * i + 12:3] = c * self.params.mass * self.params.gravity / c.sum()
+        return f
+
+    def solve(self, x0: np.ndarray, R_op: np.ndarray, feet: np.ndarray, contact: np.ndarray,
+              x_des: np.ndarray) -> MpcSolution:
+        """x0 (nx,), R_op (9n,), feet (N, 12n), contact (N, 4n), x_des (N, nx) for x_1 … x_N."""
+        N, nx = self.N, self.nx
+        self._x_op[:] = x0
+        self._R_op[:] = R_op
+        self._feet[:] = feet
+        self._contact[:] = contact
+        if self._previous is None:
+            self._f_op[:] = self.gravity_forces(contact[0])
+        status = self._horizon_fn(self._x_op.ctypes.data, self._f_op.ctypes.data,
+                                  *([self._lam_op.ctypes.data] if self.nl else []),
+                                  self._feet.ctypes.data, self._contact.ctypes.data,
+                                  self._R_op.ctypes.data, self._params.ctypes.data, self.dt, N,
+                                  self._vals.ctypes.data, self._rhs.ctypes.data)
+        if status != 0:
+            raise LibraryError(f"safecoop_srb horizon linearization failed with status {status}")
+
+        # equality values and right-hand side
+        np.take(self._vals, self._A_src, out=self._A.data)
+        self._A.data *= self._A_sign
+        rhs = self._rhs.reshape(N, self._step_rhs)
+        e_off = self._rhs_segments["e"]["offset"]
+        b = self._b.reshape(N, self.nr)
+        b[:, :nx] = rhs[:, e_off:e_off + nx]
+        b[0, :nx] += self._A0 @ x0
+        if self.nl:
+            beta = rhs[:, self._rhs_segments["beta"]["offset"]]
+            b[:, nx] = -beta
+            b[0, nx] -= (self._Lx0 @ x0)[0]
+
+        # cost and contact bounds
+        z_des = self._z_des
+        for k in range(N):
+            z_des[self._x(k + 1):self._x(k + 1) + nx] = x_des[k]
+        np.multiply(self._w, z_des, out=self._c)
+        self._c *= -2.0
+        stance = contact.ravel() > 0
+        self._x_u[self._fz] = np.where(stance, self.f_max, 0.0)
+        self._x_l[self._fz] = 0.0
+        xy_open = np.repeat(stance, 2)
+        self._x_l[self._fxy] = np.where(xy_open, -np.inf, 0.0)
+        self._x_u[self._fxy] = np.where(xy_open, np.inf, 0.0)
+
+        z, status = self._solve_qp()
+        if status == "solved":
+            self._previous = z
+            f0 = z[self._f(0):self._f(0) + self.nf]
+            lam0 = float(z[self._lam(0)]) if self.nl else 0.0
+            self._f_op[:] = f0
+            self._lam_op[:] = lam0
+            return MpcSolution("solved", f0.copy(), lam0, z[self._x(1):self._x(1) + nx].copy(), z)
+        return self._fallback(status, contact[0])
+
+    def _solve_qp(self):
+        import piqp
+
+        if self._solver is None:
+            self._solver = piqp.SparseSolver()
+            s = self._solver.settings
+            s.verbose = False
+            s.compute_timings = False
+            # The variables are ordered stage by stage: PIQP's multistage KKT solver exploits
+            # that (0.72 ms against 0.94 ms with sparse LDLᵀ on this machine).
+            s.kkt_solver = piqp.sparse_multistage
+            s.preconditioner_reuse_on_update = True
+            self._solver.setup(self._P, self._c, self._A, self._b, self._G, None, self._h_u,
+                               self._x_l, self._x_u)
+            self._piqp_solved = piqp.PIQP_SOLVED
+        else:
+            self._solver.update(c=self._c, A=self._A, b=self._b, x_l=self._x_l, x_u=self._x_u)
+        if self._solver.solve() != self._piqp_solved:
+            return None, "not solved: " + str(self._solver.result.info.status).split(".")[-1]
+        z = self._solver.result.x
+        if not (np.abs(self._A @ z - self._b).max() <= EQ_TOLERANCE
+                and (self._G @ z).max() <= INEQ_TOLERANCE
+                and (self._x_l - z).max() <= INEQ_TOLERANCE
+                and (z - self._x_u).max() <= INEQ_TOLERANCE):
+            return None, "inaccurate"
+        return z, "solved"
+
+    def _fallback(self, status: str, contact_now: np.ndarray) -> MpcSolution:
+        """Previous solution shifted by one step; forces on feet now in swing are zeroed."""
+        self.failures += 1
+        if self._previous is None or self.N < 2:
+            f = self.gravity_forces(contact_now)
+            lam = float(self._lam_op[0])
+            x_next = self._x_op.copy()
+        else:
+            z = self._previous
+            f = z[self._f(1):self._f(1) + self.nf].copy()
+            lam = float(z[self._lam(1)]) if self.nl else 0.0
+            x_next = z[self._x(2):self._x(2) + self.nx].copy()
+        f *= np.repeat(contact_now, 3)
+        return MpcSolution(status, f, lam, x_next, None)
