@@ -101,11 +101,28 @@ def cmd_build(args) -> int:
 def cmd_plan(args) -> int:
     from . import outputs
 
+    layers = [layer.strip() for layer in args.layers.split(",")]
+    if layers not in (["planner"], ["planner", "mpc"]):
+        raise InputError("--layers", None, f"{args.layers!r} is not allowed: planner or planner,mpc")
     s = _load_scenario(args)
     out = _prepare_out(Path(args.out), args.force)
     summary = outputs.plan(s, out, duration=args.duration, noise_db=args.noise_db, seed=args.seed)
     print(outputs.one_line(summary))
-    print(f"wrote {out}/summary.json, trajectory.csv, trajectory.png, rod_length.png")
+    written = "summary.json, trajectory.csv, trajectory.png, rod_length.png"
+    if "mpc" in layers:
+        def progress(k, n):
+            print(f"\r  planner + MPC + SRB plant: {100 * k // n:3d} % (t = {k * s.planner.dt:.0f} s)",
+                  end="", file=sys.stderr, flush=True)
+        summary["mpc"] = outputs.plan_layered(s, out, args.duration, progress)
+        print("", file=sys.stderr)
+        (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        m = summary["mpc"]
+        print(f"  mpc: reached_goal={m['reached_goal']} COM RMS={100 * m['com_tracking_rms_m']:.2f} cm "
+              f"orientation max={m['orientation_error_max_rad']:.4f} rad rod error max="
+              f"{1e6 * m['rod_length_error_max_m']:.2f} µm failures={m['mpc_failures']} "
+              f"tick median/p99={m['mpc_time_us']['median']:.0f}/{m['mpc_time_us']['p99']:.0f} µs")
+        written += ", mpc.csv, com_tracking.png, grf.png, lambda.png"
+    print(f"wrote {out}/{written}")
     return 0
 
 
@@ -155,6 +172,8 @@ def parser() -> argparse.ArgumentParser:
     pl.add_argument("--paper-plain", action="store_true",
                     help="the paper's continuous-time rod rows and no deadlock resolution")
     pl.add_argument("--solver", default=None, help="piqp (default) or any qpsolvers backend")
+    pl.add_argument("--layers", default="planner",
+                    help="planner (default) or planner,mpc (MPC on the nonlinear SRB plant, writes mpc.csv)")
     pl.add_argument("--force", action="store_true", help="write into a non-empty foreign --out")
     pl.set_defaults(fn=cmd_plan)
 

@@ -44,6 +44,32 @@ def plan(s: scenarios.Scenario, out: Path, duration: float, noise_db: float | No
     return summary
 
 
+def write_mpc_csv(path: Path, run) -> None:
+    cols, header = [run.t], ["t"]
+    for i in range(2):
+        a = f"a{i + 1}"
+        cols += [run.com[:, i, :], run.com_ref[:, i, :], run.rotation_error[:, i:i + 1]]
+        header += [f"{a}_{c}" for c in ("x", "y", "z")] + [f"{a}_{c}_ref" for c in ("x", "y", "z")]
+        header += [f"{a}_rot_err"]
+    legs = ("FL", "FR", "RL", "RR")
+    cols += [run.f, run.lam[:, None], run.rod_length[:, None], run.contact, run.mpc_us[:, None]]
+    header += [f"a{i + 1}_{leg}_f{c}" for i in range(2) for leg in legs for c in "xyz"]
+    header += ["lambda", "rod_length"] + [f"a{i + 1}_{leg}_contact" for i in range(2) for leg in legs]
+    header += ["mpc_us"]
+    np.savetxt(path, np.column_stack([np.atleast_2d(c.T).T if c.ndim == 1 else c for c in cols]),
+               delimiter=",", fmt="%.9g", header=",".join(header), comments="")
+
+
+def plan_layered(s: scenarios.Scenario, out: Path, duration: float, progress=None) -> dict:
+    """Planner + MPC on the SRB plant: mpc.csv, com_tracking.png, grf.png, lambda.png."""
+    from . import layered
+
+    run = layered.run(s, duration, progress=progress)
+    write_mpc_csv(out / "mpc.csv", run)
+    plots.save_mpc(out, run)
+    return layered.summary(run)
+
+
 def one_line(summary: dict) -> str:
     return (f"{summary['scenario']}: reached_goal={summary['reached_goal']} "
             f"goal_error={summary['goal_error_m']:.4f} m  min h agent/co="

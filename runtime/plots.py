@@ -76,3 +76,66 @@ def save_panels(path: Path, panels: list, draw, ncols: int | None = None) -> Non
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def save_mpc(out: Path, run) -> list[str]:
+    """COM tracking, ground reaction forces and the rod multiplier of a layered run."""
+    names = []
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    ax = axes[0]
+    s = run.scenario
+    for ob in s.obstacles:
+        ax.add_patch(plt.Circle(ob.center, ob.radius, color="0.6", alpha=0.6, lw=0))
+    for i, color in enumerate(("tab:blue", "tab:red")):
+        ax.plot(run.com_ref[:, i, 0], run.com_ref[:, i, 1], "--", color=color, lw=1, label=f"agent {i + 1} planned")
+        ax.plot(run.com[:, i, 0], run.com[:, i, 1], "-", color=color, lw=1.5, alpha=0.8, label=f"agent {i + 1} COM")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    ax = axes[1]
+    err = np.linalg.norm(run.com - run.com_ref, axis=2)
+    for i in range(2):
+        ax.plot(run.t, 100 * err[:, i], lw=1, label=f"agent {i + 1} |COM − planned|")
+        ax.plot(run.t, 100 * run.rotation_error[:, i], lw=1, ls=":", label=f"agent {i + 1} orientation [crad]")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("error [cm] / [10⁻² rad]")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    fig.suptitle(f"{s.name}: planner + MPC on the SRB plant")
+    fig.tight_layout()
+    fig.savefig(out / "com_tracking.png", dpi=120)
+    plt.close(fig)
+    names.append("com_tracking.png")
+
+    fig, axes = plt.subplots(2, 1, figsize=(10, 5), sharex=True)
+    window = run.t <= min(run.t[-1], 2.0)
+    legs = ("FL", "FR", "RL", "RR")
+    for i, ax in enumerate(axes):
+        for leg in range(4):
+            ax.plot(run.t[window], run.f[window, 12 * i + 3 * leg + 2], lw=1, label=legs[leg])
+        ax.set_ylabel(f"agent {i + 1} f_z [N]")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7, ncol=4)
+    axes[1].set_xlabel("t [s] (first 2 s)")
+    fig.suptitle("vertical ground reaction forces (trot)")
+    fig.tight_layout()
+    fig.savefig(out / "grf.png", dpi=120)
+    plt.close(fig)
+    names.append("grf.png")
+
+    fig, axes = plt.subplots(2, 1, figsize=(10, 5), sharex=True)
+    axes[0].plot(run.t, run.lam, lw=0.8)
+    axes[0].set_ylabel("λ [N/m]")
+    axes[0].grid(alpha=0.3)
+    axes[1].plot(run.t, 1e6 * (run.rod_length - s.rod_length), lw=0.8)
+    axes[1].set_ylabel("rod length error [µm]")
+    axes[1].set_xlabel("t [s]")
+    axes[1].grid(alpha=0.3)
+    fig.suptitle("rod: Lagrange multiplier and constraint error")
+    fig.tight_layout()
+    fig.savefig(out / "lambda.png", dpi=120)
+    plt.close(fig)
+    names.append("lambda.png")
+    return names
