@@ -8,7 +8,10 @@ stabilization,
 
     Λ̈(x, f, λ) + 2 ζ ω_n Λ̇ + ω_n² (Λ − √ψ) = 0,
 
-which is affine in λ: λ = −(Λ̈|_{λ=0} + 2ζω_nΛ̇ + ω_n²(Λ − √ψ)) / (∂Λ̈/∂λ).
+which is affine in λ: λ = −(Λ̈|_{λ=0} + 2ζω_nΛ̇ + ω_n²(Λ − √ψ)) / (∂Λ̈/∂λ). That λ is then
+refined so that the discrete step itself lands on the constraint (SHAKE-style: the secant
+method on g(λ) = Λ(x⁺(λ)) − √ψ, where x⁺ depends on λ through ẋ = ẋ|_{λ=0} + ∂ẋ/∂λ λ);
+Baumgarte alone leaves O(Δt) drift of a few µm over 10 s at 1 kHz.
 """
 
 from __future__ import annotations
@@ -112,28 +115,66 @@ class SrbPlant:
     def mount_points(self) -> np.ndarray:
         return self.p + np.einsum("nij,j->ni", self.R, np.asarray(self.params.mount))
 
-    def rates(self, f: np.ndarray, feet: np.ndarray, contact: np.ndarray) -> np.ndarray:
-        """ẋ (ξ̇ = ω) and, for the pair, the rod multiplier λ from the stabilized constraint."""
+    def _evaluate(self, f, feet, contact):
         call = self._call
         if self.n == 2:
             x, fi, lam, ft, ct, Rop = call.inputs[:6]
-            x[:], fi[:], lam[:], ft[:], ct[:], Rop[:] = self.state(), f, 0.0, feet, contact, self.R_op()
-            xdot, L, Ld, Ldd, dxdot_dlam, dLdd_dlam = call()
-            err = L[0, 0] - self.rod_length
-            self.lam = -(Ldd[0, 0] + 2 * self.zeta * self.omega_n * Ld[0, 0]
-                         + self.omega_n**2 * err) / dLdd_dlam[0, 0]
-            return xdot.ravel() + dxdot_dlam.ravel() * self.lam
-        x, fi, ft, ct, Rop = call.inputs[:5]
+            lam[:] = 0.0
+        else:
+            x, fi, ft, ct, Rop = call.inputs[:5]
         x[:], fi[:], ft[:], ct[:], Rop[:] = self.state(), f, feet, contact, self.R_op()
-        return call()[0].ravel().copy()
+        return call()
+
+    def rates(self, f: np.ndarray, feet: np.ndarray, contact: np.ndarray) -> np.ndarray:
+        """ẋ (ξ̇ = ω) and, for the pair, λ from the Baumgarte-stabilized constraint."""
+        out = self._evaluate(f, feet, contact)
+        if self.n == 1:
+            return out[0].ravel().copy()
+        xdot, L, Ld, Ldd, dxdot_dlam, dLdd_dlam = out
+        err = L[0, 0] - self.rod_length
+        self.lam = -(Ldd[0, 0] + 2 * self.zeta * self.omega_n * Ld[0, 0]
+                     + self.omega_n**2 * err) / dLdd_dlam[0, 0]
+        return xdot.ravel() + dxdot_dlam.ravel() * self.lam
+
+    def _advance(self, dt, xdot):
+        """Semi-implicit Euler on (p, v, R, ω); returns the new state without storing it."""
+        xdot = xdot.reshape(self.n, 12)
+        v = self.v + dt * xdot[:, 3:6]
+        w = self.w + dt * xdot[:, 9:12]
+        p = self.p + dt * v
+        R = np.array([self.R[i] @ exp_so3(dt * w[i]) for i in range(self.n)])
+        return p, v, R, w
+
+    def _rod_after(self, dt, xdot):
+        p, _, R, _ = self._advance(dt, xdot)
+        m = p + np.einsum("nij,j->ni", R, np.asarray(self.params.mount))
+        return np.linalg.norm(m[0] - m[1]) - self.rod_length
 
     def step(self, dt: float, f: np.ndarray, feet: np.ndarray, contact: np.ndarray) -> None:
-        xdot = self.rates(f, feet, contact).reshape(self.n, 12)
-        self.v += dt * xdot[:, 3:6]
-        self.w += dt * xdot[:, 9:12]
-        self.p += dt * self.v
-        for i in range(self.n):
-            self.R[i] = self.R[i] @ exp_so3(dt * self.w[i])
+        xdot = self.rates(f, feet, contact)
+        if self.n == 2:
+            xdot = self._shake(dt, xdot)
+        self.p, self.v, self.R, self.w = self._advance(dt, xdot)
+
+    def _shake(self, dt, xdot):
+        """Correct λ so the step lands on Λ = √ψ (secant method, ≤ 4 iterations)."""
+        d_lam = self._call.outputs[4].ravel()  # ∂ẋ/∂λ from the evaluation in `rates`
+        lam0 = self.lam
+        g0 = self._rod_after(dt, xdot)
+        if abs(g0) < 1e-13:
+            return xdot
+        lam1 = lam0 + 1e-3 * max(1.0, abs(lam0))
+        g1 = self._rod_after(dt, xdot + d_lam * (lam1 - lam0))
+        for _ in range(4):
+            if g1 == g0:
+                break
+            lam0, lam1, g0 = lam1, lam1 - g1 * (lam1 - lam0) / (g1 - g0), g1
+            g1 = self._rod_after(dt, xdot + d_lam * (lam1 - self.lam))
+            if abs(g1) < 1e-13:
+                break
+        xdot = xdot + d_lam * (lam1 - self.lam)
+        self.lam = lam1
+        return xdot
 
     def rod_forces(self) -> np.ndarray:
         """Force of the rod on each agent [N] at the last `rates` call."""
