@@ -1,8 +1,11 @@
-"""`safecoop bench planner`: one planner tick, generated path against the naive path.
+"""Benchmarks: `safecoop bench planner` and `safecoop bench mpc`.
+
+planner: one planner tick, generated path against the naive path.
 
 The ticks replay φ_k recorded from a noise-free closed-loop run of the scenario, so the QPs
-are the ones the planner really meets (active sets change along the way). Per recorded φ_k,
-in alternation so machine noise hits both alike:
+are the ones the planner really meets (active sets change along the way). The two paths run
+in alternating blocks of BLOCK ticks (each warm, as in a control loop; drifting machine load
+hits both alike):
 
   * safecoop: `Planner.step` — one call into the generated C library for all rows, the
     nominal, PIQP updated in place, the residual check (stall detection off: the replayed
@@ -26,6 +29,7 @@ from . import simulate
 from .planner import Planner
 
 TARGET_MEDIAN_US = 30.0
+BLOCK = 500  # ticks per alternating block
 
 
 def _naive_tick(functions, obstacles, gains, phi, P, kd_gain, goal, weight):
@@ -71,15 +75,21 @@ def planner(ticks: int = 4000, scenario_name: str = "paper-4") -> dict:
     for k in range(20):  # warm up both paths
         fast.step(picks[k])
         _naive_tick(functions, obstacles, gains, picks[k], P, cfg.gain, s.goals, cfg.weight)
-    for k, phi in enumerate(picks):
-        t0 = clock()
-        u = fast.step(phi)
-        t1 = clock()
-        x = _naive_tick(functions, obstacles, gains, phi, P, cfg.gain, s.goals, cfg.weight)
-        t2 = clock()
-        t_fast[k], t_naive[k] = (t1 - t0) / 1e3, (t2 - t1) / 1e3
-        if x is not None:
-            max_diff = max(max_diff, float(np.max(np.abs(u - x))))
+    # Alternating blocks: each path runs as a control loop would (warm caches), and machine
+    # noise that drifts over the run hits both alike.
+    for start in range(0, ticks, BLOCK):
+        block = range(start, min(start + BLOCK, ticks))
+        for k in block:
+            t0 = clock()
+            fast.step(picks[k])
+            t_fast[k] = (clock() - t0) / 1e3
+        u_fast = [fast.step(picks[k]).copy() for k in block]
+        for j, k in enumerate(block):
+            t0 = clock()
+            x = _naive_tick(functions, obstacles, gains, picks[k], P, cfg.gain, s.goals, cfg.weight)
+            t_naive[k] = (clock() - t0) / 1e3
+            if x is not None:
+                max_diff = max(max_diff, float(np.max(np.abs(u_fast[j] - x))))
 
     def stats(t):
         return {"median_us": float(np.median(t)), "p99_us": float(np.percentile(t, 99)),
@@ -117,3 +127,127 @@ def format_table(r: dict) -> str:
         f"  target: median ≤ {r['target']['median_us']:.0f} µs and ≤ half the baseline → "
         f"{'met' if r['meets_target'] else 'NOT met'}",
     ])
+
+
+MPC_TARGET = {"median_us": 1000.0, "p99_us": 2000.0}
+QPSWIFT_COST_SCALE = 1e-6
+
+
+def _qp_snapshot(mpc):
+    """The QP the MPC just solved, as plain arrays (P is diagonal)."""
+    return (mpc._P.diagonal().copy(), mpc._c.copy(), mpc._A.copy(), mpc._b.copy(), mpc._G.copy(),
+            mpc._h_u.copy(), mpc._x_l.copy(), mpc._x_u.copy())
+
+
+def _bounds_as_rows(G, h, A, b, lb, ub):
+    """For solvers without bounds: fixed variables (lb = ub, swing-foot forces) become equality
+    rows — as two inequalities they would leave an interior-point method no interior — and
+    the other finite bounds become rows of G."""
+    import scipy.sparse as sp
+
+    eye = sp.eye(len(lb), format="csr")
+    fixed = np.flatnonzero(np.isfinite(lb) & (lb == ub))
+    up = np.flatnonzero(np.isfinite(ub) & (lb != ub))
+    lo = np.flatnonzero(np.isfinite(lb) & (lb != ub))
+    G_all = sp.vstack([G, eye[up], -eye[lo]], format="csc")
+    A_all = sp.vstack([A, eye[fixed]], format="csc")
+    return G_all, np.concatenate([h, ub[up], -lb[lo]]), A_all, np.concatenate([b, lb[fixed]])
+
+
+def mpc(ticks: int = 1000, scenario_name: str = "paper-4") -> dict:
+    """One MPC tick on a recorded closed-loop sequence, against OSQP (qpsolvers) and qpSWIFT."""
+    import qpsolvers
+    import scipy.sparse as sp
+
+    from . import layered
+    from .library import load_srb_library
+    from .mpc import SrbMpc
+    from .srb import SrbParams
+
+    if ticks < 500:
+        raise ValueError("ticks must be ≥ 500")
+    s = scenarios.load(scenario_name)
+    recorded: list = []
+    layered.run(s, duration=(ticks - 1) * s.planner.dt, record=recorded)
+    try:
+        import qpSWIFT_sparse_bindings as qpswift  # GPL, optional: benchmark only
+    except ImportError:
+        qpswift = None
+    srb = load_srb_library()
+    replay = SrbMpc(srb, SrbParams.from_library(srb), 2, dt=s.planner.dt, mu=layered.FRICTION)
+    clock = time.perf_counter_ns
+    t_ours, t_osqp, t_swift = [], [], []
+    diff = {"osqp": [], "qpswift": []}
+    failures = {"safecoop": 0, "osqp": 0, "qpswift": 0}
+    for inputs in recorded:
+        t0 = clock()
+        sol = replay.solve(*inputs)
+        t_ours.append((clock() - t0) / 1e3)
+        if not sol.ok:
+            failures["safecoop"] += 1
+            continue
+        Pd, c, A, b, G, h, lb, ub = _qp_snapshot(replay)
+        P = sp.diags(Pd, format="csc")
+        t0 = clock()
+        x = qpsolvers.solve_qp(P, c, G, h, A, b, lb, ub, solver="osqp")  # its defaults
+        t_osqp.append((clock() - t0) / 1e3)
+        if x is None:
+            failures["osqp"] += 1
+        else:
+            diff["osqp"].append(float(np.abs(x[:24] - sol.z[:24]).max()))
+        if qpswift is not None:
+            G_all, h_all, A_all, b_all = _bounds_as_rows(G, h, A, b, lb, ub)
+            # qpSWIFT hits its iteration limit on the raw cost (weights span 1e-2 … 1e8);
+            # the cost scaled by 1e-6 has the same minimizer and converges.
+            t0 = clock()
+            r = qpswift.run_sparse(Pd * QPSWIFT_COST_SCALE, c * QPSWIFT_COST_SCALE, h_all, G_all,
+                                   b_all, A_all, {})
+            t_swift.append((clock() - t0) / 1e3)
+            if r["basicInfo"]["ExitFlag"] != 0:
+                failures["qpswift"] += 1
+            else:
+                diff["qpswift"].append(float(np.abs(r["sol"][:24] - sol.z[:24]).max()))
+
+    def stats(t):
+        t = np.asarray(t)
+        return {"median_us": float(np.median(t)), "p99_us": float(np.percentile(t, 99))} if len(t) else None
+
+    ours = stats(t_ours)
+    result = {
+        "benchmark": "MPC tick (294 variables)",
+        "scenario": s.name,
+        "ticks": len(recorded),
+        "variables": replay.nz,
+        "machine": f"{platform.processor() or platform.machine()}, Python {platform.python_version()}",
+        "safecoop": ours,
+        "osqp_qpsolvers": stats(t_osqp),
+        "qpswift": stats(t_swift) if qpswift is not None else "not installed (pip install qpswift-sparse-bindings; GPL)",
+        # per tick max |f_solver − f_safecoop| over the first step's 24 forces: median and max
+        "force_difference_N": {k: {"median": float(np.median(v)), "max": float(np.max(v))}
+                               for k, v in diff.items() if v},
+        "failures": failures,
+        "target": MPC_TARGET,
+    }
+    result["meets_target"] = bool(ours["median_us"] <= MPC_TARGET["median_us"]
+                                  and ours["p99_us"] <= MPC_TARGET["p99_us"]
+                                  and (qpswift is None or ours["median_us"] < np.median(t_swift)))
+    return result
+
+
+def format_mpc_table(r: dict) -> str:
+    lines = [f"MPC tick, {r['scenario']} ({r['variables']} variables), {r['ticks']} recorded ticks",
+             f"  {'path':46s} {'median [µs]':>12s} {'p99 [µs]':>10s}"]
+    rows = [("safecoop (generated linearization + PIQP in place)", r["safecoop"]),
+            ("OSQP via qpsolvers.solve_qp, defaults (QP only)", r["osqp_qpsolvers"])]
+    if isinstance(r["qpswift"], dict):
+        rows.append(("qpSWIFT run_sparse, cost ×1e-6 (QP only)", r["qpswift"]))
+    for name, st in rows:
+        lines.append(f"  {name:46s} {st['median_us']:12.0f} {st['p99_us']:10.0f}")
+    if not isinstance(r["qpswift"], dict):
+        lines.append(f"  qpSWIFT: {r['qpswift']}")
+    for name, d in r["force_difference_N"].items():
+        lines.append(f"  {name}: |Δf| vs safecoop per tick, median {d['median']:.3g} N, max {d['max']:.3g} N")
+    lines.append(f"  failures {r['failures']}")
+    lines.append(f"  target: median ≤ 1 ms, p99 ≤ 2 ms, faster than qpSWIFT → "
+                 f"{'met' if r['meets_target'] else 'NOT met'}")
+    return "\n".join(lines)

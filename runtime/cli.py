@@ -139,8 +139,13 @@ def cmd_reproduce(args) -> int:
 def cmd_bench(args) -> int:
     from . import bench
 
-    result = bench.planner(ticks=args.ticks, scenario_name=args.scenario)
-    print(json.dumps(result, indent=2) if args.json else bench.format_table(result))
+    if args.target == "planner":
+        result = bench.planner(ticks=args.ticks or 4000, scenario_name=args.scenario)
+        table = bench.format_table
+    else:
+        result = bench.mpc(ticks=args.ticks or 1000, scenario_name=args.scenario)
+        table = bench.format_mpc_table
+    print(json.dumps(result, indent=2) if args.json else table(result))
     return 0
 
 
@@ -185,9 +190,10 @@ def parser() -> argparse.ArgumentParser:
     r.set_defaults(fn=cmd_reproduce)
 
     be = sub.add_parser("bench", help="benchmarks (median/p99 against a baseline in the same run)")
-    be.add_argument("target", choices=["planner"])
+    be.add_argument("target", choices=["planner", "mpc"])
     be.add_argument("--json", action="store_true")
-    be.add_argument("--ticks", type=int, default=4000, help="recorded ticks to time (≥ 2000)")
+    be.add_argument("--ticks", type=int, default=None,
+                    help="recorded ticks to time (planner: ≥ 2000, default 4000; mpc: ≥ 500, default 1000)")
     be.add_argument("--scenario", default="paper-4")
     be.set_defaults(fn=cmd_bench)
 

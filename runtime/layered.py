@@ -54,7 +54,9 @@ class LayeredRun:
 
 
 def run(scenario: Scenario, duration: float = 60.0, mass: float | None = None,
-        weights: MpcWeights = MpcWeights(), gait: Gait = Gait(), progress=None) -> LayeredRun:
+        weights: MpcWeights = MpcWeights(), gait: Gait = Gait(), progress=None,
+        record: list | None = None) -> LayeredRun:
+    """Simulate; `record`, if given, receives each tick's MPC inputs (for benchmarks)."""
     dt = scenario.planner.dt
     substeps = int(round(PLANT_RATE_HZ * dt))
     if abs(substeps / PLANT_RATE_HZ - dt) > 1e-12:
@@ -90,9 +92,12 @@ def run(scenario: Scenario, duration: float = 60.0, mass: float | None = None,
         com_error = plant.p - com_ref
         horizon = [fp.horizon(t, dt, N, plant.p[i], plant.v[i], v_des[i], 0.0, com_error[i])
                    for i, fp in enumerate(feet)]
+        inputs = (plant.state(), plant.R_op(), np.hstack([h_[0] for h_ in horizon]),
+                  np.hstack([h_[1] for h_ in horizon]), x_des)
+        if record is not None:
+            record.append(tuple(np.copy(a) for a in inputs))
         t0 = time.perf_counter_ns()
-        sol = mpc.solve(plant.state(), plant.R_op(), np.hstack([h_[0] for h_ in horizon]),
-                        np.hstack([h_[1] for h_ in horizon]), x_des)
+        sol = mpc.solve(*inputs)
         log["us"].append((time.perf_counter_ns() - t0) / 1e3)
         if not sol.ok:
             statuses[sol.status] = statuses.get(sol.status, 0) + 1
