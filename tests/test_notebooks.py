@@ -16,5 +16,5 @@ def test_notebook_executes(path):
                    resources={"metadata": {"path": str(path.parent)}}).execute()
 
 
-def test_there_is_a_planner_notebook():
-    assert any(p.name == "planner_cbf.ipynb" for p in NOTEBOOKS)
+def test_each_layer_has_its_notebook():
+    assert {"planner_cbf.ipynb", "srb_model.ipynb"} <= {p.name for p in NOTEBOOKS}
