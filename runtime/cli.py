@@ -132,7 +132,7 @@ def cmd_reproduce(args) -> int:
     out = _prepare_out(Path(args.out), args.force)
     outputs.reproduce(out, duration=args.duration, seed=args.seed, log=print)
     print(f"wrote {out}/summary.md, summary.json, fig8_trajectories.png, fig9_rod_length.png, "
-          "rod_length_paper_vs_sampled.png")
+          "rod_length_paper_vs_sampled.png, mpc_com_tracking.png")
     return 0
 
 
@@ -182,7 +182,8 @@ def parser() -> argparse.ArgumentParser:
     pl.add_argument("--force", action="store_true", help="write into a non-empty foreign --out")
     pl.set_defaults(fn=cmd_plan)
 
-    r = sub.add_parser("reproduce", help="the paper's Sec. V-A: all scenarios, with/without noise, figures")
+    r = sub.add_parser("reproduce", help="the paper's scenarios: planner (with/without noise, Sec. V-A) "
+                                         "and planner + MPC on the SRB plant; figures and summary")
     r.add_argument("--out", default="results", help="output directory (default results/)")
     r.add_argument("--duration", type=_positive("--duration"), default=120.0)
     r.add_argument("--seed", type=_seed, default=0)

@@ -107,8 +107,45 @@ def reproduce(out: Path, duration: float, seed: int, log=print) -> dict:
                       [([("paper rows", runs[f"{n}/paper-plain/noise-free"]),
                          ("sampled-data rows", runs[f"{n}/safecoop/noise-free"])], n)
                        for n in PAPER_SCENARIOS], plots.draw_rod_length)
-    (out / "summary.md").write_text(_markdown(results))
+    layered_results = _reproduce_layered(out, duration=min(duration, 60.0), log=log)
+    (out / "summary.json").write_text(json.dumps({**results, **layered_results}, indent=2) + "\n")
+    (out / "summary.md").write_text(_markdown(results) + _markdown_layered(layered_results))
+    return {**results, **layered_results}
+
+
+def _reproduce_layered(out: Path, duration: float, log) -> dict:
+    """Planner + MPC on the nonlinear SRB plant (paper Sec. III-B) for each scenario."""
+    from . import layered
+
+    results, runs = {}, {}
+    for name in PAPER_SCENARIOS:
+        run = layered.run(scenarios.load(name), duration)
+        key = f"{name}/planner+mpc"
+        results[key], runs[name] = layered.summary(run), run
+        m = results[key]
+        log(f"[mpc] {key:22s} reached_goal={m['reached_goal']} COM RMS={100 * m['com_tracking_rms_m']:.2f} cm "
+            f"orientation max={m['orientation_error_max_rad']:.4f} rad rod error max="
+            f"{m['rod_length_error_max_m']:.1e} m MPC median/p99="
+            f"{m['mpc_time_us']['median']:.0f}/{m['mpc_time_us']['p99']:.0f} µs")
+    plots.save_panels(out / "mpc_com_tracking.png",
+                      [(runs[n], f"({chr(97 + k)}) {n}: planner + MPC") for k, n in enumerate(PAPER_SCENARIOS)],
+                      plots.draw_com_tracking)
     return results
+
+
+def _markdown_layered(results: dict) -> str:
+    lines = ["## Planner + MPC on the nonlinear interconnected SRB plant (Sec. III-B)", "",
+             "| run | goal | COM RMS [cm] | COM max [cm] | orientation max [rad] | rod error max [m] | "
+             "friction violation [N] | min h agent [m] | MPC failures | MPC median/p99 [µs] |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for key, m in results.items():
+        lines.append(
+            f"| {key} | {'yes' if m['reached_goal'] else 'no'} | {100 * m['com_tracking_rms_m']:.2f} | "
+            f"{100 * m['com_tracking_max_m']:.2f} | {m['orientation_error_max_rad']:.4f} | "
+            f"{m['rod_length_error_max_m']:.1e} | {m['friction_cone_violation_max_N']:.1e} | "
+            f"{m['min_agent_h_actual']:.3f} | {m['mpc_failures']} | "
+            f"{m['mpc_time_us']['median']:.0f}/{m['mpc_time_us']['p99']:.0f} |")
+    return "\n".join(lines) + "\n"
 
 
 def _markdown(results: dict) -> str:

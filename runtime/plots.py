@@ -78,22 +78,30 @@ def save_panels(path: Path, panels: list, draw, ncols: int | None = None) -> Non
     plt.close(fig)
 
 
-def save_mpc(out: Path, run) -> list[str]:
-    """COM tracking, ground reaction forces and the rod multiplier of a layered run."""
-    names = []
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    ax = axes[0]
-    s = run.scenario
-    for ob in s.obstacles:
+def draw_com_tracking(ax, run, title: str | None = None) -> None:
+    """Planned (dashed) and actual COM paths of a layered run, obstacles."""
+    for ob in run.scenario.obstacles:
         ax.add_patch(plt.Circle(ob.center, ob.radius, color="0.6", alpha=0.6, lw=0))
     for i, color in enumerate(("tab:blue", "tab:red")):
         ax.plot(run.com_ref[:, i, 0], run.com_ref[:, i, 1], "--", color=color, lw=1, label=f"agent {i + 1} planned")
         ax.plot(run.com[:, i, 0], run.com[:, i, 1], "-", color=color, lw=1.5, alpha=0.8, label=f"agent {i + 1} COM")
+    every = max(1, int(round(ROD_EVERY_S / (run.t[1] - run.t[0]))))
+    for k in range(0, len(run.t), every):
+        ax.plot(run.com[k, :, 0], run.com[k, :, 1], "k-", lw=0.8, alpha=0.7)
     ax.set_aspect("equal")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
-    ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
+    ax.set_title(title or run.scenario.name)
+
+
+def save_mpc(out: Path, run) -> list[str]:
+    """COM tracking, ground reaction forces and the rod multiplier of a layered run."""
+    names = []
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    s = run.scenario
+    draw_com_tracking(axes[0], run, "COM paths")
+    axes[0].legend(fontsize=7)
     ax = axes[1]
     err = np.linalg.norm(run.com - run.com_ref, axis=2)
     for i in range(2):
