@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from safecoop.models import scenario as scenarios
-from safecoop.runtime.library import load_planner_library
+from safecoop.runtime.library import load_planner_library, load_srb_library
+from safecoop.runtime.srb import SrbParams
 
 
 @pytest.fixture(scope="session")
@@ -20,3 +21,13 @@ def paper_scenarios():
 @pytest.fixture
 def rng():
     return np.random.default_rng(20261214)
+
+
+@pytest.fixture(scope="session")
+def srb():
+    return load_srb_library()
+
+
+@pytest.fixture(scope="session")
+def params(srb):
+    return SrbParams.from_library(srb)

@@ -8,19 +8,8 @@ import scipy.sparse as sp
 
 from safecoop.runtime import layered
 from safecoop.runtime.gait import FootPlan, Gait
-from safecoop.runtime.library import load_srb_library
 from safecoop.runtime.mpc import SrbMpc
-from safecoop.runtime.srb import SrbParams, SrbPlant, log_so3
-
-
-@pytest.fixture(scope="module")
-def srb():
-    return load_srb_library()
-
-
-@pytest.fixture(scope="module")
-def params(srb):
-    return SrbParams.from_library(srb)
+from safecoop.runtime.srb import SrbPlant, log_so3
 
 
 def _standing_problem(mpc, plant, feet_plans, t, v_des, ref_positions):

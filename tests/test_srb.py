@@ -6,20 +6,10 @@ import numpy as np
 import pytest
 
 from safecoop.codegen import srb_model
-from safecoop.runtime.library import FunctionCall, load_srb_library
+from safecoop.runtime.library import FunctionCall
 from safecoop.runtime.srb import SrbParams, SrbPlant, exp_so3, hat
 
 REL_TOL = 1e-12
-
-
-@pytest.fixture(scope="module")
-def srb():
-    return load_srb_library()
-
-
-@pytest.fixture(scope="module")
-def params(srb):
-    return SrbParams.from_library(srb)
 
 
 @pytest.fixture(scope="module")
@@ -100,6 +90,40 @@ def test_jacobians_equal_finite_differences(srb, params, rng):
             np.testing.assert_allclose(analytic, fd, rtol=1e-5, atol=1e-5 * max(1.0, np.abs(fd).max()))
 
 
+def test_discrete_matrices_are_the_jacobians_and_single_mode_matches_fd(srb, params, rng):
+    jac, disc = FunctionCall(srb, "srb_pair_jacobians"), FunctionCall(srb, "srb_pair_discrete")
+    sdyn, sdisc = FunctionCall(srb, "srb_single_dynamics"), FunctionCall(srb, "srb_single_discrete")
+    dt = 0.005
+    for _ in range(5):
+        inputs = _random_pair_inputs(rng, params)
+        for buf, value in zip(jac.inputs, inputs):
+            buf[:] = value
+        for buf, value in zip(disc.inputs, inputs + [[dt]]):
+            buf[:] = value
+        Gx, Gf, Gl = (o.copy() for o in jac()[:3])
+        A, B, C = (o.copy() for o in disc()[:3])
+        np.testing.assert_allclose((A - np.eye(24)) / dt, Gx, rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(B / dt, Gf, rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(C / dt, Gl, rtol=1e-12, atol=1e-9)
+        single = _single_inputs(inputs)
+        for buf, value in zip(sdisc.inputs, single + [[dt]]):
+            buf[:] = value
+        As, Bs = (o.copy() for o in sdisc()[:2])
+
+        def rate(which, value):
+            args = [v.copy() for v in single]
+            args[which] = value
+            for buf, v in zip(sdyn.inputs, args):
+                buf[:] = v
+            return sdyn()[0].ravel().copy()
+
+        for which, M in ((0, (As - np.eye(12)) / dt), (1, Bs / dt)):
+            base = single[which]
+            fd = np.column_stack([(rate(which, base + e) - rate(which, base - e)) / 2e-6
+                                  for e in 1e-6 * np.eye(base.size)])
+            np.testing.assert_allclose(M, fd, rtol=1e-5, atol=1e-5 * max(1.0, np.abs(fd).max()))
+
+
 def test_model_matches_independent_newton_euler(srb, params, rng):
     """At ξ = 0 the model is the rigid-body Newton–Euler equations; write those out in numpy."""
     dyn = FunctionCall(srb, "srb_pair_dynamics")
@@ -166,8 +190,15 @@ def test_ltv_prediction_error_shrinks_with_the_step(srb, params, rng):
     orders = np.log2(np.array(errors[:-1]) / np.array(errors[1:]))
     print("one-step LTV error", dict(zip(steps_dt, errors)), "observed order", orders)
     assert np.all(orders > 1.8)
-    horizon = np.abs(predict(0.005, 6) - _rk4(gamma, x, 0.03 / 600, 600))
-    assert horizon.reshape(2, 12)[:, 0:3].max() < 1e-3
+    # over one fixed horizon (30 ms) the error falls with the step at first order (Euler)
+    reference = _rk4(gamma, x, 0.03 / 3000, 3000)
+    counts = [3, 6, 12, 24]
+    horizon = [np.abs(predict(0.03 / n, n) - reference).max() for n in counts]
+    horizon_orders = np.log2(np.array(horizon[:-1]) / np.array(horizon[1:]))
+    print("30 ms horizon error", dict(zip(counts, horizon)), "observed order", horizon_orders)
+    assert np.all(horizon_orders > 0.85)
+    paper = np.abs(predict(0.005, 6) - reference).reshape(2, 12)
+    assert paper[:, 0:3].max() < 1e-3  # positions after the paper's horizon: < 1 mm
 
 
 def _consistent_pair(params, srb):
