@@ -1,0 +1,101 @@
+"""MuJoCo worlds built with `mujoco.MjSpec` from the same A1 URDF the models use.
+
+Per robot: a free joint on `base` (the URDF root, fixed to `trunk`), 12 torque motors with the
+URDF's ±33.5 N·m, joint damping / armature / friction loss (values below), sphere feet with
+rubber-like friction. The world: a ground plane, a 1 ms physics step (the 1 kHz control rate),
+optional obstacles as cylinders, and optionally the rod between robots 0 and 1: a capsule body
+on a ball joint at robot 0's mount, tied to robot 1's mount by a `connect` equality.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from safecoop.models import a1
+
+TIMESTEP = 0.001  # [s]
+JOINT_DAMPING = 0.1  # [N m s/rad], viscous loss in the leg actuators' gearbox
+JOINT_ARMATURE = 0.01  # [kg m²], reflected rotor inertia (≈1.1e-4 kg m² × 9.1² gear ratio)
+JOINT_FRICTIONLOSS = 0.1  # [N m], dry friction of the gearbox
+FOOT_FRICTION = (1.0, 0.02, 0.01)  # sliding, torsional, rolling
+ROD_MOUNT = (0.0, 0.0, 0.05)  # on the trunk, above the COM region [m] (as in the SRB model)
+ROD_RADIUS = 0.01  # [m]
+ROD_MASS = 0.2  # [kg]
+OBSTACLE_HEIGHT = 0.5  # [m]
+
+
+@dataclass(frozen=True)
+class SceneSpec:
+    """Where robots start (base position [m], yaw [rad]), the rod, the obstacles (x, y, r)."""
+
+    bases: tuple  # ((x, y, z), ...)
+    yaws: tuple | None = None
+    rod_length: float | None = None  # join robots 0 and 1
+    obstacles: tuple = ()
+
+
+def robot_spec() -> mujoco.MjSpec:
+    """One A1 from the URDF, with a free joint, motors and joint/foot properties."""
+    spec = mujoco.MjSpec.from_file(str(a1.urdf_path()))
+    spec.compiler.discardvisual = True
+    base = spec.body("base")
+    base.add_freejoint(name="root")
+    for joint in spec.joints:
+        if joint.name == "root":
+            continue
+        joint.damping = [JOINT_DAMPING, 0.0, 0.0]  # MuJoCo 4: polynomial damping coefficients
+        joint.armature = JOINT_ARMATURE
+        joint.frictionloss = JOINT_FRICTIONLOSS
+    for leg in a1.LEGS:  # actuators in the model's leg order FL, FR, RL, RR
+        for part in ("hip", "thigh", "calf"):
+            act = spec.add_actuator(name=f"{leg}_{part}", target=f"{leg}_{part}_joint",
+                                    trntype=mujoco.mjtTrn.mjTRN_JOINT)
+            act.ctrlrange = [-a1.TORQUE_LIMIT, a1.TORQUE_LIMIT]
+            act.ctrllimited = True
+            act.gainprm[0] = 1.0  # motor: torque = ctrl
+    for geom in spec.geoms:
+        if geom.type == mujoco.mjtGeom.mjGEOM_SPHERE:  # the feet
+            geom.friction = FOOT_FRICTION
+            geom.condim = 3
+    return spec
+
+
+def build(scene: SceneSpec) -> mujoco.MjModel:
+    world = mujoco.MjSpec()
+    world.option.timestep = TIMESTEP
+    world.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    world.worldbody.add_geom(name="ground", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[0, 0, 0.05],
+                             friction=FOOT_FRICTION, rgba=[0.85, 0.85, 0.8, 1])
+    world.worldbody.add_light(pos=[0, 0, 4], dir=[0, 0, -1], diffuse=[0.8, 0.8, 0.8])
+    yaws = scene.yaws or (0.0,) * len(scene.bases)
+    for i, (pos, yaw) in enumerate(zip(scene.bases, yaws)):
+        frame = world.worldbody.add_frame(pos=list(pos), quat=[np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)])
+        world.attach(robot_spec(), frame=frame, prefix=f"r{i}_")
+    for k, (x, y, r) in enumerate(scene.obstacles):
+        world.worldbody.add_geom(name=f"obstacle{k}", type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+                                 pos=[x, y, OBSTACLE_HEIGHT / 2], size=[r, OBSTACLE_HEIGHT / 2, 0],
+                                 rgba=[0.5, 0.5, 0.5, 0.8], contype=0, conaffinity=0)
+    if scene.rod_length is not None:
+        _add_rod(world, scene)
+    return world.compile()
+
+
+def _add_rod(world: mujoco.MjSpec, scene: SceneSpec) -> None:
+    p0 = np.array(scene.bases[0]) + ROD_MOUNT
+    p1 = np.array(scene.bases[1]) + ROD_MOUNT
+    d = p1 - p0
+    length = float(np.linalg.norm(d))
+    if abs(length - scene.rod_length) > 1e-6:
+        raise ValueError(f"robots 0 and 1 are {length:.6f} m apart at the mounts, rod is {scene.rod_length} m")
+    trunk = world.body("r0_trunk")
+    rod = trunk.add_body(name="rod", pos=list(ROD_MOUNT))
+    rod.add_joint(name="rod_ball", type=mujoco.mjtJoint.mjJNT_BALL, damping=0.0)
+    rod.add_geom(name="rod_geom", type=mujoco.mjtGeom.mjGEOM_CAPSULE, fromto=[0, 0, 0, *d],
+                 size=[ROD_RADIUS, 0, 0], mass=ROD_MASS, contype=0, conaffinity=0,
+                 rgba=[0.1, 0.1, 0.1, 1])
+    rod.add_site(name="rod_end", pos=list(d))
+    world.add_equality(type=mujoco.mjtEq.mjEQ_CONNECT, name1="rod", name2="r1_trunk",
+                       objtype=mujoco.mjtObj.mjOBJ_BODY, data=[*d, *ROD_MOUNT, *([0.0] * 6)])

@@ -1,0 +1,96 @@
+"""The MuJoCo world: scene contents, the one place conventions are converted, standing still."""
+
+import mujoco
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from safecoop.models import a1
+from safecoop.runtime.backends import mujoco_scene as ms
+from safecoop.runtime.backends.base import RobotState
+from safecoop.runtime.backends.mujoco_backend import MujocoBackend, standing_pd, standing_state
+
+
+@pytest.fixture(scope="module")
+def pair_scene():
+    return ms.SceneSpec(bases=((0.0, 0.0, 0.27), (0.0, -1.0, 0.27)), rod_length=1.0,
+                        obstacles=((1.5, 0.7, 0.3), (1.5, -0.5, 0.3)))
+
+
+def test_two_robot_scene_has_robots_rod_and_obstacles(pair_scene):
+    m = ms.build(pair_scene)
+    assert (m.nq, m.nv, m.nu, m.neq) == (42, 39, 24, 1)
+    assert m.opt.timestep == pytest.approx(0.001)
+    assert sum(m.body_mass) == pytest.approx(2 * 13.741 + ms.ROD_MASS, abs=1e-6)
+    assert np.all(m.actuator_ctrlrange == [[-a1.TORQUE_LIMIT, a1.TORQUE_LIMIT]] * 24)
+    assert sum(1 for i in range(m.ngeom) if m.geom(i).name.startswith("obstacle")) == 2
+    assert m.dof_armature[6] == pytest.approx(ms.JOINT_ARMATURE)
+
+
+def test_rod_must_fit_the_start(pair_scene):
+    with pytest.raises(ValueError, match="apart"):
+        ms.build(ms.SceneSpec(bases=((0, 0, 0.27), (0, -1.2, 0.27)), rod_length=1.0))
+
+
+def _random_state(rng):
+    quat = rng.normal(size=4)
+    quat /= np.linalg.norm(quat)
+    q = np.concatenate([rng.normal(0, 0.3, 3) + [0, 0, 0.4], quat, rng.uniform(-0.5, 0.5, 12) + [0, 0.9, -1.8] * 4])
+    return RobotState(q, rng.normal(0, 1, 18))
+
+
+def test_state_conversion_round_trips_and_agrees_with_pinocchio(rng):
+    backend = MujocoBackend.from_scene(ms.SceneSpec(bases=((0.0, 0.0, 0.3),)))
+    model = pin.buildModelFromUrdf(str(a1.urdf_path()), pin.JointModelFreeFlyer())
+    data = model.createData()
+    m, d = backend.model, backend.data
+    for _ in range(20):
+        state = _random_state(rng)
+        backend.set_state([state])
+        back = backend.read()[0]
+        np.testing.assert_allclose(back.q, state.q, atol=1e-12)
+        np.testing.assert_allclose(back.v, state.v, atol=1e-12)
+        # the same (q, v) means the same feet and foot velocities in both libraries
+        pin.forwardKinematics(model, data, state.q, state.v)
+        pin.updateFramePlacements(model, data)
+        for leg in a1.LEGS:
+            fid = model.getFrameId(f"{leg}_foot")
+            body = m.body(f"r0_{leg}_foot").id
+            np.testing.assert_allclose(d.xpos[body], data.oMf[fid].translation, atol=1e-9)
+            vel = np.zeros(6)
+            mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_BODY, body, vel, 0)  # world frame
+            expect = pin.getFrameVelocity(model, data, fid, pin.LOCAL_WORLD_ALIGNED).linear
+            np.testing.assert_allclose(vel[3:], expect, atol=1e-9)
+
+
+def test_torques_are_clipped_and_checked():
+    backend = MujocoBackend.from_scene(ms.SceneSpec(bases=((0.0, 0.0, 0.3),)))
+    backend.write([np.full(12, 100.0)])
+    assert np.all(backend.data.ctrl == a1.TORQUE_LIMIT)
+    with pytest.raises(ValueError, match="finite"):
+        backend.write([np.full(12, np.nan)])
+
+
+def test_two_robots_and_the_rod_hold_still_under_gravity(pair_scene):
+    backend = MujocoBackend.from_scene(pair_scene)
+    backend.set_state([standing_state((0.0, 0.0)), standing_state((0.0, -1.0))])
+    for _ in range(500):  # settle onto the feet
+        backend.write([standing_pd(s) for s in backend.read()])
+        backend.step()
+    settled = backend.read()
+    rod_errors = []
+    for _ in range(2000):
+        backend.write([standing_pd(s) for s in backend.read()])
+        backend.step()
+        m0 = backend.data.xpos[backend.model.body("r0_trunk").id] + ms.ROD_MOUNT
+        m1 = backend.data.site_xpos[backend.model.site("rod_end").id]
+        target = backend.data.xpos[backend.model.body("r1_trunk").id] + ms.ROD_MOUNT
+        rod_errors.append(np.linalg.norm(m1 - target))
+    final = backend.read()
+    assert backend.time == pytest.approx(2.5)
+    for before, after in zip(settled, final):
+        assert 0.22 < after.q[2] < 0.28  # standing, not collapsed
+        np.testing.assert_allclose(after.q[:3], before.q[:3], atol=0.01)  # held still
+        assert np.abs(after.v).max() < 0.02
+        assert abs(after.q[3]) < 0.02 and abs(after.q[4]) < 0.02  # level
+    assert max(rod_errors) < 1e-3  # the connect equality holds the far end
