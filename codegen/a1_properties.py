@@ -43,3 +43,10 @@ def srb_properties() -> dict:
         "feet_from_com": [[round(float(v), 12) for v in p] for p in feet],
         "standing_joints": a1.STANDING_JOINTS,
     }
+
+
+def urdf_identity() -> dict:
+    """What the full-order model was built from (hashed into its library)."""
+    path = a1.urdf_path()
+    return {"urdf": path.name, "urdf_sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
+            "pinocchio": pin.__version__}

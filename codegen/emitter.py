@@ -19,7 +19,7 @@ from typing import Callable
 import casadi as ca
 import jinja2
 
-from . import a1_properties, planner_model, srb_model
+from . import a1_model, a1_properties, planner_model, srb_model
 from .paths import GENERATED_DIR, TEMPLATE_DIR
 
 GENERATOR_VERSION = 2
@@ -118,11 +118,25 @@ def _srb_context(functions, options):
     return template, layouts, {"sparsity": patterns, "horizon_max": MPC_HORIZON_MAX}
 
 
+def _a1_context(functions, options):
+    layouts = {
+        "q": ["base_x", "base_y", "base_z", "quat_x", "quat_y", "quat_z", "quat_w"]
+             + [f"{leg}_{part}" for leg in ("FL", "FR", "RL", "RR") for part in ("hip", "thigh", "calf")],
+        "v": ["base_vx", "base_vy", "base_vz", "base_wx", "base_wy", "base_wz"]
+             + [f"{leg}_{part}" for leg in ("FL", "FR", "RL", "RR") for part in ("hip", "thigh", "calf")],
+        "v_frame": "base linear and angular velocity in the base frame (Pinocchio's free flyer)",
+        "feet": [f"{leg}.{c}" for leg in ("FL", "FR", "RL", "RR") for c in "xyz"],
+    }
+    return {}, layouts, {}
+
+
 LIBRARIES = [
     Library("safecoop_planner", planner_model, "planner_cbf.c",
             lambda o: planner_model.build_functions(o.eta), _planner_context),
     Library("safecoop_srb", srb_model, "srb_dynamics.c",
             lambda o: srb_model.build_functions(), _srb_context, a1_properties.srb_properties),
+    Library("safecoop_a1", a1_model, "a1_terms.c",
+            lambda o: a1_model.build_functions(), _a1_context, a1_properties.urdf_identity),
 ]
 
 

@@ -200,3 +200,38 @@ class FunctionCall:
         for k, flat in self._scatter:
             self.outputs[k].reshape(-1, order="F")[flat] = self._out_nz[k]
         return self.outputs
+
+
+def load_a1_library(generated_dir: Path = GENERATED_DIR, build_dir: Path = BUILD_DIR,
+                    rebuild: bool = True) -> GeneratedLibrary:
+    library = load_library("safecoop_a1", generated_dir, build_dir, rebuild)
+    library.lib.safecoop_a1_terms.restype = ctypes.c_int
+    library.lib.safecoop_a1_terms.argtypes = [ctypes.c_void_p] * 11
+    return library
+
+
+class A1Terms:
+    """One call of `safecoop_a1_terms` with preallocated outputs (column-major numpy views)."""
+
+    def __init__(self, library: GeneratedLibrary):
+        self.q, self.v = np.zeros(19), np.zeros(18)
+        self.D = np.zeros((18, 18), order="F")
+        self.H = np.zeros(18)
+        self.p_feet = np.zeros(12)
+        self.J_feet = np.zeros((12, 18), order="F")
+        self.Jdot_v_feet = np.zeros(12)
+        self.c = np.zeros(3)
+        self.J_c = np.zeros((3, 18), order="F")
+        self.Jdot_v_c = np.zeros(3)
+        self.R = np.zeros((3, 3), order="F")
+        self._fn = library.lib.safecoop_a1_terms
+        self._args = tuple(a.ctypes.data for a in (self.q, self.v, self.D, self.H, self.p_feet,
+                                                    self.J_feet, self.Jdot_v_feet, self.c, self.J_c,
+                                                    self.Jdot_v_c, self.R))
+
+    def __call__(self, q: np.ndarray, v: np.ndarray) -> "A1Terms":
+        self.q[:] = q
+        self.v[:] = v
+        if self._fn(*self._args) != 0:
+            raise LibraryError("safecoop_a1_terms failed")
+        return self
