@@ -1,0 +1,187 @@
+"""One A1 in MuJoCo under the single-agent MPC (200 Hz) and the whole-body QP (1 kHz).
+
+The planner is bypassed: a body-frame velocity command (v_x, v_y, ω_z) is integrated into the
+reference, p_ref ← p_ref + Δt R_z(ψ_ref)(v_x, v_y), ψ_ref ← ψ_ref + Δt ω_z, at a COM height
+of 0.26 m trunk height (paper Sec. V). Swing feet follow Bézier curves from their lift-off
+point to the Raibert foothold (runtime/gait.py): smoothstep in x, y (cubic Bézier 0, 0, 1, 1)
+and a quartic bump of SWING_HEIGHT in z, both with zero velocity at the ends.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from safecoop.models import a1
+
+from .backends import mujoco_scene
+from .backends.mujoco_backend import MujocoBackend, standing_state
+from .gait import Gait
+from .library import A1Terms, load_a1_library, load_srb_library
+from .mpc import SrbMpc
+from .srb import SrbParams, log_so3, rot_z
+from .wbc import WbcTargets, WholeBodyController
+
+SWING_HEIGHT = 0.08  # [m]
+MPC_EVERY = 5  # control ticks per MPC tick (1 kHz / 200 Hz)
+
+
+@dataclass(frozen=True)
+class Command:
+    vx: float = 0.0  # [m/s], body frame
+    vy: float = 0.0
+    wz: float = 0.0  # [rad/s]
+
+
+@dataclass
+class Push:
+    start: float  # [s]
+    duration: float  # [s]
+    force: tuple  # world frame [N], applied at the trunk
+
+
+@dataclass
+class WalkLog:
+    t: list = field(default_factory=list)
+    base: list = field(default_factory=list)  # base position [m]
+    velocity: list = field(default_factory=list)  # base linear velocity, body frame [m/s]
+    yaw_rate: list = field(default_factory=list)  # [rad/s]
+    command: list = field(default_factory=list)
+    tau: list = field(default_factory=list)
+    contact: list = field(default_factory=list)
+    wbc_status: list = field(default_factory=list)
+    wbc_us: list = field(default_factory=list)
+    mpc_failures: int = 0
+    wall_s: float = 0.0
+
+    def arrays(self) -> dict:
+        return {k: np.asarray(v) for k, v in self.__dict__.items() if isinstance(v, list)}
+
+
+def bezier_swing(p0, p1, s, T):
+    """Position, velocity, acceleration along the swing at phase s ∈ [0, 1] of duration T."""
+    s = float(np.clip(s, 0.0, 1.0))
+    b, db, ddb = 3 * s**2 - 2 * s**3, (6 * s - 6 * s**2) / T, (6 - 12 * s) / T**2
+    z, dz, ddz = (16 * SWING_HEIGHT * s**2 * (1 - s) ** 2,
+                  32 * SWING_HEIGHT * s * (1 - s) * (1 - 2 * s) / T,
+                  32 * SWING_HEIGHT * (1 - 6 * s + 6 * s**2) / T**2)
+    d = p1 - p0
+    pos = p0 + d * b + np.array([0, 0, z])
+    vel = d * db + np.array([0, 0, dz])
+    acc = d * ddb + np.array([0, 0, ddz])
+    return pos, vel, acc
+
+
+class SingleRobotController:
+    """MPC + WBC for one A1 following a velocity command."""
+
+    def __init__(self, gait: Gait = Gait(), dt: float = 0.001):
+        srb = load_srb_library()
+        self.params = SrbParams.from_library(srb)
+        self.mpc = SrbMpc(srb, self.params, 1, dt=MPC_EVERY * dt)
+        self.terms = A1Terms(load_a1_library())
+        self.wbc = WholeBodyController(self.terms)
+        self.gait, self.dt = gait, dt
+        self.com_height = a1.NOMINAL_HEIGHT + srb.entry["robot"]["com_in_base"][2]
+        self._ref = None
+        self._lift = np.zeros((4, 3))
+        self._contact = np.ones(4)
+        self._f_des = np.zeros(12)
+        self._x_next = None
+        self.tick = 0
+
+    def _reference(self, command: Command, com):
+        if self._ref is None:
+            self._ref = {"p": np.array([com[0], com[1], self.com_height]), "yaw": 0.0}
+        r = self._ref
+        v_world = rot_z(r["yaw"]) @ np.array([command.vx, command.vy, 0.0])
+        return r, v_world
+
+    def step(self, t: float, q: np.ndarray, v: np.ndarray, command: Command) -> np.ndarray:
+        T = self.terms(q, v)
+        com, com_vel = T.c.copy(), T.J_c @ v
+        R = T.R.copy()
+        yaw = float(np.arctan2(R[1, 0], R[0, 0]))
+        ref, v_ref = self._reference(command, com)
+        contact = self.gait.contact(t)
+        feet_now = T.p_feet.reshape(4, 3).copy()
+        lifted = (contact == 0) & (self._contact > 0)
+        self._lift[lifted] = feet_now[lifted]
+        self._contact = contact
+        com_error = com - ref["p"]
+        footholds = self.gait.footholds(t, com, com_vel, v_ref, yaw, self.params.nominal_feet, com_error)
+        if self.tick % MPC_EVERY == 0:
+            N, dt = self.mpc.N, self.mpc.dt
+            contacts = self.gait.schedule(t, dt, N)
+            feet = np.repeat(feet_now[None], N, axis=0)
+            for k in range(N):
+                landing = (contacts[k] > 0) & (contact == 0)
+                feet[k, landing] = footholds[landing]
+            x_des = np.zeros((N, 12))
+            for k in range(N):
+                tk = (k + 1) * dt
+                x_des[k, 0:3] = ref["p"] + v_ref * tk
+                x_des[k, 3:6] = v_ref
+                x_des[k, 6:9] = log_so3(R.T @ rot_z(ref["yaw"] + command.wz * tk))
+                x_des[k, 9:12] = R.T @ np.array([0.0, 0.0, command.wz])
+            x0 = np.concatenate([com, com_vel, np.zeros(3), v[3:6]])
+            sol = self.mpc.solve(x0, R.ravel(order="F"), feet.reshape(N, 12), contacts, x_des)
+            self._f_des = sol.f
+            self._x_next = sol.x_next
+        # integrate the reference at the control rate
+        ref["p"] = ref["p"] + self.dt * v_ref
+        ref["yaw"] += self.dt * command.wz
+        targets_feet = np.zeros((4, 3))
+        targets_vel = np.zeros((4, 3))
+        targets_acc = np.zeros((4, 3))
+        swing_time = (1 - self.gait.duty) * self.gait.period
+        phase = self.gait.phase(t)
+        for leg in np.flatnonzero(contact == 0):
+            s = (phase[leg] - self.gait.duty) / (1 - self.gait.duty)
+            targets_feet[leg], targets_vel[leg], targets_acc[leg] = bezier_swing(
+                self._lift[leg], footholds[leg], s, swing_time)
+        f_sum = self._f_des.reshape(4, 3).sum(axis=0)
+        c_ddot = f_sum / self.params.mass - np.array([0, 0, self.params.gravity])
+        targets = WbcTargets(c=ref["p"].copy(), c_dot=v_ref, c_ddot=c_ddot, R=rot_z(ref["yaw"]),
+                             omega=np.array([0.0, 0.0, command.wz]), feet=targets_feet,
+                             feet_dot=targets_vel, feet_ddot=targets_acc, forces=self._f_des)
+        self.tick += 1
+        self.last = self.wbc.solve(q, v, contact, targets)
+        return self.last.tau
+
+
+def run(command: Command = Command(), duration: float = 10.0, push: Push | None = None,
+        gait: Gait = Gait(), settle: float = 0.5, progress=None) -> WalkLog:
+    backend = MujocoBackend.from_scene(mujoco_scene.SceneSpec(bases=((0.0, 0.0, 0.27),)))
+    backend.set_state([standing_state(height=0.27)])
+    controller = SingleRobotController(gait, backend.dt)
+    log = WalkLog()
+    trunk = backend.model.body("r0_trunk").id
+    n = int(round((settle + duration) / backend.dt))
+    wall = time.perf_counter()
+    for k in range(n):
+        t = k * backend.dt
+        state = backend.read()[0]
+        cmd = command if t >= settle else Command()
+        t0 = time.perf_counter_ns()
+        tau = controller.step(t, state.q, state.v, cmd)
+        log.wbc_us.append((time.perf_counter_ns() - t0) / 1e3)
+        backend.write([tau])
+        backend.data.xfrc_applied[trunk, :3] = (push.force if push and push.start <= t - settle
+                                               < push.start + push.duration else 0.0)
+        backend.step()
+        log.t.append(t)
+        log.base.append(state.q[0:3].copy())
+        log.velocity.append(state.v[0:3].copy())
+        log.yaw_rate.append(state.v[5])
+        log.command.append((cmd.vx, cmd.vy, cmd.wz))
+        log.tau.append(tau)
+        log.contact.append(controller._contact.copy())
+        log.wbc_status.append(controller.last.status)
+        if progress is not None and k % 1000 == 0:
+            progress(k, n)
+    log.mpc_failures = controller.mpc.failures
+    log.wall_s = time.perf_counter() - wall
+    return log
