@@ -136,6 +136,56 @@ def cmd_reproduce(args) -> int:
     return 0
 
 
+WALK_LIMITS = {"vx": 0.6, "vy": 0.4, "wz": 1.0}  # commands the controller is tested for
+
+
+def cmd_walk(args) -> int:
+    import os
+
+    for name, limit in WALK_LIMITS.items():
+        value = getattr(args, name)
+        if abs(value) > limit:
+            raise InputError(f"--{name}", None, f"{value} is not allowed: |{name}| ≤ {limit}")
+    if args.viewer and not os.environ.get("DISPLAY"):
+        raise SafecoopError("--viewer needs a display and DISPLAY is not set; "
+                            "use --video for an offscreen GIF instead")
+    if args.video and not os.environ.get("DISPLAY"):
+        os.environ.setdefault("MUJOCO_GL", "osmesa")  # read when MuJoCo is first imported
+    from . import plots, walk
+
+    out = _prepare_out(Path(args.out), args.force)
+    open_viewer = None
+    if args.viewer:
+        import mujoco.viewer
+
+        open_viewer = mujoco.viewer.launch_passive
+    fps = 25.0
+    log = walk.run(walk.Command(args.vx, args.vy, args.wz), args.duration, progress=_progress_bar,
+                   record_every=int(1000 / fps) if args.video else 0, open_viewer=open_viewer)
+    print("", file=sys.stderr)
+    summary = walk.summary(log)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    walk.write_csv(out / "walk.csv", log)
+    written = ["summary.json", "walk.csv", *plots.save_walk(out, log)]
+    e = summary["velocity_rms_error_m_per_s"]
+    print(f"walk: RMS velocity error vx {e['vx']:.3f} vy {e['vy']:.3f} m/s, yaw rate "
+          f"{summary['yaw_rate_rms_error_rad_per_s']:.3f} rad/s; fell={summary['fell']}; WBC "
+          f"{100 * summary['wbc_success_rate']:.2f} % solved; |τ| ≤ {summary['torque_max_N_m']:.1f} N m; "
+          f"real-time factor {summary['real_time_factor']:.2f}")
+    if args.video:
+        from . import video
+
+        video.render_gif(log.model, log.qpos, out / "walk.gif", fps)
+        written.append("walk.gif")
+    print(f"wrote {out}/{', '.join(written)}")
+    return 0
+
+
+def _progress_bar(k: int, n: int) -> None:
+    done = int(30 * k / max(n, 1))
+    print(f"\r  [{'#' * done}{'.' * (30 - done)}] {100 * k // max(n, 1):3d} %", end="", file=sys.stderr, flush=True)
+
+
 def cmd_bench(args) -> int:
     from . import bench
 
@@ -197,6 +247,17 @@ def parser() -> argparse.ArgumentParser:
                     help="recorded ticks to time (planner: ≥ 2000, default 4000; mpc: ≥ 500, default 1000)")
     be.add_argument("--scenario", default="paper-4")
     be.set_defaults(fn=cmd_bench)
+
+    w = sub.add_parser("walk", help="one A1 in MuJoCo: MPC + whole-body QP following a velocity command")
+    w.add_argument("--vx", type=_finite, default=0.0, help="forward velocity, body frame [m/s]")
+    w.add_argument("--vy", type=_finite, default=0.0, help="sideways velocity, body frame [m/s]")
+    w.add_argument("--wz", type=_finite, default=0.0, help="yaw rate [rad/s]")
+    w.add_argument("--duration", type=_positive("--duration"), default=10.0, help="seconds after 0.5 s settling")
+    w.add_argument("--out", required=True)
+    w.add_argument("--viewer", action="store_true", help="open MuJoCo's viewer (needs a display)")
+    w.add_argument("--video", action="store_true", help="render walk.gif offscreen (MUJOCO_GL=osmesa)")
+    w.add_argument("--force", action="store_true")
+    w.set_defaults(fn=cmd_walk)
 
     sc = sub.add_parser("scenarios", help="list the bundled scenarios")
     sc.set_defaults(fn=cmd_scenarios)

@@ -147,3 +147,48 @@ def save_mpc(out: Path, run) -> list[str]:
     plt.close(fig)
     names.append("lambda.png")
     return names
+
+
+def save_walk(out: Path, log) -> list[str]:
+    """Base velocity against the command, joint torques, contact schedule of a walk run."""
+    a = log.arrays()
+    t = a["t"]
+    fig, axes = plt.subplots(3, 1, figsize=(10, 7), sharex=True)
+    labels = ("v_x [m/s]", "v_y [m/s]", "ω_z [rad/s]")
+    measured = (a["velocity"][:, 0], a["velocity"][:, 1], a["yaw_rate"])
+    for i, ax in enumerate(axes):
+        ax.plot(t, measured[i], lw=0.8, label="base (body frame)")
+        ax.plot(t, a["command"][:, i], "k--", lw=1, label="command")
+        ax.set_ylabel(labels[i])
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    axes[-1].set_xlabel("t [s]")
+    fig.tight_layout()
+    fig.savefig(out / "velocity.png", dpi=120)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(10, 4))
+    names = [f"{leg}_{part}" for leg in ("FL", "FR", "RL", "RR") for part in ("hip", "thigh", "calf")]
+    for j in range(12):
+        ax.plot(t, a["tau"][:, j], lw=0.6, label=names[j])
+    ax.axhline(33.5, color="k", ls="--", lw=0.8)
+    ax.axhline(-33.5, color="k", ls="--", lw=0.8)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("τ [N m]")
+    ax.legend(fontsize=6, ncol=6)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out / "torques.png", dpi=120)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(10, 2.5))
+    window = t <= min(t[-1], t[0] + 2.0)
+    for leg in range(4):
+        ax.fill_between(t[window], leg - 0.4, leg + 0.4, where=a["contact"][window, leg] > 0, step="post",
+                        color="tab:blue")
+    ax.set_yticks(range(4), ["FL", "FR", "RL", "RR"])
+    ax.set_xlabel("t [s] (first 2 s; filled: stance)")
+    fig.tight_layout()
+    fig.savefig(out / "contacts.png", dpi=120)
+    plt.close(fig)
+    return ["velocity.png", "torques.png", "contacts.png"]

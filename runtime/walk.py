@@ -53,8 +53,10 @@ class WalkLog:
     contact: list = field(default_factory=list)
     wbc_status: list = field(default_factory=list)
     wbc_us: list = field(default_factory=list)
+    qpos: list = field(default_factory=list)  # MuJoCo qpos every `record_every` ticks (video)
     mpc_failures: int = 0
     wall_s: float = 0.0
+    model: object = None  # the MuJoCo model the run used
 
     def arrays(self) -> dict:
         return {k: np.asarray(v) for k, v in self.__dict__.items() if isinstance(v, list)}
@@ -148,15 +150,20 @@ class SingleRobotController:
                              omega=np.array([0.0, 0.0, command.wz]), feet=targets_feet,
                              feet_dot=targets_vel, feet_ddot=targets_acc, forces=self._f_des)
         self.tick += 1
-        self.last = self.wbc.solve(q, v, contact, targets)
+        self.last = self.wbc.solve(q, v, contact, targets, evaluated=True)
         return self.last.tau
 
 
 def run(command: Command = Command(), duration: float = 10.0, push: Push | None = None,
-        gait: Gait = Gait(), settle: float = 0.5, progress=None) -> WalkLog:
+        gait: Gait = Gait(), settle: float = 0.5, progress=None, record_every: int = 0,
+        open_viewer=None) -> WalkLog:
+    """Settle for `settle` s standing-trotting in place, then follow `command` for `duration` s.
+    `record_every` > 0 stores MuJoCo's qpos every that many ticks; `open_viewer(model, data)`,
+    if given, returns a passive MuJoCo viewer that is synced every 20 ms."""
     backend = MujocoBackend.from_scene(mujoco_scene.SceneSpec(bases=((0.0, 0.0, 0.27),)))
     backend.set_state([standing_state(height=0.27)])
     controller = SingleRobotController(gait, backend.dt)
+    viewer = open_viewer(backend.model, backend.data) if open_viewer else None
     log = WalkLog()
     trunk = backend.model.body("r0_trunk").id
     n = int(round((settle + duration) / backend.dt))
@@ -180,8 +187,55 @@ def run(command: Command = Command(), duration: float = 10.0, push: Push | None 
         log.tau.append(tau)
         log.contact.append(controller._contact.copy())
         log.wbc_status.append(controller.last.status)
+        if record_every and k % record_every == 0:
+            log.qpos.append(backend.data.qpos.copy())
+        if viewer is not None and k % 20 == 0:
+            if not viewer.is_running():
+                break
+            viewer.sync()
         if progress is not None and k % 1000 == 0:
             progress(k, n)
+    if viewer is not None:
+        viewer.close()
     log.mpc_failures = controller.mpc.failures
     log.wall_s = time.perf_counter() - wall
+    log.model = backend.model
     return log
+
+
+def summary(log: WalkLog, settle: float = 0.5) -> dict:
+    """Velocity tracking over the commanded period, height, torques, QP statistics."""
+    a = log.arrays()
+    k = a["t"] >= settle
+    vel, cmd = a["velocity"][k], a["command"][k]
+    status = a["wbc_status"]
+    duration = float(a["t"][-1] - a["t"][0] + (a["t"][1] - a["t"][0]))
+    return {
+        "command": {"vx": float(cmd[0, 0]), "vy": float(cmd[0, 1]), "wz": float(cmd[0, 2])},
+        "duration_s": float(a["t"][k][-1] - settle),
+        "velocity_rms_error_m_per_s": {"vx": float(np.sqrt(np.mean((vel[:, 0] - cmd[:, 0]) ** 2))),
+                                       "vy": float(np.sqrt(np.mean((vel[:, 1] - cmd[:, 1]) ** 2)))},
+        "yaw_rate_rms_error_rad_per_s": float(np.sqrt(np.mean((a["yaw_rate"][k] - cmd[:, 2]) ** 2))),
+        "base_height_m": {"min": float(a["base"][k, 2].min()), "max": float(a["base"][k, 2].max()),
+                          "mean": float(a["base"][k, 2].mean())},
+        "fell": bool(a["base"][:, 2].min() < 0.15),
+        "torque_max_N_m": float(np.abs(a["tau"]).max()),
+        "torque_limit_N_m": a1.TORQUE_LIMIT,
+        "wbc_ticks": int(len(status)),
+        "wbc_failures": int(np.sum(status != "solved")),
+        "wbc_success_rate": float(np.mean(status == "solved")),
+        "mpc_failures": log.mpc_failures,
+        "control_tick_us": {"median": float(np.median(a["wbc_us"])), "p99": float(np.percentile(a["wbc_us"], 99))},
+        "real_time_factor": duration / log.wall_s,
+    }
+
+
+def write_csv(path, log: WalkLog) -> None:
+    a = log.arrays()
+    names = [f"{leg}_{part}" for leg in ("FL", "FR", "RL", "RR") for part in ("hip", "thigh", "calf")]
+    header = (["t", "base_x", "base_y", "base_z", "v_x", "v_y", "v_z", "yaw_rate", "cmd_vx", "cmd_vy",
+               "cmd_wz"] + [f"tau_{n}" for n in names] + [f"contact_{leg}" for leg in ("FL", "FR", "RL", "RR")]
+              + ["wbc_solved", "control_us"])
+    table = np.column_stack([a["t"], a["base"], a["velocity"], a["yaw_rate"], a["command"], a["tau"],
+                             a["contact"], (a["wbc_status"] == "solved").astype(float), a["wbc_us"]])
+    np.savetxt(path, table, delimiter=",", fmt="%.7g", header=",".join(header), comments="")

@@ -106,9 +106,11 @@ class WholeBodyController:
         self.ticks = 0
         self._failed_in_row = 0
 
-    def solve(self, q: np.ndarray, v: np.ndarray, contact: np.ndarray, t: WbcTargets) -> WbcResult:
+    def solve(self, q: np.ndarray, v: np.ndarray, contact: np.ndarray, t: WbcTargets,
+              evaluated: bool = False) -> WbcResult:
+        """One tick; `evaluated` says self.terms already holds the terms at (q, v)."""
         g = self.gains
-        T = self.terms(q, v)
+        T = self.terms if evaluated else self.terms(q, v)
         A, b = self._A, self._b
         # dynamics: D v̇ − B τ − Jᵀ f = −H
         A[0:18, IDX_VDOT] = T.D
@@ -150,6 +152,7 @@ class WholeBodyController:
             s = self._solver.settings
             s.verbose = False
             s.compute_timings = False
+            s.preconditioner_reuse_on_update = True  # D and J change little between ticks
             self._solver.setup(self._P, self._c, self._A, self._b, self._G, None, self._h,
                                self._lb, self._ub)
             self._solved = piqp.PIQP_SOLVED
