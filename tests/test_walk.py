@@ -1,0 +1,80 @@
+"""One A1 in MuJoCo under the single-agent MPC and the whole-body QP (paper Sec. IV)."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from safecoop.models import a1
+from safecoop.runtime import walk
+from safecoop.runtime.gait import Gait
+
+
+def _check_common(log):
+    s = walk.summary(log)
+    assert not s["fell"]
+    assert s["wbc_success_rate"] >= 0.999, s["wbc_failures"]
+    assert s["torque_max_N_m"] <= a1.TORQUE_LIMIT + 1e-9
+    assert np.all(np.isfinite(log.arrays()["tau"]))
+    assert s["mpc_failures"] == 0
+    return s
+
+
+def test_stands_ten_seconds_at_the_nominal_height():
+    log = walk.run(walk.Command(), 10.0, gait=Gait(duty=1.0))
+    s = _check_common(log)
+    assert abs(s["base_height_m"]["min"] - a1.NOMINAL_HEIGHT) <= 0.01
+    assert abs(s["base_height_m"]["max"] - a1.NOMINAL_HEIGHT) <= 0.01
+
+
+def test_trots_in_place_for_twenty_seconds():
+    log = walk.run(walk.Command(), 20.0)
+    s = _check_common(log)
+    drift = np.linalg.norm(log.arrays()["base"][-1, :2] - log.arrays()["base"][0, :2])
+    assert drift < 0.1
+    assert s["velocity_rms_error_m_per_s"]["vx"] <= 0.05 and s["velocity_rms_error_m_per_s"]["vy"] <= 0.05
+
+
+@pytest.mark.parametrize("command, check", [
+    (walk.Command(vx=0.3), "vx"),
+    (walk.Command(vy=0.2), "vy"),
+    (walk.Command(wz=0.5), "wz"),
+], ids=["forward-0.3", "sideways-0.2", "turn-0.5"])
+def test_walks_on_command(command, check):
+    log = walk.run(command, 10.0)
+    s = _check_common(log)
+    errors = s["velocity_rms_error_m_per_s"]
+    print(command, errors, s["yaw_rate_rms_error_rad_per_s"])
+    assert errors["vx"] <= 0.05 and errors["vy"] <= 0.05
+    assert s["yaw_rate_rms_error_rad_per_s"] <= 0.1
+    a = log.arrays()
+    if check == "wz":  # it really turned: ≈ 0.5 rad/s × 10 s of heading
+        assert np.mean(a["yaw_rate"][a["t"] > 1.5]) == pytest.approx(0.5, abs=0.05)
+    else:
+        axis = 0 if check == "vx" else 1
+        assert a["base"][-1, axis] - a["base"][0, axis] == pytest.approx(3.0 if axis == 0 else 2.0, rel=0.15)
+
+
+def test_survives_a_lateral_push_while_trotting():
+    log = walk.run(walk.Command(), 5.0, push=walk.Push(start=2.0, duration=0.1, force=(0.0, 20.0, 0.0)))
+    _check_common(log)
+    a = log.arrays()
+    after = a["t"] > 2.5 + 0.5
+    assert a["velocity"][after, 1].max() > 0.01  # the push did move it
+    assert np.abs(a["velocity"][-500:, :2]).max() < 0.1  # and it settled again
+
+
+def test_walk_command_writes_its_outputs(tmp_path):
+    out = tmp_path / "walk"
+    r = subprocess.run([sys.executable, "-m", "safecoop.runtime.cli", "walk", "--vx", "0.2", "--duration", "1",
+                        "--out", str(out)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["command"]["vx"] == 0.2 and summary["wbc_ticks"] == 1500
+    for name in ("walk.csv", "velocity.png", "torques.png", "contacts.png"):
+        assert (out / name).stat().st_size > 1000
+    bad = subprocess.run([sys.executable, "-m", "safecoop.runtime.cli", "walk", "--vx", "3", "--out",
+                          str(tmp_path / "x")], capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "--vx" in bad.stderr and "Traceback" not in bad.stderr
