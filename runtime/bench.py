@@ -251,3 +251,109 @@ def format_mpc_table(r: dict) -> str:
     lines.append(f"  target: median ≤ 1 ms, p99 ≤ 2 ms, faster than qpSWIFT → "
                  f"{'met' if r['meets_target'] else 'NOT met'}")
     return "\n".join(lines)
+
+
+WBC_TARGET = {"median_us": 120.0, "dynamics_us": 3.0, "dynamics_speedup": 10.0}
+
+
+def wbc(ticks: int = 3000) -> dict:
+    """One WBC tick (generated terms + QP assembly + PIQP) on a recorded trot; the generated
+    dynamics call against casadi.Function and Pinocchio; the real-time factor of the loop."""
+    import casadi as ca  # noqa: F401  (the symbolic baseline)
+    import pinocchio as pin
+
+    from safecoop.codegen import a1_model
+    from safecoop.models import a1 as a1_data
+
+    from . import walk
+    from .library import A1Terms, load_a1_library
+    from .wbc import WholeBodyController
+
+    if ticks < 2000:
+        raise ValueError("ticks must be ≥ 2000")
+    # record a trot at 0.3 m/s (after 0.5 s settling) from the live loop
+    backend_log: list = []
+    from .backends import mujoco_scene
+    from .backends.mujoco_backend import MujocoBackend, standing_state
+
+    backend = MujocoBackend.from_scene(mujoco_scene.SceneSpec(bases=((0.0, 0.0, 0.27),)))
+    backend.set_state([standing_state(height=0.27)])
+    controller = walk.SingleRobotController(walk.Gait(), backend.dt)
+    settle = 500
+    wall = time.perf_counter()
+    for k in range(settle + ticks):
+        state = backend.read()[0]
+        cmd = walk.Command(vx=0.3) if k >= settle else walk.Command()
+        tau = controller.step(k * backend.dt, state.q, state.v, cmd)
+        backend.write([tau])
+        backend.step()
+        if k >= settle:
+            backend_log.append((state.q.copy(), state.v.copy(), *controller.last_inputs))
+    loop_wall = time.perf_counter() - wall
+    real_time_factor = (settle + ticks) * backend.dt / loop_wall
+
+    library = load_a1_library()
+    replay = WholeBodyController(A1Terms(library))
+    clock = time.perf_counter_ns
+    t_wbc, failures = [], 0
+    for q, v, contact, targets in backend_log:
+        t0 = clock()
+        result = replay.solve(q, v, contact, targets)
+        t_wbc.append((clock() - t0) / 1e3)
+        failures += result.status != "solved"
+
+    # the dynamics terms D(q), H(q, v) alone, three ways, on the recorded states
+    dyn = A1Terms(library)
+    symbolic = {f.name(): f for f in a1_model.build_functions()}["a1_dynamics"]
+    model = pin.buildModelFromUrdf(str(a1_data.urdf_path()), pin.JointModelFreeFlyer())
+    data = model.createData()
+    zero = np.zeros(18)
+    states = [(q, v) for q, v, _, _ in backend_log[:2000]]
+    t_gen, t_cas, t_pin = [], [], []
+    for q, v in states:
+        t0 = clock()
+        dyn.dynamics(q, v)
+        t1 = clock()
+        symbolic(q, v)
+        t2 = clock()
+        pin.crba(model, data, q)
+        pin.rnea(model, data, q, v, zero)
+        t3 = clock()
+        t_gen.append((t1 - t0) / 1e3), t_cas.append((t2 - t1) / 1e3), t_pin.append((t3 - t2) / 1e3)
+
+    def stats(t):
+        return {"median_us": float(np.median(t)), "p99_us": float(np.percentile(t, 99))}
+
+    result = {
+        "benchmark": "WBC tick (one A1)",
+        "ticks": len(t_wbc),
+        "machine": f"{platform.processor() or platform.machine()}, Python {platform.python_version()}",
+        "wbc_tick": stats(t_wbc),
+        "wbc_failures": int(failures),
+        "dynamics_generated": stats(t_gen),
+        "dynamics_casadi_function": stats(t_cas),
+        "dynamics_pinocchio_python": stats(t_pin),
+        "dynamics_speedup_vs_casadi": float(np.median(t_cas) / np.median(t_gen)),
+        "loop_real_time_factor": real_time_factor,
+        "target": WBC_TARGET,
+    }
+    result["meets_target"] = bool(result["wbc_tick"]["median_us"] <= WBC_TARGET["median_us"]
+                                  and result["dynamics_generated"]["median_us"] <= WBC_TARGET["dynamics_us"]
+                                  and result["dynamics_speedup_vs_casadi"] >= WBC_TARGET["dynamics_speedup"])
+    return result
+
+
+def format_wbc_table(r: dict) -> str:
+    rows = [("WBC tick: generated terms + QP assembly + DAQP", r["wbc_tick"]),
+            ("D(q), H(q, v): generated C (ctypes)", r["dynamics_generated"]),
+            ("D(q), H(q, v): casadi.Function", r["dynamics_casadi_function"]),
+            ("D(q), H(q, v): Pinocchio crba + rnea (Python)", r["dynamics_pinocchio_python"])]
+    lines = [f"WBC, one A1 trotting at 0.3 m/s, {r['ticks']} recorded ticks",
+             f"  {'path':48s} {'median [µs]':>12s} {'p99 [µs]':>10s}"]
+    lines += [f"  {name:48s} {st['median_us']:12.1f} {st['p99_us']:10.1f}" for name, st in rows]
+    lines.append(f"  generated vs casadi.Function: {r['dynamics_speedup_vs_casadi']:.1f}x; WBC failures "
+                 f"{r['wbc_failures']}; whole loop (MuJoCo + MPC + WBC) real-time factor "
+                 f"{r['loop_real_time_factor']:.2f}")
+    lines.append(f"  target: WBC median ≤ 120 µs, dynamics ≤ 3 µs and ≥ 10x casadi.Function → "
+                 f"{'met' if r['meets_target'] else 'NOT met'}")
+    return "\n".join(lines)

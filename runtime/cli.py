@@ -192,9 +192,12 @@ def cmd_bench(args) -> int:
     if args.target == "planner":
         result = bench.planner(ticks=args.ticks or 4000, scenario_name=args.scenario)
         table = bench.format_table
-    else:
+    elif args.target == "mpc":
         result = bench.mpc(ticks=args.ticks or 1000, scenario_name=args.scenario)
         table = bench.format_mpc_table
+    else:
+        result = bench.wbc(ticks=args.ticks or 3000)
+        table = bench.format_wbc_table
     print(json.dumps(result, indent=2) if args.json else table(result))
     return 0
 
@@ -241,10 +244,11 @@ def parser() -> argparse.ArgumentParser:
     r.set_defaults(fn=cmd_reproduce)
 
     be = sub.add_parser("bench", help="benchmarks (median/p99 against a baseline in the same run)")
-    be.add_argument("target", choices=["planner", "mpc"])
+    be.add_argument("target", choices=["planner", "mpc", "wbc"])
     be.add_argument("--json", action="store_true")
     be.add_argument("--ticks", type=int, default=None,
-                    help="recorded ticks to time (planner: ≥ 2000, default 4000; mpc: ≥ 500, default 1000)")
+                    help="recorded ticks to time (planner: ≥ 2000, default 4000; mpc: ≥ 500, "
+                         "default 1000; wbc: ≥ 2000, default 3000)")
     be.add_argument("--scenario", default="paper-4")
     be.set_defaults(fn=cmd_bench)
 

@@ -207,6 +207,8 @@ def load_a1_library(generated_dir: Path = GENERATED_DIR, build_dir: Path = BUILD
     library = load_library("safecoop_a1", generated_dir, build_dir, rebuild)
     library.lib.safecoop_a1_terms.restype = ctypes.c_int
     library.lib.safecoop_a1_terms.argtypes = [ctypes.c_void_p] * 11
+    library.lib.safecoop_a1_dynamics.restype = ctypes.c_int
+    library.lib.safecoop_a1_dynamics.argtypes = [ctypes.c_void_p] * 4
     return library
 
 
@@ -225,6 +227,8 @@ class A1Terms:
         self.Jdot_v_c = np.zeros(3)
         self.R = np.zeros((3, 3), order="F")
         self._fn = library.lib.safecoop_a1_terms
+        self._dyn = library.lib.safecoop_a1_dynamics
+        self._dyn_args = (self.q.ctypes.data, self.v.ctypes.data, self.D.ctypes.data, self.H.ctypes.data)
         self._args = tuple(a.ctypes.data for a in (self.q, self.v, self.D, self.H, self.p_feet,
                                                     self.J_feet, self.Jdot_v_feet, self.c, self.J_c,
                                                     self.Jdot_v_c, self.R))
@@ -235,3 +239,11 @@ class A1Terms:
         if self._fn(*self._args) != 0:
             raise LibraryError("safecoop_a1_terms failed")
         return self
+
+    def dynamics(self, q: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """D(q), H(q, v) only (into self.D, self.H)."""
+        self.q[:] = q
+        self.v[:] = v
+        if self._dyn(*self._dyn_args) != 0:
+            raise LibraryError("safecoop_a1_dynamics failed")
+        return self.D, self.H

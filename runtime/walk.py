@@ -150,6 +150,7 @@ class SingleRobotController:
                              omega=np.array([0.0, 0.0, command.wz]), feet=targets_feet,
                              feet_dot=targets_vel, feet_ddot=targets_acc, forces=self._f_des)
         self.tick += 1
+        self.last_inputs = (contact, targets)
         self.last = self.wbc.solve(q, v, contact, targets, evaluated=True)
         return self.last.tau
 
