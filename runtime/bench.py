@@ -310,16 +310,25 @@ def wbc(ticks: int = 3000) -> dict:
     zero = np.zeros(18)
     states = [(q, v) for q, v, _, _ in backend_log[:2000]]
     t_gen, t_cas, t_pin = [], [], []
-    for q, v in states:
-        t0 = clock()
+
+    def generated(q, v):
         dyn.dynamics(q, v)
-        t1 = clock()
+
+    def casadi_function(q, v):
         symbolic(q, v)
-        t2 = clock()
+
+    def pinocchio_python(q, v):
         pin.crba(model, data, q)
         pin.rnea(model, data, q, v, zero)
-        t3 = clock()
-        t_gen.append((t1 - t0) / 1e3), t_cas.append((t2 - t1) / 1e3), t_pin.append((t3 - t2) / 1e3)
+
+    # alternating warm blocks, as in the planner benchmark
+    for start in range(0, len(states), BLOCK):
+        block = states[start:start + BLOCK]
+        for fn, times in ((generated, t_gen), (casadi_function, t_cas), (pinocchio_python, t_pin)):
+            for q, v in block:
+                t0 = clock()
+                fn(q, v)
+                times.append((clock() - t0) / 1e3)
 
     def stats(t):
         return {"median_us": float(np.median(t)), "p99_us": float(np.percentile(t, 99))}
