@@ -259,7 +259,6 @@ WBC_TARGET = {"median_us": 120.0, "dynamics_us": 3.0, "dynamics_speedup": 10.0}
 def wbc(ticks: int = 3000) -> dict:
     """One WBC tick (generated terms + QP assembly + PIQP) on a recorded trot; the generated
     dynamics call against casadi.Function and Pinocchio; the real-time factor of the loop."""
-    import casadi as ca  # noqa: F401  (the symbolic baseline)
     import pinocchio as pin
 
     from safecoop.codegen import a1_model

@@ -1,6 +1,5 @@
 """The A1's full-order terms: generated = symbolic, symbolic = Pinocchio, and = MuJoCo."""
 
-import casadi as ca
 import mujoco
 import numpy as np
 import pinocchio as pin

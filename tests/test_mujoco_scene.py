@@ -82,9 +82,9 @@ def test_two_robots_and_the_rod_hold_still_under_gravity(pair_scene):
     for _ in range(2000):
         backend.write([standing_pd(s) for s in backend.read()])
         backend.step()
-        m0 = backend.data.xpos[backend.model.body("r0_trunk").id] + ms.ROD_MOUNT
         m1 = backend.data.site_xpos[backend.model.site("rod_end").id]
-        target = backend.data.xpos[backend.model.body("r1_trunk").id] + ms.ROD_MOUNT
+        trunk1 = backend.model.body("r1_trunk").id
+        target = backend.data.xpos[trunk1] + backend.data.xmat[trunk1].reshape(3, 3) @ np.array(ms.ROD_MOUNT)
         rod_errors.append(np.linalg.norm(m1 - target))
     final = backend.read()
     assert backend.time == pytest.approx(2.5)
