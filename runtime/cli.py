@@ -1,7 +1,7 @@
-"""`safecoop` command line: generate, build, plan, reproduce, bench, scenarios.
+"""`safecoop` command line: generate, build, plan, reproduce, walk, bench, scenarios.
 
-Only `generate` (and the bench's naive baseline) import CasADi, lazily; running the planner
-needs the compiled library, numpy and a QP solver.
+Only `generate` and the benchmarks' baselines import CasADi or Pinocchio, lazily; running the
+controllers needs the compiled libraries, numpy, a QP solver and MuJoCo.
 """
 
 from __future__ import annotations
@@ -72,6 +72,8 @@ def _load_scenario(args) -> scenarios.Scenario:
 def cmd_generate(args) -> int:
     from safecoop.codegen import emitter  # CasADi lives here
 
+    if args.eta is not None and not 0 <= args.eta <= 64:
+        raise InputError("--eta", None, f"{args.eta} is not allowed: an integer in 0..64")
     options = emitter.GenerationOptions(eta=args.eta) if args.eta is not None \
         else emitter.options_from_manifest()
     if args.check:
@@ -189,6 +191,9 @@ def _progress_bar(k: int, n: int) -> None:
 def cmd_bench(args) -> int:
     from . import bench
 
+    minimum = {"planner": 2000, "mpc": 500, "wbc": 2000}[args.target]
+    if args.ticks is not None and args.ticks < minimum:
+        raise InputError("--ticks", None, f"{args.ticks} is not allowed: ≥ {minimum} for bench {args.target}")
     if args.target == "planner":
         result = bench.planner(ticks=args.ticks or 4000, scenario_name=args.scenario)
         table = bench.format_table
