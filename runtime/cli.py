@@ -104,8 +104,9 @@ def cmd_plan(args) -> int:
     from . import outputs
 
     layers = [layer.strip() for layer in args.layers.split(",")]
-    if layers not in (["planner"], ["planner", "mpc"]):
-        raise InputError("--layers", None, f"{args.layers!r} is not allowed: planner or planner,mpc")
+    if layers not in (["planner"], ["planner", "mpc"], ["planner", "mpc", "wbc"]):
+        raise InputError("--layers", None,
+                         f"{args.layers!r} is not allowed: planner, planner,mpc or planner,mpc,wbc")
     s = _load_scenario(args)
     out = _prepare_out(Path(args.out), args.force)
     summary = outputs.plan(s, out, duration=args.duration, noise_db=args.noise_db, seed=args.seed)
@@ -124,6 +125,19 @@ def cmd_plan(args) -> int:
               f"{1e6 * m['rod_length_error_max_m']:.2f} µm failures={m['mpc_failures']} "
               f"tick median/p99={m['mpc_time_us']['median']:.0f}/{m['mpc_time_us']['p99']:.0f} µs")
         written += ", mpc.csv, com_tracking.png, grf.png, lambda.png"
+    if "wbc" in layers:
+        from . import cooperative, plots
+
+        log = cooperative.run(s, args.duration, progress=_progress_bar)
+        print("", file=sys.stderr)
+        summary["mujoco"] = m = cooperative.summary(log, s)
+        (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        plots.save_cooperative(out, log, s)
+        print(f"  mujoco: reached_goal={m['reached_goal']} goal_error={m['goal_error_m']:.3f} m COM RMS="
+              f"{100 * m['com_tracking_rms_m']:.2f} cm fell={m['fell']} WBC "
+              f"{100 * m['wbc_success_rate']:.2f} % solved, min h agent {m['min_agent_h_actual']:.3f} m, "
+              f"real-time factor {m['real_time_factor']:.2f}")
+        written += ", mujoco_pair.png"
     print(f"wrote {out}/{written}")
     return 0
 
@@ -236,7 +250,8 @@ def parser() -> argparse.ArgumentParser:
                     help="the paper's continuous-time rod rows and no deadlock resolution")
     pl.add_argument("--solver", default=None, help="piqp (default) or any qpsolvers backend")
     pl.add_argument("--layers", default="planner",
-                    help="planner (default) or planner,mpc (MPC on the nonlinear SRB plant, writes mpc.csv)")
+                    help="planner (default); planner,mpc (MPC on the nonlinear SRB plant, mpc.csv); "
+                         "planner,mpc,wbc (also both A1s on the rod in MuJoCo, mujoco_pair.png)")
     pl.add_argument("--force", action="store_true", help="write into a non-empty foreign --out")
     pl.set_defaults(fn=cmd_plan)
 

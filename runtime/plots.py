@@ -192,3 +192,37 @@ def save_walk(out: Path, log) -> list[str]:
     fig.savefig(out / "contacts.png", dpi=120)
     plt.close(fig)
     return ["velocity.png", "torques.png", "contacts.png"]
+
+
+def save_cooperative(out: Path, log, scenario) -> list[str]:
+    """Planned mounts (dashed) and the robots' actual mounts in MuJoCo, rod every 2 s; errors."""
+    a = log.arrays()
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    ax = axes[0]
+    for ob in scenario.obstacles:
+        ax.add_patch(plt.Circle(ob.center, ob.radius, color="0.6", alpha=0.6, lw=0))
+    for i, color in enumerate(("tab:blue", "tab:red")):
+        ax.plot(a["planned"][:, 2 * i], a["planned"][:, 2 * i + 1], "--", color=color, lw=1, label=f"agent {i + 1} planned")
+        ax.plot(a["mounts"][:, i, 0], a["mounts"][:, i, 1], "-", color=color, lw=1.5, alpha=0.8, label=f"robot {i + 1} (MuJoCo)")
+    every = max(1, int(round(ROD_EVERY_S / (a["t"][1] - a["t"][0]))))
+    for k in range(0, len(a["t"]), every):
+        ax.plot(a["mounts"][k, :, 0], a["mounts"][k, :, 1], "k-", lw=0.8, alpha=0.7)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    ax = axes[1]
+    err = np.linalg.norm(a["com"] - a["com_ref"], axis=2)
+    for i in range(2):
+        ax.plot(a["t"], 100 * err[:, i], lw=0.8, label=f"robot {i + 1} |COM − planned|")
+    ax.plot(a["t"], 100 * a["rod_error"], lw=0.8, label="rod connect residual")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("[cm]")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    fig.suptitle(f"{scenario.name}: planner + pair MPC + two whole-body QPs in MuJoCo")
+    fig.tight_layout()
+    fig.savefig(out / "mujoco_pair.png", dpi=120)
+    plt.close(fig)
+    return ["mujoco_pair.png"]

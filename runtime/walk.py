@@ -76,6 +76,50 @@ def bezier_swing(p0, p1, s, T):
     return pos, vel, acc
 
 
+class Legs:
+    """One robot's feet: lift-off points, Raibert footholds, swing targets, the MPC's foot horizon."""
+
+    def __init__(self, gait: Gait, nominal: np.ndarray):
+        self.gait, self.nominal = gait, nominal
+        self._lift = np.zeros((4, 3))
+        self.contact = np.ones(4)
+        self.footholds = np.zeros((4, 3))
+
+    def update(self, t, feet_now, com, com_vel, v_ref, yaw, com_error) -> np.ndarray:
+        """Contacts at t; records lift-off points and this tick's footholds."""
+        contact = self.gait.contact(t)
+        lifted = (contact == 0) & (self.contact > 0)
+        self._lift[lifted] = feet_now[lifted]
+        self.contact = contact
+        self.footholds = self.gait.footholds(t, com, com_vel, v_ref, yaw, self.nominal, com_error)
+        return contact
+
+    def horizon(self, t: float, dt: float, n: int, feet_now: np.ndarray):
+        """(n, 12) feet and (n, 4) contacts: stance feet stay, landing feet use their footholds."""
+        contacts = self.gait.schedule(t, dt, n)
+        feet = np.repeat(feet_now[None], n, axis=0)
+        for k in range(n):
+            landing = (contacts[k] > 0) & (self.contact == 0)
+            feet[k, landing] = self.footholds[landing]
+        return feet.reshape(n, 12), contacts
+
+    def swing_targets(self, t: float):
+        """(4, 3) position, velocity, acceleration targets of the swing feet (zeros for stance)."""
+        pos, vel, acc = np.zeros((4, 3)), np.zeros((4, 3)), np.zeros((4, 3))
+        duty = self.gait.duty
+        swing_time = (1 - duty) * self.gait.period
+        phase = self.gait.phase(t)
+        for leg in np.flatnonzero(self.contact == 0):
+            s = (phase[leg] - duty) / (1 - duty)
+            pos[leg], vel[leg], acc[leg] = bezier_swing(self._lift[leg], self.footholds[leg], s, swing_time)
+        return pos, vel, acc
+
+
+def com_acceleration(forces: np.ndarray, params: SrbParams) -> np.ndarray:
+    """c̈ the MPC's forces imply for one robot [m/s²]."""
+    return forces.reshape(4, 3).sum(axis=0) / params.mass - np.array([0, 0, params.gravity])
+
+
 class SingleRobotController:
     """MPC + WBC for one A1 following a velocity command."""
 
@@ -85,13 +129,11 @@ class SingleRobotController:
         self.mpc = SrbMpc(srb, self.params, 1, dt=MPC_EVERY * dt)
         self.terms = A1Terms(load_a1_library())
         self.wbc = WholeBodyController(self.terms)
+        self.legs = Legs(gait, self.params.nominal_feet)
         self.gait, self.dt = gait, dt
         self.com_height = a1.NOMINAL_HEIGHT + srb.entry["robot"]["com_in_base"][2]
         self._ref = None
-        self._lift = np.zeros((4, 3))
-        self._contact = np.ones(4)
         self._f_des = np.zeros(12)
-        self._x_next = None
         self.tick = 0
 
     def _reference(self, command: Command, com):
@@ -107,20 +149,11 @@ class SingleRobotController:
         R = T.R.copy()
         yaw = float(np.arctan2(R[1, 0], R[0, 0]))
         ref, v_ref = self._reference(command, com)
-        contact = self.gait.contact(t)
         feet_now = T.p_feet.reshape(4, 3).copy()
-        lifted = (contact == 0) & (self._contact > 0)
-        self._lift[lifted] = feet_now[lifted]
-        self._contact = contact
-        com_error = com - ref["p"]
-        footholds = self.gait.footholds(t, com, com_vel, v_ref, yaw, self.params.nominal_feet, com_error)
+        contact = self.legs.update(t, feet_now, com, com_vel, v_ref, yaw, com - ref["p"])
         if self.tick % MPC_EVERY == 0:
             N, dt = self.mpc.N, self.mpc.dt
-            contacts = self.gait.schedule(t, dt, N)
-            feet = np.repeat(feet_now[None], N, axis=0)
-            for k in range(N):
-                landing = (contacts[k] > 0) & (contact == 0)
-                feet[k, landing] = footholds[landing]
+            feet, contacts = self.legs.horizon(t, dt, N, feet_now)
             x_des = np.zeros((N, 12))
             for k in range(N):
                 tk = (k + 1) * dt
@@ -129,26 +162,14 @@ class SingleRobotController:
                 x_des[k, 6:9] = log_so3(R.T @ rot_z(ref["yaw"] + command.wz * tk))
                 x_des[k, 9:12] = R.T @ np.array([0.0, 0.0, command.wz])
             x0 = np.concatenate([com, com_vel, np.zeros(3), v[3:6]])
-            sol = self.mpc.solve(x0, R.ravel(order="F"), feet.reshape(N, 12), contacts, x_des)
-            self._f_des = sol.f
-            self._x_next = sol.x_next
+            self._f_des = self.mpc.solve(x0, R.ravel(order="F"), feet, contacts, x_des).f
         # integrate the reference at the control rate
         ref["p"] = ref["p"] + self.dt * v_ref
         ref["yaw"] += self.dt * command.wz
-        targets_feet = np.zeros((4, 3))
-        targets_vel = np.zeros((4, 3))
-        targets_acc = np.zeros((4, 3))
-        swing_time = (1 - self.gait.duty) * self.gait.period
-        phase = self.gait.phase(t)
-        for leg in np.flatnonzero(contact == 0):
-            s = (phase[leg] - self.gait.duty) / (1 - self.gait.duty)
-            targets_feet[leg], targets_vel[leg], targets_acc[leg] = bezier_swing(
-                self._lift[leg], footholds[leg], s, swing_time)
-        f_sum = self._f_des.reshape(4, 3).sum(axis=0)
-        c_ddot = f_sum / self.params.mass - np.array([0, 0, self.params.gravity])
-        targets = WbcTargets(c=ref["p"].copy(), c_dot=v_ref, c_ddot=c_ddot, R=rot_z(ref["yaw"]),
-                             omega=np.array([0.0, 0.0, command.wz]), feet=targets_feet,
-                             feet_dot=targets_vel, feet_ddot=targets_acc, forces=self._f_des)
+        pos, vel, acc = self.legs.swing_targets(t)
+        targets = WbcTargets(c=ref["p"].copy(), c_dot=v_ref, c_ddot=com_acceleration(self._f_des, self.params),
+                             R=rot_z(ref["yaw"]), omega=np.array([0.0, 0.0, command.wz]), feet=pos,
+                             feet_dot=vel, feet_ddot=acc, forces=self._f_des)
         self.tick += 1
         self.last_inputs = (contact, targets)
         self.last = self.wbc.solve(q, v, contact, targets, evaluated=True)
@@ -186,7 +207,7 @@ def run(command: Command = Command(), duration: float = 10.0, push: Push | None 
         log.yaw_rate.append(state.v[5])
         log.command.append((cmd.vx, cmd.vy, cmd.wz))
         log.tau.append(tau)
-        log.contact.append(controller._contact.copy())
+        log.contact.append(controller.legs.contact.copy())
         log.wbc_status.append(controller.last.status)
         if record_every and k % record_every == 0:
             log.qpos.append(backend.data.qpos.copy())

@@ -68,6 +68,10 @@ class WbcTargets:
     feet_dot: np.ndarray
     feet_ddot: np.ndarray
     forces: np.ndarray  # (12,) from the MPC [N]
+    # a known external force on the trunk (e.g. the rod's (p_i − p_j)λ from the MPC) [N], world
+    # frame, applied at `external_point` in the base frame [m]
+    external_force: np.ndarray | None = None
+    external_point: np.ndarray | None = None
 
 
 @dataclass
@@ -134,6 +138,11 @@ class WholeBodyController:
         A[0:6, IDX_VDOT] = T.D[0:6]
         A[0:6, IDX_F] = -T.J_feet[:, 0:6].T
         b[0:6] = -T.H[0:6]
+        if t.external_force is not None:
+            # base rows of J_mᵀ F, J_m = R [I, −[r]×, 0] (base-frame linear/angular velocity)
+            F_body = T.R.T @ t.external_force
+            b[0:3] += F_body
+            b[3:6] += np.cross(t.external_point, F_body)
         # feet: J_ℓ v̇ − δ_ℓ = a_ℓ − J̇_ℓ v
         A[6:18, IDX_VDOT] = T.J_feet
         feet = T.p_feet.reshape(4, 3)

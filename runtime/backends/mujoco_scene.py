@@ -25,6 +25,7 @@ ROD_MOUNT = (0.0, 0.0, 0.05)  # on the trunk, above the COM region [m] (as in th
 ROD_RADIUS = 0.01  # [m]
 ROD_MASS = 0.2  # [kg]
 OBSTACLE_HEIGHT = 0.5  # [m]
+ROD_SOLREF = (0.004, 1.0)  # connect equality: time constant [s], damping ratio
 
 
 @dataclass(frozen=True)
@@ -97,5 +98,8 @@ def _add_rod(world: mujoco.MjSpec, scene: SceneSpec) -> None:
                  size=[ROD_RADIUS, 0, 0], mass=ROD_MASS, contype=0, conaffinity=0,
                  rgba=[0.1, 0.1, 0.1, 1])
     rod.add_site(name="rod_end", pos=list(d))
-    world.add_equality(type=mujoco.mjtEq.mjEQ_CONNECT, name1="rod", name2="r1_trunk",
-                       objtype=mujoco.mjtObj.mjOBJ_BODY, data=[*d, *ROD_MOUNT, *([0.0] * 6)])
+    eq = world.add_equality(type=mujoco.mjtEq.mjEQ_CONNECT, name1="rod", name2="r1_trunk",
+                            objtype=mujoco.mjtObj.mjOBJ_BODY, data=[*d, *ROD_MOUNT, *([0.0] * 6)])
+    # MuJoCo's constraints are soft; the default (0.02 s time constant) lets the rod stretch by
+    # ~1 cm under walking loads. A 4 ms time constant (≥ 2 physics steps) keeps it near rigid.
+    eq.solref = ROD_SOLREF
