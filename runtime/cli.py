@@ -148,7 +148,7 @@ def cmd_reproduce(args) -> int:
     out = _prepare_out(Path(args.out), args.force)
     outputs.reproduce(out, duration=args.duration, seed=args.seed, log=print)
     print(f"wrote {out}/summary.md, summary.json, fig8_trajectories.png, fig9_rod_length.png, "
-          "rod_length_paper_vs_sampled.png, mpc_com_tracking.png")
+          "rod_length_paper_vs_sampled.png, mpc_com_tracking.png, mujoco_pair.png")
     return 0
 
 

@@ -108,9 +108,39 @@ def reproduce(out: Path, duration: float, seed: int, log=print) -> dict:
                          ("sampled-data rows", runs[f"{n}/safecoop/noise-free"])], n)
                        for n in PAPER_SCENARIOS], plots.draw_rod_length)
     layered_results = _reproduce_layered(out, duration=min(duration, 60.0), log=log)
-    (out / "summary.json").write_text(json.dumps({**results, **layered_results}, indent=2) + "\n")
-    (out / "summary.md").write_text(_markdown(results) + _markdown_layered(layered_results))
-    return {**results, **layered_results}
+    mujoco_results = _reproduce_mujoco(out, duration=min(duration, 45.0), log=log)
+    everything = {**results, **layered_results, **mujoco_results}
+    (out / "summary.json").write_text(json.dumps(everything, indent=2) + "\n")
+    (out / "summary.md").write_text(_markdown(results) + _markdown_layered(layered_results)
+                                    + _markdown_mujoco(mujoco_results))
+    return everything
+
+
+def _reproduce_mujoco(out: Path, duration: float, log, name: str = "paper-4") -> dict:
+    """Both A1s on the rod in MuJoCo, all three layers, on the 4-obstacle scenario."""
+    from . import cooperative
+
+    s = scenarios.load(name)
+    run = cooperative.run(s, duration)
+    m = cooperative.summary(run, s)
+    plots.save_cooperative(out, run, s)
+    log(f"[mujoco] {name}: reached_goal={m['reached_goal']} goal_error={m['goal_error_m']:.3f} m "
+        f"COM RMS={100 * m['com_tracking_rms_m']:.2f} cm fell={m['fell']} WBC "
+        f"{100 * m['wbc_success_rate']:.2f} % solved, real-time factor {m['real_time_factor']:.2f}")
+    return {f"{name}/mujoco": m}
+
+
+def _markdown_mujoco(results: dict) -> str:
+    lines = ["", "## Both A1s on the rod in MuJoCo: planner + pair MPC + two whole-body QPs (Sec. IV)", "",
+             "| run | goal | goal error [m] | COM RMS / max [cm] | fell | rod residual max [m] | "
+             "min h agent [m] | WBC solved | real-time factor |", "|---|---|---|---|---|---|---|---|---|"]
+    for key, m in results.items():
+        lines.append(
+            f"| {key} | {'yes' if m['reached_goal'] else 'no'} | {m['goal_error_m']:.3f} | "
+            f"{100 * m['com_tracking_rms_m']:.2f} / {100 * m['com_tracking_max_m']:.2f} | "
+            f"{'yes' if m['fell'] else 'no'} | {m['rod_connect_error_max_m']:.1e} | {m['min_agent_h_actual']:.3f} | "
+            f"{100 * m['wbc_success_rate']:.2f} % | {m['real_time_factor']:.2f} |")
+    return "\n".join(lines) + "\n"
 
 
 def _reproduce_layered(out: Path, duration: float, log) -> dict:
