@@ -146,7 +146,8 @@ def model_hash(library: Library, options: GenerationOptions, data: dict | None =
     digest = hashlib.sha256()
     if data is not None:
         digest.update(json.dumps(data, sort_keys=True).encode())
-    for path in [Path(library.model.__file__), Path(__file__)] + [TEMPLATE_DIR / t for t in library.templates]:
+    partials = sorted(TEMPLATE_DIR.glob("_*.j2"))  # shared pieces every library's glue includes
+    for path in [Path(library.model.__file__), Path(__file__)] + [TEMPLATE_DIR / t for t in library.templates] + partials:
         digest.update(path.name.encode())
         digest.update(path.read_bytes())
     digest.update(json.dumps({"eta": options.eta, "casadi": ca.__version__,
