@@ -113,31 +113,17 @@ def cmd_plan(args) -> int:
     print(outputs.one_line(summary))
     written = "summary.json, trajectory.csv, trajectory.png, rod_length.png"
     if "mpc" in layers:
-        def progress(k, n):
-            print(f"\r  planner + MPC + SRB plant: {100 * k // n:3d} % (t = {k * s.planner.dt:.0f} s)",
-                  end="", file=sys.stderr, flush=True)
-        summary["mpc"] = outputs.plan_layered(s, out, args.duration, progress)
+        summary["mpc"] = outputs.plan_layered(s, out, args.duration, progress=_progress_bar)
         print("", file=sys.stderr)
-        (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-        m = summary["mpc"]
-        print(f"  mpc: reached_goal={m['reached_goal']} COM RMS={100 * m['com_tracking_rms_m']:.2f} cm "
-              f"orientation max={m['orientation_error_max_rad']:.4f} rad rod error max="
-              f"{1e6 * m['rod_length_error_max_m']:.2f} µm failures={m['mpc_failures']} "
-              f"tick median/p99={m['mpc_time_us']['median']:.0f}/{m['mpc_time_us']['p99']:.0f} µs")
+        print(f"  mpc: {outputs.one_line_mpc(summary['mpc'])}")
         written += ", mpc.csv, com_tracking.png, grf.png, lambda.png"
     if "wbc" in layers:
-        from . import cooperative, plots
-
-        log = cooperative.run(s, args.duration, progress=_progress_bar)
+        summary["mujoco"] = outputs.plan_mujoco(s, out, args.duration, progress=_progress_bar)
         print("", file=sys.stderr)
-        summary["mujoco"] = m = cooperative.summary(log, s)
-        (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-        plots.save_cooperative(out, log, s)
-        print(f"  mujoco: reached_goal={m['reached_goal']} goal_error={m['goal_error_m']:.3f} m COM RMS="
-              f"{100 * m['com_tracking_rms_m']:.2f} cm fell={m['fell']} WBC "
-              f"{100 * m['wbc_success_rate']:.2f} % solved, min h agent {m['min_agent_h_actual']:.3f} m, "
-              f"real-time factor {m['real_time_factor']:.2f}")
+        print(f"  mujoco: {outputs.one_line_mujoco(summary['mujoco'])}")
         written += ", mujoco_pair.png"
+    if len(layers) > 1:  # the lower layers' sections join the planner's summary
+        (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(f"wrote {out}/{written}")
     return 0
 

@@ -70,6 +70,29 @@ def plan_layered(s: scenarios.Scenario, out: Path, duration: float, progress=Non
     return layered.summary(run)
 
 
+def plan_mujoco(s: scenarios.Scenario, out: Path, duration: float, progress=None) -> dict:
+    """Both A1s on the rod in MuJoCo under all three layers: mujoco_pair.png."""
+    from . import cooperative
+
+    run = cooperative.run(s, duration, progress=progress)
+    plots.save_cooperative(out, run, s)
+    return cooperative.summary(run, s)
+
+
+def one_line_mpc(m: dict) -> str:
+    return (f"reached_goal={m['reached_goal']} COM RMS={100 * m['com_tracking_rms_m']:.2f} cm "
+            f"orientation max={m['orientation_error_max_rad']:.4f} rad rod error max="
+            f"{m['rod_length_error_max_m']:.1e} m MPC failures={m['mpc_failures']} median/p99="
+            f"{m['mpc_time_us']['median']:.0f}/{m['mpc_time_us']['p99']:.0f} µs")
+
+
+def one_line_mujoco(m: dict) -> str:
+    return (f"reached_goal={m['reached_goal']} goal_error={m['goal_error_m']:.3f} m COM RMS="
+            f"{100 * m['com_tracking_rms_m']:.2f} cm fell={m['fell']} WBC "
+            f"{100 * m['wbc_success_rate']:.2f} % solved, min h agent {m['min_agent_h_actual']:.3f} m, "
+            f"real-time factor {m['real_time_factor']:.2f}")
+
+
 def one_line(summary: dict) -> str:
     return (f"{summary['scenario']}: reached_goal={summary['reached_goal']} "
             f"goal_error={summary['goal_error_m']:.4f} m  min h agent/co="
@@ -118,15 +141,8 @@ def reproduce(out: Path, duration: float, seed: int, log=print) -> dict:
 
 def _reproduce_mujoco(out: Path, duration: float, log, name: str = "paper-4") -> dict:
     """Both A1s on the rod in MuJoCo, all three layers, on the 4-obstacle scenario."""
-    from . import cooperative
-
-    s = scenarios.load(name)
-    run = cooperative.run(s, duration)
-    m = cooperative.summary(run, s)
-    plots.save_cooperative(out, run, s)
-    log(f"[mujoco] {name}: reached_goal={m['reached_goal']} goal_error={m['goal_error_m']:.3f} m "
-        f"COM RMS={100 * m['com_tracking_rms_m']:.2f} cm fell={m['fell']} WBC "
-        f"{100 * m['wbc_success_rate']:.2f} % solved, real-time factor {m['real_time_factor']:.2f}")
+    m = plan_mujoco(scenarios.load(name), out, duration)
+    log(f"[mujoco] {name}: {one_line_mujoco(m)}")
     return {f"{name}/mujoco": m}
 
 
@@ -153,10 +169,7 @@ def _reproduce_layered(out: Path, duration: float, log) -> dict:
         key = f"{name}/planner+mpc"
         results[key], runs[name] = layered.summary(run), run
         m = results[key]
-        log(f"[mpc] {key:22s} reached_goal={m['reached_goal']} COM RMS={100 * m['com_tracking_rms_m']:.2f} cm "
-            f"orientation max={m['orientation_error_max_rad']:.4f} rad rod error max="
-            f"{m['rod_length_error_max_m']:.1e} m MPC median/p99="
-            f"{m['mpc_time_us']['median']:.0f}/{m['mpc_time_us']['p99']:.0f} µs")
+        log(f"[mpc] {key:22s} {one_line_mpc(m)}")
     plots.save_panels(out / "mpc_com_tracking.png",
                       [(runs[n], f"({chr(97 + k)}) {n}: planner + MPC") for k, n in enumerate(PAPER_SCENARIOS)],
                       plots.draw_com_tracking)
