@@ -71,6 +71,18 @@ class Gait:
         return np.column_stack([xy, np.zeros(4)])
 
 
+def foot_horizon(gait: Gait, t: float, dt: float, n: int, feet_now: np.ndarray,
+                 in_air: np.ndarray, footholds: np.ndarray):
+    """(n, 12) foot positions and (n, 4) contacts over the MPC's horizon: feet on the ground
+    stay where they are; a foot in the air now uses the foothold it will land on."""
+    contacts = gait.schedule(t, dt, n)
+    feet = np.repeat(np.asarray(feet_now, dtype=float)[None], n, axis=0)
+    for k in range(n):
+        landing = (contacts[k] > 0) & in_air
+        feet[k, landing] = footholds[landing]
+    return feet.reshape(n, 12), contacts
+
+
 class FootPlan:
     """World foot positions of one robot: stance feet stay put, swing feet land at footholds."""
 
@@ -95,12 +107,5 @@ class FootPlan:
 
     def horizon(self, t: float, dt: float, n: int, com, v, v_des, yaw: float, com_error=None):
         """(n, 12) foot positions and (n, 4) contacts for the MPC's horizon."""
-        contacts = self.gait.schedule(t, dt, n)
         target = self.gait.footholds(t, com, v, v_des, yaw, self.nominal, com_error)
-        feet = np.repeat(self.positions[None], n, axis=0)
-        # a leg in the air during the horizon uses the foothold it will land on
-        now = contacts[0] > 0
-        for k in range(n):
-            landed = (contacts[k] > 0) & ~now
-            feet[k, landed] = target[landed]
-        return feet.reshape(n, 12), contacts
+        return foot_horizon(self.gait, t, dt, n, self.positions, self.gait.contact(t) == 0, target)

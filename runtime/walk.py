@@ -18,7 +18,7 @@ from safecoop.models import a1
 
 from .backends import mujoco_scene
 from .backends.mujoco_backend import MujocoBackend, standing_state
-from .gait import Gait
+from .gait import Gait, foot_horizon
 from .library import A1Terms, load_a1_library, load_srb_library
 from .mpc import SrbMpc
 from .srb import SrbParams, log_so3, rot_z
@@ -96,12 +96,7 @@ class Legs:
 
     def horizon(self, t: float, dt: float, n: int, feet_now: np.ndarray):
         """(n, 12) feet and (n, 4) contacts: stance feet stay, landing feet use their footholds."""
-        contacts = self.gait.schedule(t, dt, n)
-        feet = np.repeat(feet_now[None], n, axis=0)
-        for k in range(n):
-            landing = (contacts[k] > 0) & (self.contact == 0)
-            feet[k, landing] = self.footholds[landing]
-        return feet.reshape(n, 12), contacts
+        return foot_horizon(self.gait, t, dt, n, feet_now, self.contact == 0, self.footholds)
 
     def swing_targets(self, t: float):
         """(4, 3) position, velocity, acceleration targets of the swing feet (zeros for stance)."""
