@@ -15,23 +15,34 @@ from .simulate import Run, rod_safe_band  # noqa: E402
 ROD_EVERY_S = 2.0  # draw the rod every this many seconds [s]
 
 
-def draw_trajectory(ax, run: Run, title: str | None = None) -> None:
-    s = run.scenario
-    for ob in s.obstacles:
+COLORS = ("tab:blue", "tab:red")
+
+
+def draw_map(ax, scenario, t: np.ndarray, agents: np.ndarray, planned: np.ndarray | None = None,
+             label: str = "agent", title: str | None = None) -> None:
+    """Obstacles, the two agents' paths (agents: (T, 2, 2) xy), the rod every ROD_EVERY_S,
+    and, if given, the planned paths dashed."""
+    for ob in scenario.obstacles:
         ax.add_patch(plt.Circle(ob.center, ob.radius, color="0.6", alpha=0.6, lw=0))
-    every = max(1, int(round(ROD_EVERY_S / s.planner.dt)))
-    for k in range(0, len(run.t), every):
-        x1, y1, x2, y2 = run.phi[k]
-        ax.plot([x1, x2], [y1, y2], "k-", lw=0.8, alpha=0.7)
-    ax.plot(run.phi[:, 0], run.phi[:, 1], "-", color="tab:blue", lw=1.5, label="agent 1")
-    ax.plot(run.phi[:, 2], run.phi[:, 3], "-", color="tab:red", lw=1.5, label="agent 2")
-    ax.plot(s.starts[[0, 2]], s.starts[[1, 3]], "ko", ms=4, label="start")
-    ax.plot(s.goals[[0, 2]], s.goals[[1, 3]], "k*", ms=8, label="goal")
+    every = max(1, int(round(ROD_EVERY_S / (t[1] - t[0]))))
+    for k in range(0, len(t), every):
+        ax.plot(agents[k, :, 0], agents[k, :, 1], "k-", lw=0.8, alpha=0.7)
+    for i, color in enumerate(COLORS):
+        if planned is not None:
+            ax.plot(planned[:, i, 0], planned[:, i, 1], "--", color=color, lw=1, label=f"agent {i + 1} planned")
+        ax.plot(agents[:, i, 0], agents[:, i, 1], "-", color=color, lw=1.5, alpha=0.8, label=f"{label} {i + 1}")
     ax.set_aspect("equal")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.grid(alpha=0.3)
-    ax.set_title(title or s.name)
+    ax.set_title(title or scenario.name)
+
+
+def draw_trajectory(ax, run: Run, title: str | None = None) -> None:
+    s = run.scenario
+    draw_map(ax, s, run.t, run.phi.reshape(-1, 2, 2), title=title)
+    ax.plot(s.starts[[0, 2]], s.starts[[1, 3]], "ko", ms=4, label="start")
+    ax.plot(s.goals[[0, 2]], s.goals[[1, 3]], "k*", ms=8, label="goal")
 
 
 def draw_rod_length(ax, runs: list[tuple[str, Run]], title: str | None = None) -> None:
@@ -80,19 +91,7 @@ def save_panels(path: Path, panels: list, draw, ncols: int | None = None) -> Non
 
 def draw_com_tracking(ax, run, title: str | None = None) -> None:
     """Planned (dashed) and actual COM paths of a layered run, obstacles."""
-    for ob in run.scenario.obstacles:
-        ax.add_patch(plt.Circle(ob.center, ob.radius, color="0.6", alpha=0.6, lw=0))
-    for i, color in enumerate(("tab:blue", "tab:red")):
-        ax.plot(run.com_ref[:, i, 0], run.com_ref[:, i, 1], "--", color=color, lw=1, label=f"agent {i + 1} planned")
-        ax.plot(run.com[:, i, 0], run.com[:, i, 1], "-", color=color, lw=1.5, alpha=0.8, label=f"agent {i + 1} COM")
-    every = max(1, int(round(ROD_EVERY_S / (run.t[1] - run.t[0]))))
-    for k in range(0, len(run.t), every):
-        ax.plot(run.com[k, :, 0], run.com[k, :, 1], "k-", lw=0.8, alpha=0.7)
-    ax.set_aspect("equal")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.grid(alpha=0.3)
-    ax.set_title(title or run.scenario.name)
+    draw_map(ax, run.scenario, run.t, run.com[:, :, :2], run.com_ref[:, :, :2], "COM", title)
 
 
 def save_mpc(out: Path, run) -> list[str]:
@@ -198,20 +197,9 @@ def save_cooperative(out: Path, log, scenario) -> list[str]:
     """Planned mounts (dashed) and the robots' actual mounts in MuJoCo, rod every 2 s; errors."""
     a = log.arrays()
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    ax = axes[0]
-    for ob in scenario.obstacles:
-        ax.add_patch(plt.Circle(ob.center, ob.radius, color="0.6", alpha=0.6, lw=0))
-    for i, color in enumerate(("tab:blue", "tab:red")):
-        ax.plot(a["planned"][:, 2 * i], a["planned"][:, 2 * i + 1], "--", color=color, lw=1, label=f"agent {i + 1} planned")
-        ax.plot(a["mounts"][:, i, 0], a["mounts"][:, i, 1], "-", color=color, lw=1.5, alpha=0.8, label=f"robot {i + 1} (MuJoCo)")
-    every = max(1, int(round(ROD_EVERY_S / (a["t"][1] - a["t"][0]))))
-    for k in range(0, len(a["t"]), every):
-        ax.plot(a["mounts"][k, :, 0], a["mounts"][k, :, 1], "k-", lw=0.8, alpha=0.7)
-    ax.set_aspect("equal")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.legend(fontsize=7)
-    ax.grid(alpha=0.3)
+    draw_map(axes[0], scenario, a["t"], a["mounts"][:, :, :2], a["planned"].reshape(-1, 2, 2),
+             "robot (MuJoCo)", "rod mounts")
+    axes[0].legend(fontsize=7)
     ax = axes[1]
     err = np.linalg.norm(a["com"] - a["com_ref"], axis=2)
     for i in range(2):
