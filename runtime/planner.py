@@ -8,13 +8,17 @@ At configuration φ = (x1, y1, x2, y2) [m] each tick solves
 i.e. ½ uᵀ(2P_s)u − (2P_s k_d)ᵀu, where the rows G u ≤ b are ∇h(φ)ᵀu ≥ −α h(φ) for every
 agent and coordination CBF of every obstacle and for the holonomic pair (see
 `safecoop.codegen.planner_model` for the CBFs and the sampled-data rod rows). G, b and the
-CBF values come from the generated C library in one call; the QP is PIQP, set up once and
-updated in place, or any qpsolvers backend by name.
+CBF values come from the generated C library in one call; the QP is DAQP (dual active set,
+called directly), PIQP (set up once, updated in place), or any qpsolvers backend by name.
 
 Fallback: a solve that is not "solved" (infeasible, inaccurate, iteration limit, numerics)
-is never used. The planner commands zero velocity for that tick — under the planner's
-zero-order hold φ⁺ = φ, so every h keeps its value and the safe set stays invariant — and
-counts the failure.
+is never used. The planner then solves the minimum-violation relaxation (`qp.MinimumViolation`:
+slack on every row, ρ‖s‖² ≫ the nominal's cost, |u| bounded): the velocity of least squared
+violation. Zero velocity would keep every h where it is (φ⁺ = φ) but, when the rows cannot all
+hold at φ (measured state after a push, a thin rod slab where the solver fails), it keeps the
+failure forever; the relaxation moves φ toward the set where they hold, and each tick's
+violation s enters the CBF step as a bounded disturbance, h⁺ ≥ (1 − αΔt)h − Δt·s. Only if the
+relaxation fails too is zero velocity commanded. All three outcomes are counted.
 
 Deadlocks: when enabled, a stall detector (`deadlock.StallDetector`) watches progress
 against the nominal; on a stall the nominal switches to following an SE(2) waypoint path
@@ -34,7 +38,7 @@ from safecoop.models.scenario import Scenario
 from . import rod_path
 from .deadlock import StallDetector
 from .library import PlannerLibrary, RowsCall, load_planner_library
-from .qp import SolverError, make_solver
+from .qp import MinimumViolation, SolverError, make_solver
 
 GOAL_TOLERANCE = 0.05  # [m] per agent
 
@@ -42,8 +46,11 @@ GOAL_TOLERANCE = 0.05  # [m] per agent
 @dataclass
 class PlannerStats:
     ticks: int = 0
-    qp_failures: int = 0
+    qp_failures: int = 0  # ticks whose QP failed (the relaxation answered them)
     failure_statuses: dict = field(default_factory=dict)
+    relaxed: int = 0  # ticks answered by the minimum-violation relaxation
+    max_violation: float = 0.0  # its largest slack [m/s in the rows' units]
+    zero_velocity: int = 0  # ticks where the relaxation failed too
     deadlocks_detected: int = 0
     deadlocks_resolved: int = 0  # episodes after which the rod centre moved ESCAPE_DISTANCE
     path_replans: int = 0  # stalls again while escaping
@@ -70,6 +77,7 @@ class Planner:
             self.solver = make_solver(cfg.solver, self._two_ps * np.eye(4), self.rows.m)
         except SolverError as exc:
             raise InputError(scenario.source, "planner.solver", str(exc)) from None
+        self._relaxation = MinimumViolation(self._two_ps * np.eye(4), self.rows.m)
         self.goal = scenario.goals.copy()
         self.stats = PlannerStats()
         self.u = np.zeros(4)
@@ -96,7 +104,7 @@ class Planner:
 
     # -- one tick --------------------------------------------------------------------------
     def step(self, phi: np.ndarray) -> np.ndarray:
-        """Safe velocity φ̇_s [m/s] at φ; zero velocity (counted) if the QP fails."""
+        """Safe velocity φ̇_s [m/s] at φ; the minimum-violation velocity (counted) if the QP fails."""
         self.rows(phi)
         kd = self.nominal(phi)
         np.multiply(kd, -self._two_ps, out=self._q)
@@ -105,9 +113,16 @@ class Planner:
         if sol.ok:
             self.u[:] = sol.x
         else:
-            self.u[:] = 0.0
             self.stats.qp_failures += 1
             self.stats.failure_statuses[sol.status] = self.stats.failure_statuses.get(sol.status, 0) + 1
+            relaxed, violation = self._relaxation.solve(self._q, self.rows.G, self.rows.b)
+            if relaxed.ok:
+                self.u[:] = relaxed.x
+                self.stats.relaxed += 1
+                self.stats.max_violation = max(self.stats.max_violation, violation)
+            else:
+                self.u[:] = 0.0
+                self.stats.zero_velocity += 1
         if self._detector is not None:
             self._watch_deadlock(phi, kd)
         return self.u

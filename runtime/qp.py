@@ -1,7 +1,9 @@
 """Small dense QPs behind one interface:  minimise ½ xᵀP x + qᵀx  subject to  G x ≤ b.
 
+`DaqpDense` calls DAQP's dual active-set solver directly (P fixed, q, G, b per call);
 `PiqpDense` keeps one PIQP solver set up and updates q, G, b in place each tick (P fixed);
 `QpsolversBackend` routes through `qpsolvers.solve_problem` to any installed backend by name.
+`MinimumViolation` is the always-feasible relaxation callers fall back on when a QP fails.
 Every solve returns a `QPSolution` with an explicit status; a solution whose primal residual
 exceeds the tolerance is reported as "inaccurate" whatever the solver said, and callers treat
 anything but "solved" as a failure.
@@ -47,6 +49,79 @@ def _accept(x, G, b, status: str, solver: str, buf: np.ndarray | None = None) ->
             if not r.max() <= PRIMAL_TOLERANCE:
                 status = "inaccurate"
     return QPSolution(x if status == "solved" else None, status, solver)
+
+
+class DaqpDense:
+    """DAQP (dual active set) called directly: no set-up, a few µs on the planner's QPs.
+
+    An active-set method finds a vertex of thin feasible sets exactly (the rod rows make a
+    slab ~5 µm wide near the band's edge) where an interior-point method can run into its
+    iteration limit; the iteration limit here keeps a failing call cheap.
+    """
+
+    name = "daqp"
+    ITER_LIMIT = 200
+
+    def __init__(self, P: np.ndarray, m: int):
+        import daqp
+
+        self._daqp = daqp
+        self._P = np.ascontiguousarray(P, dtype=float)
+        self._lower = np.full(m, -1e30)  # DAQP's −∞
+        self._sense = np.zeros(m, dtype=np.int32)
+        self._G = np.zeros((m, P.shape[0]))
+        self._residual = np.empty(m)
+
+    def solve(self, q: np.ndarray, G: np.ndarray, b: np.ndarray) -> QPSolution:
+        self._G[:] = G  # one C-ordered copy (G may be Fortran-ordered)
+        x, _, flag, _ = self._daqp.solve(self._P, q, self._G, b, self._lower, self._sense,
+                                         iter_limit=self.ITER_LIMIT, primal_tol=1e-9)
+        status = "solved" if flag > 0 else ("infeasible" if flag == -1 else f"daqp exit {flag}")
+        return _accept(np.asarray(x), G, b, status, self.name, self._residual)
+
+
+class MinimumViolation:
+    """The always-feasible relaxation of  min ½uᵀPu + qᵀu  s.t. G u ≤ b,  |u| ≤ u_max:
+
+        min_{u, s}  ½uᵀPu + qᵀu + ½ρ‖s‖²   s.t.  G u − s ≤ b,  s ≥ 0,  |u_i| ≤ u_max.
+
+    With ρ ≫ ‖P‖ it returns the velocity of least squared violation, nearest the nominal among
+    those. For a CBF row ∇hᵀu ≥ −αh the slack s is a bounded input disturbance, so the sampled
+    step gives h⁺ ≥ (1 − αΔt)h − Δt s (input-to-state safety, the paper's ISSf frame): the
+    state moves towards the set where every row holds instead of freezing where none can.
+    """
+
+    def __init__(self, P: np.ndarray, m: int, rho: float = 1e4, u_max: float = 1.0):
+        import daqp
+
+        self._daqp = daqp
+        n = P.shape[0]
+        self.n, self.m = n, m
+        self._P = np.zeros((n + m, n + m))
+        self._P[:n, :n] = P
+        self._P[n:, n:] = rho * np.eye(m)
+        self._q = np.zeros(n + m)
+        self._A = np.zeros((m, n + m))
+        self._A[:, n:] = -np.eye(m)
+        # bounds first (u, s), then the rows
+        self._upper = np.concatenate([np.full(n, u_max), np.full(m, 1e30), np.zeros(m)])
+        self._lower = np.concatenate([np.full(n, -u_max), np.zeros(m), np.full(m, -1e30)])
+        self._sense = np.zeros(n + 2 * m, dtype=np.int32)
+
+    def solve(self, q: np.ndarray, G: np.ndarray, b: np.ndarray) -> tuple[QPSolution, float]:
+        """(solution for u, largest slack [rows' units]); the relaxed rows are checked."""
+        n = self.n
+        self._q[:n] = q
+        self._A[:, :n] = G
+        self._upper[n + self.m:] = b
+        x, _, flag, _ = self._daqp.solve(self._P, self._q, self._A, self._upper, self._lower,
+                                         self._sense, primal_tol=1e-9)
+        x = np.asarray(x)
+        if flag <= 0 or not np.all(np.isfinite(x)):
+            return QPSolution(None, f"daqp exit {flag}", "min-violation"), float("inf")
+        s = x[n:]
+        relaxed = _accept(x[:n], G, b + s, "solved", "min-violation")
+        return relaxed, float(s.max(initial=0.0))
 
 
 class PiqpDense:
@@ -117,7 +192,9 @@ class QpsolversBackend:
 
 
 def make_solver(name: str, P: np.ndarray, m: int):
-    """`"piqp"` → the in-place PIQP solver; any other name → that qpsolvers backend."""
+    """`"daqp"` / `"piqp"` → the direct solvers; any other name → that qpsolvers backend."""
+    if name == "daqp":
+        return DaqpDense(P, m)
     return PiqpDense(P, m) if name == "piqp" else QpsolversBackend(name, P, m)
 
 
