@@ -18,6 +18,10 @@ STANDING_JOINTS = {"hip": 0.0, "thigh": 0.9, "calf": -1.8}  # [rad], trunk ≈ 0
 NOMINAL_HEIGHT = 0.26  # trunk height during locomotion (paper Sec. V) [m]
 PAPER_MASS = 12.45  # [kg], paper Sec. V; the URDF says 13.741 kg
 TORQUE_LIMIT = 33.5  # [N m], URDF effort
+FOOT_RADIUS = 0.02  # [m], the URDF's collision sphere: foot points stand this high in stance
+START_HEIGHT = 0.27  # base height every run starts at, feet just touching [m]
+FALL_HEIGHT = 0.15  # a base below this height has fallen [m]
+ROD_MOUNT = (0.0, 0.0, 0.05)  # rod mount on the trunk, trunk frame [m] (scene and SRB model)
 
 
 def urdf_path() -> Path:

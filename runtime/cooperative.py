@@ -1,18 +1,11 @@
-"""Both A1s on the rod in MuJoCo under all three layers: planner → pair MPC → two WBCs.
+"""Both A1s on the rod in MuJoCo under all three layers: the run, its summary, mujoco.csv.
 
-Rates: planner and the interconnected-SRB MPC at 200 Hz, each robot's whole-body QP and the
-physics at 1 kHz. The planner's φ are the rod mounts (0.05 m above each trunk origin, the
-MuJoCo rod's ball joint and `connect` points); the SRB model's mount offset is that point
-relative to the COM, from the manifest. References: COM_i = mount_i − R_des b, at the nominal
-height, R_des = I (constant heading); the WBCs take the MPC's forces for their robot and the
-rod force the MPC planned, (p_i − p_j)λ at the mount, as a known external force.
-
-One deviation from the paper's MPC weights, measured: with R_λ = 10⁴ the MPC satisfies
-Λ̈ = 0 with the feet instead of the rod (λ is expensive, GRFs are not), so every measured
-wobble of the mounts (6.8 cm above the COMs of trotting trunks) turns into antisymmetric
-GRFs; in MuJoCo that excites the rod-yaw mode until the pair falls (a pure 45° rotation of
-the rod: 1.15 m RMS error and a fall within 6 s). With R_λ = 10⁻² the same run tracks to
-2.5 cm, as does a pair of single-agent MPCs; on the SRB plant both values work.
+The one loop (`runtime.loop`) at 1 kHz with `stacks.pair.PairStack` (estimators → planner →
+pair MPC → two WBCs; its docstring has the references and the planner feed) against
+`MujocoBackend`. Rates come from the scenario (`loop.Rates.for_scenario`). The log is sampled at
+200 Hz and holds the simulator's truth — true rod mounts, trunks, velocities — beside what the
+controllers estimated and planned; every safety number of the summary is computed from the
+truth.
 """
 
 from __future__ import annotations
@@ -24,183 +17,162 @@ import numpy as np
 
 from safecoop.models import a1
 from safecoop.models.scenario import Scenario
+from safecoop.models.world import ROBOT_GOAL_TOLERANCE
 
+from . import clearance, loop
 from .backends import mujoco_scene
-from .backends.mujoco_backend import MujocoBackend, standing_state
+from .backends.mujoco_backend import MujocoBackend, SensorNoise, standing_state
 from .gait import Gait
-from .layered import agent_clearance
-from .library import A1Terms, load_a1_library, load_srb_library
-from .mpc import MpcWeights, SrbMpc
+from .loop import Rates, Recorder
 from .planner import Planner
-from .srb import SrbParams, log_so3
-from .walk import MPC_EVERY, Legs, com_acceleration
-from .wbc import WbcTargets, WholeBodyController
-
-
-ROD_MULTIPLIER_WEIGHT = 1e-2  # R_λ for the MuJoCo pair (paper: 1e4; see the module docstring)
+from .stacks import estimators
+from .stacks.pair import PairStack
 
 
 @dataclass
 class CooperativeLog:
-    t: list = field(default_factory=list)
-    planned: list = field(default_factory=list)  # φ_plan (4,)
-    mounts: list = field(default_factory=list)  # (2, 3) actual rod mounts [m]
-    com: list = field(default_factory=list)  # (2, 3)
-    com_ref: list = field(default_factory=list)
-    base_z: list = field(default_factory=list)  # (2,)
-    rod_error: list = field(default_factory=list)  # MuJoCo connect residual [m]
-    wbc_failures: list = field(default_factory=list)  # (2,) running counts
-    tau_max: list = field(default_factory=list)
+    columns: dict = field(default_factory=dict)  # name → (T, …) array, sampled at 200 Hz
     mpc_failures: int = 0
+    wbc_failures: tuple = (0, 0)
     planner_stats: object = None
+    eta: int = 4
     wall_s: float = 0.0
+    ticks: int = 0
+    estimator: str = "kf"
+    open_loop: bool = False
+    model: object = None
+    qpos: list = field(default_factory=list)  # MuJoCo qpos every `record_every` ticks (video)
 
     def arrays(self) -> dict:
-        return {k: np.asarray(v) for k, v in self.__dict__.items() if isinstance(v, list)}
+        return self.columns
 
 
-class PairController:
-    def __init__(self, scenario: Scenario, gait: Gait = Gait(), dt: float = 0.001):
-        srb = load_srb_library()
-        com_in_base = np.array(srb.entry["robot"]["com_in_base"])
-        self.mount = np.array(mujoco_scene.ROD_MOUNT) - com_in_base  # from the COM, trunk frame
-        self.params = SrbParams.from_library(srb, mount=tuple(self.mount))
-        self.planner = Planner(scenario)
-        self.mpc = SrbMpc(srb, self.params, 2, dt=MPC_EVERY * dt, weights=MpcWeights(multiplier=ROD_MULTIPLIER_WEIGHT))
-        a1_library = load_a1_library()
-        self.terms = [A1Terms(a1_library) for _ in range(2)]
-        self.wbc = [WholeBodyController(t) for t in self.terms]
-        self.legs = [Legs(gait, self.params.nominal_feet) for _ in range(2)]
-        self.phi = scenario.starts.astype(float).copy()
-        self.u = np.zeros(4)
-        self.dt = dt
-        self.com_height = a1.NOMINAL_HEIGHT + com_in_base[2]
-        self._f_des = np.zeros(24)
-        self._lam = 0.0
-        self.tick = 0
-
-    def com_reference(self, phi: np.ndarray) -> np.ndarray:
-        ref = np.array([[phi[0], phi[1], 0.0], [phi[2], phi[3], 0.0]]) - self.mount
-        ref[:, 2] = self.com_height
-        return ref
-
-    def step(self, t: float, states) -> list[np.ndarray]:
-        if self.tick % MPC_EVERY == 0:
-            self.u = self.planner.step(self.phi).copy()
-        u = self.u
-        v_des = [np.array([u[0], u[1], 0.0]), np.array([u[2], u[3], 0.0])]
-        ref = self.com_reference(self.phi)
-        T = [terms(s.q, s.v) for terms, s in zip(self.terms, states)]
-        com = [Ti.c.copy() for Ti in T]
-        com_vel = [Ti.J_c @ s.v for Ti, s in zip(T, states)]
-        feet_now = [Ti.p_feet.reshape(4, 3).copy() for Ti in T]
-        contacts_now = []
-        for i in range(2):
-            yaw = float(np.arctan2(T[i].R[1, 0], T[i].R[0, 0]))
-            contacts_now.append(self.legs[i].update(t, feet_now[i], com[i], com_vel[i], v_des[i], yaw,
-                                                    com[i] - ref[i]))
-        if self.tick % MPC_EVERY == 0:
-            N, dt = self.mpc.N, self.mpc.dt
-            horizon = [legs.horizon(t, dt, N, f) for legs, f in zip(self.legs, feet_now)]
-            x_des = np.zeros((N, 24))
-            for i in range(2):
-                block = x_des[:, 12 * i:12 * i + 12]
-                block[:, 0:3] = ref[i] + np.outer(dt * np.arange(1, N + 1), v_des[i])
-                block[:, 3:6] = v_des[i]
-                block[:, 6:9] = log_so3(T[i].R.T)
-            x0 = np.concatenate([np.concatenate([com[i], com_vel[i], np.zeros(3), states[i].v[3:6]])
-                                 for i in range(2)])
-            R_op = np.concatenate([Ti.R.ravel(order="F") for Ti in T])
-            sol = self.mpc.solve(x0, R_op, np.hstack([h[0] for h in horizon]),
-                                 np.hstack([h[1] for h in horizon]), x_des)
-            self._f_des = sol.f
-            self._lam = sol.lam
-        # the rod force the MPC planned, at each robot's mount (the WBCs add it as known)
-        mounts = [Ti.c + Ti.R @ self.mount for Ti in T]
-        rod = [(mounts[0] - mounts[1]) * self._lam, (mounts[1] - mounts[0]) * self._lam]
-        torques = []
-        for i in range(2):
-            f_i = self._f_des[12 * i:12 * i + 12]
-            pos, vel, acc = self.legs[i].swing_targets(t)
-            targets = WbcTargets(c=ref[i], c_dot=v_des[i], c_ddot=com_acceleration(f_i, self.params),
-                                 R=np.eye(3), omega=np.zeros(3), feet=pos, feet_dot=vel, feet_ddot=acc,
-                                 forces=f_i, external_force=rod[i],
-                                 external_point=np.array(mujoco_scene.ROD_MOUNT))
-            result = self.wbc[i].solve(states[i].q, states[i].v, contacts_now[i], targets, evaluated=True)
-            torques.append(result.tau)
-        self.tick += 1
-        if self.tick % MPC_EVERY == 0:
-            self.phi = self.phi + MPC_EVERY * self.dt * u
-        return torques
-
-
-def run(scenario: Scenario, duration: float = 60.0, gait: Gait = Gait(), progress=None) -> CooperativeLog:
-    starts = scenario.starts
-    bases = ((starts[0], starts[1], 0.27), (starts[2], starts[3], 0.27))
+def run(scenario: Scenario, duration: float = 60.0, gait: Gait = Gait(), progress=None,
+        estimator: str = "kf", pushes: tuple = (), open_loop: bool = False,
+        noise: SensorNoise = SensorNoise(), record_every: int = 0) -> CooperativeLog:
+    rates = Rates.for_scenario(scenario)
+    s = scenario.starts
+    starts = [(s[0], s[1]), (s[2], s[3])]
     backend = MujocoBackend.from_scene(mujoco_scene.SceneSpec(
-        bases=bases, rod_length=scenario.rod_length,
-        obstacles=tuple((*o.center, o.radius) for o in scenario.obstacles)))
-    backend.set_state([standing_state((starts[0], starts[1]), height=0.27),
-                       standing_state((starts[2], starts[3]), height=0.27)])
-    controller = PairController(scenario, gait, backend.dt)
-    m, d = backend.model, backend.data
-    trunks = [m.body(f"r{i}_trunk").id for i in range(2)]
-    rod_end = m.site("rod_end").id
-    mount = np.array(mujoco_scene.ROD_MOUNT)
-    log = CooperativeLog()
-    n = int(round(duration / backend.dt))
+        bases=tuple((*p, a1.START_HEIGHT) for p in starts), rod_length=scenario.rod_length,
+        obstacles=tuple((*o.center, o.radius) for o in scenario.obstacles)), noise)
+    backend.set_state([standing_state(p) for p in starts])
+    ests = [estimators.make(estimator, backend, i, rates.dt, (*starts[i], a1.START_HEIGHT)) for i in range(2)]
+    planner = Planner(scenario)
+    stack = PairStack(planner, ests, rates, gait, open_loop=open_loop)
+    log = CooperativeLog(planner_stats=planner.stats, eta=planner.library.eta, estimator=estimator,
+                         open_loop=open_loop, model=backend.model)
+    mount = np.array(a1.ROD_MOUNT)
+    obstacles = scenario.obstacle_array()
+
+    def sample(k, t, y):
+        truth = backend.truth()
+        mounts = np.array([backend.trunk_point(i, mount) for i in range(2)])
+        # mount velocity: v + ω × (R b), world frame
+        mount_vel = np.array([st.world_velocity + np.cross(st.rotation @ st.v[3:6], st.rotation @ mount)
+                              for st in truth])
+        phi = mounts[:, :2].ravel()
+        if record_every and k % (record_every) == 0:
+            log.qpos.append(backend.data.qpos.copy())
+        return {"t": t, "mounts": mounts, "est_mounts": stack.mounts.copy(), "planned": stack.phi.copy(),
+                "u": stack.u.copy(), "mount_velocity": mount_vel,
+                "base": np.array([st.q[0:3] for st in truth]), "est_base": np.array([e.q[0:3] for e in stack.states]),
+                "v_world": np.array([st.world_velocity for st in truth]),
+                "est_v_world": np.array([e.world_velocity for e in stack.states]),
+                "h_points": clearance.paper_points_h(phi, obstacles, log.eta)[0],
+                "h_rod": clearance.whole_rod_h(phi, obstacles)[0],
+                "rod_error": backend.rod_residual(),
+                "contact": np.concatenate([legs.contact for legs in stack.legs]),
+                "planner_status": stack.planner_status, "mpc_ok": stack.mpc_ok,
+                "wbc_status": list(stack.wbc_status), "control_us": stack.control_us,
+                "tau_max": max(float(np.abs(tq).max()) for tq in stack.torques)}
+
+    recorder = Recorder(sample)
     wall = time.perf_counter()
-    for k in range(n):
-        t = k * backend.dt
-        states = backend.read()
-        torques = controller.step(t, states)
-        backend.write(torques)
-        backend.step()
-        if k % MPC_EVERY == 0:
-            mounts = np.array([d.xpos[b] + d.xmat[b].reshape(3, 3) @ mount for b in trunks])
-            log.t.append(t)
-            log.planned.append(controller.phi.copy())
-            log.mounts.append(mounts)
-            log.com.append(np.array([terms.c for terms in controller.terms]))
-            log.com_ref.append(controller.com_reference(controller.phi))
-            log.base_z.append([s.q[2] for s in states])
-            log.rod_error.append(float(np.linalg.norm(d.site_xpos[rod_end] - mounts[1])))
-            log.wbc_failures.append([w.failures for w in controller.wbc])
-            log.tau_max.append(max(float(np.abs(tq).max()) for tq in torques))
-        if progress is not None and k % 1000 == 0:
-            progress(k, n)
-    log.mpc_failures = controller.mpc.failures
-    log.planner_stats = controller.planner.stats
+    log.ticks = loop.run(backend, stack, rates, duration, recorder, pushes=pushes, progress=progress)
     log.wall_s = time.perf_counter() - wall
+    log.columns = recorder.arrays()
+    log.mpc_failures = stack.mpc.failures
+    log.wbc_failures = tuple(w.failures for w in stack.wbc)
     return log
 
 
 def summary(log: CooperativeLog, scenario: Scenario) -> dict:
+    """Goal, falls, truth clearances, tracking, estimator errors and layer statistics."""
     a = log.arrays()
     mounts_xy = a["mounts"][:, :, :2]
-    final = mounts_xy[-1] - scenario.goals.reshape(2, 2)
-    goal_error = float(np.linalg.norm(final, axis=1).max())
-    err = np.linalg.norm(a["com"] - a["com_ref"], axis=2)
-    agent_h, co_h = agent_clearance(mounts_xy, scenario.obstacle_array())
-    ticks = len(log.t) * MPC_EVERY
-    failures = a["wbc_failures"][-1] if len(a["wbc_failures"]) else [0, 0]
+    goal_error = float(np.linalg.norm(mounts_xy[-1] - scenario.goals.reshape(2, 2), axis=1).max())
+    h = clearance.minima(mounts_xy.reshape(len(a["t"]), 4), scenario.obstacle_array(), log.eta)
+    velocity_error = a["mount_velocity"][:, :, :2].reshape(len(a["t"]), 4) - a["u"]
+    est_error = a["est_base"] - a["base"]
+    distance = np.linalg.norm(a["mounts"][:, 0] - a["mounts"][:, 1], axis=1)
+    stats = log.planner_stats
+    status = a["planner_status"]
     return {
         "layers": "planner,mpc,wbc (MuJoCo)",
-        "reached_goal": goal_error <= 0.1,
+        "estimator": log.estimator,
+        "planner_feed": "open-loop" if log.open_loop else "measured",
+        "reached_goal": goal_error <= ROBOT_GOAL_TOLERANCE,
         "goal_error_m": goal_error,
-        "com_tracking_rms_m": float(np.sqrt(np.mean(err**2))),
-        "com_tracking_max_m": float(err.max()),
-        "base_height_min_m": float(a["base_z"].min()),
-        "fell": bool(a["base_z"].min() < 0.15),
+        "fell": bool(a["base"][:, :, 2].min() < a1.FALL_HEIGHT),
+        "base_height_min_m": float(a["base"][:, :, 2].min()),
+        "truth_min_agent_h_m": h["min_agent_h"],
+        "truth_min_coordination_h_m": h["min_coordination_h"],
+        "truth_min_whole_rod_h_m": h["min_whole_rod_h"],
+        "clear_by_truth": bool(min(h.values()) > 0),
+        "velocity_tracking_rms_m_per_s": float(np.sqrt(np.mean(velocity_error**2))),
+        "estimator_error": {
+            "position_rms_m": [float(v) for v in np.sqrt(np.mean(est_error**2, axis=(0, 1)))],
+            "position_max_m": float(np.linalg.norm(est_error, axis=2).max()),
+            "velocity_rms_m_per_s": [float(v) for v in
+                                     np.sqrt(np.mean((a["est_v_world"] - a["v_world"]) ** 2, axis=(0, 1)))],
+            "mount_error_max_m": float(np.linalg.norm(a["est_mounts"] - a["mounts"], axis=2).max())},
         "rod_connect_error_max_m": float(a["rod_error"].max()),
-        "mount_distance_m": [float(np.linalg.norm(a["mounts"][:, 0] - a["mounts"][:, 1], axis=1).min()),
-                             float(np.linalg.norm(a["mounts"][:, 0] - a["mounts"][:, 1], axis=1).max())],
-        "min_agent_h_actual": agent_h,
-        "min_coordination_h_actual": co_h,
-        "wbc_failures": [int(f) for f in failures],
-        "wbc_success_rate": float(1 - np.sum(failures) / (2 * ticks)),
+        "mount_distance_m": [float(distance.min()), float(distance.max())],
+        "wbc_failures": [int(f) for f in log.wbc_failures],
+        "wbc_success_rate": float(1 - sum(log.wbc_failures) / (2 * log.ticks)),
         "torque_max_N_m": float(a["tau_max"].max()),
         "mpc_failures": log.mpc_failures,
-        "deadlocks_resolved": log.planner_stats.deadlocks_resolved,
-        "real_time_factor": ticks * 1e-3 / log.wall_s,
+        "planner_ticks": stats.ticks,
+        "qp_failures": stats.qp_failures,
+        "planner_relaxed_ticks": stats.relaxed,
+        "planner_zero_velocity_ticks": stats.zero_velocity,
+        "planner_max_violation": stats.max_violation,
+        "planner_status_counts": {k: int(np.sum(status == k)) for k in np.unique(status)},
+        "deadlocks_resolved": stats.deadlocks_resolved,
+        "deadlocks_detected": stats.deadlocks_detected,
+        "control_tick_us": {"median": float(np.median(a["control_us"])),
+                            "p99": float(np.percentile(a["control_us"], 99))},
+        "real_time_factor": log.ticks * 1e-3 / log.wall_s,
     }
+
+
+def write_csv(path, log: CooperativeLog, scenario: Scenario) -> None:
+    """mujoco.csv at 200 Hz: true mounts first (t, x1, y1, x2, y2), then everything else."""
+    a = log.arrays()
+    n = len(a["t"])
+    names = ["t", "x1", "y1", "x2", "y2"]
+    cols = [a["t"][:, None], a["mounts"][:, :, :2].reshape(n, 4)]
+    names += ["est_x1", "est_y1", "est_x2", "est_y2"]
+    cols.append(a["est_mounts"][:, :, :2].reshape(n, 4))
+    for key, label in (("base", "base"), ("est_base", "est_base"), ("v_world", "v"), ("est_v_world", "est_v")):
+        names += [f"{label}{i + 1}_{c}" for i in range(2) for c in "xyz"]
+        cols.append(a[key].reshape(n, 6))
+    names += ["u_x1", "u_y1", "u_x2", "u_y2", "mount_vx1", "mount_vy1", "mount_vx2", "mount_vy2"]
+    cols += [a["u"], a["mount_velocity"][:, :, :2].reshape(n, 4)]
+    n_obs = a["h_rod"].shape[1]
+    hp = a["h_points"]
+    names += [f"h_agent{i + 1}_obs{k + 1}" for k in range(n_obs) for i in range(2)]
+    cols.append(hp[:, :, :2].reshape(n, 2 * n_obs))
+    names += [f"h_rod_obs{k + 1}" for k in range(n_obs)]
+    cols.append(a["h_rod"])
+    names += ["rod_residual", "rod_length"]
+    cols += [a["rod_error"][:, None],
+             np.linalg.norm(a["mounts"][:, 0] - a["mounts"][:, 1], axis=1)[:, None]]
+    names += [f"contact{i + 1}_{leg}" for i in range(2) for leg in a1.LEGS]
+    cols.append(a["contact"])
+    names += ["planner_solved", "planner_relaxed", "mpc_ok", "wbc1_solved", "wbc2_solved", "control_us"]
+    cols += [(a["planner_status"] == "solved")[:, None], (a["planner_status"] == "relaxed")[:, None],
+             a["mpc_ok"][:, None], (a["wbc_status"] == "solved"), a["control_us"][:, None]]
+    table = np.column_stack([np.asarray(c, dtype=float) for c in cols])
+    np.savetxt(path, table, delimiter=",", fmt="%.9g", header=",".join(names), comments="")

@@ -34,13 +34,13 @@ import numpy as np
 
 from safecoop.models.errors import InputError
 from safecoop.models.scenario import Scenario
+from safecoop.models.world import GOAL_TOLERANCE
 
 from . import rod_path
 from .deadlock import StallDetector
 from .library import PlannerLibrary, RowsCall, load_planner_library
 from .qp import MinimumViolation, SolverError, make_solver
 
-GOAL_TOLERANCE = 0.05  # [m] per agent
 
 
 @dataclass
@@ -56,6 +56,24 @@ class PlannerStats:
     path_replans: int = 0  # stalls again while escaping
     path_plans_failed: int = 0
     events: list = field(default_factory=list)  # (tick, text)
+
+
+def project_on_rod(mount_1, mount_2, length: float) -> np.ndarray:
+    """φ on the rod manifold from two measured mounts: centre and heading kept, length = model's.
+
+    The rod is rigid: its true length is L whatever the estimates say, while estimated mounts
+    disagree with L at the millimetre level (two independent estimators), forty times the
+    planner's band √((1±ε)ψ) (±25 µm). Fed raw, h_hc would read the estimation error as a rod
+    leaving its safe set and the rod rows would spend the QP on correcting a length no velocity
+    can change. Projected, φ = (c − ½L e, c + ½L e), c = ½(m₁ + m₂), e = (m₂ − m₁)/‖m₂ − m₁‖,
+    sits at the band's centre (h_hc¹ = h_hc² = εψ), and what the estimates do say — where the
+    rod is and which way it points — enters every obstacle CBF. The tracking error of the
+    robots is then the planner's input disturbance (the paper's ISSf setting).
+    """
+    m1, m2 = np.asarray(mount_1, dtype=float)[:2], np.asarray(mount_2, dtype=float)[:2]
+    c, d = 0.5 * (m1 + m2), m2 - m1
+    e = d / max(float(np.hypot(d[0], d[1])), 1e-9)
+    return np.concatenate([c - 0.5 * length * e, c + 0.5 * length * e])
 
 
 class Planner:

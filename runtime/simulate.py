@@ -1,21 +1,25 @@
-"""Closed loop of the planner on its reduced-order model (paper Sec. V-A).
+"""The planner alone on its reduced-order plant (paper Sec. V-A), and its summary.
 
-The plant is the planner's own kinematic model under a zero-order hold at the planner rate:
-φ_{k+1} = φ_k + Δt (φ̇_s,k + n_k), with optional white input noise n_k. `noise_db` = X sets
-the noise power per velocity component to 10^(X/10) (m/s)² (awgn with a 0 dB reference), so
-−43 dB is σ ≈ 7.1 mm/s — the same order as the paper's ε = 5·10⁻⁵.
+The plant (`backends.planar.PlanarPair`) is the planner's own kinematic model under a
+zero-order hold at the planner rate, φ_{k+1} = φ_k + Δt (φ̇_s,k + n_k), with optional white
+input noise of power `noise_db` (−43 dB is σ ≈ 7.1 mm/s, the order of the paper's ε = 5·10⁻⁵).
 """
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 
 import numpy as np
 
 from safecoop.models.scenario import Scenario
 
-from .planner import GOAL_TOLERANCE, Planner, PlannerStats
+from safecoop.models.world import GOAL_TOLERANCE
+
+from . import loop
+from .backends.planar import PlanarPair
+from .loop import Rates, Recorder
+from .planner import Planner, PlannerStats
+from .stacks.planar import PlannerStack
 
 
 @dataclass
@@ -31,35 +35,20 @@ class Run:
     rows_per_obstacle: int
 
 
-def noise_sigma(noise_db: float) -> float:
-    """σ [m/s] per component of white noise with power 10^(X/10) (m/s)²."""
-    return float(np.sqrt(10.0 ** (noise_db / 10.0)))
-
-
 def run(scenario: Scenario, duration: float = 120.0, noise_db: float | None = None,
         seed: int = 0, planner: Planner | None = None, progress=None) -> Run:
-    """Simulate `duration` seconds; `progress(k, n)` is called now and then if given."""
+    """Simulate `duration` seconds on the one loop (base rate = the planner's rate)."""
     planner = planner or Planner(scenario)
-    dt = scenario.planner.dt
-    n = int(round(duration / dt)) + 1
-    phi = scenario.starts.astype(float).copy()
-    rng = np.random.default_rng(seed)
-    sigma = noise_sigma(noise_db) if noise_db is not None else 0.0
-    noise = rng.normal(0.0, sigma, size=(n, 4)) if sigma > 0 else np.zeros((n, 4))
-    out_phi, out_u = np.empty((n, 4)), np.empty((n, 4))
-    out_h = np.empty((n, planner.rows.h.size))
-    tick_ns = np.empty(n, dtype=np.int64)
-    clock = time.perf_counter_ns
-    for k in range(n):
-        t0 = clock()
-        u = planner.step(phi)
-        tick_ns[k] = clock() - t0
-        out_phi[k], out_u[k], out_h[k] = phi, u, planner.h
-        phi = phi + dt * (u + noise[k])
-        if progress is not None and k % 2000 == 0:
-            progress(k, n)
-    return Run(scenario, np.arange(n) * dt, out_phi, out_u, out_h, tick_ns, planner.stats,
-               noise_db, planner.library.rows_per_obstacle)
+    rates = Rates(scenario.planner.rate_hz, planner_hz=scenario.planner.rate_hz,
+                  record_hz=scenario.planner.rate_hz, source=scenario.source)
+    plant = PlanarPair(scenario.starts, rates.dt, noise_db, seed)
+    stack = PlannerStack(planner)
+    recorder = Recorder(lambda k, t, phi: {"phi": phi, "u": stack.u.copy(), "h": planner.h.copy(),
+                                           "tick_ns": stack.tick_ns})
+    loop.run(plant, stack, rates, duration + rates.dt, recorder, progress=progress)
+    a = recorder.arrays()
+    return Run(scenario, np.arange(len(a["phi"])) * rates.dt, a["phi"], a["u"], a["h"], a["tick_ns"],
+               planner.stats, noise_db, planner.library.rows_per_obstacle)
 
 
 def rod_safe_band(scenario: Scenario) -> tuple[float, float]:

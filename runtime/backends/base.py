@@ -1,6 +1,15 @@
-"""The backend interface: read state, write torques, step, time (simulation or hardware).
+"""The backend protocol: what a controller can read from a robot and what it can send.
 
-State and torques use the model's conventions (Pinocchio's): per robot
+A backend (simulation, hardware, the planar or SRB plants) has
+
+    read()  → what the robots measure (`Measurement` for legged robots; a plant's own state for
+              the reduced-order plants, which have no sensors to model)
+    write(commands), step(), time, dt
+    optional: apply_wrench(robot, force) (pushes), set_state(states), close(),
+              truth() → the simulator's true state, for logs and debugging only: controllers
+              never call it (the `--estimator truth` debug mode is an estimator that does).
+
+`RobotState` uses the model's conventions (Pinocchio's): per robot
   q = (base position [m] in the world, base quaternion (x, y, z, w), 12 joints [rad])
   v = (base linear velocity [m/s] and angular velocity [rad/s], both in the base frame,
        12 joint velocities [rad/s])
@@ -33,18 +42,43 @@ class RobotState:
     def joints(self) -> np.ndarray:
         return self.q[7:19]
 
+    @property
+    def rotation(self) -> np.ndarray:
+        """World ← base rotation matrix."""
+        x, y, z, w = self.q[3:7] / np.linalg.norm(self.q[3:7])
+        return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                         [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                         [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+    @property
+    def world_velocity(self) -> np.ndarray:
+        """Base linear velocity in the world frame [m/s]."""
+        return self.rotation @ self.v[0:3]
+
+
+@dataclass
+class Measurement:
+    """What an A1 measures: encoders and the trunk IMU (model leg order, SI units)."""
+
+    joint_q: np.ndarray  # (12,) [rad]
+    joint_v: np.ndarray  # (12,) [rad/s]
+    quaternion_xyzw: np.ndarray  # (4,) the IMU's orientation estimate, world ← trunk
+    gyro: np.ndarray  # (3,) angular velocity, trunk frame [rad/s]
+    accelerometer: np.ndarray  # (3,) specific force a − g, trunk frame [m/s²]
+    foot_force: np.ndarray | None = None  # (4,) [N] where the robot reports it
+
 
 class Backend(ABC):
     n_robots: int
     dt: float  # control period = physics step [s]
 
     @abstractmethod
-    def read(self) -> list[RobotState]:
-        """Current state of every robot."""
+    def read(self) -> list:
+        """What every robot measures now."""
 
     @abstractmethod
-    def write(self, torques: list[np.ndarray]) -> None:
-        """Joint torques [N m] per robot (12, model order), applied from the next step on."""
+    def write(self, commands: list) -> None:
+        """Per robot: joint torques [N m] (12, model order), applied from the next step on."""
 
     @abstractmethod
     def step(self) -> None:
@@ -54,3 +88,14 @@ class Backend(ABC):
     @abstractmethod
     def time(self) -> float:
         """Backend time [s]."""
+
+    def truth(self) -> list:
+        """The true state (simulators only; for logs, never for control)."""
+        raise NotImplementedError(f"{type(self).__name__} has no ground truth")
+
+    def apply_wrench(self, robot: int, force) -> None:
+        """Apply a world-frame force [N] on a robot's trunk until changed (simulators only)."""
+        raise NotImplementedError(f"{type(self).__name__} cannot push its robots")
+
+    def close(self) -> None:
+        """Release sockets, renderers, threads."""

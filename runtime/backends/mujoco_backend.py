@@ -1,5 +1,10 @@
 """MuJoCo backend: the scene of `mujoco_scene`, stepped at 1 kHz, in the model's conventions.
 
+`read()` returns what an A1 measures (`base.Measurement`): encoders and the trunk IMU, with the
+noise of `SensorNoise` (white noise on every channel, a constant bias per gyro and accelerometer
+axis drawn once per run, a small orientation error of the IMU's own filter); the base position
+and linear velocity are not measured. `truth()` is the simulator's state, for logs only.
+
 MuJoCo's free joint stores (position, quaternion w x y z) and velocity (world linear, body
 angular); the model uses (position, quaternion x y z w) and (body linear, body angular).
 `_to_model` / `_from_model` are the only place the two meet. Joint order is mapped by name.
@@ -7,13 +12,33 @@ angular); the model uses (position, quaternion x y z w) and (body linear, body a
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import mujoco
 import numpy as np
 
 from safecoop.models import a1
 
 from . import mujoco_scene
-from .base import Backend, RobotState
+from .base import Backend, Measurement, RobotState
+
+
+@dataclass(frozen=True)
+class SensorNoise:
+    """Standard deviations per sample at 1 kHz (an A1-class MEMS IMU and joint encoders)."""
+
+    gyro: float = 0.005  # white [rad/s] (≈0.014 °/s/√Hz over 500 Hz)
+    gyro_bias: float = 0.003  # constant per axis [rad/s]
+    accelerometer: float = 0.04  # white [m/s²] (≈180 µg/√Hz over 500 Hz)
+    accelerometer_bias: float = 0.05  # constant per axis [m/s²]
+    orientation: float = 0.002  # white rotation error of the IMU's quaternion [rad]
+    joint_q: float = 1e-4  # [rad]
+    joint_v: float = 0.02  # [rad/s]
+    seed: int = 0
+
+    @classmethod
+    def none(cls) -> "SensorNoise":
+        return cls(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
 JOINT_ORDER = [f"{leg}_{part}_joint" for leg in a1.LEGS for part in ("hip", "thigh", "calf")]
 
@@ -25,12 +50,19 @@ def quat_wxyz_to_matrix(q: np.ndarray) -> np.ndarray:
 
 
 class MujocoBackend(Backend):
-    def __init__(self, model: mujoco.MjModel):
+    def __init__(self, model: mujoco.MjModel, noise: SensorNoise = SensorNoise()):
         self.model, self.data = model, mujoco.MjData(model)
         self.dt = model.opt.timestep
         self.n_robots = sum(1 for i in range(model.njnt) if model.joint(i).name.endswith("root"))
+        self.noise = noise
+        self._rng = np.random.default_rng(noise.seed)
+        self._bias = [(self._rng.normal(0.0, noise.gyro_bias, 3), self._rng.normal(0.0, noise.accelerometer_bias, 3))
+                      for _ in range(self.n_robots)]
         self._root_q, self._root_v, self._joint_q, self._joint_v, self._ctrl = [], [], [], [], []
+        self._imu, self._trunk = [], []
         for r in range(self.n_robots):
+            self._imu.append(tuple(model.sensor(f"r{r}_imu_{k}").adr[0] for k in ("quat", "gyro", "acc")))
+            self._trunk.append(model.body(f"r{r}_trunk").id)
             root = model.joint(f"r{r}_root")
             self._root_q.append(root.qposadr[0])
             self._root_v.append(root.dofadr[0])
@@ -40,8 +72,8 @@ class MujocoBackend(Backend):
             self._ctrl.append(np.array([model.actuator(f"r{r}_{name[:-6]}").id for name in JOINT_ORDER]))
 
     @classmethod
-    def from_scene(cls, scene: mujoco_scene.SceneSpec) -> "MujocoBackend":
-        return cls(mujoco_scene.build(scene))
+    def from_scene(cls, scene: mujoco_scene.SceneSpec, noise: SensorNoise = SensorNoise()) -> "MujocoBackend":
+        return cls(mujoco_scene.build(scene), noise)
 
     # -- conventions ---------------------------------------------------------------------------
     def _to_model(self, r: int) -> RobotState:
@@ -66,9 +98,47 @@ class MujocoBackend(Backend):
         self.data.qvel[b + 3:b + 6] = v[3:6]
         self.data.qvel[self._joint_v[r]] = v[6:18]
 
+    def _measure(self, r: int) -> Measurement:
+        n, rng, s = self.noise, self._rng, self.data.sensordata
+        iq, ig, ia = self._imu[r]
+        gyro_bias, acc_bias = self._bias[r]
+        w, x, y, z = s[iq:iq + 4]
+        quat = np.array([x, y, z, w])
+        if n.orientation > 0:  # q ⊗ exp(δ/2), δ ~ N(0, σ²I) in the trunk frame
+            d = rng.normal(0.0, n.orientation, 3) / 2
+            dw, (dx, dy, dz) = 1.0, d
+            quat = np.array([w * dx + x * dw + y * dz - z * dy, w * dy - x * dz + y * dw + z * dx,
+                             w * dz + x * dy - y * dx + z * dw, w * dw - x * dx - y * dy - z * dz])
+            quat /= np.linalg.norm(quat)
+        qpos, qvel = self.data.qpos, self.data.qvel
+        return Measurement(
+            joint_q=qpos[self._joint_q[r]] + rng.normal(0.0, n.joint_q, 12),
+            joint_v=qvel[self._joint_v[r]] + rng.normal(0.0, n.joint_v, 12),
+            quaternion_xyzw=quat,
+            gyro=s[ig:ig + 3] + gyro_bias + rng.normal(0.0, n.gyro, 3),
+            accelerometer=s[ia:ia + 3] + acc_bias + rng.normal(0.0, n.accelerometer, 3))
+
     # -- Backend ---------------------------------------------------------------------------------
-    def read(self) -> list[RobotState]:
+    def read(self) -> list[Measurement]:
+        """What the robots measure (no base position or linear velocity)."""
+        return [self._measure(r) for r in range(self.n_robots)]
+
+    def truth(self) -> list[RobotState]:
+        """The simulator's state in the model's conventions (logs and debugging only)."""
         return [self._to_model(r) for r in range(self.n_robots)]
+
+    def apply_wrench(self, robot: int, force) -> None:
+        self.data.xfrc_applied[self._trunk[robot], :3] = force
+
+    def trunk_point(self, robot: int, point) -> np.ndarray:
+        """A point given in robot's trunk frame, in the world [m] (for logs)."""
+        b = self._trunk[robot]
+        return self.data.xpos[b] + self.data.xmat[b].reshape(3, 3) @ np.asarray(point)
+
+    def rod_residual(self) -> float:
+        """Distance between the rod's free end and robot 1's mount [m] (0 for a rigid rod)."""
+        site = self.model.site("rod_end").id
+        return float(np.linalg.norm(self.data.site_xpos[site] - self.trunk_point(1, mujoco_scene.ROD_MOUNT)))
 
     def set_state(self, states: list[RobotState]) -> None:
         """Teleport (for initialization and tests), then recompute derived quantities."""
@@ -91,7 +161,7 @@ class MujocoBackend(Backend):
         return float(self.data.time)
 
 
-def standing_state(base_xy=(0.0, 0.0), yaw: float = 0.0, height: float = 0.27) -> RobotState:
+def standing_state(base_xy=(0.0, 0.0), yaw: float = 0.0, height: float = a1.START_HEIGHT) -> RobotState:
     """The standing pose of `models.a1` with the base at `height` [m] (feet just touching)."""
     joints = np.tile([a1.STANDING_JOINTS["hip"], a1.STANDING_JOINTS["thigh"], a1.STANDING_JOINTS["calf"]], 4)
     quat_xyzw = [0.0, 0.0, np.sin(yaw / 2), np.cos(yaw / 2)]

@@ -2,7 +2,9 @@
 
 Per robot: a free joint on `base` (the URDF root, fixed to `trunk`), 12 torque motors with the
 URDF's ±33.5 N·m, joint damping / armature / friction loss (values below), sphere feet with
-rubber-like friction. The world: a ground plane, a 1 ms physics step (the 1 kHz control rate),
+rubber-like friction, and the trunk IMU (the URDF's imu_link sits at the trunk origin): a site
+`imu` with an orientation (framequat), a gyro and an accelerometer sensor, noise-free here (the
+backend adds the noise a real IMU has). The world: a ground plane, a 1 ms physics step (the 1 kHz control rate),
 optional obstacles as cylinders, and optionally the rod between robots 0 and 1: a capsule body
 on a ball joint at robot 0's mount, tied to robot 1's mount by a `connect` equality.
 """
@@ -21,7 +23,7 @@ JOINT_DAMPING = 0.1  # [N m s/rad], viscous loss in the leg actuators' gearbox
 JOINT_ARMATURE = 0.01  # [kg m²], reflected rotor inertia (≈1.1e-4 kg m² × 9.1² gear ratio)
 JOINT_FRICTIONLOSS = 0.1  # [N m], dry friction of the gearbox
 FOOT_FRICTION = (1.0, 0.02, 0.01)  # sliding, torsional, rolling
-ROD_MOUNT = (0.0, 0.0, 0.05)  # on the trunk, above the COM region [m] (as in the SRB model)
+ROD_MOUNT = a1.ROD_MOUNT
 ROD_RADIUS = 0.01  # [m]
 ROD_MASS = 0.2  # [kg]
 OBSTACLE_HEIGHT = 0.5  # [m]
@@ -57,6 +59,13 @@ def robot_spec() -> mujoco.MjSpec:
             act.ctrlrange = [-a1.TORQUE_LIMIT, a1.TORQUE_LIMIT]
             act.ctrllimited = True
             act.gainprm[0] = 1.0  # motor: torque = ctrl
+    imu = spec.body("trunk").add_site(name="imu", pos=[0, 0, 0])
+    spec.add_sensor(name="imu_quat", type=mujoco.mjtSensor.mjSENS_FRAMEQUAT,
+                    objtype=mujoco.mjtObj.mjOBJ_SITE, objname=imu.name)
+    spec.add_sensor(name="imu_gyro", type=mujoco.mjtSensor.mjSENS_GYRO,
+                    objtype=mujoco.mjtObj.mjOBJ_SITE, objname=imu.name)
+    spec.add_sensor(name="imu_acc", type=mujoco.mjtSensor.mjSENS_ACCELEROMETER,
+                    objtype=mujoco.mjtObj.mjOBJ_SITE, objname=imu.name)
     for geom in spec.geoms:
         if geom.type == mujoco.mjtGeom.mjGEOM_SPHERE:  # the feet
             geom.friction = FOOT_FRICTION

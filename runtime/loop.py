@@ -1,0 +1,151 @@
+"""The one control loop: a backend (plant), a controller, its rates, a recorder, pushes.
+
+Every run — the planner alone, planner + MPC on the SRB plant, one A1 or the pair in MuJoCo,
+the benchmarks, a hardware backend — is this loop at the backend's base rate 1/dt:
+
+    tick k, t = k·dt:   y = backend.read()                    what the robots measure
+                        u = controller.step(k, t, y)          layers due at tick k run inside
+                        backend.write(u);  pushes(t)
+                        recorder(k, t, y)                     every `rates.every("record")` ticks
+                        backend.step()
+
+`Rates` owns every rate: the layers' rates must be integer dividers of the base rate, since a
+layer that ticks every n base ticks holds its output for exactly n·dt — the period the
+planner's sampled-data rows and its stall window are derived for.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from safecoop.models.errors import InputError
+
+BASE_RATE_HZ = 1000.0  # legged plants: physics, estimator, whole-body QP [Hz]
+MPC_RATE_HZ = 200.0  # [Hz], the paper's
+RECORD_RATE_HZ = 200.0  # logs (mujoco.csv, mpc.csv) [Hz]
+
+
+@dataclass(frozen=True)
+class Rates:
+    """Base rate and the layers' rates [Hz]; None for a layer the run does not have."""
+
+    base_hz: float
+    planner_hz: float | None = None
+    mpc_hz: float | None = None
+    record_hz: float | None = None
+    source: str = "<rates>"  # where the rates came from, for errors
+
+    def __post_init__(self):
+        for name in ("planner_hz", "mpc_hz", "record_hz"):
+            hz = getattr(self, name)
+            if hz is None:
+                continue
+            n = self.base_hz / hz
+            if not (hz > 0 and abs(n - round(n)) < 1e-9 and round(n) >= 1):
+                dividers = [d for d in (1, 2, 4, 5, 8, 10, 20) if self.base_hz % d == 0]
+                field = "planner.rate_hz" if name == "planner_hz" else name
+                raise InputError(self.source, field,
+                                 f"{hz:g} Hz is not allowed: must divide the {self.base_hz:g} Hz base "
+                                 f"rate (e.g. {', '.join(f'{self.base_hz / d:g}' for d in dividers)})")
+
+    @classmethod
+    def for_scenario(cls, scenario, base_hz: float = BASE_RATE_HZ, mpc: bool = True) -> "Rates":
+        """The planner's rate from the scenario; the MPC and logs at 200 Hz (at most base)."""
+        return cls(base_hz, planner_hz=scenario.planner.rate_hz,
+                   mpc_hz=min(MPC_RATE_HZ, base_hz) if mpc else None,
+                   record_hz=min(RECORD_RATE_HZ, base_hz), source=scenario.source)
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / self.base_hz
+
+    def every(self, layer: str) -> int:
+        """Base ticks per tick of `layer` ("planner", "mpc", "record")."""
+        hz = getattr(self, f"{layer}_hz")
+        if hz is None:
+            raise ValueError(f"this run has no {layer} rate")
+        return int(round(self.base_hz / hz))
+
+    def period(self, layer: str) -> float:
+        return self.every(layer) * self.dt
+
+
+@dataclass(frozen=True)
+class Push:
+    """A world-frame force [N] on robot `robot`'s trunk (0-based) during [start, start + duration) [s]."""
+
+    robot: int
+    start: float
+    duration: float
+    force: tuple  # (fx, fy, fz)
+
+    def active(self, t: float) -> bool:
+        return self.start <= t < self.start + self.duration
+
+    @classmethod
+    def parse(cls, text: str, n_robots: int) -> "Push":
+        """`AGENT,T,DURATION,FX,FY` with AGENT 1-based as in the scenario (the CLI's --push)."""
+        parts = text.split(",")
+        where = "--push"
+        if len(parts) != 5:
+            raise InputError(where, None, f"{text!r} is not allowed: expected AGENT,T,DURATION,FX,FY")
+        try:
+            agent = int(parts[0])
+            t, duration, fx, fy = (float(p) for p in parts[1:])
+        except ValueError:
+            raise InputError(where, None, f"{text!r} is not allowed: AGENT an integer, T,DURATION,FX,FY "
+                                          "numbers") from None
+        if not 1 <= agent <= n_robots:
+            raise InputError(where, None, f"{text!r}: AGENT {agent} is not allowed: 1..{n_robots}")
+        if not all(math.isfinite(v) for v in (t, duration, fx, fy)) or t < 0 or duration <= 0:
+            raise InputError(where, None, f"{text!r} is not allowed: T ≥ 0 [s], DURATION > 0 [s], "
+                                          "finite forces [N]")
+        return cls(agent - 1, t, duration, (fx, fy, 0.0))
+
+
+class Recorder:
+    """Samples `sample(k, t, y) → dict` every record tick; `arrays()` stacks each field."""
+
+    def __init__(self, sample):
+        self.sample = sample
+        self.columns: dict[str, list] = {}
+
+    def __call__(self, k: int, t: float, y) -> None:
+        for name, value in self.sample(k, t, y).items():
+            self.columns.setdefault(name, []).append(value)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {name: np.asarray(values) for name, values in self.columns.items()}
+
+
+def run(backend, controller, rates: Rates, duration: float, recorder: Recorder | None = None,
+        pushes: tuple = (), progress=None, stop=None) -> int:
+    """Run `duration` seconds; returns the number of ticks run. `progress(k, n)` now and then;
+    `stop(k)` → True ends the run early (e.g. a closed viewer)."""
+    if abs(backend.dt - rates.dt) > 1e-12:
+        raise ValueError(f"backend steps {backend.dt} s but the rates say {rates.dt} s")
+    n = int(round(duration / rates.dt))
+    every_record = rates.every("record") if rates.record_hz else 0
+    pushing = [False] * len(pushes)
+    report = max(1, n // 200)
+    for k in range(n):
+        t = k * rates.dt
+        y = backend.read()
+        backend.write(controller.step(k, t, y))
+        for i, push in enumerate(pushes):  # only touch the backend when a push starts or ends
+            if push.active(t) != pushing[i]:
+                pushing[i] = not pushing[i]
+                backend.apply_wrench(push.robot, push.force if pushing[i] else (0.0, 0.0, 0.0))
+        if recorder is not None and every_record and k % every_record == 0:
+            recorder(k, t, y)
+        backend.step()
+        if progress is not None and k % report == 0:
+            progress(k, n)
+        if stop is not None and stop(k):
+            return k + 1
+    if progress is not None:
+        progress(n, n)
+    return n

@@ -1,0 +1,36 @@
+"""Where a legged stack's base state comes from: the Kalman filter, or (debug) the simulator.
+
+`kf`: `estimation.LegKalmanFilter` on what the robot measures (the default, and the only one
+a real A1 can use). `truth`: `TruthEstimator` reads the simulator's state — for debugging a
+controller apart from its estimator, never for claims about the robots.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from safecoop.models.errors import InputError
+
+ESTIMATORS = ("kf", "truth")
+
+
+class TruthEstimator:
+    """Debug only: the backend's true state of `robot`, ignoring the measurement."""
+
+    def __init__(self, backend, robot: int):
+        self.backend, self.robot = backend, robot
+
+    def update(self, measurement, contact: np.ndarray):
+        return self.backend.truth()[self.robot]
+
+
+def make(kind: str, backend, robot: int, dt: float, start_position):
+    """The estimator `kind` ("kf" or "truth") for `robot`, starting at `start_position` [m]."""
+    if kind == "truth":
+        return TruthEstimator(backend, robot)
+    if kind == "kf":
+        from ..estimation import LegKalmanFilter
+        from ..library import A1Terms, load_a1_library
+
+        return LegKalmanFilter(A1Terms(load_a1_library()), dt, np.asarray(start_position, dtype=float))
+    raise InputError("--estimator", None, f"{kind!r} is not allowed: one of {', '.join(ESTIMATORS)}")

@@ -1,0 +1,144 @@
+"""Both A1s on the rod: estimators → planner → pair MPC → two whole-body QPs.
+
+Rates (`loop.Rates`): estimators and WBCs every base tick (1 kHz), the planner at the scenario's
+rate, the interconnected-SRB MPC at 200 Hz. Each planner tick takes the estimated rod mounts
+m_i = p_i + R_i b (p_i the base, b `a1.ROD_MOUNT`), projects them on the
+rod (`planner.project_on_rod`: why, in its docstring) and plans from there, so a push or a
+tracking error is seen by the CBFs — the paper's ISSf setting, in which the robots' tracking
+error is the planner's input disturbance. `open_loop=True` instead integrates the planner's
+own φ (the plan the earlier releases tracked); it is an explicit option, not a fallback.
+
+References: COM_i = (φ_i − b'_xy, z_nom) (b' the mount from the COM, the manifest's), R_des = I (constant heading), v_des = (φ̇_s,i, 0);
+the WBCs take the MPC's forces for their robot and the rod force the MPC planned,
+F_i = (m_i − m_j)λ at the mount, both as a known external force in the dynamics and in the
+COM acceleration target c̈_i = (Σf_i + F_i)/m − g, so the two agree whatever λ is.
+
+One deviation from the paper's MPC weights, measured: with R_λ = 10⁴ the MPC satisfies
+Λ̈ = 0 with the feet instead of the rod (λ is expensive, GRFs are not), so every measured
+wobble of the mounts (6.8 cm above the COMs of trotting trunks) turns into antisymmetric
+GRFs; in MuJoCo that excites the rod-yaw mode until the pair falls (a pure 45° rotation of
+the rod: 1.15 m RMS error and a fall within 6 s). With R_λ = 10⁻² the same run tracks to
+2.5 cm, as does a pair of single-agent MPCs; on the SRB plant both values work.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from safecoop.models import a1
+
+from ..gait import Gait
+from ..library import A1Terms, load_a1_library, load_srb_library
+from ..locomotion import Legs, com_acceleration, horizon_reference
+from ..mpc import MpcWeights, SrbMpc
+from ..planner import Planner, project_on_rod
+from ..srb import SrbParams
+from ..wbc import WbcTargets, WholeBodyController
+
+ROD_MULTIPLIER_WEIGHT = 1e-2  # R_λ for the MuJoCo pair (paper: 1e4; see the module docstring)
+
+
+class PairStack:
+    def __init__(self, planner: Planner, estimators: list, rates, gait: Gait = Gait(),
+                 open_loop: bool = False):
+        srb = load_srb_library()
+        com_in_base = np.array(srb.entry["robot"]["com_in_base"])
+        self._rod_mount = np.array(a1.ROD_MOUNT)  # trunk frame [m]
+        self.mount = self._rod_mount - com_in_base  # from the COM, trunk frame (the SRB model's)
+        self.params = SrbParams.from_library(srb, mount=tuple(self.mount))
+        self.planner, self.estimators = planner, estimators
+        self.every_planner, self.every_mpc = rates.every("planner"), rates.every("mpc")
+        self.planner_period = rates.period("planner")
+        self.mpc = SrbMpc(srb, self.params, 2, dt=rates.period("mpc"),
+                          weights=MpcWeights(multiplier=ROD_MULTIPLIER_WEIGHT))
+        a1_library = load_a1_library()
+        self.terms = [A1Terms(a1_library) for _ in range(2)]
+        self.wbc = [WholeBodyController(t) for t in self.terms]
+        self.legs = [Legs(gait, self.params.nominal_feet) for _ in range(2)]
+        self.gait = gait
+        self.open_loop = open_loop
+        self.rod_length = planner.scenario.rod_length
+        self.phi = planner.scenario.starts.astype(float).copy()  # the planner's input
+        self.u = np.zeros(4)  # its safe velocity [m/s]
+        self.com_height = a1.NOMINAL_HEIGHT + com_in_base[2]
+        self._x_des = np.zeros((self.mpc.N, 24))
+        self._f_des = np.zeros(24)
+        self._lam = 0.0
+        self.states = [None, None]  # the estimates of the last tick
+        self.mounts = np.zeros((2, 3))  # estimated mounts [m]
+        self.wbc_status = ["solved", "solved"]
+        self.mpc_ok = True
+        self.planner_status = "solved"
+        self.torques = [np.zeros(12), np.zeros(12)]
+        self.control_us = 0.0
+
+    def com_reference(self, phi: np.ndarray) -> np.ndarray:
+        ref = np.array([[phi[0], phi[1], 0.0], [phi[2], phi[3], 0.0]]) - self.mount
+        ref[:, 2] = self.com_height
+        return ref
+
+    def _plan(self, k: int) -> None:
+        if self.open_loop:
+            if k:
+                self.phi = self.phi + self.planner_period * self.u
+        else:
+            self.phi = project_on_rod(self.mounts[0], self.mounts[1], self.rod_length)
+        stats = self.planner.stats
+        before = (stats.relaxed, stats.zero_velocity)
+        self.u = self.planner.step(self.phi).copy()
+        self.planner_status = ("solved" if (stats.relaxed, stats.zero_velocity) == before else
+                               "relaxed" if stats.relaxed > before[0] else "zero")
+
+    def step(self, k: int, t: float, measurements) -> list:
+        t0 = time.perf_counter_ns()
+        contact = self.gait.contact(t)
+        self.states = [est.update(m, contact) for est, m in zip(self.estimators, measurements)]
+        T = [terms(s.q, s.v) for terms, s in zip(self.terms, self.states)]
+        com = [Ti.c.copy() for Ti in T]
+        com_vel = [Ti.J_c @ s.v for Ti, s in zip(T, self.states)]
+        for i in range(2):  # from the base (exact), not the COM (it moves with the legs)
+            self.mounts[i] = self.states[i].q[0:3] + T[i].R @ self._rod_mount
+        if k % self.every_planner == 0:
+            self._plan(k)
+        u = self.u
+        v_des = [np.array([u[0], u[1], 0.0]), np.array([u[2], u[3], 0.0])]
+        ref = self.com_reference(self.phi)
+        feet_now = [Ti.p_feet.reshape(4, 3).copy() for Ti in T]
+        contacts_now = []
+        for i in range(2):
+            yaw = float(np.arctan2(T[i].R[1, 0], T[i].R[0, 0]))
+            contacts_now.append(self.legs[i].update(t, feet_now[i], com[i], com_vel[i], v_des[i], yaw,
+                                                    com[i] - ref[i]))
+        if k % self.every_mpc == 0:
+            N, dt = self.mpc.N, self.mpc.dt
+            horizon = [legs.horizon(t, dt, N, f) for legs, f in zip(self.legs, feet_now)]
+            for i in range(2):
+                horizon_reference(self._x_des, i, ref[i], v_des[i], T[i].R, dt)
+            x0 = np.concatenate([np.concatenate([com[i], com_vel[i], np.zeros(3), self.states[i].v[3:6]])
+                                 for i in range(2)])
+            R_op = np.concatenate([Ti.R.ravel(order="F") for Ti in T])
+            sol = self.mpc.solve(x0, R_op, np.hstack([h[0] for h in horizon]),
+                                 np.hstack([h[1] for h in horizon]), self._x_des)
+            self.mpc_ok = sol.ok
+            self._f_des = sol.f
+            self._lam = sol.lam
+        # the rod force the MPC planned, at each robot's mount
+        d = self.mounts[0] - self.mounts[1]
+        rod = [d * self._lam, -d * self._lam]
+        torques = []
+        for i in range(2):
+            f_i = self._f_des[12 * i:12 * i + 12]
+            pos, vel, acc = self.legs[i].swing_targets(t)
+            targets = WbcTargets(c=ref[i], c_dot=v_des[i],
+                                 c_ddot=com_acceleration(f_i, self.params.mass, self.params.gravity, rod[i]),
+                                 R=np.eye(3), omega=np.zeros(3), feet=pos, feet_dot=vel, feet_ddot=acc,
+                                 forces=f_i, external_force=rod[i], external_point=np.array(a1.ROD_MOUNT))
+            result = self.wbc[i].solve(self.states[i].q, self.states[i].v, contacts_now[i], targets,
+                                       evaluated=True)
+            self.wbc_status[i] = result.status
+            torques.append(result.tau)
+        self.torques = torques
+        self.control_us = (time.perf_counter_ns() - t0) / 1e3
+        return torques

@@ -1,0 +1,83 @@
+"""One A1 following a velocity command: estimator → single-agent MPC → whole-body QP.
+
+The planner is bypassed: a body-frame command (v_x, v_y, ω_z) is integrated into the
+reference at the base rate, p_ref ← p_ref + Δt R_z(ψ_ref)(v_x, v_y), ψ_ref ← ψ_ref + Δt ω_z, at
+the nominal trunk height (paper Sec. V); the MPC (every `rates.every("mpc")` ticks) tracks it,
+the whole-body QP (every tick) turns its forces into torques. The state comes from the
+estimator (`stacks.estimators`), never from the simulator.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from safecoop.models import a1
+
+from ..gait import Gait
+from ..library import A1Terms, load_a1_library, load_srb_library
+from ..locomotion import Legs, com_acceleration, horizon_reference
+from ..mpc import SrbMpc
+from ..srb import SrbParams, rot_z
+from ..wbc import WbcTargets, WholeBodyController
+
+
+@dataclass(frozen=True)
+class Command:
+    vx: float = 0.0  # [m/s], body frame
+    vy: float = 0.0
+    wz: float = 0.0  # [rad/s]
+
+
+class SingleRobotStack:
+    def __init__(self, estimator, rates, gait: Gait = Gait(), command=lambda t: Command()):
+        srb = load_srb_library()
+        self.params = SrbParams.from_library(srb)
+        self.every_mpc = rates.every("mpc")
+        self.mpc = SrbMpc(srb, self.params, 1, dt=rates.period("mpc"))
+        self.terms = A1Terms(load_a1_library())
+        self.wbc = WholeBodyController(self.terms)
+        self.legs = Legs(gait, self.params.nominal_feet)
+        self.gait, self.dt = gait, rates.dt
+        self.estimator = estimator
+        self.command = command  # t → Command
+        self.com_height = a1.NOMINAL_HEIGHT + srb.entry["robot"]["com_in_base"][2]
+        self._ref = None
+        self._f_des = np.zeros(12)
+        self._x_des = np.zeros((self.mpc.N, 12))
+        self.state = None  # the estimate of the last tick
+        self.last = None  # the last WBC result
+        self.control_us = 0.0
+
+    def step(self, k: int, t: float, measurements) -> list:
+        t0 = time.perf_counter_ns()
+        cmd = self.command(t)
+        self.state = self.estimator.update(measurements[0], self.gait.contact(t))
+        q, v = self.state.q, self.state.v
+        T = self.terms(q, v)
+        com, com_vel = T.c.copy(), T.J_c @ v
+        R = T.R.copy()
+        yaw = float(np.arctan2(R[1, 0], R[0, 0]))
+        if self._ref is None:
+            self._ref = {"p": np.array([com[0], com[1], self.com_height]), "yaw": 0.0}
+        ref = self._ref
+        v_ref = rot_z(ref["yaw"]) @ np.array([cmd.vx, cmd.vy, 0.0])
+        feet_now = T.p_feet.reshape(4, 3).copy()
+        contact = self.legs.update(t, feet_now, com, com_vel, v_ref, yaw, com - ref["p"])
+        if k % self.every_mpc == 0:
+            feet, contacts = self.legs.horizon(t, self.mpc.dt, self.mpc.N, feet_now)
+            horizon_reference(self._x_des, 0, ref["p"], v_ref, R, self.mpc.dt, ref["yaw"], cmd.wz)
+            x0 = np.concatenate([com, com_vel, np.zeros(3), v[3:6]])
+            self._f_des = self.mpc.solve(x0, R.ravel(order="F"), feet, contacts, self._x_des).f
+        ref["p"] = ref["p"] + self.dt * v_ref  # the reference moves at the base rate
+        ref["yaw"] += self.dt * cmd.wz
+        pos, vel, acc = self.legs.swing_targets(t)
+        targets = WbcTargets(c=ref["p"].copy(), c_dot=v_ref,
+                             c_ddot=com_acceleration(self._f_des, self.params.mass, self.params.gravity),
+                             R=rot_z(ref["yaw"]), omega=np.array([0.0, 0.0, cmd.wz]), feet=pos,
+                             feet_dot=vel, feet_ddot=acc, forces=self._f_des)
+        self.last = self.wbc.solve(q, v, contact, targets, evaluated=True)
+        self.control_us = (time.perf_counter_ns() - t0) / 1e3
+        return [self.last.tau]
