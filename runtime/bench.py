@@ -24,6 +24,7 @@ import time
 import numpy as np
 
 from safecoop.models import scenario as scenarios
+from safecoop.models.world import GROUND_FRICTION
 
 from . import simulate
 from .planner import Planner
@@ -159,7 +160,7 @@ def mpc(ticks: int = 1000, scenario_name: str = "paper-4") -> dict:
     import qpsolvers
     import scipy.sparse as sp
 
-    from . import layered
+    from . import layered, loop
     from .library import load_srb_library
     from .mpc import SrbMpc
     from .srb import SrbParams
@@ -168,13 +169,13 @@ def mpc(ticks: int = 1000, scenario_name: str = "paper-4") -> dict:
         raise ValueError("ticks must be ≥ 500")
     s = scenarios.load(scenario_name)
     recorded: list = []
-    layered.run(s, duration=(ticks - 1) * s.planner.dt, record=recorded)
+    layered.run(s, duration=(ticks - 1) / loop.MPC_RATE_HZ, record=recorded)
     try:
         import qpSWIFT_sparse_bindings as qpswift  # GPL, optional: benchmark only
     except ImportError:
         qpswift = None
     srb = load_srb_library()
-    replay = SrbMpc(srb, SrbParams.from_library(srb), 2, dt=s.planner.dt, mu=layered.FRICTION)
+    replay = SrbMpc(srb, SrbParams.from_library(srb), 2, dt=1.0 / loop.MPC_RATE_HZ, mu=GROUND_FRICTION)
     clock = time.perf_counter_ns
     t_ours, t_osqp, t_swift = [], [], []
     diff = {"osqp": [], "qpswift": []}
@@ -270,24 +271,29 @@ def wbc(ticks: int = 3000) -> dict:
 
     if ticks < 2000:
         raise ValueError("ticks must be ≥ 2000")
-    # record a trot at 0.3 m/s (after 0.5 s settling) from the live loop
-    backend_log: list = []
+    # record a trot at 0.3 m/s (after 0.5 s settling) from the live loop (the one loop, truth
+    # as the estimator so the recorded ticks are the controller's, not the filter's)
+    from . import loop
     from .backends import mujoco_scene
     from .backends.mujoco_backend import MujocoBackend, standing_state
+    from .stacks.estimators import TruthEstimator
+    from .stacks.single import SingleRobotStack
 
-    backend = MujocoBackend.from_scene(mujoco_scene.SceneSpec(bases=((0.0, 0.0, 0.27),)))
-    backend.set_state([standing_state(height=0.27)])
-    controller = walk.SingleRobotController(walk.Gait(), backend.dt)
+    backend = MujocoBackend.from_scene(mujoco_scene.SceneSpec(bases=((0.0, 0.0, a1_data.START_HEIGHT),)))
+    backend.set_state([standing_state()])
+    rates = loop.Rates(loop.BASE_RATE_HZ, mpc_hz=loop.MPC_RATE_HZ, record_hz=loop.BASE_RATE_HZ)
     settle = 500
-    wall = time.perf_counter()
-    for k in range(settle + ticks):
-        state = backend.read()[0]
-        cmd = walk.Command(vx=0.3) if k >= settle else walk.Command()
-        tau = controller.step(k * backend.dt, state.q, state.v, cmd)
-        backend.write([tau])
-        backend.step()
+    controller = SingleRobotStack(TruthEstimator(backend, 0), rates,
+                                  command=lambda t: walk.Command(vx=0.3) if t >= settle * rates.dt else walk.Command())
+    backend_log: list = []
+
+    def sample(k, t, y):
         if k >= settle:
-            backend_log.append((state.q.copy(), state.v.copy(), *controller.last_inputs))
+            backend_log.append((controller.state.q.copy(), controller.state.v.copy(), *controller.last_inputs))
+        return {}
+
+    wall = time.perf_counter()
+    loop.run(backend, controller, rates, (settle + ticks) * rates.dt, loop.Recorder(sample))
     loop_wall = time.perf_counter() - wall
     real_time_factor = (settle + ticks) * backend.dt / loop_wall
 

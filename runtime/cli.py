@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 from pathlib import Path
 
@@ -100,41 +101,64 @@ def cmd_build(args) -> int:
     return 0
 
 
-def cmd_plan(args) -> int:
-    from . import outputs
+def _pushes(args, n_robots: int = 2) -> tuple:
+    from .loop import Push
 
+    return tuple(Push.parse(text, n_robots) for text in (args.push or []))
+
+
+def cmd_plan(args) -> int:
     layers = [layer.strip() for layer in args.layers.split(",")]
     if layers not in (["planner"], ["planner", "mpc"], ["planner", "mpc", "wbc"]):
         raise InputError("--layers", None,
                          f"{args.layers!r} is not allowed: planner, planner,mpc or planner,mpc,wbc")
+    if (args.push or args.video) and "wbc" not in layers:
+        raise InputError("--push" if args.push else "--video", None,
+                         "needs the robots: use --layers planner,mpc,wbc")
+    pushes = _pushes(args)
+    if args.video:
+        from . import video
+
+        video.prepare_offscreen()  # before MuJoCo is imported
+    from . import outputs
+
     s = _load_scenario(args)
     out = _prepare_out(Path(args.out), args.force)
-    summary = outputs.plan(s, out, duration=args.duration, noise_db=args.noise_db, seed=args.seed)
-    print(outputs.one_line(summary))
-    written = "summary.json, trajectory.csv, trajectory.png, rod_length.png"
-    if "mpc" in layers:
-        summary["mpc"] = outputs.plan_layered(s, out, args.duration, progress=_progress_bar)
-        print("", file=sys.stderr)
-        print(f"  mpc: {outputs.one_line_mpc(summary['mpc'])}")
-        written += ", mpc.csv, com_tracking.png, grf.png, lambda.png"
-    if "wbc" in layers:
-        summary["mujoco"] = outputs.plan_mujoco(s, out, args.duration, progress=_progress_bar)
-        print("", file=sys.stderr)
-        print(f"  mujoco: {outputs.one_line_mujoco(summary['mujoco'])}")
-        written += ", mujoco_pair.png"
-    if len(layers) > 1:  # the lower layers' sections join the planner's summary
-        (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    print(f"wrote {out}/{written}")
+    if layers == ["planner"]:
+        summary = outputs.plan(s, out, duration=args.duration, noise_db=args.noise_db, seed=args.seed)
+        print(outputs.one_line(summary))
+        written = ["summary.json", "trajectory.csv", "trajectory.png", "rod_length.png"]
+    elif layers == ["planner", "mpc"]:
+        summary = {"scenario": s.name, "layers": "planner,mpc",
+                   "mpc": outputs.plan_layered(s, out, args.duration, progress=_progress_bar("planner,mpc"))}
+        print(f"{s.name} mpc: {outputs.one_line_mpc(summary['mpc'])}")
+        written = ["summary.json", "mpc.csv", "com_tracking.png", "grf.png", "lambda.png"]
+    else:
+        summary = {"scenario": s.name, "layers": "planner,mpc,wbc",
+                   "mujoco": outputs.plan_mujoco(s, out, args.duration, progress=_progress_bar("MuJoCo pair"),
+                                                 estimator=args.estimator, pushes=pushes,
+                                                 open_loop=args.open_loop_planner, video=args.video)}
+        print(f"{s.name} mujoco: {outputs.one_line_mujoco(summary['mujoco'])}")
+        written = ["summary.json", *summary["mujoco"]["files"]]
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(f"wrote {out}/{', '.join(written)}")
     return 0
 
 
 def cmd_reproduce(args) -> int:
+    from . import video
+
+    try:
+        video.prepare_offscreen()  # snapshots if a GL provider is there
+    except SafecoopError as exc:
+        print(f"safecoop: note: {exc}; reproduce continues without snapshots", file=sys.stderr)
     from . import outputs
 
     out = _prepare_out(Path(args.out), args.force)
     outputs.reproduce(out, duration=args.duration, seed=args.seed, log=print)
     print(f"wrote {out}/summary.md, summary.json, fig8_trajectories.png, fig9_rod_length.png, "
-          "rod_length_paper_vs_sampled.png, mpc_com_tracking.png, mujoco_pair.png")
+          "rod_length_paper_vs_sampled.png, mpc_com_tracking.png, fig10_trajectories.png, "
+          "fig11_velocities.png, fig12_cbf.png, fig7_snapshots.png, paper-N_mujoco.csv")
     return 0
 
 
@@ -142,17 +166,18 @@ WALK_LIMITS = {"vx": 0.6, "vy": 0.4, "wz": 1.0}  # commands the controller is te
 
 
 def cmd_walk(args) -> int:
-    import os
-
     for name, limit in WALK_LIMITS.items():
         value = getattr(args, name)
         if abs(value) > limit:
             raise InputError(f"--{name}", None, f"{value} is not allowed: |{name}| ≤ {limit}")
+    pushes = _pushes(args, n_robots=1)
     if args.viewer and not os.environ.get("DISPLAY"):
         raise SafecoopError("--viewer needs a display and DISPLAY is not set; "
-                            "use --video for an offscreen GIF instead")
-    if args.video and not os.environ.get("DISPLAY"):
-        os.environ.setdefault("MUJOCO_GL", "osmesa")  # read when MuJoCo is first imported
+                            "use --video for an offscreen MP4 instead")
+    if args.video:
+        from . import video
+
+        video.prepare_offscreen()  # before MuJoCo is imported
     from . import plots, walk
 
     out = _prepare_out(Path(args.out), args.force)
@@ -162,30 +187,45 @@ def cmd_walk(args) -> int:
 
         open_viewer = mujoco.viewer.launch_passive
     fps = 25.0
-    log = walk.run(walk.Command(args.vx, args.vy, args.wz), args.duration, progress=_progress_bar,
-                   record_every=int(1000 / fps) if args.video else 0, open_viewer=open_viewer)
-    print("", file=sys.stderr)
+    log = walk.run(walk.Command(args.vx, args.vy, args.wz), args.duration, pushes=pushes,
+                   progress=_progress_bar("walk"), record_every=int(1000 / fps) if args.video else 0,
+                   open_viewer=open_viewer, estimator=args.estimator)
     summary = walk.summary(log)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     walk.write_csv(out / "walk.csv", log)
     written = ["summary.json", "walk.csv", *plots.save_walk(out, log)]
     e = summary["velocity_rms_error_m_per_s"]
+    est = summary["estimator_error"]
     print(f"walk: RMS velocity error vx {e['vx']:.3f} vy {e['vy']:.3f} m/s, yaw rate "
           f"{summary['yaw_rate_rms_error_rad_per_s']:.3f} rad/s; fell={summary['fell']}; WBC "
           f"{100 * summary['wbc_success_rate']:.2f} % solved; |τ| ≤ {summary['torque_max_N_m']:.1f} N m; "
+          f"estimator ({summary['estimator']}): velocity RMS {max(est['velocity_rms_m_per_s']):.3f} m/s, "
+          f"drift {est['horizontal_drift_m']:.3f} m, height max {100 * est['height_max_m']:.2f} cm; "
           f"real-time factor {summary['real_time_factor']:.2f}")
     if args.video:
         from . import video
 
-        video.render_gif(log.model, log.qpos, out / "walk.gif", fps)
-        written.append("walk.gif")
+        path = video.write_video(log.model, log.qpos, out / "walk.mp4", fps)
+        written.append(path.name)
     print(f"wrote {out}/{', '.join(written)}")
     return 0
 
 
-def _progress_bar(k: int, n: int) -> None:
-    done = int(30 * k / max(n, 1))
-    print(f"\r  [{'#' * done}{'.' * (30 - done)}] {100 * k // max(n, 1):3d} %", end="", file=sys.stderr, flush=True)
+def _progress_bar(label: str):
+    """A tqdm bar over simulated ticks (on stderr); call as progress(k, n)."""
+    from tqdm import tqdm
+
+    state = {"bar": None}
+
+    def update(k: int, n: int) -> None:
+        if state["bar"] is None:
+            state["bar"] = tqdm(total=n, desc=label, unit="tick", unit_scale=True, leave=False,
+                                file=sys.stderr, mininterval=0.5)
+        bar = state["bar"]
+        bar.update(k - bar.n)
+        if k >= n:
+            bar.close()
+    return update
 
 
 def cmd_bench(args) -> int:
@@ -214,6 +254,15 @@ def cmd_scenarios(args) -> int:
     return 0
 
 
+def _robot_options(p, video: bool = True) -> None:
+    p.add_argument("--estimator", choices=["kf", "truth"], default="kf",
+                   help="base state: kf (Kalman filter on IMU + leg kinematics, default) or truth (debug)")
+    p.add_argument("--push", action="append", metavar="AGENT,T,DURATION,FX,FY",
+                   help="world-frame force [N] on that trunk from T for DURATION [s] (repeatable)")
+    if video:
+        p.add_argument("--video", action="store_true", help="render pair.mp4 and snapshots.png offscreen")
+
+
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="safecoop", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -237,7 +286,10 @@ def parser() -> argparse.ArgumentParser:
     pl.add_argument("--solver", default=None, help="piqp (default) or any qpsolvers backend")
     pl.add_argument("--layers", default="planner",
                     help="planner (default); planner,mpc (MPC on the nonlinear SRB plant, mpc.csv); "
-                         "planner,mpc,wbc (also both A1s on the rod in MuJoCo, mujoco_pair.png)")
+                         "planner,mpc,wbc (both A1s on the rod in MuJoCo, mujoco.csv, Fig. 10-12)")
+    _robot_options(pl)
+    pl.add_argument("--open-loop-planner", action="store_true",
+                    help="the planner integrates its own plan instead of reading the robots (MuJoCo runs)")
     pl.add_argument("--force", action="store_true", help="write into a non-empty foreign --out")
     pl.set_defaults(fn=cmd_plan)
 
@@ -265,7 +317,8 @@ def parser() -> argparse.ArgumentParser:
     w.add_argument("--duration", type=_positive("--duration"), default=10.0, help="seconds after 0.5 s settling")
     w.add_argument("--out", required=True)
     w.add_argument("--viewer", action="store_true", help="open MuJoCo's viewer (needs a display)")
-    w.add_argument("--video", action="store_true", help="render walk.gif offscreen (MUJOCO_GL=osmesa)")
+    w.add_argument("--video", action="store_true", help="render walk.mp4 offscreen (MUJOCO_GL=osmesa)")
+    _robot_options(w, video=False)
     w.add_argument("--force", action="store_true")
     w.set_defaults(fn=cmd_walk)
 

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from safecoop.models import scenario as scenarios
+from safecoop.models.errors import SafecoopError
 
 from . import plots, simulate
 
@@ -70,13 +71,33 @@ def plan_layered(s: scenarios.Scenario, out: Path, duration: float, progress=Non
     return layered.summary(run)
 
 
-def plan_mujoco(s: scenarios.Scenario, out: Path, duration: float, progress=None) -> dict:
-    """Both A1s on the rod in MuJoCo under all three layers: mujoco_pair.png."""
+VIDEO_FPS = 25.0  # [frames/s]
+
+
+def plan_mujoco(s: scenarios.Scenario, out: Path, duration: float, progress=None, estimator: str = "kf",
+                pushes: tuple = (), open_loop: bool = False, video: bool = False, prefix: str = "") -> dict:
+    """Both A1s on the rod in MuJoCo under all three layers, one run: mujoco.csv, Fig. 10/11/12,
+    and with `video` pair.mp4 and snapshots.png; returns the summary's `mujoco` section."""
     from . import cooperative
 
-    run = cooperative.run(s, duration, progress=progress)
-    plots.save_cooperative(out, run, s)
-    return cooperative.summary(run, s)
+    every = int(round(1000 / VIDEO_FPS)) if video else 0
+    log = cooperative.run(s, duration, progress=progress, estimator=estimator, pushes=pushes,
+                          open_loop=open_loop, record_every=every)
+    cooperative.write_csv(out / f"{prefix}mujoco.csv", log, s)
+    written = [f"{prefix}mujoco.csv", *plots.save_mujoco_figures(out, log, s, prefix)]
+    if video:
+        from . import video as vid
+
+        path = vid.write_video(log.model, log.qpos, out / f"{prefix}pair.mp4", VIDEO_FPS, pair=True)
+        picks = np.linspace(0, len(log.qpos) - 1, 5).astype(int)
+        vid.save_snapshots(log.model, [log.qpos[k] for k in picks], [k / VIDEO_FPS for k in picks],
+                           out / f"{prefix}snapshots.png", f"{s.name}: both A1s in MuJoCo")
+        written += [path.name, f"{prefix}snapshots.png"]
+    summary = cooperative.summary(log, s)
+    summary["pushes"] = [{"agent": p.robot + 1, "t_s": p.start, "duration_s": p.duration,
+                          "force_N": list(p.force[:2])} for p in pushes]
+    summary["files"] = written
+    return summary
 
 
 def one_line_mpc(m: dict) -> str:
@@ -87,10 +108,13 @@ def one_line_mpc(m: dict) -> str:
 
 
 def one_line_mujoco(m: dict) -> str:
-    return (f"reached_goal={m['reached_goal']} goal_error={m['goal_error_m']:.3f} m COM RMS="
-            f"{100 * m['com_tracking_rms_m']:.2f} cm fell={m['fell']} WBC "
-            f"{100 * m['wbc_success_rate']:.2f} % solved, min h agent {m['min_agent_h_actual']:.3f} m, "
-            f"real-time factor {m['real_time_factor']:.2f}")
+    e = m["estimator_error"]
+    return (f"reached_goal={m['reached_goal']} goal_error={m['goal_error_m']:.3f} m fell={m['fell']} "
+            f"clear_by_truth={m['clear_by_truth']} (min h agent/rod {m['truth_min_agent_h_m']:.3f}/"
+            f"{m['truth_min_whole_rod_h_m']:.3f} m) velocity RMS {m['velocity_tracking_rms_m_per_s']:.3f} m/s "
+            f"estimator({m['estimator']}) max {100 * e['position_max_m']:.1f} cm; planner relaxed "
+            f"{m['planner_relaxed_ticks']}/{m['planner_ticks']}; WBC {100 * m['wbc_success_rate']:.2f} % "
+            f"solved; real-time factor {m['real_time_factor']:.2f}")
 
 
 def one_line(summary: dict) -> str:
@@ -131,7 +155,7 @@ def reproduce(out: Path, duration: float, seed: int, log=print) -> dict:
                          ("sampled-data rows", runs[f"{n}/safecoop/noise-free"])], n)
                        for n in PAPER_SCENARIOS], plots.draw_rod_length)
     layered_results = _reproduce_layered(out, duration=min(duration, 60.0), log=log)
-    mujoco_results = _reproduce_mujoco(out, duration=min(duration, 45.0), log=log)
+    mujoco_results = _reproduce_mujoco(out, duration=min(duration, 60.0), log=log)
     everything = {**results, **layered_results, **mujoco_results}
     (out / "summary.json").write_text(json.dumps(everything, indent=2) + "\n")
     (out / "summary.md").write_text(_markdown(results) + _markdown_layered(layered_results)
@@ -139,23 +163,45 @@ def reproduce(out: Path, duration: float, seed: int, log=print) -> dict:
     return everything
 
 
-def _reproduce_mujoco(out: Path, duration: float, log, name: str = "paper-4") -> dict:
-    """Both A1s on the rod in MuJoCo, all three layers, on the 4-obstacle scenario."""
-    m = plan_mujoco(scenarios.load(name), out, duration)
-    log(f"[mujoco] {name}: {one_line_mujoco(m)}")
-    return {f"{name}/mujoco": m}
+def _reproduce_mujoco(out: Path, duration: float, log, progress=None) -> dict:
+    """Paper Sec. V-B: both A1s in MuJoCo on paper-2/3/4 (Fig. 10/11/12, snapshots of paper-4)."""
+    from . import cooperative
+
+    results, runs = {}, []
+    for name in PAPER_SCENARIOS:
+        s = scenarios.load(name)
+        run = cooperative.run(s, duration, progress=progress, record_every=int(1000 / VIDEO_FPS))
+        m = cooperative.summary(run, s)
+        cooperative.write_csv(out / f"{name}_mujoco.csv", run, s)
+        results[f"{name}/mujoco"] = m
+        runs.append((name, run, s))
+        log(f"[mujoco] {name}: {one_line_mujoco(m)}")
+    plots.save_mujoco_panels(out, runs)
+    try:
+        from . import video
+
+        name, run, s = runs[-1]
+        picks = np.linspace(0, len(run.qpos) - 1, 5).astype(int)
+        video.save_snapshots(run.model, [run.qpos[k] for k in picks], [k / VIDEO_FPS for k in picks],
+                             out / "fig7_snapshots.png", f"{name}: both A1s in MuJoCo")
+    except SafecoopError as exc:  # figures without a GL provider; say so, do not fail the rest
+        log(f"[mujoco] no snapshots: {exc}")
+    return results
 
 
 def _markdown_mujoco(results: dict) -> str:
-    lines = ["", "## Both A1s on the rod in MuJoCo: planner + pair MPC + two whole-body QPs (Sec. IV)", "",
-             "| run | goal | goal error [m] | COM RMS / max [cm] | fell | rod residual max [m] | "
-             "min h agent [m] | WBC solved | real-time factor |", "|---|---|---|---|---|---|---|---|---|"]
+    lines = ["", "## Both A1s on the rod in MuJoCo: estimators + planner + pair MPC + two WBCs (Sec. V-B)", "",
+             "Every clearance is computed from the simulator's true rod mounts; the controllers see "
+             "only the Kalman filters' estimates.", "",
+             "| run | goal | goal error [m] | fell | min h agent / whole rod [m] | velocity RMS [m/s] | "
+             "estimator max error [cm] | planner relaxed ticks | WBC solved | real-time factor |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for key, m in results.items():
         lines.append(
             f"| {key} | {'yes' if m['reached_goal'] else 'no'} | {m['goal_error_m']:.3f} | "
-            f"{100 * m['com_tracking_rms_m']:.2f} / {100 * m['com_tracking_max_m']:.2f} | "
-            f"{'yes' if m['fell'] else 'no'} | {m['rod_connect_error_max_m']:.1e} | {m['min_agent_h_actual']:.3f} | "
-            f"{100 * m['wbc_success_rate']:.2f} % | {m['real_time_factor']:.2f} |")
+            f"{'yes' if m['fell'] else 'no'} | {m['truth_min_agent_h_m']:.3f} / {m['truth_min_whole_rod_h_m']:.3f} | "
+            f"{m['velocity_tracking_rms_m_per_s']:.3f} | {100 * m['estimator_error']['position_max_m']:.1f} | "
+            f"{m['planner_relaxed_ticks']} | {100 * m['wbc_success_rate']:.2f} % | {m['real_time_factor']:.2f} |")
     return "\n".join(lines) + "\n"
 
 

@@ -193,24 +193,94 @@ def save_walk(out: Path, log) -> list[str]:
     return ["velocity.png", "torques.png", "contacts.png"]
 
 
-def save_cooperative(out: Path, log, scenario) -> list[str]:
-    """Planned mounts (dashed) and the robots' actual mounts in MuJoCo, rod every 2 s; errors."""
+def draw_fig10(ax, log, scenario, title: str | None = None) -> None:
+    """Fig. 10: the robots' true rod mounts in MuJoCo, the rod every ROD_EVERY_S."""
     a = log.arrays()
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    draw_map(axes[0], scenario, a["t"], a["mounts"][:, :, :2], a["planned"].reshape(-1, 2, 2),
-             "robot (MuJoCo)", "rod mounts")
-    axes[0].legend(fontsize=7)
-    ax = axes[1]
-    err = np.linalg.norm(a["com"] - a["com_ref"], axis=2)
-    for i in range(2):
-        ax.plot(a["t"], 100 * err[:, i], lw=0.8, label=f"robot {i + 1} |COM − planned|")
-    ax.plot(a["t"], 100 * a["rod_error"], lw=0.8, label="rod connect residual")
-    ax.set_xlabel("t [s]")
-    ax.set_ylabel("[cm]")
+    draw_map(ax, scenario, a["t"], a["mounts"][:, :, :2], None, "robot", title)
+    ax.plot(*scenario.goals[0:2], "x", color=COLORS[0])
+    ax.plot(*scenario.goals[2:4], "x", color=COLORS[1])
+
+
+def draw_fig11(axes, log) -> None:
+    """Fig. 11: the planner's safe velocities and the robots' actual mount velocities."""
+    a = log.arrays()
+    labels = ("ẋ₁", "ẏ₁", "ẋ₂", "ẏ₂")
+    actual = a["mount_velocity"][:, :, :2].reshape(len(a["t"]), 4)
+    for j, ax in enumerate(axes):
+        ax.plot(a["t"], actual[:, j], lw=0.6, color="0.5", label="actual (MuJoCo)")
+        ax.plot(a["t"], a["u"][:, j], lw=1.2, color=COLORS[j // 2], label="safe optimal (planner)")
+        ax.set_ylabel(f"{labels[j]} [m/s]")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7, ncol=2)
+    axes[-1].set_xlabel("t [s]")
+
+
+def draw_fig12(axes, log, scenario) -> None:
+    """Fig. 12: h per agent per obstacle over time (true mounts) and the whole rod's; h < 0 red."""
+    a = log.arrays()
+    t = a["t"]
+    hp = a["h_points"]
+    for i, ax in enumerate(axes[:2]):
+        for k in range(hp.shape[1]):
+            ax.plot(t, hp[:, k, i], lw=1, label=f"obstacle {k + 1}")
+        ax.set_ylabel(f"h, agent {i + 1} [m]")
+    axes[2].plot(t, a["h_rod"], lw=1)
+    axes[2].set_ylabel("h, whole rod [m]")
+    for ax in axes:
+        lo = min(-0.05, ax.get_ylim()[0])
+        ax.axhspan(lo, 0.0, color="red", alpha=0.15, lw=0)
+        ax.set_ylim(lo, None)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=6, ncol=4)
+    axes[-1].set_xlabel("t [s]")
+
+
+def save_mujoco_figures(out: Path, log, scenario, prefix: str = "") -> list[str]:
+    """fig10_trajectories.png, fig11_velocities.png, fig12_cbf.png of one MuJoCo pair run."""
+    names = [f"{prefix}fig10_trajectories.png", f"{prefix}fig11_velocities.png", f"{prefix}fig12_cbf.png"]
+    fig, ax = plt.subplots(figsize=(7, 4))
+    draw_fig10(ax, log, scenario, f"{scenario.name}: both A1s in MuJoCo (true mounts)")
     ax.legend(fontsize=7)
-    ax.grid(alpha=0.3)
-    fig.suptitle(f"{scenario.name}: planner + pair MPC + two whole-body QPs in MuJoCo")
     fig.tight_layout()
-    fig.savefig(out / "mujoco_pair.png", dpi=120)
+    fig.savefig(out / names[0], dpi=120)
     plt.close(fig)
-    return ["mujoco_pair.png"]
+    fig, axes = plt.subplots(4, 1, figsize=(9, 7), sharex=True)
+    draw_fig11(axes, log)
+    fig.suptitle(f"{scenario.name}: safe optimal vs actual velocities")
+    fig.tight_layout()
+    fig.savefig(out / names[1], dpi=120)
+    plt.close(fig)
+    fig, axes = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
+    draw_fig12(axes, log, scenario)
+    fig.suptitle(f"{scenario.name}: obstacle CBFs of the true mounts (red: unsafe)")
+    fig.tight_layout()
+    fig.savefig(out / names[2], dpi=120)
+    plt.close(fig)
+    return names
+
+
+def save_mujoco_panels(out: Path, runs: list) -> list[str]:
+    """The paper's Fig. 10 / 11 / 12 for several scenarios side by side: runs = [(name, log, scenario)]."""
+    n = len(runs)
+    fig, axes = plt.subplots(1, n, figsize=(5 * n, 3.6))
+    for ax, (name, log, s) in zip(np.atleast_1d(axes), runs):
+        draw_fig10(ax, log, s, name)
+    np.atleast_1d(axes)[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "fig10_trajectories.png", dpi=120)
+    plt.close(fig)
+    fig, axes = plt.subplots(4, n, figsize=(5 * n, 7), sharex="col", squeeze=False)
+    for c, (name, log, s) in enumerate(runs):
+        draw_fig11(axes[:, c], log)
+        axes[0, c].set_title(name)
+    fig.tight_layout()
+    fig.savefig(out / "fig11_velocities.png", dpi=120)
+    plt.close(fig)
+    fig, axes = plt.subplots(3, n, figsize=(5 * n, 7), sharex="col", squeeze=False)
+    for c, (name, log, s) in enumerate(runs):
+        draw_fig12(axes[:, c], log, s)
+        axes[0, c].set_title(name)
+    fig.tight_layout()
+    fig.savefig(out / "fig12_cbf.png", dpi=120)
+    plt.close(fig)
+    return ["fig10_trajectories.png", "fig11_velocities.png", "fig12_cbf.png"]

@@ -78,6 +78,7 @@ class SingleRobotStack:
                              c_ddot=com_acceleration(self._f_des, self.params.mass, self.params.gravity),
                              R=rot_z(ref["yaw"]), omega=np.array([0.0, 0.0, cmd.wz]), feet=pos,
                              feet_dot=vel, feet_ddot=acc, forces=self._f_des)
+        self.last_inputs = (contact, targets)  # for replay benchmarks
         self.last = self.wbc.solve(q, v, contact, targets, evaluated=True)
         self.control_us = (time.perf_counter_ns() - t0) / 1e3
         return [self.last.tau]
