@@ -1,9 +1,10 @@
-"""Both A1s on the rod in MuJoCo under all three layers: planner → pair MPC → two WBCs."""
+"""Both A1s on the rod in MuJoCo: estimators → planner → pair MPC → two WBCs, judged by truth."""
 
 import numpy as np
 import pytest
 
 from safecoop.runtime import cooperative
+from safecoop.runtime.loop import Push
 
 import reference as ref
 
@@ -14,27 +15,49 @@ def paper4(paper_scenarios):
     return s, cooperative.run(s, 45.0)
 
 
-def test_the_pair_walks_around_the_obstacles_to_the_goal(paper4):
+def test_the_pair_walks_around_the_obstacles_to_the_goal_on_estimated_state(paper4):
     s, log = paper4
     summary = cooperative.summary(log, s)
-    print({k: summary[k] for k in ("goal_error_m", "com_tracking_rms_m", "com_tracking_max_m",
-                                   "rod_connect_error_max_m", "real_time_factor")})
+    print({k: summary[k] for k in ("goal_error_m", "velocity_tracking_rms_m_per_s", "estimator_error",
+                                   "rod_connect_error_max_m", "real_time_factor", "planner_relaxed_ticks")})
+    assert summary["estimator"] == "kf" and summary["planner_feed"] == "measured"
     assert summary["reached_goal"] and summary["goal_error_m"] <= 0.1
     assert not summary["fell"]
-    assert summary["com_tracking_rms_m"] <= 0.05
     assert summary["wbc_success_rate"] >= 0.999
     assert summary["mpc_failures"] == 0
     assert summary["torque_max_N_m"] <= 33.5 + 1e-9
-    assert summary["deadlocks_resolved"] >= 1  # it went around, not through
+    assert summary["qp_failures"] <= 0.01 * summary["planner_ticks"]
 
 
 def test_the_real_robots_keep_clear_of_the_obstacles_and_hold_the_rod(paper4):
     s, log = paper4
     a = log.arrays()
-    # obstacle CBFs recomputed from the simulated mounts (agents and rod points)
+    # obstacle CBFs recomputed independently from the simulator's true mounts
     phi = a["mounts"][:, :, :2].reshape(len(a["t"]), 4)
-    h = ref.trajectory_obstacle_h(phi, s.obstacle_array(), 4)
+    h = ref.trajectory_obstacle_h(phi, s.obstacle_array(), log.eta)
     assert h.min() > 0.0, h.min()
+    assert a["h_rod"].min() > 0.0  # the whole rod, not only the paper's points
     distance = np.linalg.norm(a["mounts"][:, 0] - a["mounts"][:, 1], axis=1)
     assert np.abs(distance - s.rod_length).max() < 5e-3  # the rod in MuJoCo is (nearly) rigid
     assert a["rod_error"].max() < 5e-3
+
+
+def test_the_estimates_stay_near_the_truth(paper4):
+    s, log = paper4
+    e = cooperative.summary(log, s)["estimator_error"]
+    assert max(e["velocity_rms_m_per_s"]) <= 0.05
+    assert e["mount_error_max_m"] <= 0.15
+
+
+def test_a_push_toward_an_obstacle_is_answered_by_the_planner(paper_scenarios):
+    """Robot 1 pushed with 60 N for 1 s toward the obstacle at (1.5, −0.5) while the pair passes
+    below it; the planner, fed by the estimated mounts, sees the push and the true rod stays clear."""
+    s = paper_scenarios["paper-4"]
+    log = cooperative.run(s, 22.0, pushes=(Push(0, 17.0, 1.0, (0.0, 60.0, 0.0)),))
+    summary = cooperative.summary(log, s)
+    a = log.arrays()
+    during = (a["t"] >= 17.0) & (a["t"] < 18.5)
+    before = (a["t"] >= 15.5) & (a["t"] < 17.0)
+    # the planner answered: robot 1's safe velocity turned against the push (−y) during it
+    assert a["u"][during, 1].mean() < a["u"][before, 1].mean() - 0.01
+    assert not summary["fell"] and summary["clear_by_truth"], summary

@@ -47,7 +47,7 @@ def test_state_conversion_round_trips_and_agrees_with_pinocchio(rng):
     for _ in range(20):
         state = _random_state(rng)
         backend.set_state([state])
-        back = backend.read()[0]
+        back = backend.truth()[0]
         np.testing.assert_allclose(back.q, state.q, atol=1e-12)
         np.testing.assert_allclose(back.v, state.v, atol=1e-12)
         # the same (q, v) means the same feet and foot velocities in both libraries
@@ -75,18 +75,18 @@ def test_two_robots_and_the_rod_hold_still_under_gravity(pair_scene):
     backend = MujocoBackend.from_scene(pair_scene)
     backend.set_state([standing_state((0.0, 0.0)), standing_state((0.0, -1.0))])
     for _ in range(500):  # settle onto the feet
-        backend.write([standing_pd(s) for s in backend.read()])
+        backend.write([standing_pd(s) for s in backend.truth()])
         backend.step()
-    settled = backend.read()
+    settled = backend.truth()
     rod_errors = []
     for _ in range(2000):
-        backend.write([standing_pd(s) for s in backend.read()])
+        backend.write([standing_pd(s) for s in backend.truth()])
         backend.step()
         m1 = backend.data.site_xpos[backend.model.site("rod_end").id]
         trunk1 = backend.model.body("r1_trunk").id
         target = backend.data.xpos[trunk1] + backend.data.xmat[trunk1].reshape(3, 3) @ np.array(ms.ROD_MOUNT)
         rod_errors.append(np.linalg.norm(m1 - target))
-    final = backend.read()
+    final = backend.truth()
     assert backend.time == pytest.approx(2.5)
     for before, after in zip(settled, final):
         assert 0.22 < after.q[2] < 0.28  # standing, not collapsed
@@ -94,3 +94,35 @@ def test_two_robots_and_the_rod_hold_still_under_gravity(pair_scene):
         assert np.abs(after.v).max() < 0.02
         assert abs(after.q[3]) < 0.02 and abs(after.q[4]) < 0.02  # level
     assert max(rod_errors) < 1e-3  # the connect equality holds the far end
+
+
+def test_the_backend_measures_what_an_a1_measures(rng):
+    """Encoders and the trunk IMU, noise-free equal to the simulator's truth; with noise, the
+    gyro carries a constant bias and white noise of the stated size."""
+    from safecoop.runtime.backends.mujoco_backend import SensorNoise
+
+    backend = MujocoBackend.from_scene(ms.SceneSpec(bases=((0.0, 0.0, 0.3),)), SensorNoise.none())
+    for _ in range(5):
+        state = _random_state(rng)
+        backend.set_state([state])
+        m, true = backend.read()[0], backend.truth()[0]
+        np.testing.assert_allclose(m.joint_q, true.q[7:19], atol=1e-12)
+        np.testing.assert_allclose(m.joint_v, true.v[6:18], atol=1e-12)
+        assert abs(abs(np.dot(m.quaternion_xyzw, true.q[3:7])) - 1) < 1e-12
+        np.testing.assert_allclose(m.gyro, true.v[3:6], atol=1e-9)  # body-frame angular velocity
+    # at rest on the ground the accelerometer reads +g along the trunk's z axis
+    backend.set_state([standing_state()])
+    for _ in range(1500):
+        backend.write([standing_pd(backend.truth()[0])])
+        backend.step()
+    m, true = backend.read()[0], backend.truth()[0]
+    np.testing.assert_allclose(m.accelerometer, true.rotation.T @ [0, 0, 9.81], atol=0.05)
+    noise = SensorNoise(seed=4)
+    noisy = MujocoBackend(backend.model, noise)
+    noisy.data.qpos[:], noisy.data.qvel[:] = backend.data.qpos, backend.data.qvel
+    mujoco.mj_forward(noisy.model, noisy.data)
+    gyro = np.array([noisy.read()[0].gyro for _ in range(4000)])
+    truth_w = noisy.truth()[0].v[3:6]
+    bias = gyro.mean(axis=0) - truth_w
+    assert np.all(np.abs(bias) < 4 * noise.gyro_bias) and np.any(np.abs(bias) > 0.2 * noise.gyro_bias)
+    np.testing.assert_allclose(gyro.std(axis=0), noise.gyro, rtol=0.1)

@@ -144,8 +144,9 @@ def test_every_cbf_condition_holds_whenever_the_qp_succeeds(library, obstacles, 
         assert np.all(h_next >= (1 - cfg.alpha_hc_value * dt) * h_rod - tol * dt)
 
 
-def test_infeasible_qp_falls_back_to_zero_velocity_and_is_counted(library):
-    """Agent 1 inside three overlapping obstacles whose CBFs push it three ways at once."""
+def test_infeasible_qp_falls_back_to_the_minimum_violation_velocity_and_is_counted(library):
+    """Agent 1 inside three overlapping obstacles whose CBFs push it three ways at once: no
+    velocity satisfies every row; the relaxation's violates them least, and says by how much."""
     s = scenarios.parse({
         "name": "trap", "rod": {"length": 1.0},
         "agents": [{"start": [0.0, 0.0], "goal": [3.0, 0.0]}, {"start": [0.0, -1.0], "goal": [3.0, -1.0]}],
@@ -155,11 +156,19 @@ def test_infeasible_qp_falls_back_to_zero_velocity_and_is_counted(library):
     # replace() skips the loader's validation on purpose: the start is inside the obstacles.
     trapped = dataclasses.replace(s, obstacles=tuple(scenarios.Obstacle((o[0], o[1]), o[2]) for o in ring))
     planner = Planner(trapped, library)
-    u = planner.step(trapped.starts)
-    assert np.all(u == 0)
-    assert planner.stats.qp_failures == 1
+    u = planner.step(trapped.starts).copy()
+    assert planner.stats.qp_failures == 1 and planner.stats.relaxed == 1
     assert sum(planner.stats.failure_statuses.values()) == 1
     assert "solved" not in planner.stats.failure_statuses
+    G, b = planner.rows.G, planner.rows.b
+    violation = np.maximum(G @ u - b, 0.0)
+    assert violation.max() == pytest.approx(planner.stats.max_violation, abs=1e-7) and violation.max() > 0
+    # least squared violation: no worse than standing still, nor than any nearby velocity
+    assert np.sum(violation**2) <= np.sum(np.maximum(-b, 0.0) ** 2)
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        w = u + rng.normal(0.0, 0.05, 4)
+        assert np.sum(np.maximum(G @ w - b, 0.0) ** 2) >= np.sum(violation**2) - 1e-9
 
 
 def test_qpsolvers_backends_agree_with_piqp(paper_scenarios, rng):

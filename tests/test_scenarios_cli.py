@@ -136,3 +136,27 @@ def test_runtime_sources_do_not_import_casadi_at_module_level():
             if line.startswith(("import ", "from ")):
                 assert "casadi" not in line and "pinocchio" not in line and "codegen import" not in line \
                     or "codegen import build" in line, f"{path.name}: {line}"
+
+
+def test_cli_plan_with_all_layers_is_one_mujoco_run_with_truth_logs(tmp_path):
+    out = tmp_path / "pair"
+    r = run_cli("plan", "paper-2", "--layers", "planner,mpc,wbc", "--duration", "1", "--push", "1,0.5,0.2,20,0",
+                "--out", out)
+    assert r.returncode == 0, r.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    m = summary["mujoco"]
+    for key in ("reached_goal", "goal_error_m", "fell", "truth_min_agent_h_m", "truth_min_whole_rod_h_m",
+                "estimator_error", "clear_by_truth"):
+        assert key in m, key
+    assert m["pushes"] == [{"agent": 1, "t_s": 0.5, "duration_s": 0.2, "force_N": [20.0, 0.0]}]
+    with open(out / "mujoco.csv") as f:
+        rows = list(csv.reader(f))
+    header = rows[0]
+    assert header[:5] == ["t", "x1", "y1", "x2", "y2"]
+    for col in ("est_x1", "base1_x", "est_base2_z", "v1_x", "est_v2_y", "u_x1", "mount_vy2", "h_agent1_obs1",
+                "h_rod_obs2", "rod_residual", "contact1_FL", "planner_solved", "wbc2_solved"):
+        assert col in header, col
+    assert len(rows) - 1 == 200  # 1 s at 200 Hz
+    assert not (out / "trajectory.csv").exists()  # no separate planner-only simulation
+    for png in ("fig10_trajectories.png", "fig11_velocities.png", "fig12_cbf.png"):
+        assert (out / png).stat().st_size > 10_000

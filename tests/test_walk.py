@@ -58,7 +58,7 @@ def test_walks_on_command(command, check):
 
 
 def test_survives_a_lateral_push_while_trotting():
-    log = walk.run(walk.Command(), 5.0, push=walk.Push(start=2.0, duration=0.1, force=(0.0, 20.0, 0.0)))
+    log = walk.run(walk.Command(), 5.0, pushes=(walk.Push(0, start=2.5, duration=0.1, force=(0.0, 20.0, 0.0)),))
     _check_common(log)
     a = log.arrays()
     after = a["t"] > 2.5 + 0.5
