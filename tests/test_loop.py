@@ -73,7 +73,7 @@ def test_projection_keeps_centre_and_heading_and_restores_the_length():
 def test_push_parsing_errors_are_one_line_exit_2(tmp_path):
     for text, expect in (("3,1,1,10,0", "AGENT 3"), ("1,1,10", "AGENT,T,DURATION,FX,FY"),
                          ("1,x,1,10,0", "numbers"), ("1,1,-1,10,0", "DURATION > 0")):
-        r = subprocess.run([sys.executable, "-m", "safecoop.runtime.cli", "plan", "paper-2", "--layers",
+        r = subprocess.run([sys.executable, "-m", "safecoop.runtime.app.cli", "plan", "paper-2", "--layers",
                             "planner,mpc,wbc", "--push", text, "--out", str(tmp_path / "o")],
                            capture_output=True, text=True, timeout=120)
         assert r.returncode == 2 and expect in r.stderr and "Traceback" not in r.stderr, r.stderr

@@ -27,7 +27,7 @@ radius = 0.3
 
 
 def run_cli(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "safecoop.runtime.cli", *map(str, args)],
+    return subprocess.run([sys.executable, "-m", "safecoop.runtime.app.cli", *map(str, args)],
                           capture_output=True, text=True, cwd=cwd, timeout=600)
 
 
@@ -131,7 +131,7 @@ def test_running_the_planner_never_imports_casadi_or_pinocchio():
 
 def test_runtime_sources_do_not_import_casadi_at_module_level():
     runtime = Path(__file__).resolve().parent.parent / "runtime"
-    for path in runtime.glob("*.py"):
+    for path in runtime.rglob("*.py"):
         for line in path.read_text().splitlines():
             if line.startswith(("import ", "from ")):
                 assert "casadi" not in line and "pinocchio" not in line and "codegen import" not in line \

@@ -68,13 +68,13 @@ def test_survives_a_lateral_push_while_trotting():
 
 def test_walk_command_writes_its_outputs(tmp_path):
     out = tmp_path / "walk"
-    r = subprocess.run([sys.executable, "-m", "safecoop.runtime.cli", "walk", "--vx", "0.2", "--duration", "1",
+    r = subprocess.run([sys.executable, "-m", "safecoop.runtime.app.cli", "walk", "--vx", "0.2", "--duration", "1",
                         "--out", str(out)], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["command"]["vx"] == 0.2 and summary["wbc_ticks"] == 1500
     for name in ("walk.csv", "velocity.png", "torques.png", "contacts.png"):
         assert (out / name).stat().st_size > 1000
-    bad = subprocess.run([sys.executable, "-m", "safecoop.runtime.cli", "walk", "--vx", "3", "--out",
+    bad = subprocess.run([sys.executable, "-m", "safecoop.runtime.app.cli", "walk", "--vx", "3", "--out",
                           str(tmp_path / "x")], capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "--vx" in bad.stderr and "Traceback" not in bad.stderr

@@ -10,7 +10,7 @@ matplotlib.use("Agg")  # files only; never needs a display
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from .simulate import Run, rod_safe_band  # noqa: E402
+from ..simulate import Run, rod_safe_band  # noqa: E402
 
 ROD_EVERY_S = 2.0  # draw the rod every this many seconds [s]
 

@@ -102,7 +102,7 @@ def cmd_build(args) -> int:
 
 
 def _pushes(args, n_robots: int = 2) -> tuple:
-    from .loop import Push
+    from ..loop import Push
 
     return tuple(Push.parse(text, n_robots) for text in (args.push or []))
 
@@ -178,7 +178,8 @@ def cmd_walk(args) -> int:
         from . import video
 
         video.prepare_offscreen()  # before MuJoCo is imported
-    from . import plots, walk
+    from .. import walk
+    from . import plots
 
     out = _prepare_out(Path(args.out), args.force)
     open_viewer = None

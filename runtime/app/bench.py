@@ -26,8 +26,8 @@ import numpy as np
 from safecoop.models import scenario as scenarios
 from safecoop.models.world import GROUND_FRICTION
 
-from . import simulate
-from .planner import Planner
+from .. import simulate
+from ..planner import Planner
 
 TARGET_MEDIAN_US = 30.0
 BLOCK = 500  # ticks per alternating block
@@ -160,10 +160,10 @@ def mpc(ticks: int = 1000, scenario_name: str = "paper-4") -> dict:
     import qpsolvers
     import scipy.sparse as sp
 
-    from . import layered, loop
-    from .library import load_srb_library
-    from .mpc import SrbMpc
-    from .srb import SrbParams
+    from .. import layered, loop
+    from ..library import load_srb_library
+    from ..mpc import SrbMpc
+    from ..srb import SrbParams
 
     if ticks < 500:
         raise ValueError("ticks must be ≥ 500")
@@ -265,19 +265,19 @@ def wbc(ticks: int = 3000) -> dict:
     from safecoop.codegen import a1_model
     from safecoop.models import a1 as a1_data
 
-    from . import walk
-    from .library import A1Terms, load_a1_library
-    from .wbc import WholeBodyController
+    from .. import walk
+    from ..library import A1Terms, load_a1_library
+    from ..wbc import WholeBodyController
 
     if ticks < 2000:
         raise ValueError("ticks must be ≥ 2000")
     # record a trot at 0.3 m/s (after 0.5 s settling) from the live loop (the one loop, truth
     # as the estimator so the recorded ticks are the controller's, not the filter's)
-    from . import loop
-    from .backends import mujoco_scene
-    from .backends.mujoco_backend import MujocoBackend, standing_state
-    from .stacks.estimators import TruthEstimator
-    from .stacks.single import SingleRobotStack
+    from .. import loop
+    from ..backends import mujoco_scene
+    from ..backends.mujoco_backend import MujocoBackend, standing_state
+    from ..stacks.estimators import TruthEstimator
+    from ..stacks.single import SingleRobotStack
 
     backend = MujocoBackend.from_scene(mujoco_scene.SceneSpec(bases=((0.0, 0.0, a1_data.START_HEIGHT),)))
     backend.set_state([standing_state()])

@@ -10,7 +10,8 @@ import numpy as np
 from safecoop.models import scenario as scenarios
 from safecoop.models.errors import SafecoopError
 
-from . import plots, simulate
+from .. import simulate
+from . import plots
 
 PAPER_NOISE_DB = -43.0
 PAPER_SCENARIOS = ("paper-2", "paper-3", "paper-4")
@@ -63,7 +64,7 @@ def write_mpc_csv(path: Path, run) -> None:
 
 def plan_layered(s: scenarios.Scenario, out: Path, duration: float, progress=None) -> dict:
     """Planner + MPC on the SRB plant: mpc.csv, com_tracking.png, grf.png, lambda.png."""
-    from . import layered
+    from .. import layered
 
     run = layered.run(s, duration, progress=progress)
     write_mpc_csv(out / "mpc.csv", run)
@@ -78,7 +79,7 @@ def plan_mujoco(s: scenarios.Scenario, out: Path, duration: float, progress=None
                 pushes: tuple = (), open_loop: bool = False, video: bool = False, prefix: str = "") -> dict:
     """Both A1s on the rod in MuJoCo under all three layers, one run: mujoco.csv, Fig. 10/11/12,
     and with `video` pair.mp4 and snapshots.png; returns the summary's `mujoco` section."""
-    from . import cooperative
+    from .. import cooperative
 
     every = int(round(1000 / VIDEO_FPS)) if video else 0
     log = cooperative.run(s, duration, progress=progress, estimator=estimator, pushes=pushes,
@@ -165,7 +166,7 @@ def reproduce(out: Path, duration: float, seed: int, log=print) -> dict:
 
 def _reproduce_mujoco(out: Path, duration: float, log, progress=None) -> dict:
     """Paper Sec. V-B: both A1s in MuJoCo on paper-2/3/4 (Fig. 10/11/12, snapshots of paper-4)."""
-    from . import cooperative
+    from .. import cooperative
 
     results, runs = {}, []
     for name in PAPER_SCENARIOS:
@@ -207,7 +208,7 @@ def _markdown_mujoco(results: dict) -> str:
 
 def _reproduce_layered(out: Path, duration: float, log) -> dict:
     """Planner + MPC on the nonlinear SRB plant (paper Sec. III-B) for each scenario."""
-    from . import layered
+    from .. import layered
 
     results, runs = {}, {}
     for name in PAPER_SCENARIOS:
