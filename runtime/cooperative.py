@@ -74,7 +74,7 @@ def run(scenario: Scenario, duration: float = 60.0, gait: Gait = Gait(), progres
         phi = mounts[:, :2].ravel()
         if record_every and k % (record_every) == 0:
             log.qpos.append(backend.data.qpos.copy())
-        return {"t": t, "mounts": mounts, "est_mounts": stack.mounts.copy(), "planned": stack.phi.copy(),
+        return {"t": t, "mounts": mounts, "est_mounts": stack.mounts.copy(), "planned": stack.phi.copy(), "measured_phi": stack.measured_phi.copy(),
                 "u": stack.u.copy(), "mount_velocity": mount_vel,
                 "base": np.array([st.q[0:3] for st in truth]), "est_base": np.array([e.q[0:3] for e in stack.states]),
                 "v_world": np.array([st.world_velocity for st in truth]),
@@ -158,6 +158,8 @@ def write_csv(path, log: CooperativeLog, scenario: Scenario) -> None:
     for key, label in (("base", "base"), ("est_base", "est_base"), ("v_world", "v"), ("est_v_world", "est_v")):
         names += [f"{label}{i + 1}_{c}" for i in range(2) for c in "xyz"]
         cols.append(a[key].reshape(n, 6))
+    names += ["ref_x1", "ref_y1", "ref_x2", "ref_y2"]  # the leashed reference the robots track
+    cols.append(a["planned"])
     names += ["u_x1", "u_y1", "u_x2", "u_y2", "mount_vx1", "mount_vy1", "mount_vx2", "mount_vy2"]
     cols += [a["u"], a["mount_velocity"][:, :, :2].reshape(n, 4)]
     n_obs = a["h_rod"].shape[1]

@@ -28,6 +28,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+from safecoop.models.world import GROUND_FRICTION
+
 from .library import GeneratedLibrary, LibraryError
 from .srb import SrbParams
 
@@ -67,7 +69,7 @@ class MpcSolution:
 
 class SrbMpc:
     def __init__(self, library: GeneratedLibrary, params: SrbParams, n_agents: int,
-                 horizon: int = 6, dt: float = 0.005, mu: float = 0.6, f_max: float = 250.0,
+                 horizon: int = 6, dt: float = 0.005, mu: float = GROUND_FRICTION, f_max: float = 250.0,
                  weights: MpcWeights = MpcWeights()):
         if n_agents not in (1, 2):
             raise ValueError("the MPC handles one agent or the pair")

@@ -76,6 +76,52 @@ def project_on_rod(mount_1, mount_2, length: float) -> np.ndarray:
     return np.concatenate([c - 0.5 * length * e, c + 0.5 * length * e])
 
 
+LEASH = 0.1  # δ: the reference the robots track stays this close to the measured rod [m]
+
+
+class LeashedReference:
+    """The rod configuration the robots are asked to track: the plan, leashed to the measurement.
+
+    Between planner ticks the reference advances with the safe velocity, φ_ref ← φ_ref + T u
+    (T the planner period [s]); at each tick it is pulled to within δ [m] of the measured rod,
+
+        c_ref ← c_m + sat_δ(c_ref − c_m),   θ_ref ← θ_m + sat_{δ/L}(θ_ref − θ_m),
+
+    in the rod's centre c and heading θ (so it stays on the rod manifold, length L). The planner
+    itself is fed the measured rod: its CBFs judge where the robots are. The leash gives the
+    MPC the position error it needs to resist a push (its position weights are 30–3000× its
+    velocity weight, and a reference re-anchored on the measurement every tick would leave it
+    none), while a reference at most δ from a state the planner's rows hold at cannot lead the
+    robots far into what the planner would forbid.
+    """
+
+    def __init__(self, phi0: np.ndarray, length: float, delta: float):
+        self.phi = np.asarray(phi0, dtype=float).copy()
+        self.length, self.delta = length, delta
+
+    def leash(self, measured: np.ndarray) -> np.ndarray:
+        c_r, th_r = _centre_heading(self.phi)
+        c_m, th_m = _centre_heading(measured)
+        d = c_r - c_m
+        n = float(np.hypot(d[0], d[1]))
+        if n > self.delta:
+            c_r = c_m + d * (self.delta / n)
+        dth = (th_r - th_m + np.pi) % (2 * np.pi) - np.pi
+        lim = self.delta / self.length
+        th_r = th_m + min(max(dth, -lim), lim)
+        e = 0.5 * self.length * np.array([np.cos(th_r), np.sin(th_r)])
+        self.phi = np.concatenate([c_r - e, c_r + e])
+        return self.phi
+
+    def advance(self, u: np.ndarray, period: float) -> None:
+        self.phi = self.phi + period * u
+
+
+def _centre_heading(phi: np.ndarray) -> tuple[np.ndarray, float]:
+    d = phi[2:4] - phi[0:2]
+    return 0.5 * (phi[0:2] + phi[2:4]), float(np.arctan2(d[1], d[0]))
+
+
 class Planner:
     """Stateful CBF-QP planner for one scenario; `step(phi)` returns the safe velocity."""
 

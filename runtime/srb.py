@@ -20,9 +20,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from safecoop.models.world import GRAVITY
+
 from .library import FunctionCall, GeneratedLibrary
 
-GRAVITY = 9.81  # [m/s²]
 MOUNT = (0.0, 0.0, 0.05)  # rod mount above the COM, trunk frame [m]
 
 

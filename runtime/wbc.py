@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from safecoop.models import a1
+from safecoop.models.world import GROUND_FRICTION
 
 from .library import A1Terms
 from .srb import log_so3
@@ -53,7 +54,7 @@ class WbcGains:
     zeta_force: float = 1.0  # ζ₂ [1/N²]: follow the MPC's forces closely
     zeta_slack: float = 1e-1  # ζ₃ on the COM and orientation slack [s⁴/m²]
     zeta_slack_swing: float = 1e2  # ζ₃ on the swing-foot slack [s⁴/m²]
-    mu: float = 0.6
+    mu: float = GROUND_FRICTION
     solver: str = "daqp"  # "daqp" (dual active set) or "piqp" (interior point)
 
 

@@ -5,10 +5,11 @@ rate, the interconnected-SRB MPC at 200 Hz. Each planner tick takes the estimate
 m_i = p_i + R_i b (p_i the base, b `a1.ROD_MOUNT`), projects them on the
 rod (`planner.project_on_rod`: why, in its docstring) and plans from there, so a push or a
 tracking error is seen by the CBFs — the paper's ISSf setting, in which the robots' tracking
-error is the planner's input disturbance. `open_loop=True` instead integrates the planner's
-own φ (the plan the earlier releases tracked); it is an explicit option, not a fallback.
+error is the planner's input disturbance. The robots track the plan leashed to the
+measurement (`planner.LeashedReference`, δ = LEASH). `open_loop=True` instead plans from the
+planner's own integrated φ (what the earlier releases did); an explicit option, not a fallback.
 
-References: COM_i = (φ_i − b'_xy, z_nom) (b' the mount from the COM, the manifest's), R_des = I (constant heading), v_des = (φ̇_s,i, 0);
+References: COM_i = (φ_ref,i − b'_xy, z_nom) (b' the mount from the COM, the manifest's), R_des = I (constant heading), v_des = (φ̇_s,i, 0);
 the WBCs take the MPC's forces for their robot and the rod force the MPC planned,
 F_i = (m_i − m_j)λ at the mount, both as a known external force in the dynamics and in the
 COM acceleration target c̈_i = (Σf_i + F_i)/m − g, so the two agree whatever λ is.
@@ -33,7 +34,7 @@ from ..gait import Gait
 from ..library import A1Terms, load_a1_library, load_srb_library
 from ..locomotion import Legs, com_acceleration, horizon_reference
 from ..mpc import MpcWeights, SrbMpc
-from ..planner import Planner, project_on_rod
+from ..planner import LEASH, LeashedReference, Planner, project_on_rod
 from ..srb import SrbParams
 from ..wbc import WbcTargets, WholeBodyController
 
@@ -60,7 +61,9 @@ class PairStack:
         self.gait = gait
         self.open_loop = open_loop
         self.rod_length = planner.scenario.rod_length
-        self.phi = planner.scenario.starts.astype(float).copy()  # the planner's input
+        self.reference = LeashedReference(planner.scenario.starts, self.rod_length, LEASH)
+        self.phi = self.reference.phi  # what the robots track
+        self.measured_phi = planner.scenario.starts.astype(float).copy()  # the planner's input
         self.u = np.zeros(4)  # its safe velocity [m/s]
         self.com_height = a1.NOMINAL_HEIGHT + com_in_base[2]
         self._x_des = np.zeros((self.mpc.N, 24))
@@ -80,14 +83,15 @@ class PairStack:
         return ref
 
     def _plan(self, k: int) -> None:
-        if self.open_loop:
-            if k:
-                self.phi = self.phi + self.planner_period * self.u
-        else:
-            self.phi = project_on_rod(self.mounts[0], self.mounts[1], self.rod_length)
+        if k:
+            self.reference.advance(self.u, self.planner_period)
+        self.measured_phi = project_on_rod(self.mounts[0], self.mounts[1], self.rod_length)
+        if not self.open_loop:
+            self.reference.leash(self.measured_phi)
+        self.phi = self.reference.phi
         stats = self.planner.stats
         before = (stats.relaxed, stats.zero_velocity)
-        self.u = self.planner.step(self.phi).copy()
+        self.u = self.planner.step(self.phi if self.open_loop else self.measured_phi).copy()
         self.planner_status = ("solved" if (stats.relaxed, stats.zero_velocity) == before else
                                "relaxed" if stats.relaxed > before[0] else "zero")
 

@@ -3,9 +3,9 @@
 Per agent i the MPC's reference is built by `locomotion.horizon_reference` from the COM
 reference c_i = (φ_i − b_xy, z_nom) — φ_i the planner's point for agent i, b the rod mount
 relative to the COM — and the planner's safe velocity (φ̇_s,i, 0), with constant heading
-(R_des = I). The planner is fed the plant's mounts projected on the rod
-(`planner.project_on_rod`) unless `open_loop` (then it integrates its own φ: the plan the
-earlier releases tracked). Feet: stance feet stay where they landed, a swing foot lands at its
+(R_des = I); φ is the plan leashed to the plant's mounts (`planner.LeashedReference`), and
+the planner is fed the mounts projected on the rod (`planner.project_on_rod`) unless
+`open_loop` (then it plans from its own integrated φ: what the earlier releases did). Feet: stance feet stay where they landed, a swing foot lands at its
 Raibert foothold (`gait.FootPlan`); the MPC's forces are held between its ticks and zeroed on a
 foot the moment it lifts off.
 """
@@ -21,7 +21,7 @@ from safecoop.models import a1
 from ..gait import FootPlan, Gait
 from ..locomotion import horizon_reference
 from ..mpc import SrbMpc
-from ..planner import Planner, project_on_rod
+from ..planner import LEASH, LeashedReference, Planner, project_on_rod
 
 
 class SrbPairStack:
@@ -35,7 +35,8 @@ class SrbPairStack:
         self.rod_length = planner.scenario.rod_length
         self.mount_xy = np.asarray(mpc.params.mount)[:2]
         self.z0 = a1.NOMINAL_HEIGHT
-        self.phi = planner.scenario.starts.astype(float).copy()
+        self.reference = LeashedReference(planner.scenario.starts, self.rod_length, LEASH)
+        self.phi = self.reference.phi
         self.u = np.zeros(4)
         self.feet = [FootPlan(gait, mpc.params.nominal_feet, starts[i]) for i in range(2)]
         self.x_des = np.zeros((mpc.N, 24))
@@ -48,13 +49,14 @@ class SrbPairStack:
 
     def step(self, k: int, t: float, plant) -> list:
         if k % self.every_planner == 0:
-            if self.open_loop:
-                if k:
-                    self.phi += self.planner_period * self.u
-            else:
-                m = plant.mount_points()
-                self.phi = project_on_rod(m[0], m[1], self.rod_length)
-            self.u[:] = self.planner.step(self.phi)
+            if k:
+                self.reference.advance(self.u, self.planner_period)
+            m = plant.mount_points()
+            measured = project_on_rod(m[0], m[1], self.rod_length)
+            if not self.open_loop:
+                self.reference.leash(measured)
+            self.phi = self.reference.phi
+            self.u[:] = self.planner.step(self.phi if self.open_loop else measured)
         v_des = [np.array([self.u[0], self.u[1], 0.0]), np.array([self.u[2], self.u[3], 0.0])]
         if k % self.every_mpc == 0:
             for i in range(2):
