@@ -227,8 +227,8 @@ def draw_fig12(axes, log, scenario) -> None:
     axes[2].plot(t, a["h_rod"], lw=1)
     axes[2].set_ylabel("h, whole rod [m]")
     for ax in axes:
-        lo = min(-0.05, ax.get_ylim()[0])
-        ax.axhspan(lo, 0.0, color="red", alpha=0.15, lw=0)
+        lo = min(-0.12 * ax.get_ylim()[1], ax.get_ylim()[0])
+        ax.axhspan(lo, 0.0, color="red", alpha=0.2, lw=0)
         ax.set_ylim(lo, None)
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=6, ncol=4)
