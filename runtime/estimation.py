@@ -1,69 +1,82 @@
 """Base-state estimation for one A1 from what it measures: encoders, the trunk IMU, the gait.
 
-A linear Kalman filter in the world frame (the MIT Cheetah / legged_control filter) with three
-changes that the numbers in notebooks/estimator.ipynb justify: the stance foot centre rolls
-(a sphere of radius ρ), a stance foot is trusted gradually after touchdown, and a stance
-foot whose kinematic velocity disagrees with the filter is down-weighted (it has not landed
-yet, or it slips).
+The MIT Cheetah / legged_control linear Kalman filter in the world frame, plus an accelerometer
+bias, a rolling foot, and a per-foot trust that does not take the gait's schedule for contact
+(notebooks/estimator.ipynb derives and checks the model; the numbers below are from MuJoCo runs).
 
-State, world frame [m, m/s]:
+Attitude (not a filter state). The A1's IMU runs its own attitude filter, so its quaternion
+q_IMU (world ← trunk) is taken as the orientation; it is only smoothed around the gyro's
+propagation, q ← q ⊗ (½ω Δt, 1), q ← normalize(q + k (q_IMU − q)), k = Δt/τ_att: the gyro
+carries the motion, q_IMU the level, and white quaternion noise falls by √(k/2) (MuJoCo's
+0.002 rad per axis → 0.3 mrad at τ_att = 20 ms; the lag is gyro bias · τ_att ≈ 0.06 mrad).
+With R = R(q) given, the rest of the model is linear. The IMU sits at the trunk origin = the
+base origin, so the accelerometer reads the base's specific force f = Rᵀ(a − g) [m/s²].
 
-    x = (p, v, s_1 … s_4) ∈ R¹⁸    base position, base velocity, foot (sphere) centres
+State (world frame unless noted):
 
-Orientation is not estimated: R = R(q_IMU) (world ← trunk) is the IMU's quaternion. The A1's
-IMU runs its own attitude filter (gyro + accelerometer; yaw drifts slowly, roll and pitch
-are gravity-referenced), and with R given the model below is linear. The IMU sits at the
-trunk origin = the base origin, so its accelerometer measures the base's specific force.
+    x = (p, v, s_1 … s_4, b) ∈ R²¹    base position [m], base velocity [m/s], foot (sphere)
+                                      centres [m], accelerometer bias (trunk frame) [m/s²]
 
-Process model (tick Δt [s]; a = R f + g, f the accelerometer [m/s²], g = (0, 0, −9.81)):
+Process (tick Δt [s], g = (0, 0, −9.81) m/s²):
 
-    p⁺ = p + Δt v + ½ Δt² a,    v⁺ = v + Δt a,    s_i⁺ = s_i + Δt w_i ρ_roll,i
+    a = R (f − b) + g
+    p⁺ = p + Δt v + ½Δt² a,   v⁺ = v + Δt a,   s_i⁺ = s_i + Δt w_i u_roll,i,   b⁺ = b
 
-i.e. x⁺ = F x + B u with F = [[I, Δt I, 0], [0, I, 0], [0, 0, I₁₂]]. A stance foot's centre is
-not fixed: with no slip at the contact point, the centre moves with the calf,
-ρ_roll,i = ω_calf,i × (0, 0, ρ), ω_calf,i = R (ω + q̇_hip e_x + (q̇_thigh + q̇_calf)(0, cos q_hip,
-sin q_hip)) [rad/s] (the A1's hip axis is the trunk's x, thigh and calf axes are parallel). On
-a 0.3 m/s trot this is ≈ 2 cm/s forward during stance: ignored, it becomes ≈ 1.5 cm/s of
-velocity bias and 0.3–0.5 m of position drift in 30 s. The process noise per tick is diagonal,
-Q = Δt diag(σ_p² I, σ_a² I, σ_s,i² I), with σ_s,i² = w_i σ_stance² + (1 − w_i) σ_swing² per foot:
-a foot with trust w_i = 0 (swing) moves freely, a trusted stance foot only creeps.
+so F = I + [Δt E_pv − ½Δt² R E_pb − Δt R E_vb] (E_xy: identity block from y into x). A stance
+foot's centre rolls: the contact point does not slip, so the centre moves with the calf,
+u_roll,i = ω_calf,i × (0, 0, ρ_roll), ω_calf,i = R (ω + q̇_hip e_x + (q̇_thigh + q̇_calf)
+(0, cos q_hip, sin q_hip)) [rad/s] (the hip axis is the trunk's x; thigh and calf axes are
+parallel). In MuJoCo the stance centre's velocity is ω_calf,y times its actual height above
+the ground (fit coefficient 1.00, after the landing transient); that height is 6–16 mm because
+the ball sinks into the soft contact, and the landing recoils backwards, so the effective radius
+is ρ_roll = ROLLING_RADIUS = 10 mm, not the geometric 20 mm (final horizontal error after
+30 s at 0.3 m/s / 15 s at 0.5 m/s: 0.33/0.37 m without rolling, 0.33/0.20 m at 20 mm,
+0.005/0.08 m at 10 mm). Process noise per tick,
+diagonal: Q = Δt diag(σ_p², σ_a², σ_s,i² (per foot), σ_b²) with σ_s,i² = w_i σ_stance² +
+(1 − w_i) σ_swing²: a foot of trust 0 moves freely, a trusted stance foot only creeps.
 
-Measurements per foot i, from the leg kinematics at base position 0 (`A1Terms` with q =
-(0, q_IMU, joints), v = (0, ω_gyro, q̇)): r_i = R r_i^B (foot from base, world axes) and
-u_i = R(ω × r_i^B + ṙ_i^B) (foot velocity relative to the base, world axes):
+Measurements per foot i, from the legs at base position 0 (`A1Terms` with q = (0, q, joints),
+v = (0, ω_gyro, q̇)): r_i = R r_i^B (foot from base, world axes) and u_i = R(ω × r_i^B + ṙ_i^B)
+(foot velocity relative to the base, world axes):
 
-    s_i − p = r_i                    (every foot: kinematics)
-    v       = −u_i + ρ_roll,i        (stance: the foot's contact point does not slip)
-    s_i,z   = h_c                    (stance: flat ground at z = 0, h_c = FOOT_RADIUS)
+    s_i − p = r_i                  every foot (kinematics)
+    v       = −u_i + u_roll,i      stance: the contact point does not slip
+    s_i,z   = h_c                  stance: flat ground at z = 0; h_c = STANCE_FOOT_HEIGHT
 
-so y = H x with a constant H (28 × 18). Swing feet keep the first row (their huge process
-noise makes it move only their own foot state, so a foot lands where the legs say it is); the
-other two rows are weighted by the foot's trust w_i ∈ [0, 1] (0 drops them):
+i.e. y = H x with a constant H (28 × 21). Swing feet keep the first row (their large process
+noise makes it move only their own foot, so a foot lands where its leg says). The other rows
+are weighted by the trust w_i ∈ [0, 1] (0 drops them):
 
-    w_i = c_i · min(1, τ_i / T_ramp) · min(1, χ²/d_i²)
+    w_i = c_i · min(1, τ_i / T_ramp) · min(1, χ²/d_i²),  d_i² = Σ_j e_ij² / (P_vv,jj + σ_g,j²)
 
-with c_i the contact flag (the gait's schedule; fractions allowed), τ_i the time since the
-flag rose [s], and d_i² = Σ_j e_ij² / (P_vv,jj + σ_v,j²) the normalized disagreement of foot
-i's velocity measurement with the predicted velocity. The ramp and the gate exist because the
-schedule is not contact: on the current controller a foot lands 10–20 ms after its scheduled
-touchdown, still falling at ≈1.5 m/s, and a soft contact then sinks it by up to 15 mm and lets
-it rise again at ≈0.2 m/s over the stance.
+with c_i the gait's stance flag, τ_i the time since it rose [s], e_i = (−u_i + u_roll,i) − v⁻
+the no-slip residual and σ_g = (σ_v, σ_v, σ_g,z). The schedule is not contact: on the current
+controller a foot lands 10–20 ms after its scheduled touchdown at ≈1.5 m/s, sinks up to 15 mm
+into MuJoCo's soft contact, and rises again at up to 0.2 m/s for ≈70 ms while sliding back by
+1–4 cm/s. The ramp covers the landing, the gate (tight in z: a foot that still rises is not
+settled, σ_g,z = 3 cm/s) the rest: trotting in place for 10 s the gate takes the drift from
+0.27 to 0.10 m and the velocity error from 0.045 to 0.013 m/s RMS. The vertical no-slip row
+itself is weak (σ_vz = 0.5 m/s): v_z comes from the accelerometer and the height rows.
 
-Update: with the square-root information S = diag(√w_j / σ_j) (one w_j, σ_j per row) the
-whitened measurement G = S H, e = S (y − H x⁻) gives the exact Kalman update with rows of zero
-weight dropped and fixed sizes:
+Update, with the square-root information S = diag(√w_j / σ_j) per row, G = S H and the
+whitened innovation e = S (y − H x⁻) — the exact Kalman update with zero-weight rows dropped,
+at fixed sizes:
 
     M = G P⁻ Gᵀ + I,   x⁺ = x⁻ + (G P⁻)ᵀ M⁻¹ e,   P⁺ = P⁻ − (G P⁻)ᵀ M⁻¹ (G P⁻)
 
-(M ⪰ I: always well conditioned; one 28 × 28 Cholesky solve per tick).
+(M ⪰ I is always well conditioned: one 28 × 28 Cholesky solve per tick, ≈0.1 ms in numpy).
 
-Noise (`KfNoise`; σ per sample for measurements, densities for the process): the values are
-the sensors' (backends.mujoco_backend.SensorNoise: gyro 0.005 rad/s, accelerometer 0.04 m/s²,
-orientation 0.002 rad, encoders 1e-4 rad and 0.02 rad/s) propagated through the legs and then
-widened for what is not white: accelerometer bias (0.05 m/s²) and attitude error (0.002 rad ·
-g ≈ 0.02 m/s²) in the process, contact compliance and rolling in the stance feet. Output
-(`RobotState`, Pinocchio's conventions): q = (p, q_IMU, joints), v = (Rᵀ v, ω_gyro, q̇): the
-linear velocity in the BASE frame, the angular velocity and joints as measured.
+Noise (`KfNoise`): σ per sample for measurements, densities for the process. They start from
+the sensors (backends.mujoco_backend.SensorNoise: gyro 0.005 rad/s, accelerometer 0.04 m/s²
+(0.0013 m/s²·√s), orientation 0.002 rad, encoders 1e-4 rad and 0.02 rad/s) propagated through
+the legs, and are widened for what is not white: the accelerometer's bias is a state (with
+the ≤0.03 m/s² bias MuJoCo draws it changes nothing measurable; it is there for a real IMU),
+its attitude-error term (0.3 mrad · g) and the 1 ms IMU lag sit in σ_a; contact compliance,
+rolling and slip set the stance-foot rows.
+
+Output (`RobotState`, Pinocchio's conventions): q = (p, q, joints), v = (Rᵀ v, ω_gyro, q̇) — the
+linear velocity in the BASE frame, the angular velocity and the joints as measured. Nothing
+here reads the simulator: the estimator sees only `Measurement`s and contact flags.
 """
 
 from __future__ import annotations
@@ -79,105 +92,118 @@ from safecoop.models.world import GRAVITY
 from .backends.base import Measurement, RobotState
 from .library import A1Terms
 
-NX, NY = 18, 28
-IDX_P, IDX_V = slice(0, 3), slice(3, 6)
+NX, NY = 21, 28
+IDX_P, IDX_V, IDX_FEET, IDX_B = slice(0, 3), slice(3, 6), slice(6, 18), slice(18, 21)
 ROWS_POS, ROWS_VEL, ROWS_HEIGHT = slice(0, 12), slice(12, 24), slice(24, 28)
+
+# A loaded foot's centre above the ground [m]: the 20 mm ball sinks ≈2 mm standing on four feet
+# and 4–14 mm trotting on two in MuJoCo (the A1's rubber foot compresses by a few mm too).
+STANCE_FOOT_HEIGHT = a1.FOOT_RADIUS - 0.004
+ROLLING_RADIUS = 0.010  # effective [m] (module docstring); 0 turns rolling off
 
 
 @dataclass(frozen=True)
 class KfNoise:
-    """Standard deviations: process densities (variance Δt σ² per tick) and measurements per sample."""
+    """Process densities (variance Δt σ² per tick) and measurement σ per sample."""
 
     # process
-    position: float = 0.002  # [m/√s]: p beyond ∫v (integration, the IMU's 1 ms lag)
-    accelerometer: float = 0.3  # [m/s²·√s]: white 0.0013 m/s²·√s + bias 0.05 + attitude error
-    stance_foot: float = 0.005  # [m/√s]: ≈ 2 mm of creep over a 0.15 s stance (compliance, rolling)
+    position: float = 0.002  # [m/√s]: p beyond ∫v (the ½Δt² a step, the IMU's 1 ms lag)
+    accelerometer: float = 0.05  # [m/s²·√s]: white 0.0013 + attitude error (0.3 mrad · g) + lag
+    accelerometer_bias_walk: float = 1e-3  # [m/s²/√s]: slow bias drift
+    stance_foot: float = 0.005  # [m/√s]: ≈2 mm of creep over a 0.15 s stance
     swing_foot: float = 1.0  # [m/√s]: a swing foot moves freely (3 cm per 1 ms tick)
     # measurements
-    kinematics: float = 0.002  # [m]: encoders (3e-5 m) + attitude (0.6 mm at 0.3 m) + link lengths
-    foot_velocity: float = 0.03  # [m/s] horizontal: encoders 0.02 rad/s · 0.25 m, gyro, creep
-    foot_velocity_z: float = 0.1  # [m/s] vertical: the contact's compliance (≈0.2 m/s in MuJoCo)
-    foot_height: float = 0.005  # [m]: foot and ground compliance (MuJoCo: 4–15 mm)
+    kinematics: float = 0.002  # [m]: encoders (3e-5 m), attitude (0.1 mm at 0.3 m), link lengths
+    foot_velocity: float = 0.02  # [m/s] horizontal: encoders 0.02 rad/s · 0.25 m, gyro, creep
+    foot_velocity_z: float = 0.5  # [m/s] vertical: a stance foot rises at up to 0.2 m/s (compliance)
+    foot_height: float = 0.005  # [m]: sinkage varies 4–14 mm over a stance in MuJoCo
+    # attitude smoothing (0: the IMU quaternion as is)
+    attitude_time_constant: float = 0.02  # [s]
     # trust in a scheduled stance foot
-    touchdown_ramp: float = 0.03  # [s] from the scheduled touchdown to full trust
-    gate: float | None = 16.3  # χ²(3) at 99.9 %: above, a foot's weight falls as χ²/d²; None: off
+    touchdown_ramp: float = 0.05  # [s] from the scheduled touchdown to full trust (0: none)
+    gate: float | None = 16.3  # χ²(3) at 99.9 %; above it a foot's weight falls as χ²/d² (None: off)
+    gate_velocity_z: float = 0.03  # [m/s]: σ of the vertical no-slip residual in the gate
     # initial uncertainty (reset)
     initial_position: float = 0.01  # [m]
     initial_velocity: float = 0.05  # [m/s]
+    initial_accelerometer_bias: float = 0.1  # [m/s²] per axis (2σ of 0.05); 0: no bias estimate
 
 
 class LegKalmanFilter:
-    """Base position and linear velocity of one A1 from its legs and IMU (see module docstring).
+    """Base position and linear velocity of one A1 from its legs and IMU (module docstring).
 
-    `terms` must be this filter's own `A1Terms` (it is overwritten every update); `dt` [s] is the
-    update period; `position0` [m] the base position at the first update (at rest).
+    `terms` must be this filter's own `A1Terms` (it is overwritten every update), `dt` [s] the
+    update period, `position0` [m] the base position (world) at the first update, at rest.
+    `stance_foot_height` [m] is a stance foot centre's height above the ground (h_c),
+    `rolling_radius` [m] the effective radius its centre rolls on.
     """
 
     def __init__(self, terms: A1Terms, dt: float, position0, noise: KfNoise = KfNoise(),
-                 foot_height: float = a1.FOOT_RADIUS, rolling_radius: float = a1.FOOT_RADIUS):
-        if dt <= 0:
+                 stance_foot_height: float = STANCE_FOOT_HEIGHT, rolling_radius: float = ROLLING_RADIUS):
+        if not dt > 0:
             raise ValueError(f"dt must be positive, got {dt}")
         self.terms, self.dt, self.noise = terms, float(dt), noise
-        self.foot_height, self.rolling_radius = float(foot_height), float(rolling_radius)
+        self.stance_foot_height, self.rolling_radius = float(stance_foot_height), float(rolling_radius)
         n = noise
         self.x = np.zeros(NX)
         self.P = np.zeros((NX, NX))
+        self._P_diag = self.P.reshape(-1)[::NX + 1]  # a view: P is only ever updated in place
         self.H = np.zeros((NY, NX))
         for i in range(4):
             self.H[3 * i:3 * i + 3, IDX_P] = -np.eye(3)
             self.H[3 * i:3 * i + 3, 6 + 3 * i:9 + 3 * i] = np.eye(3)
             self.H[12 + 3 * i:15 + 3 * i, IDX_V] = np.eye(3)
             self.H[24 + i, 8 + 3 * i] = 1.0
-        # 1/σ per row (before trust) and σ² of the velocity rows for the gate
+        self.F = np.eye(NX)
+        self.F[IDX_P, IDX_V] = dt * np.eye(3)
+        # 1/σ per row before trust; σ_g² of the gate
         self._inv_sigma = np.concatenate([np.full(12, 1 / n.kinematics),
                                           np.tile([1 / n.foot_velocity] * 2 + [1 / n.foot_velocity_z], 4),
                                           np.full(4, 1 / n.foot_height)])
-        self._var_vel = np.array([n.foot_velocity, n.foot_velocity, n.foot_velocity_z]) ** 2
+        self._var_gate = np.array([n.foot_velocity, n.foot_velocity, n.gate_velocity_z]) ** 2
         self._q_base = np.concatenate([np.full(3, n.position**2), np.full(3, n.accelerometer**2)]) * dt
         self._q_stance, self._q_swing = n.stance_foot**2 * dt, n.swing_foot**2 * dt
+        self._q_bias = n.accelerometer_bias_walk**2 * dt if n.initial_accelerometer_bias > 0 else 0.0
+        self._ramp_ticks = n.touchdown_ramp / dt
         # preallocated work
         self._qk, self._vk = np.zeros(19), np.zeros(18)
-        self._qk[6] = 1.0
-        self._y = np.zeros(NY)
-        self._s = np.zeros(NY)  # √w / σ per row
-        self._G = np.zeros((NY, NX))
-        self._GP = np.zeros((NY, NX))
+        self._y, self._s = np.zeros(NY), np.zeros(NY)  # measurements, √w/σ per row
+        self._G, self._GP = np.zeros((NY, NX)), np.zeros((NY, NX))
+        self._FP = np.zeros((NX, NX))
+        self._M = np.zeros((NY, NY))
         self._rhs = np.zeros((NY, NX + 1), order="F")
-        self._M = np.zeros((NY, NY), order="F")
         self._u = np.zeros(12)
         self._roll = np.zeros((4, 3))
-        self._omega_calf = np.zeros((4, 3))
         self._a = np.zeros(3)
-        self._ramp_ticks = max(1, int(round(n.touchdown_ramp / dt))) if n.touchdown_ramp > 0 else 0
-        self._since = np.zeros(4)  # ticks since the contact flag rose
+        self._since = np.zeros(4)  # ticks since each contact flag rose
         self.trust = np.zeros(4)  # w_i of the last update
-        self.R = np.eye(3)
+        self.R = np.eye(3)  # attitude of the last update, world ← trunk
+        self._quat = np.array([0.0, 0.0, 0.0, 1.0])
         self.ticks = 0
         self.reset(position0)
 
-    # -- public -----------------------------------------------------------------------------
+    # -- public -------------------------------------------------------------------------------
     def reset(self, position, velocity=None) -> None:
-        """Restart at base `position` [m] (world) and `velocity` [m/s] (world, default rest)."""
+        """Restart at base `position` [m] and `velocity` [m/s] (world; default at rest)."""
         n = self.noise
         self.x[:] = 0.0
         self.x[IDX_P] = position
         if velocity is not None:
             self.x[IDX_V] = velocity
-        self.P[:] = 0.0
-        self.P[IDX_V, IDX_V] = n.initial_velocity**2 * np.eye(3)
-        # feet are placed by the kinematics at the first update: s_i = p + r_i, so their error
-        # is p's plus the kinematics'
-        var_p = n.initial_position**2
-        self.P[IDX_P, IDX_P] = var_p * np.eye(3)
-        for i in range(4):
-            f = slice(6 + 3 * i, 9 + 3 * i)
-            self.P[f, IDX_P] = self.P[IDX_P, f] = var_p * np.eye(3)
-            for j in range(4):
-                self.P[f, 6 + 3 * j:9 + 3 * j] = var_p * np.eye(3)
-            self.P[f, f] += n.kinematics**2 * np.eye(3)
+        P = self.P
+        P[:] = 0.0
+        # the first update puts the feet at s_i = p + r_i: their error is p's plus the kinematics'
+        var_p = n.initial_position**2 * np.eye(3)
+        for i in (0, 6, 9, 12, 15):  # p and the four feet
+            for j in (0, 6, 9, 12, 15):
+                P[i:i + 3, j:j + 3] = var_p
+        P[IDX_FEET, IDX_FEET] += n.kinematics**2 * np.eye(12)
+        P[IDX_V, IDX_V] = n.initial_velocity**2 * np.eye(3)
+        P[IDX_B, IDX_B] = n.initial_accelerometer_bias**2 * np.eye(3)
         self._since[:] = 0.0
         self.trust[:] = 0.0
         self._placed = False
+        self._attitude_ready = False
 
     @property
     def position(self) -> np.ndarray:
@@ -191,57 +217,81 @@ class LegKalmanFilter:
 
     @property
     def feet(self) -> np.ndarray:
-        """(4, 3) estimated foot centres, world [m]."""
-        return self.x[6:].reshape(4, 3).copy()
+        """(4, 3) foot centres, world [m]."""
+        return self.x[IDX_FEET].reshape(4, 3).copy()
+
+    @property
+    def accelerometer_bias(self) -> np.ndarray:
+        """Accelerometer bias, trunk frame [m/s²]."""
+        return self.x[IDX_B].copy()
+
+    def leg_kinematics(self, measurement: Measurement, quaternion_xyzw=None) -> tuple[np.ndarray, np.ndarray]:
+        """(4, 3) r_i = R r_i^B [m] and (4, 3) u_i = R(ω × r_i^B + ṙ_i^B) [m/s]: each foot centre
+        relative to the base, world axes, from the legs and the gyro alone, at the attitude
+        `quaternion_xyzw` (default: the IMU's). Overwrites `terms`, not the filter."""
+        T = self._legs(measurement, measurement.quaternion_xyzw if quaternion_xyzw is None else quaternion_xyzw)
+        return T.p_feet.reshape(4, 3).copy(), (T.J_feet @ self._vk).reshape(4, 3)
+
+    @staticmethod
+    def calf_angular_velocity(measurement: Measurement) -> np.ndarray:
+        """(4, 3) each calf's angular velocity, trunk frame [rad/s]: ω + q̇_hip e_x +
+        (q̇_thigh + q̇_calf)(0, cos q_hip, sin q_hip)."""
+        m = measurement
+        W = np.empty((4, 3))
+        q_hip = m.joint_q[0::3]
+        rate_pitch = m.joint_v[1::3] + m.joint_v[2::3]  # thigh and calf turn about one axis
+        W[:] = m.gyro
+        W[:, 0] += m.joint_v[0::3]
+        W[:, 1] += rate_pitch * np.cos(q_hip)
+        W[:, 2] += rate_pitch * np.sin(q_hip)
+        return W
 
     def update(self, measurement: Measurement, contact) -> RobotState:
-        """One tick: predict with the accelerometer, correct with the legs. `contact` (4,) is
-        the gait's stance flag per leg (1 stance, 0 swing; values in between scale the trust)."""
+        """One tick: predict with the accelerometer, correct with the legs. `contact` (4,) is the
+        gait's stance flag per leg (1 stance, 0 swing; values in between scale the trust)."""
         m, n, dt = measurement, self.noise, self.dt
         contact = np.asarray(contact, dtype=float)
         x, P = self.x, self.P
-        # leg kinematics at base position 0: p_feet = R r_i, J_feet v = R(ω × r_i + ṙ_i)
-        qk, vk = self._qk, self._vk
-        qk[3:7] = m.quaternion_xyzw
-        qk[7:19] = m.joint_q
-        vk[3:6] = m.gyro
-        vk[6:18] = m.joint_v
-        T = self.terms(qk, vk)
+        T = self._legs(m, self._attitude(m))
         R = self.R
         R[:] = T.R
-        np.dot(T.J_feet, vk, out=self._u)
-        if not self._placed:  # first update after reset: feet where the legs say
-            x[6:] = np.tile(x[IDX_P], 4) + T.p_feet
+        np.dot(T.J_feet, self._vk, out=self._u)
+        if not self._placed:  # first update after a reset: the feet are where the legs say
+            x[IDX_FEET] = np.tile(x[IDX_P], 4) + T.p_feet
             self._placed = True
         self._rolling(m)
-        # predict the mean: a = R f + g
+        # predict the mean: a = R (f − b) + g
         a = self._a
-        np.dot(R, m.accelerometer, out=a)
+        np.dot(R, m.accelerometer - x[IDX_B], out=a)
         a[2] -= GRAVITY
         x[IDX_P] += dt * x[IDX_V] + 0.5 * dt * dt * a
         x[IDX_V] += dt * a
-        # trust per foot: schedule × touchdown ramp × velocity gate
-        self._since = np.where(contact > 0, self._since + 1, 0.0)
-        w = contact.copy()
-        if self._ramp_ticks:
-            w *= np.minimum(1.0, self._since / self._ramp_ticks)
+        # trust: schedule × touchdown ramp × no-slip gate (against the predicted velocity)
         y = self._y
         y[ROWS_VEL] = (self._roll - self._u.reshape(4, 3)).ravel()
+        self._since = np.where(contact > 0, self._since + 1.0, 0.0)
+        w = contact.copy()
+        if self._ramp_ticks > 0:
+            w *= np.minimum(1.0, self._since / self._ramp_ticks)
         if n.gate is not None:
             e = y[ROWS_VEL].reshape(4, 3) - x[IDX_V]
-            d2 = (e * e / (np.diag(P)[IDX_V] + self._var_vel)).sum(axis=1)
+            d2 = (e * e / (self._P_diag[IDX_V] + self._var_gate)).sum(axis=1)
             w *= np.minimum(1.0, n.gate / np.maximum(d2, 1e-12))
         self.trust[:] = w
-        x[6:] += dt * (w[:, None] * self._roll).ravel()
-        # predict the covariance: F P Fᵀ (F = I + Δt E_pv) as a row then a column operation, + Q
-        P[IDX_P, :] += dt * P[IDX_V, :]
-        P[:, IDX_P] += dt * P[:, IDX_V]
-        d = np.einsum("ii->i", P)  # a view of P's diagonal
+        x[IDX_FEET] += dt * (w[:, None] * self._roll).ravel()
+        # predict the covariance: F P Fᵀ + Q
+        F = self.F
+        F[IDX_P, IDX_B] = -0.5 * dt * dt * R
+        F[IDX_V, IDX_B] = -dt * R
+        np.dot(F, P, out=self._FP)
+        np.dot(self._FP, F.T, out=P)
+        d = self._P_diag
         d[0:6] += self._q_base
-        d[6:] += np.repeat(w * self._q_stance + (1.0 - w) * self._q_swing, 3)
+        d[IDX_FEET] += np.repeat(w * self._q_stance + (1.0 - w) * self._q_swing, 3)
+        d[IDX_B] += self._q_bias
         # measurements and their weights √w/σ
         y[ROWS_POS] = T.p_feet
-        y[ROWS_HEIGHT] = self.foot_height
+        y[ROWS_HEIGHT] = self.stance_foot_height
         s = self._s
         s[:] = self._inv_sigma
         sw = np.sqrt(w)
@@ -251,20 +301,40 @@ class LegKalmanFilter:
         self.ticks += 1
         return self._state(m)
 
-    # -- internals --------------------------------------------------------------------------
+    # -- internals ----------------------------------------------------------------------------
+    def _attitude(self, m: Measurement) -> np.ndarray:
+        """q ← normalize(q ⊗ (½ω Δt, 1) + k (q_IMU − q)), k = Δt/τ_att (x, y, z, w)."""
+        q = self._quat
+        tau = self.noise.attitude_time_constant
+        if tau <= 0 or not self._attitude_ready:
+            q[:] = m.quaternion_xyzw
+            self._attitude_ready = True
+            return q
+        hx, hy, hz = 0.5 * self.dt * m.gyro
+        x, y, z, w = q
+        q[0], q[1], q[2], q[3] = (x + w * hx + y * hz - z * hy, y + w * hy + z * hx - x * hz,
+                                  z + w * hz + x * hy - y * hx, w - x * hx - y * hy - z * hz)
+        target = m.quaternion_xyzw
+        k = min(1.0, self.dt / tau)
+        q += k * (target - q) if np.dot(q, target) >= 0 else k * (-target - q)  # same hemisphere
+        q /= np.sqrt(np.dot(q, q))
+        return q
+
+    def _legs(self, m: Measurement, quaternion_xyzw) -> A1Terms:
+        """The terms at base position 0: p_feet = r_i, J_feet v = u_i for v = (0, ω_gyro, q̇)."""
+        qk, vk = self._qk, self._vk
+        qk[3:7] = quaternion_xyzw
+        qk[7:19] = m.joint_q
+        vk[3:6] = m.gyro
+        vk[6:18] = m.joint_v
+        return self.terms(qk, vk)
+
     def _rolling(self, m: Measurement) -> None:
-        """ρ_roll,i = ω_calf,i × (0, 0, ρ), world frame [m/s] (into self._roll)."""
-        W = self._omega_calf
-        hip, thigh, calf = m.joint_q[0::3], m.joint_v[1::3] + m.joint_v[2::3], m.joint_v[0::3]
-        W[:] = m.gyro
-        W[:, 0] += calf  # hip joint rate (axis e_x)
-        W[:, 1] += thigh * np.cos(hip)
-        W[:, 2] += thigh * np.sin(hip)
-        Ww = W @ self.R.T  # world frame, one row per leg
+        """u_roll,i = ω_calf,i × (0, 0, ρ_roll), world frame [m/s] (into self._roll)."""
+        world = self.calf_angular_velocity(m) @ self.R.T  # a row per leg
         rho = self.rolling_radius
-        self._roll[:, 0] = rho * Ww[:, 1]
-        self._roll[:, 1] = -rho * Ww[:, 0]
-        self._roll[:, 2] = 0.0
+        self._roll[:, 0] = rho * world[:, 1]
+        self._roll[:, 1] = -rho * world[:, 0]
 
     def _correct(self) -> None:
         x, P, G, GP, M, rhs, s = self.x, self.P, self._G, self._GP, self._M, self._rhs, self._s
@@ -274,7 +344,8 @@ class LegKalmanFilter:
         M[np.diag_indices(NY)] += 1.0
         rhs[:, :NX] = GP
         rhs[:, NX] = s * (self._y - self.H @ x)
-        _, sol, info = lapack.dposv(M, rhs, overwrite_a=1, overwrite_b=1)
+        # M is symmetric: its transpose is the Fortran-ordered array LAPACK takes without a copy
+        _, sol, info = lapack.dposv(M.T, rhs, overwrite_a=1, overwrite_b=1)
         if info != 0:
             raise np.linalg.LinAlgError(f"Kalman update: dposv info {info}")
         x += GP.T @ sol[:, NX]
@@ -283,10 +354,9 @@ class LegKalmanFilter:
         P *= 0.5
 
     def _state(self, m: Measurement) -> RobotState:
-        q = np.empty(19)
-        v = np.empty(18)
+        q, v = np.empty(19), np.empty(18)
         q[0:3] = self.x[IDX_P]
-        q[3:7] = m.quaternion_xyzw
+        q[3:7] = self._quat
         q[7:19] = m.joint_q
         v[0:3] = self.R.T @ self.x[IDX_V]
         v[3:6] = m.gyro
