@@ -154,7 +154,12 @@ class MujocoBackend(Backend):
             self.data.ctrl[self._ctrl[r]] = np.clip(tau, -a1.TORQUE_LIMIT, a1.TORQUE_LIMIT)
 
     def step(self) -> None:
-        mujoco.mj_step(self.model, self.data)
+        # mj_step2 finishes this step (accelerations, integration), mj_step1 evaluates the new
+        # state's positions, velocities and their sensors: what `read()` returns next is then
+        # the IMU orientation and gyro of the same instant as the encoders (mj_step alone would
+        # leave them 1 ms old); the accelerometer is the last step's, as on a real robot.
+        mujoco.mj_step2(self.model, self.data)
+        mujoco.mj_step1(self.model, self.data)
 
     @property
     def time(self) -> float:
