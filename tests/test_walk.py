@@ -1,4 +1,8 @@
-"""One A1 in MuJoCo under the single-agent MPC and the whole-body QP (paper Sec. IV)."""
+"""One A1 in MuJoCo under the single-agent MPC and the whole-body QP (paper Sec. IV).
+
+The controller tests feed it the simulator's state (`estimator="truth"`, debug mode) so they
+judge the controller alone; `test_walks_on_estimated_state` runs the same loop on the Kalman
+filter, as every CLI run does by default."""
 
 import json
 import subprocess
@@ -23,14 +27,14 @@ def _check_common(log):
 
 
 def test_stands_ten_seconds_at_the_nominal_height():
-    log = walk.run(walk.Command(), 10.0, gait=Gait(duty=1.0))
+    log = walk.run(walk.Command(), 10.0, gait=Gait(duty=1.0), estimator="truth")
     s = _check_common(log)
     assert abs(s["base_height_m"]["min"] - a1.NOMINAL_HEIGHT) <= 0.01
     assert abs(s["base_height_m"]["max"] - a1.NOMINAL_HEIGHT) <= 0.01
 
 
 def test_trots_in_place_for_twenty_seconds():
-    log = walk.run(walk.Command(), 20.0)
+    log = walk.run(walk.Command(), 20.0, estimator="truth")
     s = _check_common(log)
     drift = np.linalg.norm(log.arrays()["base"][-1, :2] - log.arrays()["base"][0, :2])
     assert drift < 0.1
@@ -43,7 +47,7 @@ def test_trots_in_place_for_twenty_seconds():
     (walk.Command(wz=0.5), "wz"),
 ], ids=["forward-0.3", "sideways-0.2", "turn-0.5"])
 def test_walks_on_command(command, check):
-    log = walk.run(command, 10.0)
+    log = walk.run(command, 10.0, estimator="truth")
     s = _check_common(log)
     errors = s["velocity_rms_error_m_per_s"]
     print(command, errors, s["yaw_rate_rms_error_rad_per_s"])
@@ -58,12 +62,27 @@ def test_walks_on_command(command, check):
 
 
 def test_survives_a_lateral_push_while_trotting():
-    log = walk.run(walk.Command(), 5.0, pushes=(walk.Push(0, start=2.5, duration=0.1, force=(0.0, 20.0, 0.0)),))
+    log = walk.run(walk.Command(), 5.0, pushes=(walk.Push(0, start=2.5, duration=0.1, force=(0.0, 20.0, 0.0)),),
+                   estimator="truth")
     _check_common(log)
     a = log.arrays()
     after = a["t"] > 2.5 + 0.5
     assert a["velocity"][after, 1].max() > 0.01  # the push did move it
     assert np.abs(a["velocity"][-500:, :2]).max() < 0.1  # and it settled again
+
+
+def test_walks_on_estimated_state():
+    """0.3 m/s for 10 s with the controller on the Kalman filter's estimate: tracking and the
+    estimate judged against the simulator's truth."""
+    log = walk.run(walk.Command(vx=0.3), 10.0)
+    s = _check_common(log)
+    e = s["estimator_error"]
+    print(s["velocity_rms_error_m_per_s"], e)
+    assert s["estimator"] == "kf"
+    assert s["velocity_rms_error_m_per_s"]["vx"] <= 0.06 and s["velocity_rms_error_m_per_s"]["vy"] <= 0.06
+    assert max(e["velocity_rms_m_per_s"]) <= 0.05
+    assert e["horizontal_drift_m"] <= 0.15 and e["height_max_m"] <= 0.01
+    assert log.arrays()["base"][-1, 0] - log.arrays()["base"][0, 0] == pytest.approx(3.0, rel=0.15)
 
 
 def test_walk_command_writes_its_outputs(tmp_path):
@@ -73,6 +92,9 @@ def test_walk_command_writes_its_outputs(tmp_path):
     assert r.returncode == 0, r.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["command"]["vx"] == 0.2 and summary["wbc_ticks"] == 1500
+    header = (out / "walk.csv").read_text().splitlines()[0].split(",")
+    for col in ("base_x", "v_x", "est_base_x", "est_base_y", "est_base_z", "est_v_x", "est_v_y", "est_v_z"):
+        assert col in header, col
     for name in ("walk.csv", "velocity.png", "torques.png", "contacts.png"):
         assert (out / name).stat().st_size > 1000
     bad = subprocess.run([sys.executable, "-m", "safecoop.runtime.app.cli", "walk", "--vx", "3", "--out",

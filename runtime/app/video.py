@@ -98,7 +98,7 @@ def save_snapshots(model, qpos_frames: list, times: list, path: Path, title: str
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    images = list(_frames(model, qpos_frames, robots_centre, distance=3.0, elevation=-60.0, azimuth=90.0))
+    images = list(_frames(model, qpos_frames, robots_centre, distance=4.5, elevation=-75.0, azimuth=90.0))
     fig, axes = plt.subplots(1, len(images), figsize=(3.2 * len(images), 2.8))
     for ax, img, t in zip(np.atleast_1d(axes), images, times):
         ax.imshow(img)
