@@ -102,3 +102,12 @@ def test_the_stuck_field_reaches_its_goal_with_the_planner_alone():
     assert summary["reached_goal"] and summary["rod_in_safe_set"]
     assert summary["qp_failures"] <= 0.01 * summary["ticks"]
     assert summary["min_agent_h"] > 0 and summary["min_coordination_h"] > 0
+
+
+def test_a_planner_rate_of_100_hz_is_honoured_by_the_mujoco_pair(paper_scenarios):
+    from safecoop.runtime import cooperative
+
+    s = paper_scenarios["paper-2"].with_planner(rate_hz=100.0)
+    log = cooperative.run(s, 0.5, estimator="truth")
+    assert log.planner_stats.ticks == 50  # every 10 ms of the 1 kHz loop, not every 5 ms
+    assert len(log.arrays()["t"]) == 100  # the log stays at 200 Hz
