@@ -38,6 +38,7 @@ class CooperativeLog:
     eta: int = 4
     wall_s: float = 0.0
     ticks: int = 0
+    dt: float = 0.001  # base period [s]
     estimator: str = "kf"
     open_loop: bool = False
     model: object = None
@@ -49,7 +50,8 @@ class CooperativeLog:
 
 def run(scenario: Scenario, duration: float = 60.0, gait: Gait = Gait(), progress=None,
         estimator: str = "kf", pushes: tuple = (), open_loop: bool = False,
-        noise: SensorNoise = SensorNoise(), record_every: int = 0) -> CooperativeLog:
+        noise: SensorNoise = SensorNoise(), record_every: int = 0,
+        planner: Planner | None = None) -> CooperativeLog:
     rates = Rates.for_scenario(scenario)
     s = scenario.starts
     starts = [(s[0], s[1]), (s[2], s[3])]
@@ -58,10 +60,10 @@ def run(scenario: Scenario, duration: float = 60.0, gait: Gait = Gait(), progres
         obstacles=tuple((*o.center, o.radius) for o in scenario.obstacles)), noise)
     backend.set_state([standing_state(p) for p in starts])
     ests = [estimators.make(estimator, backend, i, rates.dt, (*starts[i], a1.START_HEIGHT)) for i in range(2)]
-    planner = Planner(scenario)
+    planner = planner or Planner(scenario)
     stack = PairStack(planner, ests, rates, gait, open_loop=open_loop)
     log = CooperativeLog(planner_stats=planner.stats, eta=planner.library.eta, estimator=estimator,
-                         open_loop=open_loop, model=backend.model)
+                         open_loop=open_loop, model=backend.model, dt=rates.dt)
     mount = np.array(a1.ROD_MOUNT)
     obstacles = scenario.obstacle_array()
 
@@ -143,7 +145,7 @@ def summary(log: CooperativeLog, scenario: Scenario) -> dict:
         "deadlocks_detected": stats.deadlocks_detected,
         "control_tick_us": {"median": float(np.median(a["control_us"])),
                             "p99": float(np.percentile(a["control_us"], 99))},
-        "real_time_factor": log.ticks * 1e-3 / log.wall_s,
+        "real_time_factor": log.ticks * log.dt / log.wall_s,
     }
 
 

@@ -70,7 +70,7 @@ Noise (`KfNoise`): σ per sample for measurements, densities for the process. Th
 the sensors (backends.mujoco_backend.SensorNoise: gyro 0.005 rad/s, accelerometer 0.04 m/s²
 (0.0013 m/s²·√s), orientation 0.002 rad, encoders 1e-4 rad and 0.02 rad/s) propagated through
 the legs, and are widened for what is not white: the accelerometer's bias is a state (with
-the ≤0.03 m/s² bias MuJoCo draws it changes nothing measurable; it is there for a real IMU),
+the bias MuJoCo draws (σ 0.05 m/s² per axis) it changes nothing measurable; it is there for a real IMU),
 its attitude-error term (0.3 mrad · g) and the 1 ms IMU lag sit in σ_a; contact compliance,
 rolling and slip set the stance-foot rows.
 

@@ -15,12 +15,12 @@ import numpy as np
 from safecoop.models import a1
 from safecoop.models.scenario import Scenario
 
-from safecoop.models.world import GROUND_FRICTION
+from safecoop.models.world import GOAL_TOLERANCE, GROUND_FRICTION
 
 from . import clearance, loop
 from .backends.srb_backend import SrbPairBackend
 from .gait import Gait
-from .library import load_planner_library, load_srb_library
+from .library import load_srb_library
 from .loop import Rates, Recorder
 from .mpc import MpcWeights, SrbMpc
 from .planner import Planner
@@ -49,16 +49,17 @@ class LayeredRun:
     mu: float
     mass: float
     mounts: np.ndarray  # (T, 2, 3) rod mounts [m]
+    eta: int  # rod points with a coordination CBF (the planner library's)
 
 
 def run(scenario: Scenario, duration: float = 60.0, mass: float | None = None,
         weights: MpcWeights = MpcWeights(), gait: Gait = Gait(), progress=None,
-        record: list | None = None, open_loop: bool = False) -> LayeredRun:
+        record: list | None = None, open_loop: bool = False, planner: Planner | None = None) -> LayeredRun:
     """Simulate on the one loop; `record`, if given, receives each MPC tick's inputs (benchmarks)."""
     rates = Rates.for_scenario(scenario)
     srb = load_srb_library()
     params = SrbParams.from_library(srb, mass=mass)  # the rod 5 cm above each COM (srb.MOUNT)
-    planner = Planner(scenario)
+    planner = planner or Planner(scenario)
     mpc = SrbMpc(srb, params, 2, dt=rates.period("mpc"), mu=GROUND_FRICTION, weights=weights)
     mount_xy = np.asarray(params.mount)[:2]
     s = scenario.starts
@@ -80,7 +81,7 @@ def run(scenario: Scenario, duration: float = 60.0, mass: float | None = None,
     return LayeredRun(scenario, np.arange(len(a["com"])) * rates.period("record"), a["planned"], a["com"],
                       a["com_ref"], a["rot"], a["f"], a["lam"], a["contact"], a["rod"], a["us"],
                       mpc.failures, stack.mpc_statuses, planner.stats, GROUND_FRICTION, params.mass,
-                      a["mounts"])
+                      a["mounts"], planner.library.eta)
 
 
 def friction_violation(f: np.ndarray, contact: np.ndarray, mu: float) -> float:
@@ -98,11 +99,11 @@ def summary(r: LayeredRun) -> dict:
     err = np.linalg.norm(r.com - r.com_ref, axis=2)
     final = r.com[-1, :, :2] - s.goals.reshape(2, 2)
     goal_error = float(np.linalg.norm(final, axis=1).max())
-    h = clearance.minima(r.mounts[:, :, :2].reshape(len(r.t), 4), s.obstacle_array(), load_planner_library().eta)
+    h = clearance.minima(r.mounts[:, :, :2].reshape(len(r.t), 4), s.obstacle_array(), r.eta)
     return {
         "layers": "planner,mpc",
         "mass_kg": r.mass,
-        "reached_goal": goal_error <= 0.05,
+        "reached_goal": goal_error <= GOAL_TOLERANCE,
         "goal_error_m": goal_error,
         "com_tracking_rms_m": float(np.sqrt(np.mean(err**2))),
         "com_tracking_max_m": float(err.max()),

@@ -129,16 +129,19 @@ def run(backend, controller, rates: Rates, duration: float, recorder: Recorder |
         raise ValueError(f"backend steps {backend.dt} s but the rates say {rates.dt} s")
     n = int(round(duration / rates.dt))
     every_record = rates.every("record") if rates.record_hz else 0
-    pushing = [False] * len(pushes)
+    active = [False] * len(pushes)
     report = max(1, n // 200)
     for k in range(n):
         t = k * rates.dt
         y = backend.read()
         backend.write(controller.step(k, t, y))
-        for i, push in enumerate(pushes):  # only touch the backend when a push starts or ends
-            if push.active(t) != pushing[i]:
-                pushing[i] = not pushing[i]
-                backend.apply_wrench(push.robot, push.force if pushing[i] else (0.0, 0.0, 0.0))
+        now = [p.active(t) for p in pushes]
+        if now != active:  # only touch the backend when a push starts or ends
+            for robot in {p.robot for p, a, b in zip(pushes, now, active) if a != b}:
+                force = np.sum([p.force for p, a in zip(pushes, now) if a and p.robot == robot]
+                               or [(0.0, 0.0, 0.0)], axis=0)
+                backend.apply_wrench(robot, force)
+            active = now
         if recorder is not None and every_record and k % every_record == 0:
             recorder(k, t, y)
         backend.step()

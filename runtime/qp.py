@@ -81,47 +81,66 @@ class DaqpDense:
 
 
 class MinimumViolation:
-    """The always-feasible relaxation of  min ½uᵀPu + qᵀu  s.t. G u ≤ b,  |u| ≤ u_max:
+    """The always-feasible fallback for  min ½uᵀPu + qᵀu  s.t. G u ≤ b,  |u_i| ≤ u_max:
+    least violation first, then the nominal among the least-violating velocities.
 
-        min_{u, s}  ½uᵀPu + qᵀu + ½ρ‖s‖²   s.t.  G u − s ≤ b,  s ≥ 0,  |u_i| ≤ u_max.
+        stage 1:  s* = argmin_{u, s ≥ 0} ½‖s‖² + ε(½uᵀPu + qᵀu)   s.t.  G u − s ≤ b,  |u_i| ≤ u_max
+        stage 2:  u  = argmin_u ½uᵀPu + qᵀu                      s.t.  G u ≤ b + s*, |u_i| ≤ u_max
 
-    With ρ ≫ ‖P‖ it returns the velocity of least squared violation, nearest the nominal among
-    those. For a CBF row ∇hᵀu ≥ −αh the slack s is a bounded input disturbance, so the sampled
-    step gives h⁺ ≥ (1 − αΔt)h − Δt s (input-to-state safety, the paper's ISSf frame): the
-    state moves towards the set where every row holds instead of freezing where none can.
+    (ε = 10⁻⁶ keeps stage 1 strictly convex; stage 2 is feasible by construction). On a QP that
+    is feasible but failed numerically s* is zero to solver precision and stage 2 is the QP
+    itself; on an infeasible one, for a CBF row ∇hᵀu ≥ −αh the slack s* is a bounded input
+    disturbance and the sampled step gives h⁺ ≥ (1 − αΔt)h − Δt·s* (input-to-state safety, the
+    paper's ISSf frame): the state moves towards the set where every row holds instead of
+    freezing where none can. u_max [rows' units, m/s for the planner] bounds the fallback.
     """
 
-    def __init__(self, P: np.ndarray, m: int, rho: float = 1e4, u_max: float = 1.0):
+    EPSILON = 1e-6
+    ITER_LIMIT = 500
+
+    def __init__(self, P: np.ndarray, m: int, u_max: float = 1.0):
         import daqp
 
         self._daqp = daqp
         n = P.shape[0]
         self.n, self.m = n, m
-        self._P = np.zeros((n + m, n + m))
-        self._P[:n, :n] = P
-        self._P[n:, n:] = rho * np.eye(m)
-        self._q = np.zeros(n + m)
-        self._A = np.zeros((m, n + m))
-        self._A[:, n:] = -np.eye(m)
-        # bounds first (u, s), then the rows
-        self._upper = np.concatenate([np.full(n, u_max), np.full(m, 1e30), np.zeros(m)])
-        self._lower = np.concatenate([np.full(n, -u_max), np.zeros(m), np.full(m, -1e30)])
-        self._sense = np.zeros(n + 2 * m, dtype=np.int32)
+        self._P = np.asarray(P, dtype=float)
+        self._P1 = np.zeros((n + m, n + m))
+        self._P1[:n, :n] = self.EPSILON * P
+        self._P1[n:, n:] = np.eye(m)
+        self._q1 = np.zeros(n + m)
+        self._A1 = np.zeros((m, n + m))
+        self._A1[:, n:] = -np.eye(m)
+        # DAQP: simple bounds first (u, s), then the rows
+        self._upper1 = np.concatenate([np.full(n, u_max), np.full(m, 1e30), np.zeros(m)])
+        self._lower1 = np.concatenate([np.full(n, -u_max), np.zeros(m), np.full(m, -1e30)])
+        self._sense1 = np.zeros(n + 2 * m, dtype=np.int32)
+        self._G2 = np.zeros((m, n))
+        self._upper2 = np.concatenate([np.full(n, u_max), np.zeros(m)])
+        self._lower2 = np.concatenate([np.full(n, -u_max), np.full(m, -1e30)])
+        self._sense2 = np.zeros(n + m, dtype=np.int32)
 
     def solve(self, q: np.ndarray, G: np.ndarray, b: np.ndarray) -> tuple[QPSolution, float]:
-        """(solution for u, largest slack [rows' units]); the relaxed rows are checked."""
-        n = self.n
-        self._q[:n] = q
-        self._A[:, :n] = G
-        self._upper[n + self.m:] = b
-        x, _, flag, _ = self._daqp.solve(self._P, self._q, self._A, self._upper, self._lower,
-                                         self._sense, primal_tol=1e-9)
+        """(solution for u, largest slack s* [rows' units]); the relaxed rows are checked."""
+        n, m = self.n, self.m
+        self._q1[:n] = self.EPSILON * q
+        self._A1[:, :n] = G
+        self._upper1[n + m:] = b
+        x, _, flag, _ = self._daqp.solve(self._P1, self._q1, self._A1, self._upper1, self._lower1,
+                                         self._sense1, primal_tol=1e-9, iter_limit=self.ITER_LIMIT)
         x = np.asarray(x)
         if flag <= 0 or not np.all(np.isfinite(x)):
             return QPSolution(None, f"daqp exit {flag}", "min-violation"), float("inf")
-        s = x[n:]
-        relaxed = _accept(x[:n], G, b + s, "solved", "min-violation")
-        return relaxed, float(s.max(initial=0.0))
+        relaxed_b = b + np.maximum(G @ x[:n] - b, 0.0) + 1e-9  # s* as stage 1's u realizes it
+        self._G2[:] = G
+        self._upper2[n:] = relaxed_b
+        u, _, flag, _ = self._daqp.solve(self._P, q, self._G2, self._upper2, self._lower2, self._sense2,
+                                         primal_tol=1e-10, iter_limit=self.ITER_LIMIT)
+        u = np.asarray(u)
+        if flag <= 0 or not np.all(np.isfinite(u)):
+            u = x[:n]  # stage 1's velocity already satisfies the relaxed rows
+        relaxed = _accept(u, G, relaxed_b, "solved", "min-violation")
+        return relaxed, float(np.max(relaxed_b - b, initial=0.0)) if relaxed.ok else float("inf")
 
 
 class PiqpDense:

@@ -131,6 +131,21 @@ def test_eta_is_a_generation_time_option(tmp_path):
     lib = load_planner_library(out, build_dir)
     assert lib.eta == 2 and lib.rows_per_obstacle == 4
     assert lib.n_rows(3, False) == 3 * 4 + 2
+    # every summary checks the rod points of the library the run used (η = 2 here, not 4)
+    from safecoop.models import scenario as scenarios
+    from safecoop.runtime import layered, simulate
+    from safecoop.runtime.planner import Planner
+
+    import reference as ref
+    s = scenarios.load("paper-4")
+    planar = simulate.summary(simulate.run(s, 20.0, planner=Planner(s, lib)))
+    run = layered.run(s, 2.0, planner=Planner(s, lib))
+    srb = layered.summary(run)
+    phi = run.mounts[:, :, :2].reshape(len(run.t), 4)
+    for eta, expect in ((2, True), (4, False)):
+        h = ref.trajectory_obstacle_h(phi, s.obstacle_array(), eta)
+        assert bool(srb["min_coordination_h_actual"] == pytest.approx(h[:, :, 2:].min(), abs=1e-12)) is expect
+    assert run.eta == 2 and planar["min_coordination_h"] > 0
     with pytest.raises(ValueError):
         emitter.GenerationOptions(eta=-1)
 

@@ -46,7 +46,7 @@ def test_clearances_use_the_generated_eta(paper_scenarios, library):
     phi = run.mounts[:, :, :2].reshape(len(run.t), 4)
     h = ref.trajectory_obstacle_h(phi, s.obstacle_array(), library.eta)
     assert summary["min_coordination_h_actual"] == pytest.approx(h[:, :, 2:].min(), abs=1e-12)
-    for eta in (2, 6):  # and the clearance module follows any η
+    for eta in (2, 6):  # the clearance module follows any η (summaries with η = 2: test_codegen)
         h = ref.trajectory_obstacle_h(phi, s.obstacle_array(), eta)
         np.testing.assert_allclose(clearance.paper_points_h(phi, s.obstacle_array(), eta), h, atol=1e-12)
 
@@ -93,6 +93,8 @@ def test_a_failing_qp_is_answered_by_the_minimum_violation_relaxation():
     assert np.linalg.norm(u) > 1e-3
     G, b = planner.rows.G, planner.rows.b
     assert (G @ u - b).max() <= planner.stats.max_violation + 1e-7
+    # the QP was feasible (u = 0 satisfies it): the least-violation stage finds (almost) none
+    assert planner.stats.max_violation < 1e-6 and (G @ np.zeros(4) - b).max() <= 0
 
 
 def test_the_stuck_field_reaches_its_goal_with_the_planner_alone():

@@ -284,7 +284,7 @@ def parser() -> argparse.ArgumentParser:
     pl.add_argument("--seed", type=_seed, default=0, help="noise seed (default 0)")
     pl.add_argument("--paper-plain", action="store_true",
                     help="the paper's continuous-time rod rows and no deadlock resolution")
-    pl.add_argument("--solver", default=None, help="piqp (default) or any qpsolvers backend")
+    pl.add_argument("--solver", default=None, help="daqp (default), piqp or any qpsolvers backend")
     pl.add_argument("--layers", default="planner",
                     help="planner (default); planner,mpc (MPC on the nonlinear SRB plant, mpc.csv); "
                          "planner,mpc,wbc (both A1s on the rod in MuJoCo, mujoco.csv, Fig. 10-12)")
@@ -294,8 +294,9 @@ def parser() -> argparse.ArgumentParser:
     pl.add_argument("--force", action="store_true", help="write into a non-empty foreign --out")
     pl.set_defaults(fn=cmd_plan)
 
-    r = sub.add_parser("reproduce", help="the paper's scenarios: planner (with/without noise, Sec. V-A) "
-                                         "and planner + MPC on the SRB plant; figures and summary")
+    r = sub.add_parser("reproduce", help="the paper's scenarios: planner (with/without noise, Sec. V-A), "
+                                         "planner + MPC on the SRB plant, both A1s in MuJoCo (Sec. V-B); "
+                                         "figures and summary")
     r.add_argument("--out", default="results", help="output directory (default results/)")
     r.add_argument("--duration", type=_positive("--duration"), default=120.0)
     r.add_argument("--seed", type=_seed, default=0)

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from safecoop.models import a1
 from safecoop.models import scenario as scenarios
 from safecoop.models.errors import SafecoopError
 
@@ -53,7 +54,7 @@ def write_mpc_csv(path: Path, run) -> None:
         cols += [run.com[:, i, :], run.com_ref[:, i, :], run.rotation_error[:, i:i + 1]]
         header += [f"{a}_{c}" for c in ("x", "y", "z")] + [f"{a}_{c}_ref" for c in ("x", "y", "z")]
         header += [f"{a}_rot_err"]
-    legs = ("FL", "FR", "RL", "RR")
+    legs = a1.LEGS
     cols += [run.f, run.lam[:, None], run.rod_length[:, None], run.contact, run.mpc_us[:, None]]
     header += [f"a{i + 1}_{leg}_f{c}" for i in range(2) for leg in legs for c in "xyz"]
     header += ["lambda", "rod_length"] + [f"a{i + 1}_{leg}_contact" for i in range(2) for leg in legs]

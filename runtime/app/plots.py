@@ -10,6 +10,8 @@ matplotlib.use("Agg")  # files only; never needs a display
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from safecoop.models import a1  # noqa: E402
+
 from ..simulate import Run, rod_safe_band  # noqa: E402
 
 ROD_EVERY_S = 2.0  # draw the rod every this many seconds [s]
@@ -118,7 +120,7 @@ def save_mpc(out: Path, run) -> list[str]:
 
     fig, axes = plt.subplots(2, 1, figsize=(10, 5), sharex=True)
     window = run.t <= min(run.t[-1], 2.0)
-    legs = ("FL", "FR", "RL", "RR")
+    legs = a1.LEGS
     for i, ax in enumerate(axes):
         for leg in range(4):
             ax.plot(run.t[window], run.f[window, 12 * i + 3 * leg + 2], lw=1, label=legs[leg])
@@ -167,7 +169,7 @@ def save_walk(out: Path, log) -> list[str]:
     plt.close(fig)
 
     fig, ax = plt.subplots(figsize=(10, 4))
-    names = [f"{leg}_{part}" for leg in ("FL", "FR", "RL", "RR") for part in ("hip", "thigh", "calf")]
+    names = [f"{leg}_{part}" for leg in a1.LEGS for part in ("hip", "thigh", "calf")]
     for j in range(12):
         ax.plot(t, a["tau"][:, j], lw=0.6, label=names[j])
     ax.axhline(33.5, color="k", ls="--", lw=0.8)
@@ -185,7 +187,7 @@ def save_walk(out: Path, log) -> list[str]:
     for leg in range(4):
         ax.fill_between(t[window], leg - 0.4, leg + 0.4, where=a["contact"][window, leg] > 0, step="post",
                         color="tab:blue")
-    ax.set_yticks(range(4), ["FL", "FR", "RL", "RR"])
+    ax.set_yticks(range(4), list(a1.LEGS))
     ax.set_xlabel("t [s] (first 2 s; filled: stance)")
     fig.tight_layout()
     fig.savefig(out / "contacts.png", dpi=120)

@@ -137,8 +137,9 @@ class MujocoBackend(Backend):
 
     def rod_residual(self) -> float:
         """Distance between the rod's free end and robot 1's mount [m] (0 for a rigid rod)."""
-        site = self.model.site("rod_end").id
-        return float(np.linalg.norm(self.data.site_xpos[site] - self.trunk_point(1, mujoco_scene.ROD_MOUNT)))
+        if not hasattr(self, "_rod_end"):
+            self._rod_end = self.model.site("rod_end").id
+        return float(np.linalg.norm(self.data.site_xpos[self._rod_end] - self.trunk_point(1, mujoco_scene.ROD_MOUNT)))
 
     def set_state(self, states: list[RobotState]) -> None:
         """Teleport (for initialization and tests), then recompute derived quantities."""

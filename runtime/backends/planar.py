@@ -34,7 +34,7 @@ class PlanarPair(Backend):
         return self.phi.copy()
 
     def truth(self) -> np.ndarray:
-        return self.phi
+        return self.phi.copy()
 
     def write(self, commands) -> None:
         self._u[:] = commands[0]

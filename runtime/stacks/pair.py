@@ -75,6 +75,7 @@ class PairStack:
         self.mpc_ok = True
         self.planner_status = "solved"
         self.torques = [np.zeros(12), np.zeros(12)]
+        self._identity, self._zero = np.eye(3), np.zeros(3)
         self.control_us = 0.0
 
     def com_reference(self, phi: np.ndarray) -> np.ndarray:
@@ -137,8 +138,8 @@ class PairStack:
             pos, vel, acc = self.legs[i].swing_targets(t)
             targets = WbcTargets(c=ref[i], c_dot=v_des[i],
                                  c_ddot=com_acceleration(f_i, self.params.mass, self.params.gravity, rod[i]),
-                                 R=np.eye(3), omega=np.zeros(3), feet=pos, feet_dot=vel, feet_ddot=acc,
-                                 forces=f_i, external_force=rod[i], external_point=np.array(a1.ROD_MOUNT))
+                                 R=self._identity, omega=self._zero, feet=pos, feet_dot=vel, feet_ddot=acc,
+                                 forces=f_i, external_force=rod[i], external_point=self._rod_mount)
             result = self.wbc[i].solve(self.states[i].q, self.states[i].v, contacts_now[i], targets,
                                        evaluated=True)
             self.wbc_status[i] = result.status
