@@ -8,7 +8,7 @@ in alternating blocks of BLOCK ticks (each warm, as in a control loop; drifting 
 hits both alike):
 
   * safecoop: `Planner.step` — one call into the generated C library for all rows, the
-    nominal, PIQP updated in place, the residual check (stall detection off: the replayed
+    nominal, the QP (the scenario's solver: DAQP by default), the residual check (stall detection off: the replayed
     ticks are not a continuous run);
   * naive:    `casadi.Function` per obstacle and for the rod (the symbolic source of the same
     rows), numpy assembly, `qpsolvers.solve_qp(..., solver="piqp")`.
@@ -101,6 +101,7 @@ def planner(ticks: int = 4000, scenario_name: str = "paper-4") -> dict:
         "scenario": s.name,
         "obstacles": len(s.obstacles),
         "qp_rows": fast.rows.m,
+        "solver": fast.solver.name.upper(),
         "ticks": ticks,
         "machine": f"{platform.processor() or platform.machine()}, Python {platform.python_version()}",
         "safecoop": stats(t_fast),
@@ -121,7 +122,7 @@ def format_table(r: dict) -> str:
         f"planner tick, {r['scenario']} ({r['obstacles']} obstacles, {r['qp_rows']} QP rows), "
         f"{r['ticks']} recorded ticks",
         f"  {'path':34s} {'median [µs]':>12s} {'p99 [µs]':>10s}",
-        f"  {'safecoop (generated C + PIQP)':34s} {f['median_us']:12.1f} {f['p99_us']:10.1f}",
+        f"  {'safecoop (generated C + ' + r['solver'] + ')':34s} {f['median_us']:12.1f} {f['p99_us']:10.1f}",
         f"  {'naive (casadi.Function + qpsolvers)':34s} {n['median_us']:12.1f} {n['p99_us']:10.1f}",
         f"  speed-up (median): {r['speedup_median']:.2f}x; max |Δu| between paths "
         f"{r['max_velocity_difference_m_per_s']:.2e} m/s; QP failures {r['qp_failures']}",
@@ -258,7 +259,7 @@ WBC_TARGET = {"median_us": 120.0, "dynamics_us": 3.0, "dynamics_speedup": 10.0}
 
 
 def wbc(ticks: int = 3000) -> dict:
-    """One WBC tick (generated terms + QP assembly + PIQP) on a recorded trot; the generated
+    """One WBC tick (generated terms + QP assembly + DAQP) on a recorded trot; the generated
     dynamics call against casadi.Function and Pinocchio; the real-time factor of the loop."""
     import pinocchio as pin
 
