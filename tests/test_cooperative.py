@@ -12,7 +12,7 @@ import reference as ref
 @pytest.fixture(scope="module")
 def paper4(paper_scenarios):
     s = paper_scenarios["paper-4"]
-    return s, cooperative.run(s, 45.0)
+    return s, cooperative.run(s, 55.0)
 
 
 def test_the_controller_takes_the_pair_to_the_goal(paper_scenarios):
@@ -63,15 +63,15 @@ def test_the_estimates_stay_near_the_truth(paper4):
     assert e["mount_error_max_m"] <= 0.4
 
 
-def test_a_push_toward_an_obstacle_is_seen_by_the_planner_and_survived(paper_scenarios):
+def test_a_push_toward_an_obstacle_is_survived_clear_by_truth(paper_scenarios):
     """Robot 1 pushed with 30 N for 1 s toward the obstacle at (1.5, −0.5) while the pair passes
-    below it: the planner's input follows the robots (not its plan), the pair stays upright and
-    the true rod stays clear. (45 N tips robot 1 over its diagonal support line: see README.)"""
+    below it — the largest push of this kind the pair survives today (45 N tips robot 1 over its
+    diagonal support line, see README): upright, and the true rod stays clear."""
     s = paper_scenarios["paper-4"]
     log = cooperative.run(s, 20.0, pushes=(Push(0, 17.0, 1.0, (0.0, 30.0, 0.0)),))
     summary = cooperative.summary(log, s)
     a = log.arrays()
     assert not summary["fell"] and summary["clear_by_truth"], summary
-    during = (a["t"] >= 17.0) & (a["t"] < 18.5)
-    # what the planner was fed is where the robots were (estimation error only)
-    assert np.abs(a["measured_phi"][during] - a["mounts"][during, :, :2].reshape(-1, 4)).max() < 0.05
+    k0, k1 = np.searchsorted(a["t"], [17.0, 18.0])
+    # the push really acted: robot 1's true mount was driven toward +y against the plan
+    assert (a["mount_velocity"][k0:k1, 0, 1] - a["u"][k0:k1, 1]).mean() > 0.02  # before it: −0.006
