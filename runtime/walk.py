@@ -28,7 +28,7 @@ __all__ = ["Command", "Push", "run", "summary", "write_csv"]
 
 @dataclass
 class WalkLog:
-    arrays_: dict = field(default_factory=dict)
+    columns: dict = field(default_factory=dict)  # name → (T, …) array, sampled at 1 kHz
     mpc_failures: int = 0
     wall_s: float = 0.0
     model: object = None  # the MuJoCo model the run used
@@ -36,7 +36,7 @@ class WalkLog:
     estimator: str = "kf"
 
     def arrays(self) -> dict:
-        return self.arrays_
+        return self.columns
 
 
 def run(command: Command = Command(), duration: float = 10.0, pushes: tuple = (),
@@ -79,7 +79,7 @@ def run(command: Command = Command(), duration: float = 10.0, pushes: tuple = ()
     if viewer is not None:
         viewer.close()
     log.wall_s = time.perf_counter() - wall
-    log.arrays_ = recorder.arrays()
+    log.columns = recorder.arrays()
     log.mpc_failures = stack.mpc.failures
     return log
 
