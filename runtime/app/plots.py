@@ -21,7 +21,7 @@ COLORS = ("tab:blue", "tab:red")
 
 
 def draw_map(ax, scenario, t: np.ndarray, agents: np.ndarray, planned: np.ndarray | None = None,
-             label: str = "agent", title: str | None = None) -> None:
+             label: str = "agent", title: str | None = None, dashed: str = "planned") -> None:
     """Obstacles, the two agents' paths (agents: (T, 2, 2) xy), the rod every ROD_EVERY_S,
     and, if given, the planned paths dashed."""
     for ob in scenario.obstacles:
@@ -31,7 +31,7 @@ def draw_map(ax, scenario, t: np.ndarray, agents: np.ndarray, planned: np.ndarra
         ax.plot(agents[k, :, 0], agents[k, :, 1], "k-", lw=0.8, alpha=0.7)
     for i, color in enumerate(COLORS):
         if planned is not None:
-            ax.plot(planned[:, i, 0], planned[:, i, 1], "--", color=color, lw=1, label=f"agent {i + 1} planned")
+            ax.plot(planned[:, i, 0], planned[:, i, 1], "--", color=color, lw=1, label=f"agent {i + 1} {dashed}")
         ax.plot(agents[:, i, 0], agents[:, i, 1], "-", color=color, lw=1.5, alpha=0.8, label=f"{label} {i + 1}")
     ax.set_aspect("equal")
     ax.set_xlabel("x [m]")
@@ -196,9 +196,11 @@ def save_walk(out: Path, log) -> list[str]:
 
 
 def draw_fig10(ax, log, scenario, title: str | None = None) -> None:
-    """Fig. 10: the robots' true rod mounts in MuJoCo, the rod every ROD_EVERY_S."""
+    """Fig. 10: the robots' true rod mounts in MuJoCo, the rod every ROD_EVERY_S; dashed, the
+    mounts as the estimators saw them."""
     a = log.arrays()
-    draw_map(ax, scenario, a["t"], a["mounts"][:, :, :2], None, "robot", title)
+    draw_map(ax, scenario, a["t"], a["mounts"][:, :, :2], a["est_mounts"][:, :, :2], "robot", title,
+             dashed="estimated")
     ax.plot(*scenario.goals[0:2], "x", color=COLORS[0])
     ax.plot(*scenario.goals[2:4], "x", color=COLORS[1])
 
