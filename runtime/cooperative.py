@@ -71,21 +71,21 @@ def run(scenario: Scenario, duration: float = 60.0, gait: Gait = Gait(), progres
         truth = backend.truth()
         mounts = np.array([backend.trunk_point(i, mount) for i in range(2)])
         # mount velocity: v + ω × (R b), world frame
-        mount_vel = np.array([st.world_velocity + np.cross(st.rotation @ st.v[3:6], st.rotation @ mount)
-                              for st in truth])
+        rotations = [st.rotation for st in truth]
+        mount_vel = np.array([R @ (st.v[0:3] + np.cross(st.v[3:6], mount)) for R, st in zip(rotations, truth)])
         phi = mounts[:, :2].ravel()
         if record_every and k % (record_every) == 0:
             log.qpos.append(backend.data.qpos.copy())
         return {"t": t, "mounts": mounts, "est_mounts": stack.mounts.copy(), "planned": stack.phi.copy(), "measured_phi": stack.measured_phi.copy(),
                 "u": stack.u.copy(), "mount_velocity": mount_vel,
                 "base": np.array([st.q[0:3] for st in truth]), "est_base": np.array([e.q[0:3] for e in stack.states]),
-                "v_world": np.array([st.world_velocity for st in truth]),
+                "v_world": np.array([R @ st.v[0:3] for R, st in zip(rotations, truth)]),
                 "est_v_world": np.array([e.world_velocity for e in stack.states]),
                 "h_points": clearance.paper_points_h(phi, obstacles, log.eta)[0],
                 "h_rod": clearance.whole_rod_h(phi, obstacles)[0],
                 "rod_error": backend.rod_residual(),
                 "contact": np.concatenate([legs.contact for legs in stack.legs]),
-                "planner_status": stack.planner_status, "mpc_ok": stack.mpc_ok,
+                "planner_status": planner.status, "mpc_ok": stack.mpc_ok,
                 "wbc_status": list(stack.wbc_status), "control_us": stack.control_us,
                 "tau_max": max(float(np.abs(tq).max()) for tq in stack.torques)}
 

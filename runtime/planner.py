@@ -145,6 +145,7 @@ class Planner:
         self.goal = scenario.goals.copy()
         self.stats = PlannerStats()
         self.u = np.zeros(4)
+        self.status = "solved"  # how the last tick's velocity came about: solved, relaxed or zero
         self._q = np.zeros(4)
         self._kd = np.zeros(4)
         self._path: rod_path.PathFollower | None = None
@@ -174,6 +175,7 @@ class Planner:
         np.multiply(kd, -self._two_ps, out=self._q)
         sol = self.solver.solve(self._q, self.rows.G, self.rows.b)
         self.stats.ticks += 1
+        self.status = "solved"
         if sol.ok:
             self.u[:] = sol.x
         else:
@@ -182,10 +184,12 @@ class Planner:
             relaxed, violation = self._relaxation.solve(self._q, self.rows.G, self.rows.b)
             if relaxed.ok:
                 self.u[:] = relaxed.x
+                self.status = "relaxed"
                 self.stats.relaxed += 1
                 self.stats.max_violation = max(self.stats.max_violation, violation)
             else:
                 self.u[:] = 0.0
+                self.status = "zero"
                 self.stats.zero_velocity += 1
         if self._detector is not None:
             self._watch_deadlock(phi, kd)

@@ -61,22 +61,24 @@ def draw_rod_length(ax, runs: list[tuple[str, Run]], title: str | None = None) -
     ax.set_title(title or runs[0][1].scenario.name)
 
 
+def _save(fig, path: Path, dpi: int) -> None:
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+
+
 def save_trajectory(path: Path, run: Run) -> None:
     fig, ax = plt.subplots(figsize=(6, 4))
     draw_trajectory(ax, run)
     ax.legend(loc="best", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
+    _save(fig, path, 130)
 
 
 def save_rod_length(path: Path, runs: list[tuple[str, Run]]) -> None:
     fig, ax = plt.subplots(figsize=(6, 3.5))
     draw_rod_length(ax, runs)
     ax.legend(loc="best", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
+    _save(fig, path, 130)
 
 
 def save_panels(path: Path, panels: list, draw, ncols: int | None = None) -> None:
@@ -86,9 +88,7 @@ def save_panels(path: Path, panels: list, draw, ncols: int | None = None) -> Non
     for ax, args in zip(axes[0], panels):
         draw(ax, *args)
     axes[0][0].legend(loc="best", fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _save(fig, path, 120)
 
 
 def draw_com_tracking(ax, run, title: str | None = None) -> None:
@@ -113,9 +113,7 @@ def save_mpc(out: Path, run) -> list[str]:
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
     fig.suptitle(f"{s.name}: planner + MPC on the SRB plant")
-    fig.tight_layout()
-    fig.savefig(out / "com_tracking.png", dpi=120)
-    plt.close(fig)
+    _save(fig, out / "com_tracking.png", 120)
     names.append("com_tracking.png")
 
     fig, axes = plt.subplots(2, 1, figsize=(10, 5), sharex=True)
@@ -129,9 +127,7 @@ def save_mpc(out: Path, run) -> list[str]:
     axes[0].legend(fontsize=7, ncol=4)
     axes[1].set_xlabel("t [s] (first 2 s)")
     fig.suptitle("vertical ground reaction forces (trot)")
-    fig.tight_layout()
-    fig.savefig(out / "grf.png", dpi=120)
-    plt.close(fig)
+    _save(fig, out / "grf.png", 120)
     names.append("grf.png")
 
     fig, axes = plt.subplots(2, 1, figsize=(10, 5), sharex=True)
@@ -143,9 +139,7 @@ def save_mpc(out: Path, run) -> list[str]:
     axes[1].set_xlabel("t [s]")
     axes[1].grid(alpha=0.3)
     fig.suptitle("rod: Lagrange multiplier and constraint error")
-    fig.tight_layout()
-    fig.savefig(out / "lambda.png", dpi=120)
-    plt.close(fig)
+    _save(fig, out / "lambda.png", 120)
     names.append("lambda.png")
     return names
 
@@ -164,9 +158,7 @@ def save_walk(out: Path, log) -> list[str]:
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7)
     axes[-1].set_xlabel("t [s]")
-    fig.tight_layout()
-    fig.savefig(out / "velocity.png", dpi=120)
-    plt.close(fig)
+    _save(fig, out / "velocity.png", 120)
 
     fig, ax = plt.subplots(figsize=(10, 4))
     names = [f"{leg}_{part}" for leg in a1.LEGS for part in ("hip", "thigh", "calf")]
@@ -178,9 +170,7 @@ def save_walk(out: Path, log) -> list[str]:
     ax.set_ylabel("τ [N m]")
     ax.legend(fontsize=6, ncol=6)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(out / "torques.png", dpi=120)
-    plt.close(fig)
+    _save(fig, out / "torques.png", 120)
 
     fig, ax = plt.subplots(figsize=(10, 2.5))
     window = t <= min(t[-1], t[0] + 2.0)
@@ -189,9 +179,7 @@ def save_walk(out: Path, log) -> list[str]:
                         color="tab:blue")
     ax.set_yticks(range(4), list(a1.LEGS))
     ax.set_xlabel("t [s] (first 2 s; filled: stance)")
-    fig.tight_layout()
-    fig.savefig(out / "contacts.png", dpi=120)
-    plt.close(fig)
+    _save(fig, out / "contacts.png", 120)
     return ["velocity.png", "torques.png", "contacts.png"]
 
 
@@ -245,21 +233,15 @@ def save_mujoco_figures(out: Path, log, scenario, prefix: str = "") -> list[str]
     fig, ax = plt.subplots(figsize=(7, 4))
     draw_fig10(ax, log, scenario, f"{scenario.name}: both A1s in MuJoCo (true mounts)")
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out / names[0], dpi=120)
-    plt.close(fig)
+    _save(fig, out / names[0], 120)
     fig, axes = plt.subplots(4, 1, figsize=(9, 7), sharex=True)
     draw_fig11(axes, log)
     fig.suptitle(f"{scenario.name}: safe optimal vs actual velocities")
-    fig.tight_layout()
-    fig.savefig(out / names[1], dpi=120)
-    plt.close(fig)
+    _save(fig, out / names[1], 120)
     fig, axes = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
     draw_fig12(axes, log, scenario)
     fig.suptitle(f"{scenario.name}: obstacle CBFs of the true mounts (red: unsafe)")
-    fig.tight_layout()
-    fig.savefig(out / names[2], dpi=120)
-    plt.close(fig)
+    _save(fig, out / names[2], 120)
     return names
 
 
@@ -270,21 +252,15 @@ def save_mujoco_panels(out: Path, runs: list) -> list[str]:
     for ax, (name, log, s) in zip(np.atleast_1d(axes), runs):
         draw_fig10(ax, log, s, name)
     np.atleast_1d(axes)[0].legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out / "fig10_trajectories.png", dpi=120)
-    plt.close(fig)
+    _save(fig, out / "fig10_trajectories.png", 120)
     fig, axes = plt.subplots(4, n, figsize=(5 * n, 7), sharex="col", squeeze=False)
     for c, (name, log, s) in enumerate(runs):
         draw_fig11(axes[:, c], log)
         axes[0, c].set_title(name)
-    fig.tight_layout()
-    fig.savefig(out / "fig11_velocities.png", dpi=120)
-    plt.close(fig)
+    _save(fig, out / "fig11_velocities.png", 120)
     fig, axes = plt.subplots(3, n, figsize=(5 * n, 7), sharex="col", squeeze=False)
     for c, (name, log, s) in enumerate(runs):
         draw_fig12(axes[:, c], log, s)
         axes[0, c].set_title(name)
-    fig.tight_layout()
-    fig.savefig(out / "fig12_cbf.png", dpi=120)
-    plt.close(fig)
+    _save(fig, out / "fig12_cbf.png", 120)
     return ["fig10_trajectories.png", "fig11_velocities.png", "fig12_cbf.png"]

@@ -60,6 +60,8 @@ class MujocoBackend(Backend):
                       for _ in range(self.n_robots)]
         self._root_q, self._root_v, self._joint_q, self._joint_v, self._ctrl = [], [], [], [], []
         self._imu, self._trunk = [], []
+        rod_ends = [i for i in range(model.nsite) if model.site(i).name == "rod_end"]
+        self._rod_end = rod_ends[0] if rod_ends else None
         for r in range(self.n_robots):
             self._imu.append(tuple(model.sensor(f"r{r}_imu_{k}").adr[0] for k in ("quat", "gyro", "acc")))
             self._trunk.append(model.body(f"r{r}_trunk").id)
@@ -137,8 +139,8 @@ class MujocoBackend(Backend):
 
     def rod_residual(self) -> float:
         """Distance between the rod's free end and robot 1's mount [m] (0 for a rigid rod)."""
-        if not hasattr(self, "_rod_end"):
-            self._rod_end = self.model.site("rod_end").id
+        if self._rod_end is None:
+            raise ValueError("this scene has no rod")
         return float(np.linalg.norm(self.data.site_xpos[self._rod_end] - self.trunk_point(1, mujoco_scene.ROD_MOUNT)))
 
     def set_state(self, states: list[RobotState]) -> None:

@@ -73,7 +73,6 @@ class PairStack:
         self.mounts = np.zeros((2, 3))  # estimated mounts [m]
         self.wbc_status = ["solved", "solved"]
         self.mpc_ok = True
-        self.planner_status = "solved"
         self.torques = [np.zeros(12), np.zeros(12)]
         self._identity, self._zero = np.eye(3), np.zeros(3)
         self.control_us = 0.0
@@ -90,11 +89,7 @@ class PairStack:
         if not self.open_loop:
             self.reference.leash(self.measured_phi)
         self.phi = self.reference.phi
-        stats = self.planner.stats
-        before = (stats.relaxed, stats.zero_velocity)
         self.u = self.planner.step(self.phi if self.open_loop else self.measured_phi).copy()
-        self.planner_status = ("solved" if (stats.relaxed, stats.zero_velocity) == before else
-                               "relaxed" if stats.relaxed > before[0] else "zero")
 
     def step(self, k: int, t: float, measurements) -> list:
         t0 = time.perf_counter_ns()
