@@ -26,12 +26,9 @@ so F = I + [Δt E_pv − ½Δt² R E_pb − Δt R E_vb] (E_xy: identity block fr
 foot's centre rolls: the contact point does not slip, so the centre moves with the calf,
 u_roll,i = ω_calf,i × (0, 0, ρ_roll), ω_calf,i = R (ω + q̇_hip e_x + (q̇_thigh + q̇_calf)
 (0, cos q_hip, sin q_hip)) [rad/s] (the hip axis is the trunk's x; thigh and calf axes are
-parallel). In MuJoCo the stance centre's velocity is ω_calf,y times its actual height above
-the ground (fit coefficient 1.00, after the landing transient); that height is 6–16 mm because
-the ball sinks into the soft contact, and the landing recoils backwards, so the effective radius
-is ρ_roll = ROLLING_RADIUS = 10 mm, not the geometric 20 mm (final horizontal error after
-30 s at 0.3 m/s / 15 s at 0.5 m/s: 0.33/0.37 m without rolling, 0.33/0.20 m at 20 mm,
-0.005/0.08 m at 10 mm). Process noise per tick,
+parallel), ρ_roll = ROLLING_RADIUS = the ball's 20 mm (final horizontal error after 30 s at
+0.3 m/s / 15 s at 0.5 m/s in MuJoCo, replayed: 0.68/0.58 m without rolling, 0.32/0.28 m at
+10 mm, 0.03/0.02 m at 20 mm). Process noise per tick,
 diagonal: Q = Δt diag(σ_p², σ_a², σ_s,i² (per foot), σ_b²) with σ_s,i² = w_i σ_stance² +
 (1 − w_i) σ_swing²: a foot of trust 0 moves freely, a trusted stance foot only creeps.
 
@@ -47,15 +44,19 @@ i.e. y = H x with a constant H (28 × 21). Swing feet keep the first row (their 
 noise makes it move only their own foot, so a foot lands where its leg says). The other rows
 are weighted by the trust w_i ∈ [0, 1] (0 drops them):
 
-    w_i = c_i · min(1, τ_i / T_ramp) · min(1, χ²/d_i²),  d_i² = Σ_j e_ij² / (P_vv,jj + σ_g,j²)
+    w_i = c_i · clip((τ_i − T_land) / T_ramp, 0, 1) · min(1, χ²/d_i²),  d_i² = Σ_j e_ij² / (P_vv,jj + σ_g,j²)
 
 with c_i the gait's stance flag, τ_i the time since it rose [s], e_i = (−u_i + u_roll,i) − v⁻
 the no-slip residual and σ_g = (σ_v, σ_v, σ_g,z). The schedule is not contact: on the current
-controller a foot lands 10–20 ms after its scheduled touchdown at ≈1.5 m/s, sinks up to 15 mm
-into MuJoCo's soft contact, and rises again at up to 0.2 m/s for ≈70 ms while sliding back by
-1–4 cm/s. The ramp covers the landing, the gate (tight in z: a foot that still rises is not
-settled, σ_g,z = 3 cm/s) the rest: trotting in place for 10 s the gate takes the drift from
-0.27 to 0.10 m and the velocity error from 0.045 to 0.013 m/s RMS. The vertical no-slip row
+controller a foot lands ≈12 ms after its scheduled touchdown at ≈1.5 m/s, sinks 3 mm into the
+ground contact, recoils and settles within ≈30 ms. The delay T_land = 20 ms waits for the
+landing (the foot recoils backwards at ≈3 cm/s while it settles), the ramp T_ramp = 50 ms then
+lets the foot in gradually. Replayed, the final horizontal error after 30 s at 0.3 m/s is
+0.003 m with both, 0.032 m without the delay, 0.060 m without either (10 s trotting in place:
+0.001, 0.011, 0.030 m). The gate (tight in z: a foot that still rises is not settled,
+σ_g,z = 3 cm/s) changes nothing on these runs; it is there for feet that do slip (a push, a
+foot that lands on an edge): a stance foot whose no-slip residual is improbable loses its
+weight. The vertical no-slip row
 itself is weak (σ_vz = 0.5 m/s): v_z comes from the accelerometer and the height rows.
 
 Update, with the square-root information S = diag(√w_j / σ_j) per row, G = S H and the
@@ -96,10 +97,10 @@ NX, NY = 21, 28
 IDX_P, IDX_V, IDX_FEET, IDX_B = slice(0, 3), slice(3, 6), slice(6, 18), slice(18, 21)
 ROWS_POS, ROWS_VEL, ROWS_HEIGHT = slice(0, 12), slice(12, 24), slice(24, 28)
 
-# A loaded foot's centre above the ground [m]: the 20 mm ball sinks ≈2 mm standing on four feet
-# and 4–14 mm trotting on two in MuJoCo (the A1's rubber foot compresses by a few mm too).
-STANCE_FOOT_HEIGHT = a1.FOOT_RADIUS - 0.004
-ROLLING_RADIUS = 0.010  # effective [m] (module docstring); 0 turns rolling off
+# A loaded foot's centre above the ground [m]: the 20 mm ball sinks 0.2–0.8 mm into the
+# ground contact of `mujoco_scene` (the A1's rubber foot compresses by about as much).
+STANCE_FOOT_HEIGHT = a1.FOOT_RADIUS - 0.0005
+ROLLING_RADIUS = a1.FOOT_RADIUS  # [m] (module docstring); 0 turns rolling off
 
 
 @dataclass(frozen=True)
@@ -120,7 +121,8 @@ class KfNoise:
     # attitude smoothing (0: the IMU quaternion as is)
     attitude_time_constant: float = 0.02  # [s]
     # trust in a scheduled stance foot
-    touchdown_ramp: float = 0.05  # [s] from the scheduled touchdown to full trust (0: none)
+    touchdown_delay: float = 0.02  # [s] after the scheduled touchdown before any trust: the landing lag
+    touchdown_ramp: float = 0.05  # [s] from there to full trust (0: none)
     gate: float | None = 16.3  # χ²(3) at 99.9 %; above it a foot's weight falls as χ²/d² (None: off)
     gate_velocity_z: float = 0.03  # [m/s]: σ of the vertical no-slip residual in the gate
     # initial uncertainty (reset)
@@ -164,7 +166,7 @@ class LegKalmanFilter:
         self._q_base = np.concatenate([np.full(3, n.position**2), np.full(3, n.accelerometer**2)]) * dt
         self._q_stance, self._q_swing = n.stance_foot**2 * dt, n.swing_foot**2 * dt
         self._q_bias = n.accelerometer_bias_walk**2 * dt if n.initial_accelerometer_bias > 0 else 0.0
-        self._ramp_ticks = n.touchdown_ramp / dt
+        self._delay_ticks, self._ramp_ticks = n.touchdown_delay / dt, n.touchdown_ramp / dt
         # preallocated work
         self._qk, self._vk = np.zeros(19), np.zeros(18)
         self._y, self._s = np.zeros(NY), np.zeros(NY)  # measurements, √w/σ per row
@@ -271,8 +273,8 @@ class LegKalmanFilter:
         y[ROWS_VEL] = (self._roll - self._u.reshape(4, 3)).ravel()
         self._since = np.where(contact > 0, self._since + 1.0, 0.0)
         w = contact.copy()
-        if self._ramp_ticks > 0:
-            w *= np.minimum(1.0, self._since / self._ramp_ticks)
+        settled = self._since - self._delay_ticks
+        w *= np.clip(settled / self._ramp_ticks, 0.0, 1.0) if self._ramp_ticks > 0 else settled > 0
         if n.gate is not None:
             e = y[ROWS_VEL].reshape(4, 3) - x[IDX_V]
             d2 = (e * e / (self._P_diag[IDX_V] + self._var_gate)).sum(axis=1)
@@ -353,6 +355,10 @@ class LegKalmanFilter:
         P += P.T  # keep P symmetric against round-off
         P *= 0.5
 
+    def state(self, m: Measurement) -> RobotState:
+        """The current estimate as a `RobotState`, with the joints and gyro of `m`."""
+        return self._state(m)
+
     def _state(self, m: Measurement) -> RobotState:
         q, v = np.empty(19), np.empty(18)
         q[0:3] = self.x[IDX_P]
@@ -362,3 +368,39 @@ class LegKalmanFilter:
         v[3:6] = m.gyro
         v[6:18] = m.joint_v
         return RobotState(q, v)
+
+
+ROD_LENGTH_SIGMA = 0.002  # [m]: the rod's stretch (0.1 mm) and both legs' kinematics (2 mm)
+
+
+def fuse_rod_length(a: LegKalmanFilter, b: LegKalmanFilter, mount, length: float,
+                    sigma: float = ROD_LENGTH_SIGMA) -> float:
+    """Both filters corrected by the rod between them; returns the innovation [m].
+
+    The mounts m_a = p_a + R_a b, m_b = p_b + R_b b (b = `mount` [m], trunk frame; R from each
+    filter's last update) are a rigid rod's `length` L [m] apart: the scalar measurement
+    L = ‖m_a − m_b‖ + ν, ν ~ N(0, σ²), with ∂‖m_a − m_b‖/∂p_a = dᵀ = −∂/∂p_b, d the unit
+    vector from m_b to m_a. The exact Kalman update of the stacked state (x_a, x_b) with the
+    block-diagonal prior diag(P_a, P_b):
+
+        S = dᵀP_a,pp d + dᵀP_b,pp d + σ²,   K_a = P_a,·p d / S,   K_b = −P_b,·p d / S,
+        x_a ⁺= K_a r,  x_b ⁺= K_b r  (r = L − ‖m_a − m_b‖),  P_a −= S K_a K_aᵀ,  P_b −= S K_b K_bᵀ,
+
+    after which the cross-covariance the update creates is dropped: each filter keeps its exact
+    marginal, so repeated updates are slightly overconfident in each base along the rod, only
+    in their difference truly so. The feet move with the base through P's correlations, so the
+    legs agree with the correction at the next update. Why: the two legs' odometry drifts
+    independently (≈0.1–0.2 cm/s each), the rod does not; without this the measured mounts of
+    paper-4 ended 5 cm longer than the rod after 60 s and the two MPCs pulled against each
+    other instead of turning the rod (goal error 0.22 m by truth)."""
+    mount = np.asarray(mount, dtype=float)
+    delta = (a.x[IDX_P] + a.R @ mount) - (b.x[IDX_P] + b.R @ mount)
+    distance = float(np.sqrt(delta @ delta))
+    d = delta / distance
+    Pa_d, Pb_d = a.P[:, IDX_P] @ d, b.P[:, IDX_P] @ d
+    S = float(d @ Pa_d[IDX_P] + d @ Pb_d[IDX_P]) + sigma**2
+    r = length - distance
+    for f, Pd, sign in ((a, Pa_d, 1.0), (b, Pb_d, -1.0)):
+        f.x += (sign * r / S) * Pd
+        f.P -= np.outer(Pd, Pd) / S
+    return r

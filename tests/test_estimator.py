@@ -129,14 +129,18 @@ def test_leg_kinematics_match_mujoco(a1_library):
 def test_trust_ramps_after_touchdown_and_drops_in_swing(a1_library):
     backend = _backend()
     kf = _filter(a1_library, backend)
+    delay = int(round(KfNoise().touchdown_delay / backend.dt))
     ramp = int(round(KfNoise().touchdown_ramp / backend.dt))
     _stand(backend, kf, 500)
     m = backend.read()[0]  # settled: the same sample again and again is a robot at rest
-    for _ in range(ramp + 5):
+    for _ in range(delay + ramp + 5):
         kf.update(m, np.ones(4))
     assert np.allclose(kf.trust, 1.0, atol=1e-3)
     kf.update(m, np.array([1.0, 0.0, 0.0, 1.0]))
     assert kf.trust[1] == 0.0 and kf.trust[2] == 0.0 and kf.trust[0] > 0.99
+    for _ in range(delay):
+        kf.update(m, np.ones(4))
+    assert kf.trust[1] == 0.0  # still landing
     for _ in range(ramp // 2):
         kf.update(m, np.ones(4))
     assert kf.trust[1] == pytest.approx(0.5, abs=0.05)
@@ -173,3 +177,47 @@ def test_reset_restarts_at_a_position(a1_library):
     assert np.all(np.isfinite(state.q)) and np.all(np.isfinite(state.v))
     r, _ = kf.leg_kinematics(m)
     assert np.allclose(kf.feet - kf.position, r, atol=2e-3)  # the feet moved with the base
+
+
+def test_rod_fusion_is_the_joint_kalman_update(a1_library):
+    """fuse_rod_length against the textbook update of the stacked (x_a, x_b) with a numerically
+    differentiated rod-length measurement; then repeated fusion holds two drifting filters a rod
+    apart."""
+    from safecoop.runtime.estimation import fuse_rod_length
+
+    rng = np.random.default_rng(3)
+    filters = []
+    for start in ((0.0, 0.0), (0.1, -0.99)):
+        backend = MujocoBackend.from_scene(mujoco_scene.SceneSpec(bases=((*start, a1.START_HEIGHT),)), SensorNoise())
+        backend.set_state([standing_state(base_xy=start)])
+        kf = LegKalmanFilter(A1Terms(a1_library), backend.dt, np.array([*start, a1.START_HEIGHT]))
+        for _ in range(50):
+            kf.update(backend.read()[0], np.ones(4))
+        A = rng.normal(size=(21, 21)) * 1e-3
+        kf.P += A @ A.T  # a dense, distinct covariance per filter
+        filters.append(kf)
+    a, b = filters
+    mount, L, sigma = np.array(a1.ROD_MOUNT), 1.0, 0.002
+
+    def h(xa, xb):
+        return np.linalg.norm((xa[0:3] + a.R @ mount) - (xb[0:3] + b.R @ mount))
+
+    x = np.concatenate([a.x, b.x])
+    P = np.zeros((42, 42))
+    P[:21, :21], P[21:, 21:] = a.P, b.P
+    eps = 1e-7
+    H = np.array([(h(*np.split(x + eps * e, 2)) - h(*np.split(x - eps * e, 2))) / (2 * eps) for e in np.eye(42)])
+    S = H @ P @ H + sigma**2
+    K = P @ H / S
+    x_ref = x + K * (L - h(a.x, b.x))
+    P_ref = P - S * np.outer(K, K)
+    r = fuse_rod_length(a, b, mount, L, sigma)
+    assert r == pytest.approx(L - h(*np.split(x, 2)), abs=1e-12)
+    np.testing.assert_allclose(np.concatenate([a.x, b.x]), x_ref, atol=1e-9)
+    np.testing.assert_allclose(a.P, P_ref[:21, :21], atol=1e-12)
+    np.testing.assert_allclose(b.P, P_ref[21:, 21:], atol=1e-12)
+    # a 5 cm disagreement along the rod is taken out within a few updates, split by the variances
+    b.x[0:3] += 0.05 * (b.x[0:3] - a.x[0:3]) / np.linalg.norm(b.x[0:3] - a.x[0:3])
+    for _ in range(5):
+        fuse_rod_length(a, b, mount, L, sigma)
+    assert abs(h(a.x, b.x) - L) < 1e-3

@@ -2,7 +2,7 @@
 
 Per robot: a free joint on `base` (the URDF root, fixed to `trunk`), 12 torque motors with the
 URDF's ±33.5 N·m, joint damping / armature / friction loss (values below), sphere feet with
-rubber-like friction, and the trunk IMU (the URDF's imu_link sits at the trunk origin): a site
+rubber-like friction and a near-rigid contact (values below), and the trunk IMU (the URDF's imu_link sits at the trunk origin): a site
 `imu` with an orientation (framequat), a gyro and an accelerometer sensor, noise-free here (the
 backend adds the noise a real IMU has). The world: a ground plane, a 1 ms physics step (the 1 kHz control rate),
 optional obstacles as cylinders, and optionally the rod between robots 0 and 1: a capsule body
@@ -23,6 +23,13 @@ JOINT_DAMPING = 0.1  # [N m s/rad], viscous loss in the leg actuators' gearbox
 JOINT_ARMATURE = 0.01  # [kg m²], reflected rotor inertia (≈1.1e-4 kg m² × 9.1² gear ratio)
 JOINT_FRICTIONLOSS = 0.1  # [N m], dry friction of the gearbox
 FOOT_FRICTION = (1.0, 0.02, 0.01)  # sliding, torsional, rolling
+# Foot–ground contact: a rubber foot on a hard floor sinks about a millimetre. MuJoCo's default
+# (20 ms time constant, impedance 0.9–0.95) lets the 20 mm ball sink 4–12 mm under a trotting A1
+# and creep backwards by 2–4 cm/s while it rises out again, which no leg odometry can tell from
+# walking (measured: trotting in place, 0.9 cm/s of estimator drift; 0.1 cm/s with these values).
+# A 5 ms time constant keeps ≥ 5 physics steps per contact time constant.
+FOOT_SOLREF = (0.005, 1.0)  # time constant [s], damping ratio
+FOOT_SOLIMP = (0.95, 0.99, 0.001)  # impedance at zero and full width, width [m]
 ROD_MOUNT = a1.ROD_MOUNT
 ROD_RADIUS = 0.01  # [m]
 ROD_MASS = 0.2  # [kg]
@@ -70,6 +77,7 @@ def robot_spec() -> mujoco.MjSpec:
         if geom.type == mujoco.mjtGeom.mjGEOM_SPHERE:  # the feet
             geom.friction = FOOT_FRICTION
             geom.condim = 3
+            geom.solref, geom.solimp[:3] = FOOT_SOLREF, FOOT_SOLIMP
     return spec
 
 
@@ -78,7 +86,8 @@ def build(scene: SceneSpec) -> mujoco.MjModel:
     world.option.timestep = TIMESTEP
     world.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
     world.worldbody.add_geom(name="ground", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[0, 0, 0.05],
-                             friction=FOOT_FRICTION, rgba=[0.85, 0.85, 0.8, 1])
+                             friction=FOOT_FRICTION, solref=FOOT_SOLREF,
+                             solimp=[*FOOT_SOLIMP, 0.5, 2.0], rgba=[0.85, 0.85, 0.8, 1])
     world.worldbody.add_light(pos=[0, 0, 4], dir=[0, 0, -1], diffuse=[0.8, 0.8, 0.8])
     yaws = scene.yaws or (0.0,) * len(scene.bases)
     for i, (pos, yaw) in enumerate(zip(scene.bases, yaws)):

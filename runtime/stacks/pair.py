@@ -6,8 +6,10 @@ m_i = p_i + R_i b (p_i the base, b `a1.ROD_MOUNT`), projects them on the
 rod (`planner.project_on_rod`: why, in its docstring) and plans from there, so a push or a
 tracking error is seen by the CBFs — the paper's ISSf setting, in which the robots' tracking
 error is the planner's input disturbance. The robots track the plan leashed to the
-measurement (`planner.LeashedReference`, δ = LEASH). `open_loop=True` instead plans from the
-planner's own integrated φ (what the earlier releases did); an explicit option, not a fallback.
+measurement (`planner.LeashedReference`, δ = LEASH). The two Kalman filters share the rod as
+a measurement every tick (`estimation.fuse_rod_length`), so their mounts stay a rod apart.
+`open_loop=True` instead plans from the planner's own integrated φ (what the earlier releases
+did); an explicit option, not a fallback.
 
 References: COM_i = (φ_ref,i − b'_xy, z_nom) (b' the mount from the COM, the manifest's), R_des = I (constant heading), v_des = (φ̇_s,i, 0);
 the WBCs take the MPC's forces for their robot and the rod force the MPC planned,
@@ -30,6 +32,7 @@ import numpy as np
 
 from safecoop.models import a1
 
+from ..estimation import LegKalmanFilter, fuse_rod_length
 from ..gait import Gait
 from ..library import A1Terms, load_a1_library, load_srb_library
 from ..locomotion import Legs, com_acceleration, horizon_reference
@@ -60,6 +63,7 @@ class PairStack:
         self.legs = [Legs(gait, self.params.nominal_feet) for _ in range(2)]
         self.gait = gait
         self.open_loop = open_loop
+        self._fuse_rod = all(isinstance(e, LegKalmanFilter) for e in estimators)
         self.rod_length = planner.scenario.rod_length
         self.reference = LeashedReference(planner.scenario.starts, self.rod_length, LEASH)
         self.phi = self.reference.phi  # what the robots track
@@ -95,6 +99,9 @@ class PairStack:
         t0 = time.perf_counter_ns()
         contact = self.gait.contact(t)
         self.states = [est.update(m, contact) for est, m in zip(self.estimators, measurements)]
+        if self._fuse_rod:
+            fuse_rod_length(*self.estimators, self._rod_mount, self.rod_length)
+            self.states = [est.state(m) for est, m in zip(self.estimators, measurements)]
         T = [terms(s.q, s.v) for terms, s in zip(self.terms, self.states)]
         com = [Ti.c.copy() for Ti in T]
         com_vel = [Ti.J_c @ s.v for Ti, s in zip(T, self.states)]
