@@ -301,7 +301,7 @@ class LegKalmanFilter:
         s[ROWS_HEIGHT] *= sw
         self._correct()
         self.ticks += 1
-        return self._state(m)
+        return self.state(m)
 
     # -- internals ----------------------------------------------------------------------------
     def _attitude(self, m: Measurement) -> np.ndarray:
@@ -357,9 +357,6 @@ class LegKalmanFilter:
 
     def state(self, m: Measurement) -> RobotState:
         """The current estimate as a `RobotState`, with the joints and gyro of `m`."""
-        return self._state(m)
-
-    def _state(self, m: Measurement) -> RobotState:
         q, v = np.empty(19), np.empty(18)
         q[0:3] = self.x[IDX_P]
         q[3:7] = self._quat

@@ -29,12 +29,8 @@ def test_the_pair_walks_around_the_obstacles_to_the_goal_on_estimated_state(pape
     print({k: summary[k] for k in ("goal_error_m", "velocity_tracking_rms_m_per_s", "estimator_error",
                                    "rod_connect_error_max_m", "real_time_factor", "planner_relaxed_ticks")})
     assert summary["estimator"] == "kf" and summary["planner_feed"] == "measured"
-    a = log.arrays()
-    # the estimated mounts arrive; the true ones are off by the filter's drift (a known limit:
-    # ≈0.5–0.9 cm/s of velocity bias in slow trot, see README), bounded here
-    est_goal_error = np.linalg.norm(a["est_mounts"][-1, :, :2] - s.goals.reshape(2, 2), axis=1).max()
-    assert est_goal_error <= 0.1, est_goal_error
-    assert summary["goal_error_m"] <= 0.4, summary["goal_error_m"]
+    # judged by the truth: the true mounts arrive (the filter's drift is a few cm after a minute)
+    assert summary["reached_goal"] and summary["goal_error_m"] <= 0.1, summary["goal_error_m"]
     assert not summary["fell"]
     assert summary["wbc_success_rate"] >= 0.999
     assert summary["mpc_failures"] == 0
@@ -60,7 +56,7 @@ def test_the_estimates_stay_near_the_truth(paper4):
     e = cooperative.summary(log, s)["estimator_error"]
     assert max(e["velocity_rms_m_per_s"]) <= 0.05
     assert e["position_rms_m"][2] <= 0.01  # height
-    assert e["mount_error_max_m"] <= 0.4
+    assert e["mount_error_max_m"] <= 0.1
 
 
 def test_a_push_toward_an_obstacle_is_survived_clear_by_truth(paper_scenarios):

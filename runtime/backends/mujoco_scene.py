@@ -2,11 +2,12 @@
 
 Per robot: a free joint on `base` (the URDF root, fixed to `trunk`), 12 torque motors with the
 URDF's ±33.5 N·m, joint damping / armature / friction loss (values below), sphere feet with
-rubber-like friction and a near-rigid contact (values below), and the trunk IMU (the URDF's imu_link sits at the trunk origin): a site
-`imu` with an orientation (framequat), a gyro and an accelerometer sensor, noise-free here (the
-backend adds the noise a real IMU has). The world: a ground plane, a 1 ms physics step (the 1 kHz control rate),
-optional obstacles as cylinders, and optionally the rod between robots 0 and 1: a capsule body
-on a ball joint at robot 0's mount, tied to robot 1's mount by a `connect` equality.
+rubber-like friction and a near-rigid ground contact (values below), and the trunk IMU (the
+URDF's imu_link sits at the trunk origin): a site `imu` with an orientation (framequat), a gyro
+and an accelerometer sensor, noise-free here (the backend adds the noise a real IMU has). The
+world: a ground plane, a 1 ms physics step (the 1 kHz control rate), optional obstacles as
+cylinders, and optionally the rod between robots 0 and 1: a capsule body on a ball joint at
+robot 0's mount, tied to robot 1's mount by a `connect` equality.
 """
 
 from __future__ import annotations
@@ -26,7 +27,8 @@ FOOT_FRICTION = (1.0, 0.02, 0.01)  # sliding, torsional, rolling
 # Foot–ground contact: a rubber foot on a hard floor sinks about a millimetre. MuJoCo's default
 # (20 ms time constant, impedance 0.9–0.95) lets the 20 mm ball sink 4–12 mm under a trotting A1
 # and creep backwards by 2–4 cm/s while it rises out again, which no leg odometry can tell from
-# walking (measured: trotting in place, 0.9 cm/s of estimator drift; 0.1 cm/s with these values).
+# walking (measured: 10 s trotting in place, 0.9 cm/s of estimator drift; 0.1 cm/s with these
+# values, 0.01 cm/s with the filter's landing delay as well).
 # A 5 ms time constant keeps ≥ 5 physics steps per contact time constant.
 FOOT_SOLREF = (0.005, 1.0)  # time constant [s], damping ratio
 FOOT_SOLIMP = (0.95, 0.99, 0.001)  # impedance at zero and full width, width [m]
