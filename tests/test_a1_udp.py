@@ -1,5 +1,6 @@
 """The A1 low-level UDP protocol (unitree_legged_sdk v3.3.1) against a loopback MockA1."""
 
+import socket
 import struct
 import threading
 
@@ -9,43 +10,44 @@ import pytest
 from safecoop.models import a1
 from safecoop.models.errors import SafecoopError
 from safecoop.runtime.backends import a1_udp as u
+from safecoop.runtime.backends import a1_wire as wire
 
 
-def test_struct_sizes_and_field_offsets_follow_comm_h():
-    assert u.LOW_CMD.size == 730 and u.LOW_STATE.size == 891
-    # header: levelFlag at 0, bandWidth at 9; first motor command starts at 10 and is 33 bytes
+def _motor_cmd(packet: bytes, slot: int):
+    """(mode, q, dq, tau, Kp, Kd) of a LowCmd packet's motor slot, read at the SDK's wire offsets."""
+    mode, q, dq, tau, kp, kd = struct.unpack_from("<Bffhhh", packet, 10 + 27 * slot)
+    return mode, q, dq, tau / 256, kp / 32, kd / 16
+
+
+def test_command_packet_is_the_sdk_wire_format():
     packet = u.pack_low_cmd(np.zeros(12))
+    assert len(packet) == 610
+    # header: levelFlag at 0; the first motor command starts at 10 and is 27 bytes on the wire
     assert packet[0] == 0xFF
-    assert packet[10] == u.MOTOR_MODE_SERVO
-    q, dq = struct.unpack_from("<ff", packet, 11)
+    mode, q, dq, tau, kp, kd = _motor_cmd(packet, 0)
+    assert mode == u.MOTOR_MODE_SERVO and (tau, kp, kd) == (0, 0, 0)
     assert q == pytest.approx(u.POS_STOP_F, rel=1e-6) and dq == pytest.approx(u.VEL_STOP_F)
-    assert packet[10 + 12 * 33] == 0  # slots 12–19 are unused
-
-
-def test_crc_is_the_sdk_crc32_core():
-    table_bytes = b"123456789"
-    crc = 0xFFFFFFFF
-    for byte in table_bytes:  # the table implementation on bytes is CRC-32/MPEG-2 …
-        crc = ((crc << 8) & 0xFFFFFFFF) ^ u._CRC_TABLE[(crc >> 24) ^ byte]
-    assert crc == 0x0376E6E7  # … whose published check value this is
-    rng = np.random.default_rng(5)
-    for _ in range(5):  # and on packets it equals the SDK's bit-by-bit word algorithm
-        packet = u.pack_low_cmd(rng.uniform(-30, 30, 12))
-        words = np.frombuffer(packet[:4 * (len(packet) // 4 - 1)], dtype="<u4")
-        assert u.packet_crc(packet) == u.crc32_core(words)
-        assert struct.unpack_from("<I", packet, 726)[0] == u.packet_crc(packet)
+    assert packet[10 + 12 * 27] == 0  # slots 12–19 are unused
+    assert struct.unpack_from("<I", packet, 606)[0] == wire.crc32(packet)  # the CRC, in its place
 
 
 def test_leg_order_is_mapped_between_model_and_sdk():
     tau = np.arange(12, dtype=float)  # model order FL, FR, RL, RR
     packet = u.pack_low_cmd(tau)
-    slot_tau = [struct.unpack_from("<f", packet, 10 + 33 * k + 1 + 8)[0] for k in range(12)]
+    slot_tau = [_motor_cmd(packet, k)[3] for k in range(12)]
     # SDK slot 0 is FR_0 = model joint 3; slot 3 is FL_0 = model joint 0
     assert slot_tau[0] == 3.0 and slot_tau[3] == 0.0 and slot_tau[6] == 9.0 and slot_tau[9] == 6.0
     state = u.MockA1().state()
     state.q = np.arange(12) * 0.01
-    back = u.unpack_low_state(u.pack_low_state(state))
+    state.tau_est = np.arange(12) * 0.5  # int16 /256 on the wire: exact for halves
+    state.foot_force = np.array([1.0, 2.0, 3.0, 4.0])
+    packet = u.pack_low_state(state)
+    assert len(packet) == 771 and struct.unpack_from("<f", packet, 63 + 1)[0] == np.float32(0.03)  # slot 0 = FR_0
+    back = u.unpack_low_state(packet)
     np.testing.assert_allclose(back.q, state.q, atol=1e-7)
+    np.testing.assert_array_equal(back.tau_est, state.tau_est)
+    np.testing.assert_array_equal(back.foot_force, state.foot_force)
+    assert struct.unpack_from("<4h", packet, 703) == (2, 1, 4, 3)  # SDK feet FR, FL, RR, RL
 
 
 def test_corrupted_state_is_rejected():
@@ -53,8 +55,10 @@ def test_corrupted_state_is_rejected():
     packet[100] ^= 0x01
     with pytest.raises(ValueError, match="CRC"):
         u.unpack_low_state(bytes(packet))
-    with pytest.raises(ValueError, match="891"):
+    with pytest.raises(ValueError, match="771"):
         u.unpack_low_state(bytes(packet[:-1]))
+    with pytest.raises(ValueError, match="771"):  # the in-memory struct's size is not the wire's
+        u.unpack_low_state(bytes(891))
 
 
 def _pair():
@@ -77,9 +81,10 @@ def test_backend_talks_to_the_mock_robot_over_loopback():
         assert state.q.shape == (19,) and state.v.shape == (18,)
         np.testing.assert_allclose(state.q[7:], np.tile([0.0, 0.9, -1.8], 4), atol=1e-6)
         np.testing.assert_allclose(state.q[3:7], [0, 0, 0, 1])  # (x, y, z, w) from the IMU's (w, x, y, z)
-        assert len(robot.commands) == 20 and backend.bad_packets == 0
-        taus = [struct.unpack_from("<f", c, 10 + 9)[0] for c in robot.commands]
-        assert min(taus) == -a1.TORQUE_LIMIT  # clipped before it left
+        assert len(robot.commands) == 20 and backend.bad_packets == 0 and robot.bad_commands == 0
+        assert {len(c) for c in robot.commands} == {610}
+        taus = [_motor_cmd(c, 0)[3] for c in robot.commands]
+        assert min(taus) == -a1.TORQUE_LIMIT and max(taus) == 5.0  # clipped before it left
         assert backend.safety_tripped is None
     finally:
         backend.close()
@@ -104,8 +109,8 @@ def test_safety_trips_to_damping_on_a_joint_limit_and_on_silence():
         backend.step()
         server.join(timeout=5)
         last = robot.commands[-1]
-        tau, kp, kd = struct.unpack_from("<fff", last, 10 + 9)
-        assert tau == 0.0 and kd == pytest.approx(u.DAMPING_KD)
+        _, _, dq, tau, kp, kd = _motor_cmd(last, 0)
+        assert tau == 0.0 and kp == 0.0 and kd == u.DAMPING_KD and dq == 0.0
     finally:
         backend.close()
         robot.close()
@@ -133,4 +138,35 @@ def test_read_needs_an_estimator():
             backend.read()
     finally:
         backend.close()
+        robot.close()
+
+
+def test_write_refuses_a_malformed_command_clearly():
+    backend = u.A1UdpBackend(robot=("127.0.0.1", 9), local_port=0)
+    try:
+        with pytest.raises(ValueError, match="one robot"):
+            backend.write([])
+        with pytest.raises(ValueError, match="one robot"):
+            backend.write([np.zeros(12), np.zeros(12)])
+        with pytest.raises(ValueError, match="12 finite"):
+            backend.write([np.full(12, np.nan)])
+    finally:
+        backend.close()
+
+
+def test_mock_robot_rejects_a_command_that_is_not_the_wire_format():
+    robot = u.MockA1()
+    sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sender.settimeout(0.5)
+    try:
+        good = bytearray(u.pack_low_cmd(np.zeros(12)))
+        bad = bytearray(good)
+        bad[20] ^= 0x10
+        for packet in (bytes(730), bytes(bad), bytes(good)):
+            sender.sendto(packet, robot.address)
+        robot.serve(3)
+        assert robot.bad_commands == 2 and len(robot.commands) == 3
+        assert len(sender.recv(2048)) == 771  # only the good one was answered
+    finally:
+        sender.close()
         robot.close()
