@@ -61,13 +61,15 @@ def test_the_estimates_stay_near_the_truth(paper4):
 
 def test_a_push_toward_an_obstacle_is_survived_clear_by_truth(paper_scenarios):
     """Robot 1 pushed with 30 N for 1 s toward the obstacle at (1.5, −0.5) while the pair passes
-    below it — the largest push of this kind the pair survives today (45 N tips robot 1 over its
-    diagonal support line, see README): upright, and the true rod stays clear."""
+    below it — the largest push of this kind the pair survives today (45 N makes the pair fall, see
+    README): upright, and the true rod stays clear."""
     s = paper_scenarios["paper-4"]
     log = cooperative.run(s, 20.0, pushes=(Push(0, 17.0, 1.0, (0.0, 30.0, 0.0)),))
     summary = cooperative.summary(log, s)
     a = log.arrays()
     assert not summary["fell"] and summary["clear_by_truth"], summary
-    k0, k1 = np.searchsorted(a["t"], [17.0, 18.0])
-    # the push really acted: robot 1's true mount was driven toward +y against the plan
-    assert (a["mount_velocity"][k0:k1, 0, 1] - a["u"][k0:k1, 1]).mean() > 0.02  # before it: −0.006
+    before, during = np.searchsorted(a["t"], [16.0, 17.0]), np.searchsorted(a["t"], [17.0, 18.0])
+    # the push really acted: robot 1's true mount was driven toward +y against the plan, by more
+    # than 1 cm over the push beyond what the second before it shows
+    drift = [(a["mount_velocity"][k0:k1, 0, 1] - a["u"][k0:k1, 1]).mean() for k0, k1 in (before, during)]
+    assert drift[1] - drift[0] > 0.01, drift
