@@ -17,8 +17,13 @@ virtual work it pushes agent i with (p_i^m − p_j^m) λ and agent j with the op
     ω̇_i = I⁻¹ (R_iᵀ τ_i − ω_i × I ω_i),  τ_i = Σ_ℓ c^ℓ (r^ℓ − p_i) × f^ℓ + (p_i^m − p_i) × (p_i^m − p_j^m) λ
 
 with mass m [kg], body inertia I [kg m²] about the COM and g = (0, 0, −g). The holonomic
-constraint is Λ(x) = ‖p_1^m − p_2^m‖ = √ψ; along solutions Λ̈(x, f, λ) = 0, and Λ̈ is affine
-in (f, λ) because Λ depends on positions and ξ only.
+constraint is Λ(x) = ‖d‖ = √ψ, d = p_1^m − p_2^m; along solutions Λ̈(x, f, λ) = 0. With
+Ṙ = R[ω]× the mounts move as ṗ^m = v + R(ω × b) and p̈^m = v̇ + R(ω̇ × b + ω × (ω × b)), so
+
+    Λ̇ = dᵀḋ / Λ,    Λ̈ = (ḋᵀḋ + dᵀd̈) / Λ − Λ̇² / Λ,
+
+affine in (f, λ) through v̇ and ω̇. (Differentiating the first-order R_op(I + [ξ]×)b twice
+instead drops the centripetal R[ω]×²b: ≈0.07 m/s² at 1 rad/s with a 7 cm mount.)
 
 The MPC linearizes at the operating point (x̄, f̄, λ̄) and discretizes with forward Euler at
 step Δt (paper eqs. for the LTV model and the linearized constraint):
@@ -87,9 +92,18 @@ def pair_dynamics(x, f, lam, feet, contact, R_op, params):
     gamma = ca.vertcat(
         agent_rates(x1, f[0:12], feet[0:12], contact[0:4], R_op[0:9], params, d * lam, m1),
         agent_rates(x2, f[12:24], feet[12:24], contact[4:8], R_op[9:18], params, -d * lam, m2))
+    # Mount velocities and accelerations from the rigid-body kinematics, Ṙ = R[ω]×, not from
+    # differentiating the first-order R_op(I + [ξ]×) (that loses the centripetal R[ω]×²b).
+    d_dot, d_ddot = ca.SX.zeros(3), ca.SX.zeros(3)
+    b = params[8:11]
+    for x_i, R_flat, rates, sign in ((x1, R_op[0:9], gamma[0:12], 1.0), (x2, R_op[9:18], gamma[12:24], -1.0)):
+        R = _rotation(R_flat, x_i[6:9])
+        w, v_dot, w_dot = x_i[9:12], rates[3:6], rates[9:12]
+        d_dot = d_dot + sign * (x_i[3:6] + R @ ca.cross(w, b))
+        d_ddot = d_ddot + sign * (v_dot + R @ (ca.cross(w_dot, b) + ca.cross(w, ca.cross(w, b))))
     Lam = ca.norm_2(d)
-    Lam_dot = ca.jtimes(Lam, x, gamma)  # depends on x only: Λ sees positions and ξ
-    Lam_ddot = ca.jtimes(Lam_dot, x, gamma)
+    Lam_dot = ca.dot(d, d_dot) / Lam
+    Lam_ddot = (ca.dot(d_dot, d_dot) + ca.dot(d, d_ddot)) / Lam - Lam_dot**2 / Lam
     return gamma, Lam, Lam_dot, Lam_ddot
 
 

@@ -247,3 +247,39 @@ def test_srb_parameters_come_from_the_urdf(srb):
     heavy = SrbParams.from_library(srb, mass=12.45)
     np.testing.assert_allclose(heavy.inertia, p.inertia * 12.45 / p.mass)
     np.testing.assert_allclose(p.nominal_feet[:, :2].mean(axis=0), 0, atol=1e-12)
+
+
+def test_rod_length_derivatives_equal_an_exact_rotating_motion(srb, params, rng):
+    """Λ̇ and Λ̈ (generated) against central differences of ‖p₁ᵐ(t) − p₂ᵐ(t)‖ along the exact
+    motion the rates describe: p(t) = p + v t + ½ v̇ t², R(t) = R exp([ω t + ½ ω̇ t²]×) (body
+    rates ω + ω̇ t to first order), at ξ = 0, R_op = R, with fast spins (the centripetal term)."""
+    dyn = FunctionCall(srb, "srb_pair_dynamics")
+    b = np.asarray(params.mount)
+    worst = 0.0
+    for _ in range(10):
+        inputs = _random_pair_inputs(rng, params)
+        x = inputs[0]
+        for i in range(2):
+            x[12 * i + 6:12 * i + 9] = 0.0  # ξ = 0: R_op is the rotation
+            x[12 * i + 9:12 * i + 12] = rng.normal(0, 2.0, 3)  # up to ~4 rad/s
+        for buf, value in zip(dyn.inputs, inputs):
+            buf[:] = value
+        xdot, Lam, Lam_dot, Lam_ddot = (np.asarray(o).ravel().copy() for o in dyn()[:4])
+        R = [inputs[5][9 * i:9 * i + 9].reshape(3, 3, order="F") for i in range(2)]
+
+        def length(t):
+            m = []
+            for i in range(2):
+                xi, ri = x[12 * i:12 * i + 12], xdot[12 * i:12 * i + 12]
+                p = xi[0:3] + xi[3:6] * t + 0.5 * ri[3:6] * t * t
+                Rt = R[i] @ exp_so3(xi[9:12] * t + 0.5 * ri[9:12] * t * t)
+                m.append(p + Rt @ b)
+            return np.linalg.norm(m[0] - m[1])
+
+        h = 1e-4
+        fd_dot = (length(h) - length(-h)) / (2 * h)
+        fd_ddot = (length(h) - 2 * length(0.0) + length(-h)) / h**2
+        assert Lam[0] == pytest.approx(length(0.0), abs=1e-12)
+        assert Lam_dot[0] == pytest.approx(fd_dot, abs=1e-7)
+        worst = max(worst, abs(Lam_ddot[0] - fd_ddot))
+    assert worst < 1e-4, worst  # the first-order model's error here: ~0.1–1 m/s²
