@@ -152,12 +152,23 @@ class RowsCall:
                       self.gains.ctypes.data, self.sampled_data, self.G.ctypes.data,
                       self.b.ctypes.data, self.h.ctypes.data)
 
-    def __call__(self, phi: np.ndarray) -> None:
-        """Evaluate at `phi`; results land in self.G, self.b, self.h (overwritten each call)."""
+    def __call__(self, phi: np.ndarray, count: int | None = None) -> None:
+        """Evaluate at `phi`; results land in self.G, self.b, self.h (overwritten each call).
+
+        With `count`, only the first `count` rows of `self.obstacles` (the caller arranges them)
+        become rows: G and b then hold `rows(count)` (an m_k × 4 Fortran block at the start of
+        the buffer, as the C function lays it out for that count)."""
         self.phi[:] = phi
-        status = self._fn(*self._args)
+        args = self._args if count is None else (*self._args[:2], count, *self._args[3:])
+        status = self._fn(*args)
         if status != 0:
             raise LibraryError(f"safecoop_planner_rows failed with status {status}")
+
+    def rows(self, count: int) -> tuple[np.ndarray, np.ndarray]:
+        """(G, b) views of a `count`-obstacle evaluation (see `__call__`)."""
+        m = self.library.n_rows(count, self.sampled_data)
+        G = self.G.reshape(-1, order="F")[:4 * m].reshape((m, 4), order="F")
+        return G, self.b[:m]
 
 
 class FunctionCall:

@@ -10,6 +10,9 @@ agent and coordination CBF of every obstacle and for the holonomic pair (see
 `safecoop.codegen.planner_model` for the CBFs and the sampled-data rod rows). G, b and the
 CBF values come from the generated C library in one call; the QP is DAQP (dual active set,
 called directly), PIQP (set up once, updated in place), or any qpsolvers backend by name.
+With DAQP and at least `culling.MIN_OBSTACLES` obstacles, only obstacles that can matter this
+tick become rows (`runtime/culling.py`: the bound, and the check that the dropped rows hold at
+the solution, else every obstacle again): the same velocity, at a cost set by the nearby ones.
 
 Fallback: a solve that is not "solved" (infeasible, inaccurate, iteration limit, numerics)
 is never used. The planner then solves the minimum-violation relaxation (`qp.MinimumViolation`:
@@ -36,7 +39,7 @@ from safecoop.models.errors import InputError
 from safecoop.models.scenario import Scenario
 from safecoop.models.world import GOAL_TOLERANCE
 
-from . import rod_path
+from . import culling, rod_path
 from .deadlock import StallDetector
 from .library import PlannerLibrary, RowsCall, load_planner_library
 from .qp import MinimumViolation, SolverError, make_solver
@@ -51,6 +54,7 @@ class PlannerStats:
     relaxed: int = 0  # ticks answered by the minimum-violation relaxation
     max_violation: float = 0.0  # its largest slack [m/s in the rows' units]
     zero_velocity: int = 0  # ticks where the relaxation failed too
+    culling_retries: int = 0  # culled ticks solved again with every obstacle (runtime/culling.py)
     deadlocks_detected: int = 0
     deadlocks_resolved: int = 0  # episodes after which the rod centre moved ESCAPE_DISTANCE
     path_replans: int = 0  # stalls again while escaping
@@ -125,7 +129,7 @@ def _centre_heading(phi: np.ndarray) -> tuple[np.ndarray, float]:
 class Planner:
     """Stateful CBF-QP planner for one scenario; `step(phi)` returns the safe velocity."""
 
-    def __init__(self, scenario: Scenario, library: PlannerLibrary | None = None):
+    def __init__(self, scenario: Scenario, library: PlannerLibrary | None = None, cull: bool = True):
         cfg = scenario.planner
         self.scenario, self.config = scenario, cfg
         self.library = library or load_planner_library()
@@ -142,6 +146,12 @@ class Planner:
         except SolverError as exc:
             raise InputError(scenario.source, "planner.solver", str(exc)) from None
         self._relaxation = MinimumViolation(self._two_ps * np.eye(4), self.rows.m)
+        self._obstacles = scenario.obstacle_array().reshape(-1, 3)
+        self._culling = (culling.ObstacleCulling(self._obstacles, min(cfg.alpha_agent, cfg.alpha_co))
+                         if cull and cfg.solver == "daqp" and len(self._obstacles) >= culling.MIN_OBSTACLES
+                         else None)
+        self._phi = np.zeros(4)  # the last step's φ (for `h`)
+        self._rows_hold_all = True  # rows.obstacles is every obstacle in order, rows.h complete
         self.goal = scenario.goals.copy()
         self.stats = PlannerStats()
         self.u = np.zeros(4)
@@ -170,10 +180,24 @@ class Planner:
     # -- one tick --------------------------------------------------------------------------
     def step(self, phi: np.ndarray) -> np.ndarray:
         """Safe velocity φ̇_s [m/s] at φ; the minimum-violation velocity (counted) if the QP fails."""
-        self.rows(phi)
         kd = self.nominal(phi)
         np.multiply(kd, -self._two_ps, out=self._q)
-        sol = self.solver.solve(self._q, self.rows.G, self.rows.b)
+        self._phi[:] = phi
+        sol = None
+        if self._culling is not None:
+            changed, speed = self._culling.update(phi, self.u)
+            kept = self._culling.kept
+            if changed or self._rows_hold_all:
+                self.rows.obstacles[:len(kept)] = self._obstacles[kept]
+            self._rows_hold_all = False
+            self.rows(phi, len(kept))
+            sol = self.solver.solve(self._q, *self.rows.rows(len(kept)))
+            if not (sol.ok and np.sqrt(sol.x @ sol.x) < speed):  # a dropped row might bind
+                self.stats.culling_retries += 1
+                sol = None
+        if sol is None:
+            self._evaluate_every_obstacle(phi)
+            sol = self.solver.solve(self._q, self.rows.G, self.rows.b)
         self.stats.ticks += 1
         self.status = "solved"
         if sol.ok:
@@ -197,8 +221,17 @@ class Planner:
 
     @property
     def h(self) -> np.ndarray:
-        """CBF values at the last `step`'s φ (layout: manifest's obstacle rows, then h_hc)."""
+        """CBF values at the last `step`'s φ (layout: manifest's obstacle rows, then h_hc); after
+        a culled tick every obstacle is evaluated again here (for logs, not the control path)."""
+        if not self._rows_hold_all:
+            self._evaluate_every_obstacle(self._phi)
         return self.rows.h
+
+    def _evaluate_every_obstacle(self, phi: np.ndarray) -> None:
+        if not self._rows_hold_all:
+            self.rows.obstacles[:] = self._obstacles
+            self._rows_hold_all = True
+        self.rows(phi)
 
     # -- deadlocks -------------------------------------------------------------------------
     def _watch_deadlock(self, phi: np.ndarray, kd: np.ndarray) -> None:

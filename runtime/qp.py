@@ -73,11 +73,14 @@ class DaqpDense:
         self._residual = np.empty(m)
 
     def solve(self, q: np.ndarray, G: np.ndarray, b: np.ndarray) -> QPSolution:
-        self._G[:] = G  # one C-ordered copy (G may be Fortran-ordered)
-        x, _, flag, _ = self._daqp.solve(self._P, q, self._G, b, self._lower, self._sense,
+        """Any number of rows up to the `m` it was made for."""
+        m = G.shape[0]
+        Gc = self._G[:m]
+        Gc[:] = G  # one C-ordered copy (G may be Fortran-ordered)
+        x, _, flag, _ = self._daqp.solve(self._P, q, Gc, b, self._lower[:m], self._sense[:m],
                                          iter_limit=self.ITER_LIMIT, primal_tol=1e-9)
         status = "solved" if flag > 0 else ("infeasible" if flag == -1 else f"daqp exit {flag}")
-        return _accept(np.asarray(x), G, b, status, self.name, self._residual)
+        return _accept(np.asarray(x), G, b, status, self.name, self._residual[:m])
 
 
 class MinimumViolation:

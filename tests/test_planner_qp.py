@@ -187,3 +187,49 @@ def test_unknown_solver_is_a_clear_input_error(paper_scenarios):
     s = paper_scenarios["paper-2"].with_planner(solver="nosuchsolver")
     with pytest.raises(InputError, match="planner.solver.*nosuchsolver.*installed"):
         Planner(s)
+
+
+def _crowded(paper_scenarios, rng, n_far=300):
+    """paper-4 plus 8 obstacles scattered near its path and n_far 13–38 m from it."""
+    s = paper_scenarios["paper-4"]
+    near = [scenarios.Obstacle((float(x), float(y)), 0.15) for x, y in
+            zip(rng.uniform(0.8, 3.5, 8), rng.choice([-1.9, 1.6], 8) + rng.normal(0, 0.05, 8))]
+    angle = rng.uniform(0, 2 * np.pi, n_far)
+    far = [scenarios.Obstacle((float(2 + r * np.cos(a)), float(r * np.sin(a))), 0.3)
+           for a, r in zip(angle, rng.uniform(15.0, 40.0, n_far))]
+    crowded = dataclasses.replace(s, obstacles=s.obstacles + tuple(near) + tuple(far))
+    return crowded.with_planner(deadlock_resolution=False)  # the SE(2) search is not under test
+
+
+def test_culled_obstacles_give_the_same_velocities(paper_scenarios, rng):
+    """With 312 obstacles, the planner that keeps only those that can matter (runtime/culling.py)
+    commands the velocities of the planner with every row, tick for tick along a closed loop."""
+    s = _crowded(paper_scenarios, rng)
+    culled, full = Planner(s), Planner(s, cull=False)
+    assert culled._culling is not None and full._culling is None
+    phi = s.starts.astype(float).copy()
+    kept, worst = [], 0.0
+    for _ in range(1000):  # 5 s at 200 Hz
+        u = culled.step(phi).copy()
+        worst = max(worst, np.abs(u - full.step(phi)).max())
+        kept.append(len(culled._culling.kept))
+        phi = phi + s.planner.dt * u
+    assert worst < 1e-9, worst
+    np.testing.assert_allclose(culled.h, full.h, atol=1e-12)  # logs still see every obstacle
+    assert max(kept) < 20  # the far ring never becomes rows
+    assert culled.stats.culling_retries <= 0.01 * culled.stats.ticks
+    assert culled.stats.qp_failures == full.stats.qp_failures == 0
+
+
+def test_culling_falls_back_when_a_dropped_row_could_bind(paper_scenarios, monkeypatch):
+    """With a speed bound U far below the QP's answer, the rows dropped at the start could bind:
+    the tick is solved again with every obstacle, and the velocity is the full QP's."""
+    from safecoop.runtime import culling
+
+    monkeypatch.setattr(culling, "SPEED", 0.01)  # [m/s]: drops everything more than 0.1 m away
+    s = _crowded(paper_scenarios, np.random.default_rng(0), n_far=20)
+    planner = Planner(s)
+    u = planner.step(s.starts.astype(float)).copy()
+    assert np.linalg.norm(u) > 0.1 * 0.3  # the answer is faster than α·(the nearest clearance)
+    assert planner.stats.culling_retries == 1
+    np.testing.assert_allclose(u, Planner(s, cull=False).step(s.starts.astype(float)), atol=1e-12)
