@@ -1,8 +1,16 @@
-"""The A1 low-level UDP protocol (unitree_legged_sdk v3.3.1) against a loopback MockA1."""
+"""The A1 low-level UDP link (unitree_legged_sdk v3.3.1 wire format) against a loopback MockA1.
 
+Every fault is fed to the backend over UDP. Latency bounds are asserted on recorded timestamps
+(the backend's `fault_at` / `latched_at`, and the mock's send time of the first faulty packet),
+never on how long the test slept; what the robot received is decoded from the wire with a1_wire.
+"""
+
+import contextlib
+import inspect
 import socket
 import struct
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -11,6 +19,9 @@ from safecoop.models import a1
 from safecoop.models.errors import SafecoopError
 from safecoop.runtime.backends import a1_udp as u
 from safecoop.runtime.backends import a1_wire as wire
+from safecoop.runtime.backends.base import Measurement, RobotState
+
+BOUND = u.LATCH_BOUND  # 20 ms from a fault's onset to the latch
 
 
 def _motor_cmd(packet: bytes, slot: int):
@@ -18,6 +29,88 @@ def _motor_cmd(packet: bytes, slot: int):
     mode, q, dq, tau, kp, kd = struct.unpack_from("<Bffhhh", packet, 10 + 27 * slot)
     return mode, q, dq, tau / 256, kp / 32, kd / 16
 
+
+def _decoded(packet: bytes):
+    """(tau, Kp, Kd, q, dq) of the 12 motors, decoded with a1_wire (CRC checked)."""
+    motors = wire.decode_cmd(packet)["motorCmd"][:12]
+    return tuple(motors[name].astype(float) for name in ("tau", "Kp", "Kd", "q", "dq"))
+
+
+def _is_damping(packet: bytes) -> bool:
+    tau, kp, kd, _, dq = _decoded(packet)
+    return bool((tau == 0).all() and (kp == 0).all() and (kd == u.DAMPING_KD).all() and (dq == 0).all())
+
+
+def _wait(predicate, timeout: float = 2.0) -> bool:
+    give_up = time.perf_counter() + timeout
+    while time.perf_counter() < give_up:
+        if predicate():
+            return True
+        time.sleep(0.001)
+    return bool(predicate())
+
+
+def _resets(backend) -> bool:
+    try:
+        backend.reset_safety()
+        return True
+    except u.LinkError:
+        return False
+
+
+@contextlib.contextmanager
+def _link(tick: int = 0, **kwargs):
+    """A started MockA1 and a backend talking to it, with a first state received."""
+    robot = u.MockA1()
+    robot.tick = tick
+    robot.start()
+    backend = u.A1UdpBackend(robot=robot.address, local_port=0, local_host="127.0.0.1", **kwargs)
+    try:
+        assert _wait(lambda: backend.last is not None), "no state from the mock"
+        if backend.latched and backend.latch_reason.startswith("no valid LowState from"):
+            assert _wait(lambda: _resets(backend))  # a slow start on a loaded machine, not under test here
+        assert not backend.latched, backend.latch_reason
+        yield robot, backend
+    finally:
+        backend.close()
+        robot.close()
+
+
+class _Controller(threading.Thread):
+    """read → write(tau) → step at the backend's rate until stopped or `raise_after` ticks (then it
+    raises, as a broken controller would, and the exception ends the thread)."""
+
+    def __init__(self, backend, tau: float = 20.0, raise_after: int | None = None):
+        super().__init__(daemon=True)
+        self.backend, self.tau, self.raise_after = backend, tau, raise_after
+        self.halt, self.error, self.ticks = threading.Event(), None, 0
+
+    def run(self):
+        try:
+            while not self.halt.is_set():
+                with contextlib.suppress(SafecoopError):
+                    self.backend.read()
+                if self.raise_after is not None and self.ticks >= self.raise_after:
+                    raise RuntimeError("controller bug")
+                self.backend.write([np.full(12, self.tau)])
+                self.backend.step()
+                self.ticks += 1
+        except Exception as exc:  # noqa: BLE001 — kept for the test to look at
+            self.error = exc
+
+    def stop(self):
+        self.halt.set()
+        self.join(timeout=2)
+
+
+def _received(robot, backend) -> list[bytes]:
+    """Every packet the backend sent, as the mock received them (loopback keeps order)."""
+    sent = backend.sent
+    assert _wait(lambda: len(robot.commands) >= sent), (len(robot.commands), sent)
+    return list(robot.commands)
+
+
+# --- packets ---------------------------------------------------------------------------------
 
 def test_command_packet_is_the_sdk_wire_format():
     packet = u.pack_low_cmd(np.zeros(12))
@@ -48,6 +141,7 @@ def test_leg_order_is_mapped_between_model_and_sdk():
     np.testing.assert_array_equal(back.tau_est, state.tau_est)
     np.testing.assert_array_equal(back.foot_force, state.foot_force)
     assert struct.unpack_from("<4h", packet, 703) == (2, 1, 4, 3)  # SDK feet FR, FL, RR, RL
+    assert back.level_flag == u.LOWLEVEL
 
 
 def test_corrupted_state_is_rejected():
@@ -59,99 +153,6 @@ def test_corrupted_state_is_rejected():
         u.unpack_low_state(bytes(packet[:-1]))
     with pytest.raises(ValueError, match="771"):  # the in-memory struct's size is not the wire's
         u.unpack_low_state(bytes(891))
-
-
-def _pair():
-    robot = u.MockA1()
-    backend = u.A1UdpBackend(robot=robot.address, local_port=0, dt=0.001, timeout=0.5,
-                             estimator=lambda s: (np.array([0.0, 0.0, 0.26]), np.zeros(3)))
-    return robot, backend
-
-
-def test_backend_talks_to_the_mock_robot_over_loopback():
-    robot, backend = _pair()
-    server = threading.Thread(target=robot.serve, args=(20, ("127.0.0.1", backend.local_port)))
-    server.start()
-    try:
-        for k in range(20):
-            backend.write([np.full(12, 5.0 if k % 2 else -50.0)])
-            backend.step()
-        server.join(timeout=5)
-        state = backend.read()[0]
-        assert state.q.shape == (19,) and state.v.shape == (18,)
-        np.testing.assert_allclose(state.q[7:], np.tile([0.0, 0.9, -1.8], 4), atol=1e-6)
-        np.testing.assert_allclose(state.q[3:7], [0, 0, 0, 1])  # (x, y, z, w) from the IMU's (w, x, y, z)
-        assert len(robot.commands) == 20 and backend.bad_packets == 0 and robot.bad_commands == 0
-        assert {len(c) for c in robot.commands} == {610}
-        taus = [_motor_cmd(c, 0)[3] for c in robot.commands]
-        assert min(taus) == -a1.TORQUE_LIMIT and max(taus) == 5.0  # clipped before it left
-        assert backend.safety_tripped is None
-    finally:
-        backend.close()
-        robot.close()
-
-
-def test_safety_trips_to_damping_on_a_joint_limit_and_on_silence():
-    robot, backend = _pair()
-    robot.q[2] = -3.0  # FL calf beyond its range
-    try:
-        server = threading.Thread(target=robot.serve, args=(3, ("127.0.0.1", backend.local_port)))
-        server.start()
-        for _ in range(3):
-            backend.write([np.full(12, 10.0)])
-            backend.step()
-        server.join(timeout=5)
-        backend.step()  # receives the last reply, then checks
-        assert backend.safety_tripped and "joint outside" in backend.safety_tripped
-        # the damping command: τ = 0, Kd > 0 on every motor
-        server = threading.Thread(target=robot.serve, args=(1,))
-        server.start()
-        backend.step()
-        server.join(timeout=5)
-        last = robot.commands[-1]
-        _, _, dq, tau, kp, kd = _motor_cmd(last, 0)
-        assert tau == 0.0 and kp == 0.0 and kd == u.DAMPING_KD and dq == 0.0
-    finally:
-        backend.close()
-        robot.close()
-    silent = u.A1UdpBackend(robot=("127.0.0.1", 9), local_port=0, timeout=0.01, dt=0.02)
-    try:
-        silent.step()  # within the timeout: nothing yet
-        assert silent.safety_tripped is None
-        silent.step()  # 20 ms later: silence is a fault
-        assert silent.safety_tripped and "no valid LowState" in silent.safety_tripped
-        with pytest.raises(SafecoopError, match="no LowState"):
-            silent.read()
-    finally:
-        silent.close()
-
-
-def test_read_needs_an_estimator():
-    robot, backend = _pair()
-    backend.estimator = None
-    try:
-        server = threading.Thread(target=robot.serve, args=(1, ("127.0.0.1", backend.local_port)))
-        server.start()
-        backend.step()
-        server.join(timeout=5)
-        with pytest.raises(SafecoopError, match="estimator"):
-            backend.read()
-    finally:
-        backend.close()
-        robot.close()
-
-
-def test_write_refuses_a_malformed_command_clearly():
-    backend = u.A1UdpBackend(robot=("127.0.0.1", 9), local_port=0)
-    try:
-        with pytest.raises(ValueError, match="one robot"):
-            backend.write([])
-        with pytest.raises(ValueError, match="one robot"):
-            backend.write([np.zeros(12), np.zeros(12)])
-        with pytest.raises(ValueError, match="12 finite"):
-            backend.write([np.full(12, np.nan)])
-    finally:
-        backend.close()
 
 
 def test_mock_robot_rejects_a_command_that_is_not_the_wire_format():
@@ -170,3 +171,364 @@ def test_mock_robot_rejects_a_command_that_is_not_the_wire_format():
     finally:
         sender.close()
         robot.close()
+
+
+# --- the link ----------------------------------------------------------------------------------
+
+def test_defaults_are_the_sdk_lowlevel_endpoints():
+    defaults = {name: p.default for name, p in inspect.signature(u.A1UdpBackend).parameters.items()}
+    assert defaults["robot"] == ("192.168.123.10", 8007) and defaults["local_port"] == 8080
+    assert defaults["timeout"] + 0.005 <= u.LATCH_BOUND == 0.020  # 5 ms left for detection
+    assert defaults["command_timeout"] == 0.005 and defaults["dt"] == 0.001
+
+
+def test_backend_talks_to_the_mock_robot_over_loopback():
+    with _link() as (robot, backend):
+        for k in range(20):
+            backend.write([np.full(12, 5.0 if k % 2 else -50.0)])
+            backend.step()
+        y = backend.read()[0]
+        assert isinstance(y, u.A1Measurement) and isinstance(y, Measurement)
+        np.testing.assert_allclose(y.joint_q, np.tile([0.0, 0.9, -1.8], 4), atol=1e-6)
+        np.testing.assert_allclose(y.quaternion_xyzw, [0, 0, 0, 1])  # (x, y, z, w) from the IMU's (w, x, y, z)
+        np.testing.assert_array_equal(y.foot_force, np.full(4, 100.0))
+        assert 0 <= y.age_s < 0.1 and y.tick > 0 and 0 <= backend.state_age_s < 0.1
+        packets = _received(robot, backend)
+        assert backend.bad_packets == 0 and robot.bad_commands == 0 and {len(c) for c in packets} == {610}
+        taus = {_decoded(c)[0][0] for c in packets}
+        assert {-a1.TORQUE_LIMIT, 5.0} <= taus  # clipped before it left
+        assert not backend.latched and backend.latch_reason is None
+
+
+def test_read_with_an_estimator_returns_the_robot_state():
+    with _link(estimator=lambda s: (np.array([0.0, 0.0, 0.26]), np.zeros(3))) as (_, backend):
+        state = backend.read()[0]
+        assert isinstance(state, RobotState) and state.q.shape == (19,) and state.v.shape == (18,)
+        np.testing.assert_allclose(state.q[3:7], [0, 0, 0, 1])
+
+
+def test_two_backends_coexist_on_different_local_ports():
+    ports = []
+    for _ in range(2):
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+            probe.bind(("0.0.0.0", 0))
+            ports.append(probe.getsockname()[1])
+    robots = [u.MockA1().start() for _ in ports]
+    backends = [u.A1UdpBackend(robot=r.address, local_port=p) for r, p in zip(robots, ports)]
+    try:
+        assert _wait(lambda: all(b.last is not None for b in backends))
+        for b, tau in zip(backends, (3.0, 4.0)):
+            b.write([np.full(12, tau)])
+        for b in backends:
+            b.step()
+        for r, b, tau in zip(robots, backends, (3.0, 4.0)):
+            assert b.local_port in ports
+            assert _wait(lambda r=r, tau=tau: any(_decoded(c)[0][0] == tau for c in r.commands))
+            assert all(_decoded(c)[0][0] != 7.0 - tau for c in r.commands)  # nothing of the other robot's
+    finally:
+        for b in backends:
+            b.close()
+        for r in robots:
+            r.close()
+
+
+def test_a_local_port_in_use_is_a_clear_one_line_error():
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:
+        taken.bind(("0.0.0.0", 0))
+        port = taken.getsockname()[1]
+        with pytest.raises(u.LinkError, match=f"local UDP port {port} is already in use") as error:
+            u.A1UdpBackend(robot=("127.0.0.1", 9), local_port=port)
+    assert isinstance(error.value, SafecoopError) and "\n" not in str(error.value)
+    assert error.value.__cause__ is None and error.value.__suppress_context__  # no chained traceback
+
+
+def test_without_a_robot_it_latches_and_only_ever_sends_damping():
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as silent:
+        silent.bind(("127.0.0.1", 0))
+        silent.settimeout(0.2)
+        backend = u.A1UdpBackend(robot=silent.getsockname(), local_port=0, local_host="127.0.0.1")
+        try:
+            backend.write([np.full(12, 20.0)])  # a blind controller: nothing measured yet
+            with pytest.raises(SafecoopError, match="no LowState received"):
+                backend.read()
+            assert _wait(lambda: backend.latched)
+            assert "no valid LowState from" in backend.latch_reason and "of the start" in backend.latch_reason
+            assert backend.fault_at == 0.0 and backend.latched_at <= BOUND
+            assert backend.state_age_s == float("inf")
+            packets = [silent.recv(2048) for _ in range(10)]
+            assert all(_is_damping(p) for p in packets) and backend.sent_commands == 0
+        finally:
+            backend.close()
+
+
+# --- faults: every one latches within 20 ms, and then only damping reaches the robot -------------
+
+FAULTS = [  # (injected, replies affected (None: until cleared), in the latch reason)
+    ("nan:q", 1, "non-finite q["), ("nan:dq", 1, "non-finite dq["), ("nan:quaternion", 1, "non-finite quaternion["),
+    ("nan:gyroscope", 1, "non-finite gyroscope["), ("nan:accelerometer", 1, "non-finite accelerometer["),
+    ("backwards", 1, "tick went backwards"), ("level", 1, "levelFlag 0x00"),
+    ("freeze", None, "tick frozen"), ("bad_crc", None, "with a wrong length or CRC"),
+    ("short", None, "with a wrong length or CRC"), ("silent", None, "received since the last valid one: nothing"),
+    ("other_port", None, "received since the last valid one: nothing"), ("power", None, "power"),
+]
+
+
+@pytest.mark.parametrize("fault, count, reason", FAULTS, ids=[f[0] for f in FAULTS])
+def test_every_fault_latches_within_20_ms_and_then_only_damping_is_sent(fault, count, reason):
+    with _link() as (robot, backend):
+        controller = _Controller(backend, tau=20.0)
+        controller.start()
+        try:
+            assert _wait(lambda: backend.sent_commands >= 20)  # the controller's torques are flowing
+            tick = backend.last.tick
+            robot.inject(fault, count)
+            assert _wait(lambda: backend.latched), f"{fault} did not latch"
+            latched_packet = backend.latched_at_packet
+            assert _wait(lambda: backend.sent >= latched_packet + 20)  # the controller keeps writing meanwhile
+        finally:
+            controller.stop()
+        assert reason in backend.latch_reason, backend.latch_reason
+        onset = robot.fault_sent_at - backend.t0  # the mock's clock: when the fault went on the wire
+        assert 0 <= backend.latched_at - backend.fault_at <= BOUND
+        assert 0 <= backend.latched_at - onset <= BOUND, (backend.latched_at, onset)
+        packets = _received(robot, backend)
+        assert robot.bad_commands == 0
+        assert any(_decoded(p)[0][0] == 20.0 for p in packets[:latched_packet])
+        assert all(_is_damping(p) for p in packets[latched_packet:])  # Kp = 0, τ = 0, Kd only
+        assert backend.ignored_writes > 0 and controller.error is None
+        y = backend.read()[0]  # the newest valid state, never the faulty one
+        assert all(np.isfinite(v).all() for v in (y.joint_q, y.joint_v, y.quaternion_xyzw, y.gyro, y.accelerometer))
+        if fault in ("other_port", "silent"):
+            assert backend.last.tick <= tick + 2000  # nothing from the other port got in
+        if fault == "bad_crc":
+            assert backend.bad_crc > 10 and backend.bad_length == 0
+        if fault == "short":
+            assert backend.bad_length > 10 and backend.bad_crc == 0
+
+
+@pytest.mark.parametrize("limit, reason", [("q", "joint FL_calf at -3.000 rad, outside"),
+                                           ("dq", "joint FL_hip rate 25.0 rad/s above 21.0")])
+def test_a_joint_out_of_range_or_too_fast_latches(limit, reason):
+    with _link() as (robot, backend):
+        if limit == "q":
+            robot.q[2] = -3.0
+        else:
+            robot.dq[0] = 25.0
+        assert _wait(lambda: backend.latched)
+        assert reason in backend.latch_reason and backend.latched_at - backend.fault_at == 0.0
+
+
+@pytest.mark.parametrize("fault, count, counter", [("bad_crc", 3, "bad_crc"), ("short", 3, "bad_length"),
+                                                   ("freeze", 3, "repeated_ticks"), ("power", 2, None)])
+def test_a_short_burst_is_counted_not_latched(fault, count, counter):
+    with _link() as (robot, backend):
+        robot.inject(fault, count)
+        assert _wait(lambda: robot.fault is None)
+        n = backend.received
+        assert _wait(lambda: backend.received >= n + 30)
+        assert not backend.latched, backend.latch_reason
+        if counter:
+            assert getattr(backend, counter) == count
+
+
+def test_the_tick_may_wrap_around_2_to_the_32():
+    with _link(tick=2**32 - 3000) as (_, backend):
+        assert _wait(lambda: backend.last.tick < 100_000)
+        assert not backend.latched, backend.latch_reason
+
+
+# --- reset ---------------------------------------------------------------------------------------
+
+def test_reset_needs_a_fresh_valid_in_limit_state_and_never_resends_the_old_command():
+    with _link() as (robot, backend):
+        controller = _Controller(backend, tau=20.0)
+        controller.start()
+        assert _wait(lambda: backend.sent_commands >= 20)
+        robot.inject("silent")
+        assert _wait(lambda: backend.latched)
+        controller.stop()
+        latched_packet = backend.latched_at_packet
+        with pytest.raises(u.LinkError, match="no valid, advancing LowState since the latch") as error:
+            backend.reset_safety()  # the link is still dead
+        assert "\n" not in str(error.value) and backend.latched
+        robot.q[2] = -3.0  # the robot answers again, outside its range
+        robot.inject(None)
+        assert _wait(lambda: backend._fresh_at - backend.t0 > backend.latched_at)
+        with pytest.raises(u.LinkError, match="FL_calf at -3.000 rad, outside"):
+            backend.reset_safety()
+        assert "received since the last valid one: nothing" in backend.latch_reason  # the first cause is kept
+        robot.q[2] = -1.8
+        assert _wait(lambda: _resets(backend))
+        assert not backend.latched and backend.latch_reason is None and backend.resets >= 1
+        reset_packet = backend.sent
+        assert _wait(lambda: backend.sent >= reset_packet + 20)  # no write since the reset
+        packets = _received(robot, backend)
+        assert all(_is_damping(p) for p in packets[latched_packet:])  # nothing of the 20 N·m command again
+        backend.write([np.full(12, 7.0)])
+        backend.step()
+        packets = _received(robot, backend)
+        assert _decoded([p for p in packets if not _is_damping(p)][-1])[0][0] == 7.0
+        assert all(_decoded(p)[0][0] in (0.0, 7.0) for p in packets[latched_packet:])
+
+
+def test_the_command_of_before_a_latch_is_never_sent_again():
+    with _link(command_timeout=10.0) as (robot, backend):  # the old command would stay "fresh" for 10 s
+        backend.write([np.full(12, 20.0)])
+        backend.step()
+        robot.inject("nan:q", 1)
+        assert _wait(lambda: backend.latched)
+        latched_packet = backend.latched_at_packet
+        assert _wait(lambda: _resets(backend))
+        reset_packet = backend.sent
+        assert _wait(lambda: backend.sent >= reset_packet + 20)
+        packets = _received(robot, backend)
+        assert _decoded(packets[latched_packet - 1])[0][0] == 20.0
+        assert all(_is_damping(p) for p in packets[latched_packet:])
+
+
+def test_reset_is_refused_on_a_frozen_robot_and_on_a_state_older_than_fresh():
+    with _link() as (robot, backend):
+        robot.inject("freeze")
+        assert _wait(lambda: backend.latched)
+        assert "tick frozen" in backend.latch_reason
+        with pytest.raises(u.LinkError, match="no valid, advancing LowState since the latch"):
+            backend.reset_safety()
+    with _link() as (robot, backend):
+        robot.inject("nan:gyroscope", 1)
+        assert _wait(lambda: backend.latched)
+        assert _wait(lambda: backend._fresh_at - backend.t0 > backend.latched_at)  # good states after the latch …
+        robot.inject("silent")
+        assert _wait(lambda: backend.state_age_s > 2 * backend.timeout)  # … then silence
+        with pytest.raises(u.LinkError, match=r"ms old, fresh means ≤ 15 ms"):
+            backend.reset_safety()
+        robot.inject(None)
+        assert _wait(lambda: _resets(backend))
+
+
+def test_reset_follows_the_robots_clock_after_it_went_backwards():
+    with _link(tick=5_000_000) as (robot, backend):
+        robot.inject("backwards", 1)  # the robot's clock restarts 1 s earlier, then advances
+        assert _wait(lambda: backend.latched)
+        assert _wait(lambda: _resets(backend))
+        assert backend.last.tick < 5_000_000 and not backend.latched
+
+
+def test_reset_is_refused_while_the_power_is_over_budget():
+    with _link() as (robot, backend):
+        robot.inject("power")
+        assert _wait(lambda: backend.latched)
+        assert _wait(lambda: backend._fresh_at - backend.t0 > backend.latched_at)
+        with pytest.raises(u.LinkError, match="reset refused: power 2400 W above the 1000 W budget"):
+            backend.reset_safety()
+        robot.inject(None)
+        assert _wait(lambda: _resets(backend))
+
+
+def test_reset_without_a_latch_does_nothing():
+    with _link() as (_, backend):
+        backend.reset_safety()
+        assert not backend.latched and backend.resets == 0
+
+
+# --- commands ------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("torques, message", [
+    ([], r"one robot\), got 0 entries"), ([np.zeros(12), np.zeros(12)], "got 2 entries"),
+    (np.zeros(12), "wrap the array in a list"), (None, "got NoneType"),
+    ([np.zeros(3)], r"shape \(12,\), got shape \(3,\)"),
+    ([np.zeros((1, 12))], r"got shape \(1, 12\)"), ([["a"] * 12], "must be 12 numbers"),
+    ([np.full(12, np.nan)], "finite.*FL_hip=nan"), ([np.r_[np.zeros(11), np.inf]], "RR_calf=inf"),
+])
+def test_write_refuses_a_malformed_command_clearly(torques, message):
+    backend = u.A1UdpBackend(robot=("127.0.0.1", 9), local_port=0, local_host="127.0.0.1")
+    try:
+        with pytest.raises(u.CommandError, match=message) as error:
+            backend.write(torques)
+        assert isinstance(error.value, ValueError) and isinstance(error.value, SafecoopError)
+        assert "\n" not in str(error.value) and backend.last_write_at is None
+    finally:
+        backend.close()
+
+
+def test_nothing_non_finite_or_over_the_torque_limit_reaches_the_wire():
+    rng = np.random.default_rng(9)
+    with _link() as (robot, backend):
+        for k in range(60):
+            tau = rng.choice([1e10, -1e10, 40.0, -200.0, 33.5, 0.5, np.nan, np.inf, -np.inf], 12)
+            with contextlib.suppress(u.CommandError):
+                backend.write([tau])
+            backend.step()
+        backend.write([np.r_[1e10, -1e10, 128.0, np.zeros(9)]])  # would wrap to 0, 0, −128 unclamped
+        backend.step()
+        packets = _received(robot, backend)
+        assert robot.bad_commands == 0
+        for packet in packets:
+            tau, kp, kd, q, dq = _decoded(packet)
+            assert np.isfinite(q).all() and np.isfinite(dq).all() and (kp == 0).all()
+            assert np.abs(tau).max() <= a1.TORQUE_LIMIT
+        last = [p for p in packets if not _is_damping(p)][-1]  # (the watchdog may have damped since)
+        last = _decoded(last)[0][u.SDK_TO_MODEL.argsort()]  # back to model order
+        np.testing.assert_array_equal(last[:3], [a1.TORQUE_LIMIT, -a1.TORQUE_LIMIT, a1.TORQUE_LIMIT])
+
+
+# --- the sender: fixed period, watchdog ----------------------------------------------------------
+
+def test_watchdog_damps_when_the_controller_stops_writing():
+    # 20 ms rather than the default 5 ms, so that a loaded machine's late sender still sends it once
+    with _link(command_timeout=0.02) as (robot, backend):
+        backend.write([np.full(12, 9.0)])
+        backend.step()
+        assert _wait(lambda: backend.time - backend.last_write_at > 0.05)
+        assert 0 <= backend.last_command_sent_at - backend.last_write_at <= backend.command_timeout
+        packets = _received(robot, backend)
+        nine = [i for i, p in enumerate(packets) if _decoded(p)[0][0] == 9.0]
+        assert 1 <= len(nine) <= round(backend.command_timeout / backend.dt) + 1
+        assert all(_is_damping(p) for p in packets[nine[-1] + 1:]) and len(packets) > nine[-1] + 10
+        assert not backend.latched  # the watchdog damps, it does not latch
+
+
+def test_damping_continues_when_the_controller_raises():
+    with _link() as (robot, backend):
+        controller = _Controller(backend, tau=12.0, raise_after=30)
+        controller.start()
+        controller.join(timeout=2)
+        assert isinstance(controller.error, RuntimeError)
+        assert _wait(lambda: backend.time - backend.last_write_at > backend.command_timeout + 0.002)
+        commands, damping = backend.sent_commands, backend.sent_damping
+        assert _wait(lambda: backend.sent_damping >= damping + 30)
+        assert backend.sent_commands == commands
+        packets = _received(robot, backend)
+        assert all(_is_damping(p) for p in packets[-30:])
+
+
+def test_sender_keeps_a_fixed_period_without_drift():
+    with _link() as (_, backend):
+        time.sleep(0.2)
+        with backend._cond:  # stall the sender 5 ms, as a preemption or a long GIL hold would
+            time.sleep(0.005)
+        time.sleep(0.2)
+        with backend._cond:
+            sent = np.sort(backend._sent_times[:backend.sent])
+        stats = backend.period_stats()
+        assert stats["missed_ticks"] >= 3  # the stall's grid points were skipped …
+        assert np.diff(sent).min() >= u.MIN_SPACING * backend.dt  # … not sent as a burst
+        # an absolute grid: packets go out on their grid points (sleeping dt after the work would
+        # make each one later than the last, by hundreds of ms after 400 ticks)
+        assert stats["packets"] >= 200 and abs(stats["median_ms"] - 1.0) < 0.05
+        assert stats["late_median_ms"] < 1.0
+
+
+def test_step_waits_for_the_senders_tick_instead_of_sleeping_dt():
+    with _link() as (_, backend):
+        n = 200
+        backend.step()
+        start_tick, overruns = backend.step_tick, backend.overruns
+        for _ in range(n):  # zero compute
+            backend.read()
+            backend.write([np.zeros(12)])
+            backend.step()
+        # one sender tick per iteration, unless the loop missed one (counted) …
+        assert backend.step_tick - start_tick == n + backend.overruns - overruns
+        # … which it rarely does, even on a loaded machine: sleeping dt after the send would make
+        # every iteration span two
+        assert backend.overruns - overruns < n // 2

@@ -1,26 +1,89 @@
-"""The A1 over UDP: unitree_legged_sdk v3.3.x (the last A1 release) low-level protocol.
+"""The A1 over UDP: unitree_legged_sdk v3.3.x (the last A1 release) low-level protocol, and its safety.
 
-Commands go out as the SDK's 610-byte LowCmd packet and states come back as its 771-byte LowState
-packet: `a1_wire` holds the layout, the int16 scaling and the CRC, checked byte for byte against
-golden vectors from the official library. Commands are encoded through its clamping path
-(`LowCmdCodec.encode_clamped`), so no value can wrap on the wire. Pure torque control sends
-q = PosStopF, dq = VelStopF, Kp = Kd = 0 and mode 0x0A (servo). Motor slots use the SDK's leg
-order FR, FL, RR, RL (FR_0 = 0 … RL_2 = 11); the model's is FL, FR, RL, RR — mapped here and
-nowhere else. Default endpoints: local port 8080 → 192.168.123.10:8007.
+Wire. Commands go out as the SDK's 610-byte LowCmd packet and states come back as its 771-byte
+LowState packet: `a1_wire` holds the layout, the int16 scaling and the CRC, checked byte for byte
+against golden vectors from the official library. Pure torque control sends q = PosStopF,
+dq = VelStopF, Kp = Kd = 0 and mode 0x0A (servo). Motor slots use the SDK's leg order FR, FL, RR, RL
+(FR_0 = 0 … RL_2 = 11); the model's is FL, FR, RL, RR — mapped here and nowhere else.
 
-Safety is safecoop's own (the SDK's PowerProtect/PositionProtect are closed source): torques are
-clipped to ±33.5 N·m, and a joint outside the URDF's range, a joint rate above 21 rad/s, a bad
-or missing state for longer than `timeout` latch a damping mode (τ = −K_d q̇, sent as Kd) until
-`reset_safety()`.
+Link. One UDP socket per robot, bound to `local_host:local_port` and `connect()`ed to the robot,
+so the kernel drops datagrams from any other address or port. Defaults are the SDK's LOWLEVEL:
+local port 8080 → 192.168.123.10:8007; two robots in one process are two backends on two local
+ports. A local port already in use is a one-line `LinkError` naming it.
+
+Sender: the period's owner. A thread wakes on an absolute grid (dt = 1 ms, `time.perf_counter`),
+so the period does not drift with the work done; a tick that ran late goes out late, once, and
+grid points less than dt/4 after it are skipped (`missed_ticks`): never a burst. Each tick it
+drains and validates every state that arrived, checks the timeouts, and sends one LowCmd:
+  - the controller's latest command while it is fresh (written ≤ `command_timeout` = 5 ms ago);
+  - otherwise damping: τ = 0, Kp = 0, Kd = `damping_kd` = 3 N·m·s/rad towards q̇ = 0. So damping
+    goes out before the first valid state, whenever the controller has stopped or raised (the
+    thread does not depend on it), after `reset_safety()` until the controller writes again,
+    always while latched, and as the last packet at `close()`.
+`step()` does not sleep: it returns as soon as the sender has put the command written since the
+last `step()` on the wire (the first tick after that `write`), so read → compute → write → step
+runs phase-locked to the sender's grid. A loop iteration that spans more than one tick is
+counted in `overruns` (the previous command, while fresh, went out meanwhile). The sender asks
+for SCHED_FIFO (`realtime=True`; needs CAP_SYS_NICE, else it runs as it is: `self.realtime`
+says which) and lowers the interpreter's GIL switch interval to 0.5 ms, process-wide: at the
+default 5 ms a busy controller thread can hold a tick back by up to 5 ms.
+
+State validation, every packet in arrival order. "Fresh" = valid, tick advanced, received
+≤ `timeout` = 15 ms ago; `state_age_s` (and `A1Measurement.age_s`) is the time since the newest
+fresh state arrived.
+    wrong length or CRC        dropped and counted (`bad_length`, `bad_crc`); latches by age
+    levelFlag ≠ 0xff           latch at once. A CRC-valid packet from the robot's own address
+                               that names another level says the robot is not (only) executing
+                               our low-level commands: no benign cause, so latch and say so
+                               rather than drop it (dropped, a persistent one would only latch
+                               by age, 15 ms later and with a vaguer reason)
+    NaN/inf in q, dq, quaternion, gyro, accelerometer      latch at once
+    tick backwards (u32 µs, compared mod 2³², so the wrap after 71.6 min is forward; a robot
+      that reboots goes backwards)                         latch at once
+    tick unchanged             dropped and counted (`repeated_ticks`): a frozen robot replaying
+                               its last packet does not keep the link alive; latches by age
+    joint outside its range, |q̇| > 21 rad/s                latch at once
+    power Σ|τ_est,i · q̇_i| over the 12 joints > `power_budget` = 1000 W on every packet for
+      `power_window` = 10 ms   latch. 1000 W is the SDK's PowerProtect at its highest setting
+                               (safety.h: factor 1–10 is 10–100 %, and 100 W trips "with 4 hands
+                               shaking" the legs, so 100 % reads as 1000 W; the code is closed):
+                               a runaway detector, not a gait limiter, since a gait needing more
+                               is past what Unitree's own protection allows. The window lets
+                               impact spikes through. Lower it (100–300 W) for a first bring-up.
+    no fresh state for `timeout` = 15 ms (silence, bad packets, a frozen tick; from the start
+      too)                     latch
+15 ms, plus the 1 ms check period and scheduling, keeps the latch within `LATCH_BOUND` = 20 ms of
+the fault's onset (the newest fresh state). A packet that fails validation never reaches the
+controller: `read()` returns the newest valid state.
+
+Latch: damping only until `reset_safety()`, which succeeds only on a fresh, valid, in-limit state
+that arrived after the latch (else a one-line LinkError), and never re-sends an earlier command:
+the command is dropped at the latch, `write()` while latched is ignored (`ignored_writes`), and
+after the reset damping goes out until the controller writes a new one. `latched`,
+`latch_reason`, `latched_at` and `fault_at` say what happened (backend time [s], the clock of
+`time`: perf_counter − `t0`); only the first cause is kept.
+
+Commands. `write()` refuses, with a one-line `CommandError` (a SafecoopError and a ValueError),
+a wrong count, a wrong shape and any non-finite value: a NaN or inf has no nearest safe value and
+means the controller is broken. Nothing is stored, so the previous command goes out only until it
+is 5 ms old, then damping. Finite torques beyond ±33.5 N·m (`models.a1.TORQUE_LIMIT`) are
+clamped, not refused: a controller saturating at the edge of its envelope is normal, the motor
+saturates there anyway, and refusing would drop to damping just when the robot carries the most
+load. Everything sent is encoded by `LowCmdCodec.encode_clamped`, so nothing non-finite or
+wrapped can reach the wire.
 
 What cannot be checked here: no A1 is attached to this machine, so the wire format is checked
-against the SDK's recorded packets, and the protocol against `MockA1` (a loopback peer, named
-so) only.
+against the SDK's recorded packets and the link against `MockA1` (a loopback peer, named so).
 """
 
 from __future__ import annotations
 
+import errno
+import math
+import os
 import socket
+import sys
+import threading
 import time
 from dataclasses import dataclass
 
@@ -29,8 +92,8 @@ import numpy as np
 from safecoop.models import a1
 from safecoop.models.errors import SafecoopError
 
-from .a1_wire import LowCmdCodec, LowStateCodec
-from .base import Backend, RobotState
+from .a1_wire import LowCmdCodec, LowStateCodec, WireCrcError, WireLengthError
+from .base import Backend, Measurement, RobotState
 
 LOWLEVEL = 0xFF
 MOTOR_MODE_SERVO = 0x0A
@@ -43,10 +106,30 @@ DEFAULT_ROBOT = ("192.168.123.10", 8007)
 _SDK_LEGS = ("FR", "FL", "RR", "RL")
 SDK_TO_MODEL = np.array([3 * a1.LEGS.index(leg) + j for leg in _SDK_LEGS for j in range(3)])
 _SDK_FOOT_TO_MODEL = np.array([a1.LEGS.index(leg) for leg in _SDK_LEGS])
+JOINT_NAMES = tuple(f"{leg}_{joint}" for leg in a1.LEGS for joint in ("hip", "thigh", "calf"))  # model order
 JOINT_LOWER = np.tile([-0.802, -1.05, -2.7], 4)  # [rad], a1_const.h (≈ the URDF's)
 JOINT_UPPER = np.tile([0.802, 4.19, -0.916], 4)
 VELOCITY_LIMIT = 21.0  # [rad/s], URDF
-DAMPING_KD = 3.0  # [N m s/rad] in the safety damping mode
+DAMPING_KD = 3.0  # [N m s/rad] in the damping command
+
+STATE_TIMEOUT = 0.015  # [s] no fresh state for this long → latch
+LATCH_BOUND = 0.020  # [s] from a fault's onset to the latch, what the tests hold the link to
+COMMAND_TIMEOUT = 0.005  # [s] a command older than this is replaced by damping
+POWER_BUDGET = 1000.0  # [W] Σ|τ_est·q̇|
+POWER_WINDOW = 0.010  # [s] over budget on every packet for this long → latch
+SWITCH_INTERVAL = 0.0005  # [s] the GIL switch interval the sender needs (Python's default: 5 ms)
+REALTIME_PRIORITY = 10  # SCHED_FIFO priority of the sender thread, when allowed
+MIN_SPACING = 0.25  # [periods] the least time between two packets: a later grid point is skipped
+STEP_TIMEOUT = 0.1  # [s] step() gives up when the sender has not ticked for this long
+_PERIOD_LOG = 16384  # send times kept for `period_stats` (16 s at 1 kHz)
+
+
+class LinkError(SafecoopError):
+    """The link cannot be opened or used, or a reset the robot's state does not allow (one line)."""
+
+
+class CommandError(SafecoopError, ValueError):
+    """A malformed command: refused, nothing stored or sent."""
 
 
 class _TorqueCommand:
@@ -88,19 +171,32 @@ class LowState:
     tau_est: np.ndarray  # (12,) [N m]
     foot_force: np.ndarray  # (4,) model order, raw sensor units
     tick: int  # [µs]
+    level_flag: int = LOWLEVEL
 
 
-def unpack_low_state(packet: bytes, codec: LowStateCodec | None = None) -> LowState:
-    """A 771-byte LowState packet → LowState (model order); ValueError (a1_wire.WireError) on a
-    wrong length or CRC."""
-    state = (codec or LowStateCodec()).decode(packet)
+@dataclass
+class A1Measurement(Measurement):
+    """A `Measurement` with the link's view of it."""
+
+    age_s: float = 0.0  # time since this state arrived [s]
+    tick: int = 0  # the robot's clock [µs]
+
+
+def _low_state(state: np.ndarray) -> LowState:
     imu, motors = state["imu"], state["motorState"][:12]
     q, dq, tau = np.empty(12), np.empty(12), np.empty(12)
     q[SDK_TO_MODEL], dq[SDK_TO_MODEL], tau[SDK_TO_MODEL] = motors["q"], motors["dq"], motors["tauEst"]
     foot = np.empty(4)
     foot[_SDK_FOOT_TO_MODEL] = state["footForce"]
     return LowState(imu["quaternion"].astype(float), imu["gyroscope"].astype(float),
-                    imu["accelerometer"].astype(float), q, dq, tau, foot, int(state["tick"]))
+                    imu["accelerometer"].astype(float), q, dq, tau, foot, int(state["tick"]),
+                    int(state["levelFlag"]))
+
+
+def unpack_low_state(packet: bytes, codec: LowStateCodec | None = None) -> LowState:
+    """A 771-byte LowState packet → LowState (model order); ValueError (a1_wire.WireError) on a
+    wrong length or CRC."""
+    return _low_state((codec or LowStateCodec()).decode(packet))
 
 
 def pack_low_state(state: LowState, codec: LowStateCodec | None = None) -> bytes:
@@ -108,7 +204,7 @@ def pack_low_state(state: LowState, codec: LowStateCodec | None = None) -> bytes
     codec = codec or LowStateCodec()
     record = codec.record
     record[...] = np.zeros((), record.dtype)
-    record["levelFlag"] = LOWLEVEL
+    record["levelFlag"] = state.level_flag
     imu = record["imu"]
     imu["quaternion"], imu["gyroscope"], imu["accelerometer"] = \
         state.quaternion_wxyz, state.gyroscope, state.accelerometer
@@ -122,109 +218,434 @@ def pack_low_state(state: LowState, codec: LowStateCodec | None = None) -> bytes
     return codec.encode().tobytes()
 
 
-class A1UdpBackend(Backend):
-    """One A1 over the low-level UDP protocol, behind the backend interface.
+def _non_finite(s: LowState) -> str | None:
+    """The first non-finite measured value, named, or None."""
+    if np.isfinite(np.concatenate((s.q, s.dq, s.quaternion_wxyz, s.gyroscope, s.accelerometer))).all():
+        return None
+    for name, values, labels in (("q", s.q, JOINT_NAMES), ("dq", s.dq, JOINT_NAMES),
+                                 ("quaternion", s.quaternion_wxyz, "wxyz"), ("gyroscope", s.gyroscope, "xyz"),
+                                 ("accelerometer", s.accelerometer, "xyz")):
+        bad = ~np.isfinite(values)
+        if bad.any():
+            i = int(np.argmax(bad))
+            return f"{name}[{labels[i]}] = {values[i]}"
+    return None
 
-    The A1 measures joints and its IMU, not its base position or linear velocity: `estimator`,
-    a callable (LowState) → (base position [m], base linear velocity in the base frame [m/s]),
-    supplies them; without one, `read()` refuses rather than invent them.
+
+def _open_socket(local_host: str, local_port: int, robot: tuple[str, int]) -> socket.socket:
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        sock.bind((local_host, local_port))
+    except OSError as exc:
+        sock.close()
+        if exc.errno == errno.EADDRINUSE:
+            raise LinkError(f"local UDP port {local_port} is already in use (another A1 backend or SDK "
+                            "program?): give each robot its own local port") from None
+        raise LinkError(f"cannot bind local UDP port {local_port} on {local_host}: {exc.strerror or exc}") from None
+    try:
+        sock.connect(robot)  # from now on the kernel delivers only the robot's datagrams
+    except OSError as exc:
+        sock.close()
+        raise LinkError(f"cannot reach the robot at {robot[0]}:{robot[1]} from local port {local_port}: "
+                        f"{exc.strerror or exc}") from None
+    sock.setblocking(False)
+    return sock
+
+
+def _try_realtime() -> bool:
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(REALTIME_PRIORITY))  # this thread only
+        return True
+    except (AttributeError, OSError):
+        return False
+
+
+class A1UdpBackend(Backend):
+    """One A1 over the low-level UDP protocol, behind the backend interface (policy: module doc).
+
+    `read()` returns what the A1 measures, an `A1Measurement` (a `Measurement` with `age_s` and
+    `tick`), as the MuJoCo backend does. With `estimator`, a callable (LowState) → (base position [m],
+    base linear velocity in the base frame [m/s]), it returns a `RobotState` instead. Either way it
+    is the newest valid state, never one that failed validation. Times are backend time [s]
+    (`time`: perf_counter since construction; `t0` is its origin). Use `close()` or `with`.
     """
 
     n_robots = 1
 
     def __init__(self, robot=DEFAULT_ROBOT, local_port: int = DEFAULT_LOCAL_PORT, dt: float = 0.001,
-                 estimator=None, timeout: float = 0.02):
-        self.dt, self.robot, self.estimator, self.timeout = dt, robot, estimator, timeout
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("0.0.0.0" if local_port else "127.0.0.1", local_port))
-        self.sock.setblocking(False)
+                 estimator=None, timeout: float = STATE_TIMEOUT, *, local_host: str = "0.0.0.0",
+                 command_timeout: float = COMMAND_TIMEOUT, power_budget: float = POWER_BUDGET,
+                 power_window: float = POWER_WINDOW, damping_kd: float = DAMPING_KD, realtime: bool = True):
+        if not dt > 0:
+            raise ValueError(f"dt must be > 0 s, got {dt!r}")
+        self.robot = (str(robot[0]), int(robot[1]))
+        self.dt, self.estimator, self.timeout, self.command_timeout = dt, estimator, timeout, command_timeout
+        self.power_budget, self.power_window = power_budget, power_window
+        self.sock = _open_socket(local_host, local_port, self.robot)
+        self._cond = threading.Condition()  # guards everything below that both threads touch
+        self._state_codec, self._command = LowStateCodec(), _TorqueCommand()
+        self._damping = self._command.packet(np.zeros(12), np.full(12, damping_kd)).tobytes()
+        self._buffer = bytearray(2048)
+        self.t0 = time.perf_counter()
+        # the newest fresh state; before the first one, the start is the moment it is late from
         self.last: LowState | None = None
-        self._last_time = time.monotonic()
-        self._start = time.monotonic()
-        self.safety_tripped: str | None = None
-        self.bad_packets = 0
-        self._tau = np.zeros(12)
-        self._command = _TorqueCommand()
-        self._state_codec = LowStateCodec()
+        self._fresh_at = self.t0
+        self._robot_tick: int | None = None  # the robot's newest tick [µs]
+        self._bad_since = self._repeats_since = 0  # since the newest fresh state
+        self._power_since: float | None = None
+        self.power_w = 0.0  # [W] Σ|τ_est·q̇| of the newest fresh state
+        # latch
+        self.latched, self.latch_reason = False, None
+        self.latched_at: float | None = None  # [s] backend time
+        self.latched_at_packet: int | None = None  # `sent` at the latch: packets from this index on are damping
+        self.fault_at: float | None = None  # [s] backend time of the fault's onset
+        self.resets = 0
+        self._cmd: tuple[int, np.ndarray, float] | None = None  # (serial, τ (12,) clamped, perf time written)
+        self._serial = 0
+        self._encoded: tuple[int, bytes] = (0, b"")  # (serial of the command, its packet)
+        self._ticks_at_write: int | None = None
+        self.step_tick: int | None = None  # the sender tick the last step() returned on
+        # counters
+        self.received = self.bad_length = self.bad_crc = self.repeated_ticks = self.refused = 0
+        self.sent = self.sent_commands = self.sent_damping = self.send_errors = self.missed_ticks = self.overruns = 0
+        self.ignored_writes = 0
+        self._ticks = 0  # ticks completed (one packet each)
+        self.last_write_at: float | None = None  # [s] backend time
+        self.last_command_sent_at: float | None = None  # [s] backend time a controller command last went out
+        self._sent_times = np.zeros(_PERIOD_LOG)  # perf time of each packet (a ring)
+        self._sent_late = np.zeros(_PERIOD_LOG)  # how late after its grid point it went out [s]
+        self.realtime = False
+        self.grid_start: float | None = None  # [s] backend time of the sender's grid point 0
+        if sys.getswitchinterval() > SWITCH_INTERVAL:
+            sys.setswitchinterval(SWITCH_INTERVAL)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, args=(realtime,), daemon=True,
+                                        name=f"a1-sender-{self.local_port}")
+        self._thread.start()
 
+    # -- sender thread ---------------------------------------------------------------------------
+    def _run(self, realtime: bool) -> None:
+        self.realtime = realtime and _try_realtime()
+        start, k = time.perf_counter(), 0
+        self.grid_start = start - self.t0
+        while not self._stop.is_set():
+            # the next grid point at least MIN_SPACING periods after the last send: a late tick goes
+            # out late, once; the grid points it overran are skipped (counted), never sent as a burst
+            due = max(k + 1, math.ceil((time.perf_counter() + MIN_SPACING * self.dt - start) / self.dt))
+            self.missed_ticks += due - k - 1
+            k = due
+            delay = start + k * self.dt - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            self._tick(start + k * self.dt)
+        with self._cond:
+            now = time.perf_counter()
+            self._send(self._damping, now, False, now)
+
+    def _tick(self, deadline: float) -> None:
+        with self._cond:
+            now = time.perf_counter()
+            try:
+                self._poll()
+                now = time.perf_counter()
+                self._check_age(now)
+                packet, command = self._choose(now)
+            except Exception as exc:  # noqa: BLE001 — the sender must outlive any bug: latch, damp
+                self._latch(f"sender error: {type(exc).__name__}: {exc}", now)
+                packet, command = self._damping, False
+            self._send(packet, now, command, deadline)
+            self._ticks += 1
+            self._cond.notify_all()
+
+    def _choose(self, now: float) -> tuple[bytes, bool]:
+        cmd = self._cmd
+        if self.latched or cmd is None or self.last is None or now - cmd[2] > self.command_timeout:
+            return self._damping, False
+        if self._encoded[0] != cmd[0]:
+            self._encoded = (cmd[0], self._command.packet(cmd[1]).tobytes())
+        return self._encoded[1], True
+
+    def _send(self, packet: bytes, now: float, command: bool, deadline: float) -> None:
+        try:
+            self.sock.send(packet)
+        except OSError:  # ICMP refused, no route, no buffer: counted; the state's age will tell
+            self.send_errors += 1
+            return
+        self._sent_times[self.sent % _PERIOD_LOG] = now
+        self._sent_late[self.sent % _PERIOD_LOG] = now - deadline
+        self.sent += 1
+        if command:
+            self.sent_commands += 1
+            self.last_command_sent_at = now - self.t0
+        else:
+            self.sent_damping += 1
+
+    # -- receiving and validation (under the lock: the sender each tick, read() too) -------------
+    def _poll(self) -> None:
+        """Drain the socket; each packet is stamped when it is read."""
+        while True:
+            try:
+                n = self.sock.recv_into(self._buffer)
+            except BlockingIOError:
+                return
+            except ConnectionRefusedError:  # an ICMP port-unreachable for an earlier send
+                self.refused += 1
+                continue
+            except OSError:  # closed
+                return
+            self._accept(memoryview(self._buffer)[:n], time.perf_counter())
+
+    def _accept(self, packet, now: float) -> None:
+        try:
+            record = self._state_codec.decode(packet)
+        except WireLengthError:
+            self.bad_length += 1
+            self._bad_since += 1
+            return
+        except WireCrcError:
+            self.bad_crc += 1
+            self._bad_since += 1
+            return
+        state = _low_state(record)
+        if state.level_flag != LOWLEVEL:
+            return self._latch(f"LowState levelFlag 0x{state.level_flag:02x}, not LOWLEVEL 0xff: the robot is "
+                               "not in low-level mode", now)
+        bad = _non_finite(state)
+        if bad:
+            return self._latch(f"non-finite {bad} in a LowState (valid CRC)", now)
+        if self._robot_tick is not None:
+            advance = (state.tick - self._robot_tick) % 2**32
+            if advance == 0:
+                self.repeated_ticks += 1
+                self._repeats_since += 1
+                return
+            if advance >= 2**31:
+                # follow the robot's clock from here (a reboot): a reset then needs it to advance
+                previous, self._robot_tick = self._robot_tick, state.tick
+                return self._latch(f"LowState tick went backwards: {previous} → {state.tick} µs", now)
+        self._robot_tick = state.tick
+        self.last, self._fresh_at = state, now
+        self._bad_since = self._repeats_since = 0
+        self.received += 1
+        self.power_w = float(np.abs(state.tau_est * state.dq).sum())
+        problem = self._out_of_limits(state)
+        if problem:
+            return self._latch(problem, now)
+        if self.power_w > self.power_budget:
+            if self._power_since is None:
+                self._power_since = now
+            if now - self._power_since >= self.power_window:
+                self._latch(f"power Σ|τ·q̇| = {self.power_w:.0f} W above the {self.power_budget:.0f} W budget "
+                            f"for {(now - self._power_since) * 1e3:.1f} ms", now, fault_at=self._power_since)
+        else:
+            self._power_since = None
+
+    @staticmethod
+    def _out_of_limits(s: LowState) -> str | None:
+        outside = (s.q < JOINT_LOWER) | (s.q > JOINT_UPPER)
+        if outside.any():
+            j = int(np.argmax(outside))
+            return f"joint {JOINT_NAMES[j]} at {s.q[j]:.3f} rad, outside [{JOINT_LOWER[j]}, {JOINT_UPPER[j]}] rad"
+        fast = np.abs(s.dq) > VELOCITY_LIMIT
+        if fast.any():
+            j = int(np.argmax(fast))
+            return f"joint {JOINT_NAMES[j]} rate {s.dq[j]:.1f} rad/s above {VELOCITY_LIMIT} rad/s"
+        return None
+
+    def _check_age(self, now: float) -> None:
+        age = now - self._fresh_at
+        if self.latched or age <= self.timeout:
+            return
+        details = []
+        if self._bad_since:
+            details.append(f"{self._bad_since} with a wrong length or CRC")
+        if self._repeats_since:
+            details.append(f"{self._repeats_since} repeating tick {self._robot_tick} µs")
+        received = ", ".join(details) or "nothing"
+        if self.last is None:
+            reason = (f"no valid LowState from {self.robot[0]}:{self.robot[1]} within {self.timeout * 1e3:.0f} ms "
+                      f"of the start (received: {received})")
+        elif self._repeats_since and not self._bad_since:
+            reason = (f"LowState tick frozen at {self._robot_tick} µs for {age * 1e3:.1f} ms "
+                      f"({self._repeats_since} repeats)")
+        else:
+            reason = f"no valid LowState for {age * 1e3:.1f} ms (received since the last valid one: {received})"
+        self._latch(reason, now, fault_at=self._fresh_at)
+
+    def _latch(self, reason: str, now: float, fault_at: float | None = None) -> None:
+        if self.latched:
+            return
+        self.latched, self.latch_reason, self._cmd = True, reason, None
+        self.latched_at, self.latched_at_packet = now - self.t0, self.sent
+        self.fault_at = (now if fault_at is None else fault_at) - self.t0
+
+    # -- Backend ---------------------------------------------------------------------------------
     @property
     def local_port(self) -> int:
         return self.sock.getsockname()[1]
 
-    def _receive(self) -> None:
-        while True:
-            try:
-                packet, _ = self.sock.recvfrom(2048)
-            except BlockingIOError:
-                break
-            try:
-                self.last = unpack_low_state(packet, self._state_codec)
-                self._last_time = time.monotonic()
-            except ValueError:
-                self.bad_packets += 1
+    @property
+    def state_age_s(self) -> float:
+        """Time since the newest fresh (valid, advancing) state arrived [s]; inf before the first."""
+        return time.perf_counter() - self._fresh_at if self.last is not None else float("inf")
 
-    def _check_safety(self) -> None:
-        if self.safety_tripped:
-            return
-        if self.last is None or time.monotonic() - self._last_time > self.timeout:
-            if time.monotonic() - self._start > self.timeout:
-                self.safety_tripped = "no valid LowState within the timeout"
-            return
-        s = self.last
-        if np.any(s.q < JOINT_LOWER) or np.any(s.q > JOINT_UPPER):
-            self.safety_tripped = f"joint outside its range: {np.round(s.q, 3).tolist()}"
-        elif np.any(np.abs(s.dq) > VELOCITY_LIMIT):
-            self.safety_tripped = f"joint rate above {VELOCITY_LIMIT} rad/s"
+    @property
+    def ticks(self) -> int:
+        """Sender ticks completed (one packet each); `ticks + missed_ticks` grid points have passed."""
+        return self._ticks
 
-    def read(self) -> list[RobotState]:
-        self._receive()
-        if self.last is None:
+    @property
+    def safety_tripped(self) -> str | None:
+        """The latch reason (the name this backend used before `latch_reason`)."""
+        return self.latch_reason
+
+    @property
+    def bad_packets(self) -> int:
+        return self.bad_length + self.bad_crc
+
+    def read(self) -> list:
+        with self._cond:
+            self._poll()
+            s, age = self.last, time.perf_counter() - self._fresh_at
+        if s is None:
             raise SafecoopError(f"no LowState received from {self.robot[0]}:{self.robot[1]} yet")
-        if self.estimator is None:
-            raise SafecoopError("the A1 backend needs a base state estimator (position and linear "
-                                "velocity are not measured): pass estimator=…")
-        s = self.last
-        position, velocity = self.estimator(s)
         w, x, y, z = s.quaternion_wxyz
+        if self.estimator is None:
+            return [A1Measurement(joint_q=s.q.copy(), joint_v=s.dq.copy(), quaternion_xyzw=np.array([x, y, z, w]),
+                                  gyro=s.gyroscope.copy(), accelerometer=s.accelerometer.copy(),
+                                  foot_force=s.foot_force.copy(), age_s=age, tick=s.tick)]
+        position, velocity = self.estimator(s)
         q = np.concatenate([position, [x, y, z, w], s.q])
         v = np.concatenate([velocity, s.gyroscope, s.dq])
         return [RobotState(q, v)]
 
     def write(self, torques: list[np.ndarray]) -> None:
-        if len(torques) != self.n_robots:
-            raise ValueError(f"torques must be a list of one (12,) array (one robot), got {len(torques)} entries")
-        tau = np.asarray(torques[0], dtype=float)
-        if tau.shape != (12,) or not np.all(np.isfinite(tau)):
-            raise ValueError(f"torques must be 12 finite numbers, got {tau!r}")
-        self._tau = np.clip(tau, -a1.TORQUE_LIMIT, a1.TORQUE_LIMIT)
+        """Joint torques [N m], model order, as [array of 12]: clamped to ±TORQUE_LIMIT, sent from
+        the next tick while fresh. Malformed → CommandError; ignored (counted) while latched."""
+        if isinstance(torques, np.ndarray) and torques.shape == (12,):
+            raise CommandError("torques must be a list of one (12,) array (one robot): wrap the array in a list")
+        try:
+            count = len(torques)
+        except TypeError:
+            raise CommandError("torques must be a list of one (12,) array (one robot), "
+                               f"got {type(torques).__name__}") from None
+        if count != self.n_robots:
+            raise CommandError(f"torques must be a list of one (12,) array (one robot), got {count} entries")
+        try:
+            tau = np.array(torques[0], dtype=float)
+        except (TypeError, ValueError):
+            raise CommandError(f"torques[0] must be 12 numbers, got {torques[0]!r:.80}") from None
+        if tau.shape != (12,):
+            raise CommandError(f"torques[0] must have shape (12,), got shape {tau.shape}")
+        finite = np.isfinite(tau)
+        if not finite.all():
+            bad = [f"{JOINT_NAMES[j]}={tau[j]}" for j in np.flatnonzero(~finite)]
+            raise CommandError(f"torques[0] must be 12 finite numbers: refused {', '.join(bad)} (nothing sent)")
+        np.clip(tau, -a1.TORQUE_LIMIT, a1.TORQUE_LIMIT, out=tau)
+        with self._cond:
+            if self.latched:
+                self.ignored_writes += 1
+                return
+            now = time.perf_counter()
+            self._serial += 1
+            self._cmd = (self._serial, tau, now)
+            self.last_write_at = now - self.t0
+            self._ticks_at_write = self._ticks
 
     def step(self) -> None:
-        """Send the command (or the damping command once safety tripped), then wait out dt."""
-        self._receive()
-        self._check_safety()
-        if self.safety_tripped:
-            packet = self._command.packet(np.zeros(12), np.full(12, DAMPING_KD))
-        else:
-            packet = self._command.packet(self._tau)
-        self.sock.sendto(packet, self.robot)
-        time.sleep(self.dt)
+        """Return once the command written since the last step() is on the wire (no sleep: the
+        sender's grid is the period)."""
+        with self._cond:
+            written = self._ticks_at_write
+            target = (self._ticks if written is None else written) + 1
+            give_up = time.perf_counter() + STEP_TIMEOUT
+            while self._ticks < target:
+                if self._stop.is_set():
+                    raise LinkError(f"the A1 link to {self.robot[0]}:{self.robot[1]} is closed")
+                remaining = give_up - time.perf_counter()
+                if remaining <= 0 or not self._thread.is_alive():
+                    raise LinkError(f"the A1 sender thread has not ticked for {STEP_TIMEOUT * 1e3:.0f} ms")
+                self._cond.wait(remaining)
+            if self.step_tick is not None:  # an iteration should span one tick
+                self.overruns += max(0, self._ticks - self.step_tick - 1)
+            self._ticks_at_write, self.step_tick = None, self._ticks
 
     def reset_safety(self) -> None:
-        self.safety_tripped = None
-        self._start = time.monotonic()
+        """Leave the latch, only on a fresh, valid, in-limit state that arrived after it; otherwise
+        LinkError. Damping goes out until the controller writes a new command."""
+        with self._cond:
+            self._poll()
+            now = time.perf_counter()
+            if not self.latched:
+                return
+            s, why = self.last, f"latched: {self.latch_reason}"
+            if s is None or self._fresh_at - self.t0 <= self.latched_at:
+                raise LinkError(f"reset refused: no valid, advancing LowState since the latch ({why})")
+            age = now - self._fresh_at
+            if age > self.timeout:
+                raise LinkError(f"reset refused: the newest valid LowState is {age * 1e3:.1f} ms old, "
+                                f"fresh means ≤ {self.timeout * 1e3:.0f} ms ({why})")
+            problem = self._out_of_limits(s)
+            if problem is None and self.power_w > self.power_budget:
+                problem = f"power {self.power_w:.0f} W above the {self.power_budget:.0f} W budget"
+            if problem:
+                raise LinkError(f"reset refused: {problem} ({why})")
+            self.latched, self.latch_reason, self.latched_at, self.fault_at = False, None, None, None
+            self.latched_at_packet = None
+            self._ticks_at_write, self._power_since = None, None  # the command went at the latch
+            self.resets += 1
 
     @property
     def time(self) -> float:
-        return time.monotonic() - self._start
+        return time.perf_counter() - self.t0
+
+    def period_stats(self) -> dict:
+        """The sender over its last ≤ 16384 packets [ms]: the period (median, p99, max), how late
+        after its grid point a packet went out (median, p99), and the grid points it missed."""
+        with self._cond:
+            n = min(self.sent, _PERIOD_LOG)
+            order = np.argsort(self._sent_times[:n])
+            times, late = self._sent_times[:n][order], self._sent_late[:n][order] * 1e3
+        periods = np.diff(times) * 1e3
+        if periods.size == 0:
+            return {"packets": int(n), "missed_ticks": self.missed_ticks}
+        return {"packets": int(n), "median_ms": float(np.median(periods)), "p99_ms": float(np.percentile(periods, 99)),
+                "max_ms": float(periods.max()), "late_median_ms": float(np.median(late)),
+                "late_p99_ms": float(np.percentile(late, 99)), "missed_ticks": self.missed_ticks}
 
     def close(self) -> None:
+        """Stop the sender (its last packet is damping) and release the socket."""
+        if self._stop.is_set():
+            return
+        self._stop.set()
+        with self._cond:
+            self._cond.notify_all()
+        self._thread.join(timeout=1.0)
         self.sock.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
 
 class MockA1:
     """A loopback stand-in for the robot (the real A1 cannot be attached here): answers every
-    valid 610-byte LowCmd with a 771-byte LowState of the joints it is set to, and counts the
-    commands it had to reject (wrong length or CRC) in `bad_commands`."""
+    valid 610-byte LowCmd with a 771-byte LowState of the joints it is set to, as the A1 does, and
+    counts the commands it had to reject (wrong length or CRC) in `bad_commands`.
+
+    `start()` serves in a thread until `close()`; `serve(count)` answers synchronously.
+    `inject(fault, count=None)` makes the next `count` replies (None: all, until `inject(None)`)
+    faulty; `fault_sent_at` is the perf_counter time the first faulty one went out (or would have,
+    for "silent"). Faults: "silent" (no reply), "freeze" (the last good packet again, same tick),
+    "backwards" (the tick steps back 1 s and goes on from there, as after a reboot), "bad_crc",
+    "short" (one byte short), "level" (levelFlag 0x00), "nan:<field>" (q, dq, quaternion,
+    gyroscope or accelerometer; valid CRC), "power" (τ_est 20 N·m and q̇ 10 rad/s on every joint:
+    2400 W), "other_port" (valid replies, sent from another local port)."""
+
+    FAULTS = ("silent", "freeze", "backwards", "bad_crc", "short", "level", "power", "other_port")
+    NAN_FIELDS = ("q", "dq", "quaternion", "gyroscope", "accelerometer")
 
     def __init__(self, host: str = "127.0.0.1"):
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -232,9 +653,19 @@ class MockA1:
         self.sock.settimeout(0.2)
         self.q = np.tile([0.0, 0.9, -1.8], 4)
         self.dq = np.zeros(12)
+        self.tau_est = np.zeros(12)
         self.commands: list[bytes] = []
+        self.received_at: list[float] = []  # perf_counter per command
         self.bad_commands = 0
         self.tick = 0
+        self.fault: str | None = None
+        self.fault_left: int | None = None
+        self.fault_sent_at: float | None = None
+        self._last_good = b""
+        self._other: socket.socket | None = None
+        self._lock = threading.Lock()
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
         self._cmd_codec, self._state_codec = LowCmdCodec(), LowStateCodec()
 
     @property
@@ -243,7 +674,29 @@ class MockA1:
 
     def state(self) -> LowState:
         return LowState(np.array([1.0, 0, 0, 0]), np.zeros(3), np.array([0, 0, 9.81]), self.q.copy(),
-                        self.dq.copy(), np.zeros(12), np.full(4, 100.0), self.tick)
+                        self.dq.copy(), self.tau_est.copy(), np.full(4, 100.0), self.tick)
+
+    def inject(self, fault: str | None, count: int | None = None) -> None:
+        if fault is not None and fault not in self.FAULTS and fault.removeprefix("nan:") not in self.NAN_FIELDS:
+            raise ValueError(f"unknown fault {fault!r}: one of {self.FAULTS} or nan:<{'|'.join(self.NAN_FIELDS)}>")
+        with self._lock:
+            self.fault, self.fault_left, self.fault_sent_at = fault, count, None
+
+    def start(self) -> MockA1:
+        self.sock.settimeout(0.05)
+        self._thread = threading.Thread(target=self._serve_forever, daemon=True, name="mock-a1")
+        self._thread.start()
+        return self
+
+    def _serve_forever(self) -> None:
+        while not self._stop.is_set():
+            try:
+                packet, sender = self.sock.recvfrom(2048)
+            except socket.timeout:
+                continue
+            except OSError:
+                return
+            self._handle(packet, sender)
 
     def serve(self, count: int, reply_to=None) -> None:
         """Answer `count` commands (bounded: returns on a 0.2 s silence)."""
@@ -252,14 +705,59 @@ class MockA1:
                 packet, sender = self.sock.recvfrom(2048)
             except socket.timeout:
                 return
-            self.commands.append(packet)
-            try:
-                self._cmd_codec.decode(packet)
-            except ValueError:
-                self.bad_commands += 1
-                continue
-            self.tick += 1000
-            self.sock.sendto(pack_low_state(self.state(), self._state_codec), reply_to or sender)
+            self._handle(packet, reply_to or sender)
+
+    def _handle(self, packet: bytes, sender) -> None:
+        self.received_at.append(time.perf_counter())
+        self.commands.append(packet)
+        try:
+            self._cmd_codec.decode(packet)
+        except ValueError:
+            self.bad_commands += 1
+            return
+        with self._lock:
+            fault = self.fault
+            if fault is not None and self.fault_left is not None:
+                self.fault_left -= 1
+                if self.fault_left <= 0:
+                    self.fault, self.fault_left = None, None
+            if fault is not None and self.fault_sent_at is None:
+                self.fault_sent_at = time.perf_counter()
+        if fault == "silent":
+            return
+        if fault == "freeze" and self._last_good:
+            self.sock.sendto(self._last_good, sender)
+            return
+        self.tick = (self.tick + (-1_000_000 if fault == "backwards" else 1000)) % 2**32
+        state = self.state()
+        if fault == "level":
+            state.level_flag = 0x00
+        elif fault == "power":
+            state.tau_est, state.dq = np.full(12, 20.0), np.full(12, 10.0)
+        elif fault is not None and fault.startswith("nan:"):
+            field = {"quaternion": "quaternion_wxyz"}.get(fault[4:], fault[4:])
+            values = np.array(getattr(state, field), dtype=float)
+            values[0] = np.nan
+            setattr(state, field, values)
+        reply = pack_low_state(state, self._state_codec)
+        if fault == "bad_crc":
+            reply = reply[:-1] + bytes([reply[-1] ^ 0x01])
+        elif fault == "short":
+            reply = reply[:-1]
+        elif fault is None:
+            self._last_good = reply
+        if fault == "other_port":
+            if self._other is None:
+                self._other = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                self._other.bind((self.address[0], 0))
+            self._other.sendto(reply, sender)
+            return
+        self.sock.sendto(reply, sender)
 
     def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=1.0)
         self.sock.close()
+        if self._other is not None:
+            self._other.close()
