@@ -494,15 +494,6 @@ class A1UdpBackend(Backend):
         """Sender ticks completed (one packet each); `ticks + missed_ticks` grid points have passed."""
         return self._ticks
 
-    @property
-    def safety_tripped(self) -> str | None:
-        """The latch reason (the name this backend used before `latch_reason`)."""
-        return self.latch_reason
-
-    @property
-    def bad_packets(self) -> int:
-        return self.bad_length + self.bad_crc
-
     def read(self) -> list:
         with self._cond:
             self._poll()
