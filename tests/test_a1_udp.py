@@ -194,7 +194,7 @@ def test_backend_talks_to_the_mock_robot_over_loopback():
         np.testing.assert_array_equal(y.foot_force, np.full(4, 100.0))
         assert 0 <= y.age_s < 0.1 and y.tick > 0 and 0 <= backend.state_age_s < 0.1
         packets = _received(robot, backend)
-        assert backend.bad_packets == 0 and robot.bad_commands == 0 and {len(c) for c in packets} == {610}
+        assert backend.bad_length == backend.bad_crc == 0 and robot.bad_commands == 0 and {len(c) for c in packets} == {610}
         taus = {_decoded(c)[0][0] for c in packets}
         assert {-a1.TORQUE_LIMIT, 5.0} <= taus  # clipped before it left
         assert not backend.latched and backend.latch_reason is None
