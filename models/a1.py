@@ -22,6 +22,12 @@ FOOT_RADIUS = 0.02  # [m], the URDF's collision sphere: foot points stand this h
 START_HEIGHT = 0.27  # base height every run starts at, feet just touching [m]
 FALL_HEIGHT = 0.15  # a base below this height has fallen [m]
 ROD_MOUNT = (0.0, 0.0, 0.05)  # rod mount on the trunk, trunk frame [m] (scene and SRB model)
+# The leg actuators beyond the URDF's links (the MuJoCo scene models them, the whole-body QP
+# compensates armature and damping): the rotor's inertia reflected through the 9.1:1 gearbox
+# is 3–5× a calf's own inertia about its joint, so a swing leg planned without it lags ≈25 ms.
+JOINT_ARMATURE = 0.01  # [kg m²], reflected rotor inertia (≈1.1e-4 kg m² × 9.1² gear ratio)
+JOINT_DAMPING = 0.1  # [N m s/rad], viscous loss in the gearbox
+JOINT_FRICTIONLOSS = 0.1  # [N m], dry friction of the gearbox
 
 
 def urdf_path() -> Path:

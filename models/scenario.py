@@ -98,9 +98,10 @@ class Scenario:
 
 
 def resolve(name_or_path: str) -> Path:
-    """A scenario name (`paper-3`) or a path to a TOML file."""
+    """A scenario name (`paper-3`) or a path to a TOML file (a directory of that name, e.g. a
+    run's output `paper-3/`, does not hide the bundled scenario)."""
     path = Path(name_or_path)
-    if path.suffix == ".toml" or path.exists() or "/" in name_or_path:
+    if path.suffix == ".toml" or path.is_file() or "/" in name_or_path:
         return path
     return SCENARIO_DIR / f"{name_or_path}.toml"
 

@@ -26,9 +26,10 @@ so F = I + [Δt E_pv − ½Δt² R E_pb − Δt R E_vb] (E_xy: identity block fr
 foot's centre rolls: the contact point does not slip, so the centre moves with the calf,
 u_roll,i = ω_calf,i × (0, 0, ρ_roll), ω_calf,i = R (ω + q̇_hip e_x + (q̇_thigh + q̇_calf)
 (0, cos q_hip, sin q_hip)) [rad/s] (the hip axis is the trunk's x; thigh and calf axes are
-parallel), ρ_roll = ROLLING_RADIUS = the ball's 20 mm (final horizontal error after 30 s at
-0.3 m/s / 15 s at 0.5 m/s in MuJoCo, replayed: 0.68/0.58 m without rolling, 0.32/0.28 m at
-10 mm, 0.03/0.02 m at 20 mm). Process noise per tick,
+parallel), ρ_roll = ROLLING_RADIUS = the loaded ball's centre height h_c = 19.5 mm, its
+distance to the contact point (final horizontal error after 30 s at 0.3 m/s / 15 s at 0.5 m/s
+in MuJoCo, replayed: 0.68/0.58 m without rolling, 0.32/0.28 m at 10 mm; with today's landing,
+0.023 m at the unloaded 20 mm and 0.005 m at 19.5 mm). Process noise per tick,
 diagonal: Q = Δt diag(σ_p², σ_a², σ_s,i² (per foot), σ_b²) with σ_s,i² = w_i σ_stance² +
 (1 − w_i) σ_swing²: a foot of trust 0 moves freely, a trusted stance foot only creeps.
 
@@ -46,14 +47,13 @@ are weighted by the trust w_i ∈ [0, 1] (0 drops them):
 
     w_i = c_i · clip((τ_i − T_land) / T_ramp, 0, 1) · min(1, χ²/d_i²),  d_i² = Σ_j e_ij² / (P_vv,jj + σ_g,j²)
 
-with c_i the gait's stance flag, τ_i the time since it rose [s], e_i = (−u_i + u_roll,i) − v⁻
-the no-slip residual and σ_g = (σ_v, σ_v, σ_g,z). The schedule is not contact: on the current
-controller a foot lands ≈12 ms after its scheduled touchdown at ≈1.5 m/s, sinks 3 mm into the
-ground contact, recoils and settles within ≈30 ms. The delay T_land = 20 ms waits for the
-landing (the foot recoils backwards at ≈3 cm/s while it settles), the ramp T_ramp = 50 ms then
-lets the foot in gradually. Replayed, the final horizontal error after 30 s at 0.3 m/s is
-0.003 m with both, 0.032 m without the delay, 0.060 m without either (10 s trotting in place:
-0.001, 0.011, 0.030 m). The gate (tight in z: a foot that still rises is not settled,
+with c_i the contact flag (sensed: `locomotion.Legs.sense`; a robot without foot sensors
+passes the schedule), τ_i the time since it rose [s], e_i = (−u_i + u_roll,i) − v⁻ the
+no-slip residual and σ_g = (σ_v, σ_v, σ_g,z). The ramp T_ramp = 50 ms lets a landing foot in
+gradually while it settles. The delay T_land waits for a landing the flag cannot see: with the
+schedule as the flag and the earlier swing (feet landing ≈12 ms late at ≈1.5 m/s, recoiling
+for ≈30 ms) 20 ms was best; with sensed contact and feet arriving at 0.3 m/s it is 0
+(replayed, 30 s at 0.3 m/s: 0.005 m final error at 0, 0.008 m at 10 ms, 0.011 m at 20 ms). The gate (tight in z: a foot that still rises is not settled,
 σ_g,z = 3 cm/s) changes nothing on these runs; it is there for feet that do slip (a push, a
 foot that lands on an edge): a stance foot whose no-slip residual is improbable loses its
 weight. The vertical no-slip row
@@ -100,7 +100,7 @@ ROWS_POS, ROWS_VEL, ROWS_HEIGHT = slice(0, 12), slice(12, 24), slice(24, 28)
 # A loaded foot's centre above the ground [m]: the 20 mm ball sinks 0.2–0.8 mm into the
 # ground contact of `mujoco_scene` (the A1's rubber foot compresses by about as much).
 STANCE_FOOT_HEIGHT = a1.FOOT_RADIUS - 0.0005
-ROLLING_RADIUS = a1.FOOT_RADIUS  # [m] (module docstring); 0 turns rolling off
+ROLLING_RADIUS = STANCE_FOOT_HEIGHT  # [m] (module docstring); 0 turns rolling off
 
 
 @dataclass(frozen=True)
@@ -121,7 +121,7 @@ class KfNoise:
     # attitude smoothing (0: the IMU quaternion as is)
     attitude_time_constant: float = 0.02  # [s]
     # trust in a scheduled stance foot
-    touchdown_delay: float = 0.02  # [s] after the scheduled touchdown before any trust: the landing lag
+    touchdown_delay: float = 0.0  # [s] after the contact flag rises before any trust (a landing lag)
     touchdown_ramp: float = 0.05  # [s] from there to full trust (0: none)
     gate: float | None = 16.3  # χ²(3) at 99.9 %; above it a foot's weight falls as χ²/d² (None: off)
     gate_velocity_z: float = 0.03  # [m/s]: σ of the vertical no-slip residual in the gate

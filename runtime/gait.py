@@ -59,8 +59,9 @@ class Gait:
         return (1.0 - self.phase(t)) * self.period
 
     def footholds(self, t: float, com: np.ndarray, v: np.ndarray, v_des: np.ndarray,
-                  yaw: float, nominal: np.ndarray, com_error=None) -> np.ndarray:
-        """(4, 3) Raibert footholds of each leg's next touchdown [m]; `com_error` = c − c_des."""
+                  yaw: float, nominal: np.ndarray, com_error=None, lean=None) -> np.ndarray:
+        """(4, 3) Raibert footholds of each leg's next touchdown [m]; `com_error` = c − c_des,
+        `lean` an extra horizontal offset [m] (against a sustained external force)."""
         c, s = np.cos(yaw), np.sin(yaw)
         offsets = nominal[:, :2] @ np.array([[c, s], [-s, c]])  # rows of R_z(ψ) r_nom
         t_td = self.time_to_touchdown(t)[:, None]
@@ -68,6 +69,8 @@ class Gait:
               + self.raibert_gain * (v[:2] - v_des[:2]))
         if com_error is not None:
             xy = xy + self.position_gain * np.asarray(com_error)[:2]
+        if lean is not None:
+            xy = xy + np.asarray(lean)[:2]
         return np.column_stack([xy, np.zeros(4)])
 
 

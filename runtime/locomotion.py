@@ -1,8 +1,26 @@
 """Feet and references of a walking robot, shared by every stack (beside `gait.py`).
 
-Swing feet follow Bézier curves from their lift-off point to the Raibert foothold: smoothstep
-in x, y (cubic Bézier 0, 0, 1, 1) and a quartic bump of SWING_HEIGHT in z, both with zero
-velocity at the ends. `horizon_reference` is the MPC's reference, the one place it is built:
+Swing feet follow Bézier curves from their lift-off point to the Raibert foothold at stance
+height h_f (the ball's centre, `models.a1.FOOT_RADIUS`): smoothstep in x, y (cubic Bézier
+0, 0, 1, 1, zero velocity at both ends) and in z
+
+    z(s) = z₀ + (h_f − z₀) b(s) + 16 H s²(1 − s)² + v_td T s²(1 − s),   s ∈ [0, 1]
+
+(b the smoothstep, H = SWING_HEIGHT, T the swing time): the last term makes the foot arrive
+moving down at v_td = TOUCHDOWN_VELOCITY [m/s] instead of at rest, so it does touch, and
+gently (the bump alone, aimed at z = 0, the ball's centre 2 cm into the ground, hit it at
+≈1.5 m/s).
+
+Contact is sensed, not assumed: a scheduled stance foot carries load (`contact`, what the
+MPC's first step and the whole-body QP use) from the first tick its force sensor reads more
+than TOUCH_FORCE until its lift-off. Until then it is *late*: it keeps descending at v_td
+below its foothold with no force on it, and the other feet carry the robot. (Loading a foot
+that is still in the air makes the leg stamp: a pushed A1 landed late by 20–50 ms, the
+controller asked 250 N of the airborne foot, and the landing impacts of 400–600 N threw the
+trunk 15 cm up until it tipped.) Without force sensors (`foot_force=None`) the schedule is
+the contact.
+
+`horizon_reference` is the MPC's reference, the one place it is built:
 
     p_k = anchor + k Δt v,  v_k = v,  ξ_k = log(R_nowᵀ R_z(ψ + k Δt ω_z)),  ω_k = R_nowᵀ (0, 0, ω_z)
 
@@ -13,19 +31,24 @@ from __future__ import annotations
 
 import numpy as np
 
+from safecoop.models import a1
+
 from .gait import Gait, foot_horizon
 from .srb import log_so3, rot_z
 
 SWING_HEIGHT = 0.08  # [m]
+TOUCHDOWN_VELOCITY = 0.3  # [m/s], downward, at the end of a swing and while a foot is late
+TOUCH_FORCE = 15.0  # [N] sensed normal force of a foot on the ground (sensor noise σ ≈ 2 N)
 
 
-def bezier_swing(p0, p1, s, T):
+def bezier_swing(p0, p1, s, T, v_touchdown: float = TOUCHDOWN_VELOCITY):
     """Position, velocity, acceleration along the swing at phase s ∈ [0, 1] of duration T."""
     s = min(max(s, 0.0), 1.0)
     b, db, ddb = 3 * s**2 - 2 * s**3, (6 * s - 6 * s**2) / T, (6 - 12 * s) / T**2
-    z, dz, ddz = (16 * SWING_HEIGHT * s**2 * (1 - s) ** 2,
-                  32 * SWING_HEIGHT * s * (1 - s) * (1 - 2 * s) / T,
-                  32 * SWING_HEIGHT * (1 - 6 * s + 6 * s**2) / T**2)
+    c = v_touchdown * T  # touchdown term c s²(1 − s): zero at both ends, slope −c at s = 1
+    z, dz, ddz = (16 * SWING_HEIGHT * s**2 * (1 - s) ** 2 + c * (s**2 - s**3),
+                  (32 * SWING_HEIGHT * s * (1 - s) * (1 - 2 * s) + c * (2 * s - 3 * s**2)) / T,
+                  (32 * SWING_HEIGHT * (1 - 6 * s + 6 * s**2) + c * (2 - 6 * s)) / T**2)
     d = p1 - p0
     pos = p0 + d * b
     pos[2] += z
@@ -37,36 +60,64 @@ def bezier_swing(p0, p1, s, T):
 
 
 class Legs:
-    """One robot's feet: lift-off points, Raibert footholds, swing targets, the MPC's foot horizon."""
+    """One robot's feet: sensed contacts, lift-off points, Raibert footholds, swing targets, the
+    MPC's foot horizon."""
 
-    def __init__(self, gait: Gait, nominal: np.ndarray):
-        self.gait, self.nominal = gait, nominal
+    def __init__(self, gait: Gait, nominal: np.ndarray, foot_height: float = a1.FOOT_RADIUS):
+        self.gait, self.nominal, self.foot_height = gait, nominal, foot_height
         self._lift = np.zeros((4, 3))
-        self.contact = np.ones(4)
+        self._landing = np.zeros((4, 3))  # the foothold each stance foot was sent to
+        self._scheduled = np.ones(4)
+        self._lifted = self._landed = np.zeros(4, dtype=bool)  # this tick's schedule changes
+        self.contact = np.ones(4)  # on the ground and carrying load
+        self.late = np.zeros(4, dtype=bool)  # scheduled stance, not touched yet
         self.footholds = np.zeros((4, 3))
 
-    def update(self, t, feet_now, com, com_vel, v_ref, yaw, com_error) -> np.ndarray:
-        """Contacts at t; records lift-off points and this tick's footholds."""
-        contact = self.gait.contact(t)
-        lifted = (contact == 0) & (self.contact > 0)
-        self._lift[lifted] = feet_now[lifted]
-        self.contact = contact
-        self.footholds = self.gait.footholds(t, com, com_vel, v_ref, yaw, self.nominal, com_error)
-        return contact
+    def sense(self, t: float, foot_force=None) -> np.ndarray:
+        """Contacts at t (module docstring), from the schedule and the foot force sensors [N];
+        before the estimator, which uses them too."""
+        scheduled = self.gait.contact(t)
+        self._lifted = (scheduled == 0) & (self._scheduled > 0)
+        self._landed = (scheduled > 0) & (self._scheduled == 0)
+        self._scheduled = scheduled
+        if foot_force is None:
+            self.contact = scheduled
+        else:  # loaded from the first touch until lift-off
+            self.contact = scheduled * np.maximum(self.contact, np.asarray(foot_force) > TOUCH_FORCE)
+        self.late = (scheduled > 0) & (self.contact == 0)
+        return self.contact
+
+    def update(self, t, feet_now, com, com_vel, v_ref, yaw, com_error, lean=None) -> None:
+        """After `sense`: records lift-off points and this tick's footholds, shifted by `lean`
+        [m] (`disturbance.lean`)."""
+        self._lift[self._lifted] = feet_now[self._lifted]
+        self._landing[self._landed] = self.footholds[self._landed]  # last tick's: the one it flew to
+        self.footholds = self.gait.footholds(t, com, com_vel, v_ref, yaw, self.nominal, com_error, lean)
+        self.footholds[:, 2] = self.foot_height
 
     def horizon(self, t: float, dt: float, n: int, feet_now: np.ndarray):
-        """(n, 12) feet and (n, 4) contacts: stance feet stay, landing feet use their footholds."""
-        return foot_horizon(self.gait, t, dt, n, feet_now, self.contact == 0, self.footholds)
+        """(n, 12) feet and (n, 4) contacts: stance feet stay, landing feet use their footholds;
+        a late foot carries nothing in the first step (it is expected to land after it)."""
+        feet, contacts = foot_horizon(self.gait, t, dt, n, feet_now, self._scheduled == 0, self.footholds)
+        feet = feet.reshape(n, 4, 3)
+        feet[:, self.late] = self._landing[self.late]
+        contacts[0, self.late] = 0.0
+        return feet.reshape(n, 12), contacts
 
     def swing_targets(self, t: float):
-        """(4, 3) position, velocity, acceleration targets of the swing feet (zeros for stance)."""
+        """(4, 3) position, velocity, acceleration targets of the swing and late feet (zeros
+        for feet carrying load)."""
         pos, vel, acc = np.zeros((4, 3)), np.zeros((4, 3)), np.zeros((4, 3))
-        duty = self.gait.duty
-        swing_time = (1 - duty) * self.gait.period
+        duty, period = self.gait.duty, self.gait.period
+        swing_time = (1 - duty) * period
         phase = self.gait.phase(t)
-        for leg in np.flatnonzero(self.contact == 0):
+        for leg in np.flatnonzero(self._scheduled == 0):
             s = (phase[leg] - duty) / (1 - duty)
             pos[leg], vel[leg], acc[leg] = bezier_swing(self._lift[leg], self.footholds[leg], s, swing_time)
+        for leg in np.flatnonzero(self.late):  # on down from the foothold at v_td
+            pos[leg] = self._landing[leg]
+            pos[leg, 2] -= TOUCHDOWN_VELOCITY * phase[leg] * period
+            vel[leg, 2] = -TOUCHDOWN_VELOCITY
         return pos, vel, acc
 
 

@@ -3,14 +3,17 @@
 Decision variables (v̇ ∈ R¹⁸, τ ∈ R¹², f ∈ R¹² (four feet), δ_b ∈ R⁶, δ_ℓ ∈ R¹²):
 
     min  ζ₁/2 ‖τ‖² + ζ₂/2 ‖f − f_des‖² + ζ₃/2 (‖δ_b‖² + ‖δ_ℓ‖²)
-    s.t. D(q) v̇ + H(q, v) = B τ + Σ_ℓ J_ℓᵀ f_ℓ                         (full-order dynamics)
+    s.t. (D(q) + D_a) v̇ + H(q, v) + H_a = B τ + Σ_ℓ J_ℓᵀ f_ℓ            (full-order dynamics)
          J_c v̇ + J̇_c v = c̈_des − K_P^c (c − c_des) − K_D^c (ċ − ċ_des) + δ_b[0:3]   (COM)
          v̇_ω = −K_P^R log(R_desᵀ R) − K_D^R (ω − ω_des) + δ_b[3:6]     (trunk orientation)
          J_ℓ v̇ + J̇_ℓ v = p̈_ℓ,des − K_P^ℓ (p_ℓ − p_ℓ,des) − K_D^ℓ (ṗ_ℓ − ṗ_ℓ,des) + δ_ℓ  (swing feet)
          J_ℓ v̇ + J̇_ℓ v = 0 (δ_ℓ = 0)                                      (stance feet: no slip)
          |τ| ≤ 33.5 N m,  |f_x|, |f_y| ≤ μ f_z, f_z ≥ 0 (stance),  f_ℓ = 0 (swing)
 
-τ and δ_b are defined by equalities, so the QP is solved in z = (v̇, f, δ_ℓ) ∈ R⁴² with them
+D_a = diag(0₆, I_a), H_a = (0₆, d_a q̇) are the actuators beyond the URDF's links (rotor
+inertia reflected through the gearbox I_a [kg m²], gearbox damping d_a [N m s/rad],
+`models.a1`): without them a swing leg, whose rotors weigh 3–5× its calf, follows its
+planned acceleration ≈25 ms late and lands late. τ and δ_b are defined by equalities, so the QP is solved in z = (v̇, f, δ_ℓ) ∈ R⁴² with them
 substituted (same optimum, (42/60)³ of the factorization cost). The outputs
 y = (c, log(R_desᵀR), swing feet) make the virtual constraints ÿ = −K_P y −
 K_D ẏ + δ; the orientation error is the rotation vector (no Euler-angle singularity; body
@@ -110,6 +113,8 @@ class WholeBodyController:
         self._Jb = np.zeros((6, NV))
         self._Jb[3:6, 3:6] = np.eye(3)
         self._M_tau = np.zeros((NJ, 30))
+        self._h_tau = np.zeros(NJ)
+        self._joints = np.arange(NJ)
         if gains.solver not in ("daqp", "piqp"):
             raise ValueError(f"WBC solver must be daqp or piqp, got {gains.solver!r}")
         # DAQP takes bounds first, then the rows (equalities flagged by `sense`)
@@ -133,8 +138,11 @@ class WholeBodyController:
         # τ = M_τ (v̇, f) + h_τ
         M_tau = self._M_tau
         M_tau[:, IDX_VDOT] = T.D[6:18]
+        M_tau[self._joints, 6 + self._joints] += a1.JOINT_ARMATURE
         M_tau[:, IDX_F] = -T.J_feet[:, 6:18].T
-        h_tau = T.H[6:18]
+        h_tau = self._h_tau
+        np.multiply(v[6:18], a1.JOINT_DAMPING, out=h_tau)
+        h_tau += T.H[6:18]
         # base dynamics: D_b v̇ − J_bᵀ f = −H_b
         A[0:6, IDX_VDOT] = T.D[0:6]
         A[0:6, IDX_F] = -T.J_feet[:, 0:6].T

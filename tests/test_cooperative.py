@@ -60,11 +60,11 @@ def test_the_estimates_stay_near_the_truth(paper4):
 
 
 def test_a_push_toward_an_obstacle_is_survived_clear_by_truth(paper_scenarios):
-    """Robot 1 pushed with 30 N for 1 s toward the obstacle at (1.5, −0.5) while the pair passes
-    below it — the largest push of this kind the pair survives today (45 N makes the pair fall, see
-    README): upright, and the true rod stays clear."""
+    """Robot 1 pushed with 60 N for 1 s toward the obstacle at (1.5, −0.5) while the pair passes
+    below it (the issue's criterion; 80 N makes the pair fall, see README): upright, and the
+    true rod stays clear."""
     s = paper_scenarios["paper-4"]
-    log = cooperative.run(s, 20.0, pushes=(Push(0, 17.0, 1.0, (0.0, 30.0, 0.0)),))
+    log = cooperative.run(s, 20.0, pushes=(Push(0, 17.0, 1.0, (0.0, 60.0, 0.0)),))
     summary = cooperative.summary(log, s)
     a = log.arrays()
     assert not summary["fell"] and summary["clear_by_truth"], summary

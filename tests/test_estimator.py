@@ -127,10 +127,13 @@ def test_leg_kinematics_match_mujoco(a1_library):
 
 
 def test_trust_ramps_after_touchdown_and_drops_in_swing(a1_library):
+    """With a landing delay (for flags that rise before the foot lands, e.g. the schedule):
+    nothing during it, then the ramp."""
     backend = _backend()
-    kf = _filter(a1_library, backend)
-    delay = int(round(KfNoise().touchdown_delay / backend.dt))
-    ramp = int(round(KfNoise().touchdown_ramp / backend.dt))
+    noise = KfNoise(touchdown_delay=0.02)
+    kf = _filter(a1_library, backend, noise)
+    delay = int(round(noise.touchdown_delay / backend.dt))
+    ramp = int(round(noise.touchdown_ramp / backend.dt))
     _stand(backend, kf, 500)
     m = backend.read()[0]  # settled: the same sample again and again is a robot at rest
     for _ in range(delay + ramp + 5):

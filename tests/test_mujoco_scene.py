@@ -24,7 +24,7 @@ def test_two_robot_scene_has_robots_rod_and_obstacles(pair_scene):
     assert sum(m.body_mass) == pytest.approx(2 * 13.741 + ms.ROD_MASS, abs=1e-6)
     assert np.all(m.actuator_ctrlrange == [[-a1.TORQUE_LIMIT, a1.TORQUE_LIMIT]] * 24)
     assert sum(1 for i in range(m.ngeom) if m.geom(i).name.startswith("obstacle")) == 2
-    assert m.dof_armature[6] == pytest.approx(ms.JOINT_ARMATURE)
+    assert m.dof_armature[6] == pytest.approx(a1.JOINT_ARMATURE)
 
 
 def test_rod_must_fit_the_start(pair_scene):

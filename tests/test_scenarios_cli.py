@@ -74,6 +74,12 @@ def test_bad_scenarios_name_file_field_and_rule(tmp_path, label, text, field, me
         assert info.value.field == field
 
 
+def test_an_output_directory_named_like_a_scenario_does_not_hide_it(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "paper-4").mkdir()  # e.g. `--out paper-4` of an earlier run
+    assert scenarios.load("paper-4").name == "paper-4"
+
+
 def test_cli_bad_input_is_one_line_exit_2(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text(GOOD.replace("radius = 0.3", "radius = -0.3"))

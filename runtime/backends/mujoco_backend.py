@@ -34,11 +34,12 @@ class SensorNoise:
     orientation: float = 0.002  # white rotation error of the IMU's quaternion [rad]
     joint_q: float = 1e-4  # [rad]
     joint_v: float = 0.02  # [rad/s]
+    foot_force: float = 2.0  # white [N] on the feet's normal force
     seed: int = 0
 
     @classmethod
     def none(cls) -> "SensorNoise":
-        return cls(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        return cls(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
 JOINT_ORDER = [f"{leg}_{part}_joint" for leg in a1.LEGS for part in ("hip", "thigh", "calf")]
 
@@ -59,11 +60,12 @@ class MujocoBackend(Backend):
         self._bias = [(self._rng.normal(0.0, noise.gyro_bias, 3), self._rng.normal(0.0, noise.accelerometer_bias, 3))
                       for _ in range(self.n_robots)]
         self._root_q, self._root_v, self._joint_q, self._joint_v, self._ctrl = [], [], [], [], []
-        self._imu, self._trunk = [], []
+        self._imu, self._touch, self._trunk = [], [], []
         rod_ends = [i for i in range(model.nsite) if model.site(i).name == "rod_end"]
         self._rod_end = rod_ends[0] if rod_ends else None
         for r in range(self.n_robots):
             self._imu.append(tuple(model.sensor(f"r{r}_imu_{k}").adr[0] for k in ("quat", "gyro", "acc")))
+            self._touch.append(np.array([model.sensor(f"r{r}_{leg}_touch").adr[0] for leg in a1.LEGS]))
             self._trunk.append(model.body(f"r{r}_trunk").id)
             root = model.joint(f"r{r}_root")
             self._root_q.append(root.qposadr[0])
@@ -118,7 +120,8 @@ class MujocoBackend(Backend):
             joint_v=qvel[self._joint_v[r]] + rng.normal(0.0, n.joint_v, 12),
             quaternion_xyzw=quat,
             gyro=s[ig:ig + 3] + gyro_bias + rng.normal(0.0, n.gyro, 3),
-            accelerometer=s[ia:ia + 3] + acc_bias + rng.normal(0.0, n.accelerometer, 3))
+            accelerometer=s[ia:ia + 3] + acc_bias + rng.normal(0.0, n.accelerometer, 3),
+            foot_force=s[self._touch[r]] + rng.normal(0.0, n.foot_force, 4))
 
     # -- Backend ---------------------------------------------------------------------------------
     def read(self) -> list[Measurement]:

@@ -1,8 +1,9 @@
 """MuJoCo worlds built with `mujoco.MjSpec` from the same A1 URDF the models use.
 
 Per robot: a free joint on `base` (the URDF root, fixed to `trunk`), 12 torque motors with the
-URDF's ±33.5 N·m, joint damping / armature / friction loss (values below), sphere feet with
-rubber-like friction and a near-rigid ground contact (values below), and the trunk IMU (the
+URDF's ±33.5 N·m, joint damping / armature / friction loss (`models.a1`), sphere feet with
+rubber-like friction, a near-rigid ground contact (values below) and a touch sensor each (the
+A1's foot force sensors: the normal force [N] inside a site 20 % larger than the ball), and the trunk IMU (the
 URDF's imu_link sits at the trunk origin): a site `imu` with an orientation (framequat), a gyro
 and an accelerometer sensor, noise-free here (the backend adds the noise a real IMU has). The
 world: a ground plane, a 1 ms physics step (the 1 kHz control rate), optional obstacles as
@@ -20,9 +21,6 @@ import numpy as np
 from safecoop.models import a1
 
 TIMESTEP = 0.001  # [s]
-JOINT_DAMPING = 0.1  # [N m s/rad], viscous loss in the leg actuators' gearbox
-JOINT_ARMATURE = 0.01  # [kg m²], reflected rotor inertia (≈1.1e-4 kg m² × 9.1² gear ratio)
-JOINT_FRICTIONLOSS = 0.1  # [N m], dry friction of the gearbox
 FOOT_FRICTION = (1.0, 0.02, 0.01)  # sliding, torsional, rolling
 # Foot–ground contact: a rubber foot on a hard floor sinks about a millimetre. MuJoCo's default
 # (20 ms time constant, impedance 0.9–0.95) lets the 20 mm ball sink 4–12 mm under a trotting A1
@@ -58,9 +56,9 @@ def robot_spec() -> mujoco.MjSpec:
     for joint in spec.joints:
         if joint.name == "root":
             continue
-        joint.damping = [JOINT_DAMPING, 0.0, 0.0]  # MuJoCo 4: polynomial damping coefficients
-        joint.armature = JOINT_ARMATURE
-        joint.frictionloss = JOINT_FRICTIONLOSS
+        joint.damping = [a1.JOINT_DAMPING, 0.0, 0.0]  # MuJoCo 4: polynomial damping coefficients
+        joint.armature = a1.JOINT_ARMATURE
+        joint.frictionloss = a1.JOINT_FRICTIONLOSS
     for leg in a1.LEGS:  # actuators in the model's leg order FL, FR, RL, RR
         for part in ("hip", "thigh", "calf"):
             act = spec.add_actuator(name=f"{leg}_{part}", target=f"{leg}_{part}_joint",
@@ -80,6 +78,12 @@ def robot_spec() -> mujoco.MjSpec:
             geom.friction = FOOT_FRICTION
             geom.condim = 3
             geom.solref, geom.solimp[:3] = FOOT_SOLREF, FOOT_SOLIMP
+    for leg in a1.LEGS:
+        foot = spec.body(f"{leg}_foot")
+        ball = next(g for g in foot.geoms if g.type == mujoco.mjtGeom.mjGEOM_SPHERE)
+        site = foot.add_site(name=f"{leg}_touch", pos=list(ball.pos), size=[1.2 * ball.size[0], 0, 0])
+        spec.add_sensor(name=f"{leg}_touch", type=mujoco.mjtSensor.mjSENS_TOUCH,
+                        objtype=mujoco.mjtObj.mjOBJ_SITE, objname=site.name)
     return spec
 
 

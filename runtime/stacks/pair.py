@@ -8,6 +8,8 @@ tracking error is seen by the CBFs — the paper's ISSf setting, in which the ro
 error is the planner's input disturbance. The robots track the plan leashed to the
 measurement (`planner.LeashedReference`, δ = LEASH). The two Kalman filters share the rod as
 a measurement every tick (`estimation.fuse_rod_length`), so their mounts stay a rod apart.
+Contacts come from the foot force sensors (`locomotion.Legs`); each robot's footholds lean
+into the sustained external force it measures (`disturbance`: a push, and the rod's pull).
 `open_loop=True` instead plans from the planner's own integrated φ (what the earlier releases
 did); an explicit option, not a fallback.
 
@@ -32,6 +34,7 @@ import numpy as np
 
 from safecoop.models import a1
 
+from .. import disturbance
 from ..estimation import LegKalmanFilter, fuse_rod_length
 from ..gait import Gait
 from ..library import A1Terms, load_a1_library, load_srb_library
@@ -61,6 +64,8 @@ class PairStack:
         self.terms = [A1Terms(a1_library) for _ in range(2)]
         self.wbc = [WholeBodyController(t) for t in self.terms]
         self.legs = [Legs(gait, self.params.nominal_feet) for _ in range(2)]
+        self.observers = [disturbance.ExternalForceObserver(self.params.mass, rates.dt) for _ in range(2)]
+        self._applied = [np.zeros(12), np.zeros(12)]  # last tick's ground forces per robot [N]
         self.gait = gait
         self.open_loop = open_loop
         self._fuse_rod = all(isinstance(e, LegKalmanFilter) for e in estimators)
@@ -97,8 +102,8 @@ class PairStack:
 
     def step(self, k: int, t: float, measurements) -> list:
         t0 = time.perf_counter_ns()
-        contact = self.gait.contact(t)
-        self.states = [est.update(m, contact) for est, m in zip(self.estimators, measurements)]
+        contacts_now = [legs.sense(t, m.foot_force) for legs, m in zip(self.legs, measurements)]
+        self.states = [est.update(m, c) for est, m, c in zip(self.estimators, measurements, contacts_now)]
         if self._fuse_rod:
             fuse_rod_length(*self.estimators, self._rod_mount, self.rod_length)
             self.states = [est.state(m) for est, m in zip(self.estimators, measurements)]
@@ -113,11 +118,11 @@ class PairStack:
         v_des = [np.array([u[0], u[1], 0.0]), np.array([u[2], u[3], 0.0])]
         ref = self.com_reference(self.phi)
         feet_now = [Ti.p_feet.reshape(4, 3).copy() for Ti in T]
-        contacts_now = []
         for i in range(2):
             yaw = float(np.arctan2(T[i].R[1, 0], T[i].R[0, 0]))
-            contacts_now.append(self.legs[i].update(t, feet_now[i], com[i], com_vel[i], v_des[i], yaw,
-                                                    com[i] - ref[i]))
+            push = self.observers[i].update(measurements[i].accelerometer, T[i].R, self._applied[i])
+            lean = disturbance.lean(push, self.com_height, self.params.mass, self.params.gravity)
+            self.legs[i].update(t, feet_now[i], com[i], com_vel[i], v_des[i], yaw, com[i] - ref[i], lean)
         if k % self.every_mpc == 0:
             N, dt = self.mpc.N, self.mpc.dt
             horizon = [legs.horizon(t, dt, N, f) for legs, f in zip(self.legs, feet_now)]
@@ -145,6 +150,7 @@ class PairStack:
             result = self.wbc[i].solve(self.states[i].q, self.states[i].v, contacts_now[i], targets,
                                        evaluated=True)
             self.wbc_status[i] = result.status
+            self._applied[i] = f_i if result.forces is None else result.forces
             torques.append(result.tau)
         self.torques = torques
         self.control_us = (time.perf_counter_ns() - t0) / 1e3

@@ -4,7 +4,8 @@ The planner is bypassed: a body-frame command (v_x, v_y, ω_z) is integrated int
 reference at the base rate, p_ref ← p_ref + Δt R_z(ψ_ref)(v_x, v_y), ψ_ref ← ψ_ref + Δt ω_z, at
 the nominal trunk height (paper Sec. V); the MPC (every `rates.every("mpc")` ticks) tracks it,
 the whole-body QP (every tick) turns its forces into torques. The state comes from the
-estimator (`stacks.estimators`), never from the simulator.
+estimator (`stacks.estimators`), never from the simulator; contacts from the foot force
+sensors (`locomotion.Legs`); footholds lean into a sustained push (`disturbance`).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import numpy as np
 
 from safecoop.models import a1
 
+from .. import disturbance
 from ..gait import Gait
 from ..library import A1Terms, load_a1_library, load_srb_library
 from ..locomotion import Legs, com_acceleration, horizon_reference
@@ -42,6 +44,7 @@ class SingleRobotStack:
         self.legs = Legs(gait, self.params.nominal_feet)
         self.gait, self.dt = gait, rates.dt
         self.estimator = estimator
+        self.observer = disturbance.ExternalForceObserver(self.params.mass, rates.dt)
         self.command = command  # t → Command
         self.com_height = a1.NOMINAL_HEIGHT + srb.entry["robot"]["com_in_base"][2]
         self._ref = None
@@ -54,7 +57,9 @@ class SingleRobotStack:
     def step(self, k: int, t: float, measurements) -> list:
         t0 = time.perf_counter_ns()
         cmd = self.command(t)
-        self.state = self.estimator.update(measurements[0], self.gait.contact(t))
+        m = measurements[0]
+        contact = self.legs.sense(t, m.foot_force)
+        self.state = self.estimator.update(m, contact)
         q, v = self.state.q, self.state.v
         T = self.terms(q, v)
         com, com_vel = T.c.copy(), T.J_c @ v
@@ -65,7 +70,10 @@ class SingleRobotStack:
         ref = self._ref
         v_ref = rot_z(ref["yaw"]) @ np.array([cmd.vx, cmd.vy, 0.0])
         feet_now = T.p_feet.reshape(4, 3).copy()
-        contact = self.legs.update(t, feet_now, com, com_vel, v_ref, yaw, com - ref["p"])
+        applied = self._f_des if self.last is None or self.last.forces is None else self.last.forces
+        push = self.observer.update(m.accelerometer, R, applied)
+        lean = disturbance.lean(push, self.com_height, self.params.mass, self.params.gravity)
+        self.legs.update(t, feet_now, com, com_vel, v_ref, yaw, com - ref["p"], lean)
         if k % self.every_mpc == 0:
             feet, contacts = self.legs.horizon(t, self.mpc.dt, self.mpc.N, feet_now)
             horizon_reference(self._x_des, 0, ref["p"], v_ref, R, self.mpc.dt, ref["yaw"], cmd.wz)
