@@ -260,6 +260,20 @@ def _try_realtime() -> bool:
         return False
 
 
+def checked_torques(tau) -> tuple[np.ndarray | None, str | None]:
+    """One robot's joint torques as a float (12,) array, or None and why they are malformed."""
+    try:
+        values = np.array(tau, dtype=float)
+    except (TypeError, ValueError):
+        return None, f"must be 12 numbers, got {tau!r:.80}"
+    if values.shape != (12,):
+        return None, f"must have shape (12,), got shape {values.shape}"
+    bad = np.flatnonzero(~np.isfinite(values))
+    if bad.size:
+        return None, "must be 12 finite numbers: refused " + ", ".join(f"{JOINT_NAMES[j]}={values[j]}" for j in bad)
+    return values, None
+
+
 class A1UdpBackend(Backend):
     """One A1 over the low-level UDP protocol, behind the backend interface (policy: module doc).
 
@@ -275,12 +289,14 @@ class A1UdpBackend(Backend):
     def __init__(self, robot=DEFAULT_ROBOT, local_port: int = DEFAULT_LOCAL_PORT, dt: float = 0.001,
                  estimator=None, timeout: float = STATE_TIMEOUT, *, local_host: str = "0.0.0.0",
                  command_timeout: float = COMMAND_TIMEOUT, power_budget: float = POWER_BUDGET,
-                 power_window: float = POWER_WINDOW, damping_kd: float = DAMPING_KD, realtime: bool = True):
+                 power_window: float = POWER_WINDOW, damping_kd: float = DAMPING_KD, realtime: bool = True,
+                 on_latch=None):
         if not dt > 0:
             raise ValueError(f"dt must be > 0 s, got {dt!r}")
         self.robot = (str(robot[0]), int(robot[1]))
         self.dt, self.estimator, self.timeout, self.command_timeout = dt, estimator, timeout, command_timeout
         self.power_budget, self.power_window = power_budget, power_window
+        self.on_latch = on_latch  # called with this backend, under its lock, the moment it latches
         self.sock = _open_socket(local_host, local_port, self.robot)
         self._cond = threading.Condition()  # guards everything below that both threads touch
         self._state_codec, self._command = LowStateCodec(), _TorqueCommand()
@@ -478,6 +494,14 @@ class A1UdpBackend(Backend):
         self.latched, self.latch_reason, self._cmd = True, reason, None
         self.latched_at, self.latched_at_packet = now - self.t0, self.sent
         self.fault_at = (now if fault_at is None else fault_at) - self.t0
+        if self.on_latch is not None:
+            self.on_latch(self)
+
+    def latch(self, reason: str, fault_at: float | None = None) -> None:
+        """Latch from outside (e.g. another robot on the same rod latched): damping from the next
+        tick. `fault_at`: the fault's onset, perf_counter [s] (default now)."""
+        with self._cond:
+            self._latch(reason, time.perf_counter(), fault_at)
 
     # -- Backend ---------------------------------------------------------------------------------
     @property
@@ -522,16 +546,9 @@ class A1UdpBackend(Backend):
                                f"got {type(torques).__name__}") from None
         if count != self.n_robots:
             raise CommandError(f"torques must be a list of one (12,) array (one robot), got {count} entries")
-        try:
-            tau = np.array(torques[0], dtype=float)
-        except (TypeError, ValueError):
-            raise CommandError(f"torques[0] must be 12 numbers, got {torques[0]!r:.80}") from None
-        if tau.shape != (12,):
-            raise CommandError(f"torques[0] must have shape (12,), got shape {tau.shape}")
-        finite = np.isfinite(tau)
-        if not finite.all():
-            bad = [f"{JOINT_NAMES[j]}={tau[j]}" for j in np.flatnonzero(~finite)]
-            raise CommandError(f"torques[0] must be 12 finite numbers: refused {', '.join(bad)} (nothing sent)")
+        tau, problem = checked_torques(torques[0])
+        if problem:
+            raise CommandError(f"torques[0] {problem} (nothing sent)")
         np.clip(tau, -a1.TORQUE_LIMIT, a1.TORQUE_LIMIT, out=tau)
         with self._cond:
             if self.latched:
