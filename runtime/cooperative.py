@@ -51,7 +51,9 @@ class CooperativeLog:
 def run(scenario: Scenario, duration: float = 60.0, gait: Gait = Gait(), progress=None,
         estimator: str = "kf", pushes: tuple = (), open_loop: bool = False,
         noise: SensorNoise = SensorNoise(), record_every: int = 0,
-        planner: Planner | None = None) -> CooperativeLog:
+        planner: Planner | None = None, on_tick=None) -> CooperativeLog:
+    """`on_tick(backend, stack)`, if given, is called before the first tick and after every tick
+    (benchmarks time the loop with it)."""
     rates = Rates.for_scenario(scenario)
     s = scenario.starts
     starts = [(s[0], s[1]), (s[2], s[3])]
@@ -91,7 +93,11 @@ def run(scenario: Scenario, duration: float = 60.0, gait: Gait = Gait(), progres
 
     recorder = Recorder(sample)
     wall = time.perf_counter()
-    log.ticks = loop.run(backend, stack, rates, duration, recorder, pushes=pushes, progress=progress)
+    stop = None
+    if on_tick is not None:
+        on_tick(backend, stack)
+        stop = lambda k: on_tick(backend, stack) and False  # noqa: E731 — never stops the run
+    log.ticks = loop.run(backend, stack, rates, duration, recorder, pushes=pushes, progress=progress, stop=stop)
     log.wall_s = time.perf_counter() - wall
     log.columns = recorder.arrays()
     log.mpc_failures = stack.mpc.failures

@@ -1,23 +1,51 @@
-"""Benchmarks: `safecoop bench planner` and `safecoop bench mpc`.
+"""Benchmarks: `safecoop bench planner|mpc|wbc|loop`, one JSON shape for all.
 
-planner: one planner tick, generated path against the naive path.
+Every benchmark returns
 
-The ticks replay φ_k recorded from a noise-free closed-loop run of the scenario, so the QPs
-are the ones the planner really meets (active sets change along the way). The two paths run
-in alternating blocks of BLOCK ticks (each warm, as in a control loop; drifting machine load
-hits both alike):
+    {"benchmark": …,
+     "ours":     {"name", "median_us", "p99_us", …},   the path the controllers run
+     "baseline": {"name", "median_us", "p99_us", …},   today's reference path, same run
+     "ratio_median": ours / baseline (medians),
+     "max_difference": largest |Δ| between the two paths' solutions (None: nothing to compare),
+     "max_difference_unit": "m/s" | "N" | "N·m" (None for `loop`),
+     "target": {…}, "meets_target": bool, "machine": …,
+     … target-specific fields}
 
-  * safecoop: `Planner.step` — one call into the generated C library for all rows, the
-    nominal, the QP (the scenario's solver: DAQP by default), the residual check (stall detection off: the replayed
-    ticks are not a continuous run);
-  * naive:    `casadi.Function` per obstacle and for the rod (the symbolic source of the same
+`target` holds issue 8's "done when" figures. Each is an upper bound on the field of the same
+name (`median_us` on ours, `ratio_median`, `max_difference`) except `real_time_factor`, a lower
+bound on ours; `meets_target` is all of them, computed from the measured numbers (`_meets`).
+
+planner: one planner tick, generated path against the naive path. The ticks replay φ_k
+recorded from a noise-free closed-loop run of the scenario, so the QPs are the ones the
+planner really meets (active sets change along the way). The two paths run in alternating
+blocks of BLOCK ticks (each warm, as in a control loop; drifting machine load hits both alike):
+
+  * ours:     `Planner.step` — one call into the generated C library for all rows, the
+    nominal, the QP (the scenario's solver: DAQP by default), the residual check (stall
+    detection off: the replayed ticks are not a continuous run);
+  * baseline: `casadi.Function` per obstacle and for the rod (the symbolic source of the same
     rows), numpy assembly, `qpsolvers.solve_qp(..., solver="piqp")`.
 
-CasADi is imported for the baseline only.
+mpc: one MPC tick of the pair on a recorded closed-loop sequence. The baseline is today's path
+(generated horizon linearization, the full 294-variable QP updated in place, PIQP). There is no
+generated MPC tick yet, so ours is that same path, timed on a second instance in alternating
+blocks (`ours_is_reference_path`); the recorded QPs are also solved with OSQP (qpsolvers) and,
+if installed, qpSWIFT (`other_solvers`).
+
+wbc: one whole-body QP tick of one A1 (generated terms, numpy assembly, DAQP) on a recorded
+trot. Ours is again today's path until a generated WBC tick exists; the generated dynamics
+terms are timed against `casadi.Function` and Pinocchio as extra fields.
+
+loop: both A1s on the rod in MuJoCo under all three layers (`cooperative.run`), every tick
+timed, against the same MuJoCo scene stepped alone for as many ticks (constant zero torques,
+no controller): the real-time factor of each.
+
+CasADi and Pinocchio are imported for the baselines only.
 """
 
 from __future__ import annotations
 
+import math
 import platform
 import time
 
@@ -29,10 +57,80 @@ from safecoop.models.world import GROUND_FRICTION
 from .. import simulate
 from ..planner import Planner
 
-TARGET_MEDIAN_US = 30.0
 BLOCK = 500  # ticks per alternating block
+MPC_BLOCK = 100  # MPC ticks cost ≈ 1 ms: shorter blocks, still alternating
+LOOP_DURATION_RANGE = (0.5, 600.0)  # `bench loop --duration` [s]
+
+PLANNER_TARGET = {"median_us": 5.0, "ratio_median": 0.05}
+MPC_TARGET = {"median_us": 100.0, "ratio_median": 0.15, "max_difference": 0.05}
+WBC_TARGET = {"median_us": 20.0, "ratio_median": 0.15, "max_difference": 1e-6}
+LOOP_TARGET = {"real_time_factor": 5.0}
+# the generated dynamics call (an extra of `bench wbc`; its own target, unchanged)
+DYNAMICS_TARGET = {"median_us": 3.0, "speedup_vs_casadi": 10.0}
 
 
+def _machine() -> str:
+    return f"{platform.processor() or platform.machine()}, Python {platform.python_version()}"
+
+
+def _stats(times) -> dict:
+    t = np.asarray(times, dtype=float)
+    return {"median_us": float(np.median(t)), "p99_us": float(np.percentile(t, 99)),
+            "mean_us": float(t.mean())}
+
+
+def _meets(result: dict) -> bool:
+    """All of `target`: upper bounds, except real_time_factor (a lower bound on ours)."""
+    target, ours = result["target"], result["ours"]
+    checks = []
+    if "median_us" in target:
+        checks.append(ours["median_us"] <= target["median_us"])
+    if "ratio_median" in target:
+        checks.append(result["ratio_median"] <= target["ratio_median"])
+    if "max_difference" in target:
+        d = result["max_difference"]
+        checks.append(d is not None and math.isfinite(d) and d <= target["max_difference"])
+    if "real_time_factor" in target:
+        checks.append(ours["real_time_factor"] >= target["real_time_factor"])
+    return bool(checks) and all(checks)
+
+
+def _result(benchmark: str, ours: dict, baseline: dict, max_difference, unit, target: dict,
+            **extra) -> dict:
+    result = {
+        "benchmark": benchmark,
+        "ours": ours,
+        "baseline": baseline,
+        "ratio_median": float(ours["median_us"] / baseline["median_us"]),
+        "max_difference": None if max_difference is None else float(max_difference),
+        "max_difference_unit": unit,
+        "target": dict(target),
+        "meets_target": False,
+        "machine": _machine(),
+        **extra,
+    }
+    result["meets_target"] = _meets(result)
+    return result
+
+
+def _verdict(r: dict) -> str:
+    return "met" if r["meets_target"] else "NOT met"
+
+
+def _difference(r: dict) -> str:
+    d = r["max_difference"]
+    return "n/a (no tick both paths solved)" if d is None else f"{d:.2e} {r['max_difference_unit']}"
+
+
+def _target_text(r: dict, what: str) -> str:
+    t = r["target"]
+    parts = [f"median ≤ {t['median_us']:g} µs", f"≤ {t['ratio_median']:g}× the baseline"]
+    if "max_difference" in t:
+        parts.append(f"{what} within {t['max_difference']:g} {r['max_difference_unit']}")
+    return f"  target: {', '.join(parts)} → {_verdict(r)}"
+
+
+# -- planner -------------------------------------------------------------------------------------
 def _naive_tick(functions, obstacles, gains, phi, P, kd_gain, goal, weight):
     import qpsolvers
 
@@ -72,7 +170,7 @@ def planner(ticks: int = 4000, scenario_name: str = "paper-4") -> dict:
     P = 2.0 * cfg.weight * np.eye(4)
     clock = time.perf_counter_ns
     t_fast, t_naive = np.empty(ticks), np.empty(ticks)
-    max_diff = 0.0
+    max_diff, naive_failures = None, 0
     for k in range(20):  # warm up both paths
         fast.step(picks[k])
         _naive_tick(functions, obstacles, gains, picks[k], P, cfg.gain, s.goals, cfg.weight)
@@ -89,49 +187,38 @@ def planner(ticks: int = 4000, scenario_name: str = "paper-4") -> dict:
             t0 = clock()
             x = _naive_tick(functions, obstacles, gains, picks[k], P, cfg.gain, s.goals, cfg.weight)
             t_naive[k] = (clock() - t0) / 1e3
-            if x is not None:
-                max_diff = max(max_diff, float(np.max(np.abs(u_fast[j] - x))))
+            if x is None:
+                naive_failures += 1
+            else:
+                d = float(np.max(np.abs(u_fast[j] - x)))
+                max_diff = d if max_diff is None else max(max_diff, d)
 
-    def stats(t):
-        return {"median_us": float(np.median(t)), "p99_us": float(np.percentile(t, 99)),
-                "mean_us": float(t.mean())}
-
-    result = {
-        "benchmark": "planner tick",
-        "scenario": s.name,
-        "obstacles": len(s.obstacles),
-        "qp_rows": fast.rows.m,
-        "solver": fast.solver.name.upper(),
-        "ticks": ticks,
-        "machine": f"{platform.processor() or platform.machine()}, Python {platform.python_version()}",
-        "safecoop": stats(t_fast),
-        "naive_casadi_qpsolvers": stats(t_naive),
-        "speedup_median": float(np.median(t_naive) / np.median(t_fast)),
-        "max_velocity_difference_m_per_s": max_diff,
-        "qp_failures": fast.stats.qp_failures,
-        "target": {"median_us": TARGET_MEDIAN_US, "at_most_fraction_of_baseline": 0.5},
-    }
-    result["meets_target"] = bool(result["safecoop"]["median_us"] <= TARGET_MEDIAN_US
-                                  and result["speedup_median"] >= 2.0)
-    return result
+    solver = fast.solver.name.upper()
+    return _result(
+        "planner tick",
+        {"name": f"safecoop: generated C rows + {solver} (Planner.step)", **_stats(t_fast)},
+        {"name": "naive: casadi.Function per obstacle + qpsolvers.solve_qp(solver='piqp')",
+         **_stats(t_naive)},
+        max_diff, "m/s", PLANNER_TARGET,
+        scenario=s.name, obstacles=len(s.obstacles), qp_rows=fast.rows.m, solver=solver,
+        ticks=ticks, failures={"ours": fast.stats.qp_failures, "baseline": naive_failures})
 
 
 def format_table(r: dict) -> str:
-    f, n = r["safecoop"], r["naive_casadi_qpsolvers"]
+    f, n = r["ours"], r["baseline"]
     return "\n".join([
         f"planner tick, {r['scenario']} ({r['obstacles']} obstacles, {r['qp_rows']} QP rows), "
         f"{r['ticks']} recorded ticks",
-        f"  {'path':34s} {'median [µs]':>12s} {'p99 [µs]':>10s}",
-        f"  {'safecoop (generated C + ' + r['solver'] + ')':34s} {f['median_us']:12.1f} {f['p99_us']:10.1f}",
-        f"  {'naive (casadi.Function + qpsolvers)':34s} {n['median_us']:12.1f} {n['p99_us']:10.1f}",
-        f"  speed-up (median): {r['speedup_median']:.2f}x; max |Δu| between paths "
-        f"{r['max_velocity_difference_m_per_s']:.2e} m/s; QP failures {r['qp_failures']}",
-        f"  target: median ≤ {r['target']['median_us']:.0f} µs and ≤ half the baseline → "
-        f"{'met' if r['meets_target'] else 'NOT met'}",
+        f"  {'path':46s} {'median [µs]':>12s} {'p99 [µs]':>10s}",
+        f"  {'ours: generated C rows + ' + r['solver']:46s} {f['median_us']:12.1f} {f['p99_us']:10.1f}",
+        f"  {'baseline: casadi.Function + qpsolvers (piqp)':46s} {n['median_us']:12.1f} {n['p99_us']:10.1f}",
+        f"  ours/baseline (median) {r['ratio_median']:.3f} ({1 / r['ratio_median']:.1f}x faster); "
+        f"max |Δu| between paths {_difference(r)}; QP failures {r['failures']}",
+        _target_text(r, "velocities"),
     ])
 
 
-MPC_TARGET = {"median_us": 1000.0, "p99_us": 2000.0}
+# -- MPC -----------------------------------------------------------------------------------------
 QPSWIFT_COST_SCALE = 1e-6
 
 
@@ -156,8 +243,14 @@ def _bounds_as_rows(G, h, A, b, lb, ub):
     return G_all, np.concatenate([h, ub[up], -lb[lo]]), A_all, np.concatenate([b, lb[fixed]])
 
 
+def _difference_stats(values) -> dict | None:
+    return {"median": float(np.median(values)), "max": float(np.max(values))} if values else None
+
+
 def mpc(ticks: int = 1000, scenario_name: str = "paper-4") -> dict:
-    """One MPC tick on a recorded closed-loop sequence, against OSQP (qpsolvers) and qpSWIFT."""
+    """One MPC tick on a recorded closed-loop sequence: ours against the full 294-variable PIQP
+    path (today's, the same code until a generated MPC tick exists), and the baseline's QPs
+    solved by OSQP (qpsolvers) and qpSWIFT (if installed)."""
     import qpsolvers
     import scipy.sparse as sp
 
@@ -176,91 +269,113 @@ def mpc(ticks: int = 1000, scenario_name: str = "paper-4") -> dict:
     except ImportError:
         qpswift = None
     srb = load_srb_library()
-    replay = SrbMpc(srb, SrbParams.from_library(srb), 2, dt=1.0 / loop.MPC_RATE_HZ, mu=GROUND_FRICTION)
+
+    def replay():
+        return SrbMpc(srb, SrbParams.from_library(srb), 2, dt=1.0 / loop.MPC_RATE_HZ, mu=GROUND_FRICTION)
+
+    ours, baseline = replay(), replay()  # each replays the whole sequence in order (warm start)
     clock = time.perf_counter_ns
-    t_ours, t_osqp, t_swift = [], [], []
-    diff = {"osqp": [], "qpswift": []}
-    failures = {"safecoop": 0, "osqp": 0, "qpswift": 0}
-    for inputs in recorded:
-        t0 = clock()
-        sol = replay.solve(*inputs)
-        t_ours.append((clock() - t0) / 1e3)
-        if not sol.ok:
-            failures["safecoop"] += 1
-            continue
-        Pd, c, A, b, G, h, lb, ub = _qp_snapshot(replay)
-        P = sp.diags(Pd, format="csc")
-        t0 = clock()
-        x = qpsolvers.solve_qp(P, c, G, h, A, b, lb, ub, solver="osqp")  # its defaults
-        t_osqp.append((clock() - t0) / 1e3)
-        if x is None:
-            failures["osqp"] += 1
-        else:
-            diff["osqp"].append(float(np.abs(x[:24] - sol.z[:24]).max()))
-        if qpswift is not None:
-            G_all, h_all, A_all, b_all = _bounds_as_rows(G, h, A, b, lb, ub)
-            # qpSWIFT hits its iteration limit on the raw cost (weights span 1e-2 … 1e8);
-            # the cost scaled by 1e-6 has the same minimizer and converges.
+    t_ours, t_base, t_osqp, t_swift = [], [], [], []
+    diff = {"baseline": [], "osqp": [], "qpswift": []}  # per tick max |Δf| over the first step's forces
+    failures = {"ours": 0, "baseline": 0, "osqp": 0, "qpswift": 0}
+    for start in range(0, len(recorded), MPC_BLOCK):
+        block = recorded[start:start + MPC_BLOCK]
+        f_ours = []
+        for inputs in block:
             t0 = clock()
-            r = qpswift.run_sparse(Pd * QPSWIFT_COST_SCALE, c * QPSWIFT_COST_SCALE, h_all, G_all,
-                                   b_all, A_all, {})
-            t_swift.append((clock() - t0) / 1e3)
-            if r["basicInfo"]["ExitFlag"] != 0:
-                failures["qpswift"] += 1
+            sol = ours.solve(*inputs)
+            t_ours.append((clock() - t0) / 1e3)
+            failures["ours"] += not sol.ok
+            f_ours.append(sol.f.copy() if sol.ok else None)
+        snapshots = []
+        for inputs, f in zip(block, f_ours):
+            t0 = clock()
+            sol = baseline.solve(*inputs)
+            t_base.append((clock() - t0) / 1e3)
+            if not sol.ok:
+                failures["baseline"] += 1
+                continue
+            if f is not None:
+                diff["baseline"].append(float(np.abs(f - sol.f).max()))
+            snapshots.append((_qp_snapshot(baseline), sol.f.copy()))
+        # the other solvers on the baseline's QPs, outside the two timed blocks
+        nf = baseline.nf
+        for (Pd, c, A, b, G, h, lb, ub), f in snapshots:
+            P = sp.diags(Pd, format="csc")
+            t0 = clock()
+            x = qpsolvers.solve_qp(P, c, G, h, A, b, lb, ub, solver="osqp")  # its defaults
+            t_osqp.append((clock() - t0) / 1e3)
+            if x is None:
+                failures["osqp"] += 1
             else:
-                diff["qpswift"].append(float(np.abs(r["sol"][:24] - sol.z[:24]).max()))
+                diff["osqp"].append(float(np.abs(x[:nf] - f).max()))
+            if qpswift is not None:
+                G_all, h_all, A_all, b_all = _bounds_as_rows(G, h, A, b, lb, ub)
+                # qpSWIFT hits its iteration limit on the raw cost (weights span 1e-2 … 1e8);
+                # the cost scaled by 1e-6 has the same minimizer and converges.
+                t0 = clock()
+                r = qpswift.run_sparse(Pd * QPSWIFT_COST_SCALE, c * QPSWIFT_COST_SCALE, h_all, G_all,
+                                       b_all, A_all, {})
+                t_swift.append((clock() - t0) / 1e3)
+                if r["basicInfo"]["ExitFlag"] != 0:
+                    failures["qpswift"] += 1
+                else:
+                    diff["qpswift"].append(float(np.abs(r["sol"][:nf] - f).max()))
 
-    def stats(t):
-        t = np.asarray(t)
-        return {"median_us": float(np.median(t)), "p99_us": float(np.percentile(t, 99))} if len(t) else None
+    def other(t):
+        return _stats(t) if t else None
 
-    ours = stats(t_ours)
-    result = {
-        "benchmark": "MPC tick (294 variables)",
-        "scenario": s.name,
-        "ticks": len(recorded),
-        "variables": replay.nz,
-        "machine": f"{platform.processor() or platform.machine()}, Python {platform.python_version()}",
-        "safecoop": ours,
-        "osqp_qpsolvers": stats(t_osqp),
-        "qpswift": stats(t_swift) if qpswift is not None else "not installed (pip install qpswift-sparse-bindings; GPL)",
-        # per tick max |f_solver − f_safecoop| over the first step's 24 forces: median and max
-        "force_difference_N": {k: {"median": float(np.median(v)), "max": float(np.max(v))}
-                               for k, v in diff.items() if v},
-        "failures": failures,
-        "target": MPC_TARGET,
-    }
-    result["meets_target"] = bool(ours["median_us"] <= MPC_TARGET["median_us"]
-                                  and ours["p99_us"] <= MPC_TARGET["p99_us"]
-                                  and (qpswift is None or ours["median_us"] < np.median(t_swift)))
-    return result
+    return _result(
+        f"MPC tick ({baseline.nz} variables)",
+        {"name": "safecoop: generated linearization + PIQP in place (SrbMpc.solve; no generated "
+                 "MPC tick yet, so today's path)", **_stats(t_ours)},
+        {"name": f"today's path: generated linearization + full {baseline.nz}-variable QP, PIQP "
+                 "(multistage KKT) in place", **_stats(t_base)},
+        max(diff["baseline"]) if diff["baseline"] else None, "N", MPC_TARGET,
+        ours_is_reference_path=True,
+        scenario=s.name, ticks=len(recorded), variables=baseline.nz,
+        other_solvers={
+            "osqp_qpsolvers": other(t_osqp),
+            "qpswift": other(t_swift) if qpswift is not None
+            else "not installed (pip install qpswift-sparse-bindings; GPL)"},
+        # per tick max |f − f_baseline| over the first step's 24 forces: median and max over ticks
+        force_difference_N={k: _difference_stats(v) for k, v in diff.items() if v},
+        failures=failures)
 
 
 def format_mpc_table(r: dict) -> str:
     lines = [f"MPC tick, {r['scenario']} ({r['variables']} variables), {r['ticks']} recorded ticks",
-             f"  {'path':46s} {'median [µs]':>12s} {'p99 [µs]':>10s}"]
-    rows = [("safecoop (generated linearization + PIQP in place)", r["safecoop"]),
-            ("OSQP via qpsolvers.solve_qp, defaults (QP only)", r["osqp_qpsolvers"])]
-    if isinstance(r["qpswift"], dict):
-        rows.append(("qpSWIFT run_sparse, cost ×1e-6 (QP only)", r["qpswift"]))
+             f"  {'path':52s} {'median [µs]':>12s} {'p99 [µs]':>10s}"]
+    rows = [("ours: generated linearization + PIQP in place", r["ours"]),
+            (f"baseline: full {r['variables']}-variable QP, PIQP in place", r["baseline"])]
+    others = r["other_solvers"]
+    if others["osqp_qpsolvers"]:
+        rows.append(("OSQP via qpsolvers.solve_qp, defaults (QP only)", others["osqp_qpsolvers"]))
+    if isinstance(others["qpswift"], dict):
+        rows.append(("qpSWIFT run_sparse, cost ×1e-6 (QP only)", others["qpswift"]))
     for name, st in rows:
-        lines.append(f"  {name:46s} {st['median_us']:12.0f} {st['p99_us']:10.0f}")
-    if not isinstance(r["qpswift"], dict):
-        lines.append(f"  qpSWIFT: {r['qpswift']}")
+        lines.append(f"  {name:52s} {st['median_us']:12.0f} {st['p99_us']:10.0f}")
+    if r.get("ours_is_reference_path"):
+        lines.append("  (no generated MPC tick yet: ours is today's path on a second instance)")
+    if not isinstance(others["qpswift"], dict):
+        lines.append(f"  qpSWIFT: {others['qpswift']}")
+    lines.append(f"  ours/baseline (median) {r['ratio_median']:.3f}; max |Δf| ours vs baseline "
+                 f"{_difference(r)}")
     for name, d in r["force_difference_N"].items():
-        lines.append(f"  {name}: |Δf| vs safecoop per tick, median {d['median']:.3g} N, max {d['max']:.3g} N")
+        if name != "baseline":
+            lines.append(f"  {name}: |Δf| vs the baseline per tick, median {d['median']:.3g} N, "
+                         f"max {d['max']:.3g} N")
     lines.append(f"  failures {r['failures']}")
-    lines.append(f"  target: median ≤ 1 ms, p99 ≤ 2 ms, faster than qpSWIFT → "
-                 f"{'met' if r['meets_target'] else 'NOT met'}")
+    lines.append(_target_text(r, "forces"))
     return "\n".join(lines)
 
 
-WBC_TARGET = {"median_us": 120.0, "dynamics_us": 3.0, "dynamics_speedup": 10.0}
-
-
+# -- WBC -----------------------------------------------------------------------------------------
 def wbc(ticks: int = 3000) -> dict:
-    """One WBC tick (generated terms + QP assembly + DAQP) on a recorded trot; the generated
-    dynamics call against casadi.Function and Pinocchio; the real-time factor of the loop."""
+    """One WBC tick (generated terms + QP assembly + DAQP) on a recorded trot, ours against
+    today's numpy + DAQP path (the same code until a generated WBC tick exists); the
+    generated dynamics call against casadi.Function and Pinocchio; the real-time factor of the
+    recording loop."""
     import pinocchio as pin
 
     from safecoop.codegen import a1_model
@@ -299,14 +414,26 @@ def wbc(ticks: int = 3000) -> dict:
     real_time_factor = (settle + ticks) * backend.dt / loop_wall
 
     library = load_a1_library()
-    replay = WholeBodyController(A1Terms(library))
+    ours, baseline = WholeBodyController(A1Terms(library)), WholeBodyController(A1Terms(library))
     clock = time.perf_counter_ns
-    t_wbc, failures = [], 0
-    for q, v, contact, targets in backend_log:
-        t0 = clock()
-        result = replay.solve(q, v, contact, targets)
-        t_wbc.append((clock() - t0) / 1e3)
-        failures += result.status != "solved"
+    t_ours, t_base, diffs = [], [], []
+    failures = {"ours": 0, "baseline": 0}
+    for start in range(0, len(backend_log), BLOCK):
+        block = backend_log[start:start + BLOCK]
+        tau_ours = []
+        for q, v, contact, targets in block:
+            t0 = clock()
+            result = ours.solve(q, v, contact, targets)
+            t_ours.append((clock() - t0) / 1e3)
+            failures["ours"] += result.status != "solved"
+            tau_ours.append(result.tau.copy() if result.status == "solved" else None)
+        for (q, v, contact, targets), tau in zip(block, tau_ours):
+            t0 = clock()
+            result = baseline.solve(q, v, contact, targets)
+            t_base.append((clock() - t0) / 1e3)
+            failures["baseline"] += result.status != "solved"
+            if tau is not None and result.status == "solved":
+                diffs.append(float(np.abs(tau - result.tau).max()))
 
     # the dynamics terms D(q), H(q, v) alone, three ways, on the recorded states
     dyn = A1Terms(library)
@@ -336,39 +463,134 @@ def wbc(ticks: int = 3000) -> dict:
                 fn(q, v)
                 times.append((clock() - t0) / 1e3)
 
-    def stats(t):
-        return {"median_us": float(np.median(t)), "p99_us": float(np.percentile(t, 99))}
-
-    result = {
-        "benchmark": "WBC tick (one A1)",
-        "ticks": len(t_wbc),
-        "machine": f"{platform.processor() or platform.machine()}, Python {platform.python_version()}",
-        "wbc_tick": stats(t_wbc),
-        "wbc_failures": int(failures),
-        "dynamics_generated": stats(t_gen),
-        "dynamics_casadi_function": stats(t_cas),
-        "dynamics_pinocchio_python": stats(t_pin),
-        "dynamics_speedup_vs_casadi": float(np.median(t_cas) / np.median(t_gen)),
-        "loop_real_time_factor": real_time_factor,
-        "target": WBC_TARGET,
-    }
-    result["meets_target"] = bool(result["wbc_tick"]["median_us"] <= WBC_TARGET["median_us"]
-                                  and result["dynamics_generated"]["median_us"] <= WBC_TARGET["dynamics_us"]
-                                  and result["dynamics_speedup_vs_casadi"] >= WBC_TARGET["dynamics_speedup"])
-    return result
+    speedup = float(np.median(t_cas) / np.median(t_gen))
+    dynamics_generated = _stats(t_gen)
+    return _result(
+        "WBC tick (one A1)",
+        {"name": "safecoop: generated terms + numpy QP assembly + DAQP (WholeBodyController."
+                 "solve; no generated WBC tick yet, so today's path)", **_stats(t_ours)},
+        {"name": "today's path: generated terms + numpy QP assembly + DAQP", **_stats(t_base)},
+        max(diffs) if diffs else None, "N·m", WBC_TARGET,
+        ours_is_reference_path=True,
+        ticks=len(t_ours),
+        failures={k: int(v) for k, v in failures.items()},
+        dynamics_generated=dynamics_generated,
+        dynamics_casadi_function=_stats(t_cas),
+        dynamics_pinocchio_python=_stats(t_pin),
+        dynamics_speedup_vs_casadi=speedup,
+        dynamics_target=DYNAMICS_TARGET,
+        dynamics_meets_target=bool(dynamics_generated["median_us"] <= DYNAMICS_TARGET["median_us"]
+                                   and speedup >= DYNAMICS_TARGET["speedup_vs_casadi"]),
+        loop_real_time_factor=real_time_factor)
 
 
 def format_wbc_table(r: dict) -> str:
-    rows = [("WBC tick: generated terms + QP assembly + DAQP", r["wbc_tick"]),
+    rows = [("ours: generated terms + QP assembly + DAQP", r["ours"]),
+            ("baseline: today's numpy assembly + DAQP", r["baseline"]),
             ("D(q), H(q, v): generated C (ctypes)", r["dynamics_generated"]),
             ("D(q), H(q, v): casadi.Function", r["dynamics_casadi_function"]),
             ("D(q), H(q, v): Pinocchio crba + rnea (Python)", r["dynamics_pinocchio_python"])]
     lines = [f"WBC, one A1 trotting at 0.3 m/s, {r['ticks']} recorded ticks",
              f"  {'path':48s} {'median [µs]':>12s} {'p99 [µs]':>10s}"]
     lines += [f"  {name:48s} {st['median_us']:12.1f} {st['p99_us']:10.1f}" for name, st in rows]
-    lines.append(f"  generated vs casadi.Function: {r['dynamics_speedup_vs_casadi']:.1f}x; WBC failures "
-                 f"{r['wbc_failures']}; whole loop (MuJoCo + MPC + WBC) real-time factor "
-                 f"{r['loop_real_time_factor']:.2f}")
-    lines.append(f"  target: WBC median ≤ 120 µs, dynamics ≤ 3 µs and ≥ 10x casadi.Function → "
-                 f"{'met' if r['meets_target'] else 'NOT met'}")
+    if r.get("ours_is_reference_path"):
+        lines.append("  (no generated WBC tick yet: ours is today's path on a second instance)")
+    lines.append(f"  ours/baseline (median) {r['ratio_median']:.3f}; max |Δτ| ours vs baseline "
+                 f"{_difference(r)}; failures {r['failures']}")
+    dt = r["dynamics_target"]
+    lines.append(f"  generated vs casadi.Function: {r['dynamics_speedup_vs_casadi']:.1f}x (target "
+                 f"≤ {dt['median_us']:g} µs and ≥ {dt['speedup_vs_casadi']:g}x → "
+                 f"{'met' if r['dynamics_meets_target'] else 'NOT met'}); recording loop "
+                 f"(MuJoCo + MPC + WBC) real-time factor {r['loop_real_time_factor']:.2f}")
+    lines.append(_target_text(r, "torques"))
     return "\n".join(lines)
+
+
+# -- the MuJoCo pair -----------------------------------------------------------------------------
+def _physics_only(scenario, ticks: int) -> dict:
+    """The scene `cooperative.run` builds (both robots standing, rod, obstacles) stepped alone:
+    constant zero torques, no read, no controller, every `MujocoBackend.step` (mj_step2 +
+    mj_step1 = one mj_step) timed."""
+    from safecoop.models import a1
+
+    from ..backends import mujoco_scene
+    from ..backends.mujoco_backend import MujocoBackend, standing_state
+
+    s = scenario.starts
+    starts = [(s[0], s[1]), (s[2], s[3])]
+    backend = MujocoBackend.from_scene(mujoco_scene.SceneSpec(
+        bases=tuple((*p, a1.START_HEIGHT) for p in starts), rod_length=scenario.rod_length,
+        obstacles=tuple((*o.center, o.radius) for o in scenario.obstacles)))
+    backend.set_state([standing_state(p) for p in starts])
+    backend.write([np.zeros(12) for _ in starts])
+    clock = time.perf_counter_ns
+    times, contacts = np.empty(ticks), np.empty(ticks)
+    wall = time.perf_counter()
+    for k in range(ticks):
+        t0 = clock()
+        backend.step()
+        times[k] = (clock() - t0) / 1e3
+        contacts[k] = backend.data.ncon
+    wall = time.perf_counter() - wall
+    return {"times": times, "wall_s": wall, "real_time_factor": ticks * backend.dt / wall,
+            "contacts_mean": float(contacts.mean())}
+
+
+def pair_loop(duration: float = 5.0, scenario_name: str = "paper-4") -> dict:
+    """Both A1s on the rod in MuJoCo under all three layers (`cooperative.run`, every tick
+    timed) against the same scene's physics alone for as many ticks."""
+    from .. import cooperative
+
+    low, high = LOOP_DURATION_RANGE
+    if not low <= duration <= high:
+        raise ValueError(f"duration must be in {low} … {high} s")
+    s = scenarios.load(scenario_name)
+    clock = time.perf_counter_ns
+    stamps, control, contacts = [], [], []
+
+    def on_tick(backend, controller):
+        stamps.append(clock())
+        control.append(getattr(controller, "control_us", math.nan))
+        contacts.append(backend.data.ncon)
+
+    log = cooperative.run(s, duration, on_tick=on_tick)
+    summary = cooperative.summary(log, s)
+    tick_us = np.diff(np.asarray(stamps, dtype=float)) / 1e3  # the whole loop, every tick
+    control_us = np.asarray(control[1:], dtype=float)
+    contacts_mean = float(np.mean(contacts[1:]))
+    per_tick = "every tick"
+    physics = _physics_only(s, log.ticks)
+    control_stats = _stats(control_us)
+    return _result(
+        "MuJoCo pair loop",
+        {"name": "MuJoCo pair, all three layers (cooperative.run: estimators → planner → pair "
+                 "MPC → two WBCs, read/write, mj_step, 200 Hz log)", **_stats(tick_us),
+         "control_median_us": control_stats["median_us"], "control_p99_us": control_stats["p99_us"],
+         "real_time_factor": float(summary["real_time_factor"]), "wall_s": log.wall_s},
+        {"name": "mj_step only", **_stats(physics["times"]),
+         "real_time_factor": float(physics["real_time_factor"]), "wall_s": physics["wall_s"]},
+        None, None, LOOP_TARGET,
+        scenario=s.name, duration_s=float(duration), ticks=int(log.ticks), dt_s=float(log.dt),
+        per_tick_timing=per_tick,
+        physics_torques="constant zero torques (the robots settle onto the ground)",
+        contacts_mean={"ours": contacts_mean, "baseline": physics["contacts_mean"]},
+        fell=bool(summary["fell"]), mpc_failures=int(summary["mpc_failures"]),
+        wbc_failures=summary["wbc_failures"])
+
+
+def format_loop_table(r: dict) -> str:
+    o, b = r["ours"], r["baseline"]
+    return "\n".join([
+        f"MuJoCo pair, {r['scenario']}, {r['duration_s']:g} s ({r['ticks']} ticks of "
+        f"{r['dt_s'] * 1e3:g} ms), per tick timed on {r['per_tick_timing']}",
+        f"  {'path':44s} {'median [µs]':>12s} {'p99 [µs]':>10s} {'real time':>10s}",
+        f"  {'ours: all three layers + MuJoCo':44s} {o['median_us']:12.0f} {o['p99_us']:10.0f} "
+        f"{o['real_time_factor']:9.2f}x",
+        f"  {'  of which the controller (control_us)':44s} {o['control_median_us']:12.0f} "
+        f"{o['control_p99_us']:10.0f}",
+        f"  {'baseline: mj_step only, same scene':44s} {b['median_us']:12.0f} {b['p99_us']:10.0f} "
+        f"{b['real_time_factor']:9.2f}x",
+        f"  ours/baseline (median) {r['ratio_median']:.1f}; fell {r['fell']}, MPC failures "
+        f"{r['mpc_failures']}, WBC failures {r['wbc_failures']}",
+        f"  target: real-time factor ≥ {r['target']['real_time_factor']:g} → {_verdict(r)}",
+    ])

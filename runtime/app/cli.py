@@ -232,6 +232,19 @@ def _progress_bar(label: str):
 def cmd_bench(args) -> int:
     from . import bench
 
+    if args.target == "loop":
+        if args.ticks is not None:
+            raise InputError("--ticks", None, "is not used by bench loop: give --duration SECONDS")
+        low, high = bench.LOOP_DURATION_RANGE
+        duration = 5.0 if args.duration is None else args.duration
+        if not low <= duration <= high:  # also NaN
+            raise InputError("--duration", None, f"{args.duration:g} is not allowed: {low:g} … {high:g} s "
+                                                 "for bench loop")
+        result = bench.pair_loop(duration=duration, scenario_name=args.scenario)
+        print(json.dumps(result, indent=2) if args.json else bench.format_loop_table(result))
+        return 0
+    if args.duration is not None:
+        raise InputError("--duration", None, f"is only for bench loop; bench {args.target} takes --ticks N")
     minimum = {"planner": 2000, "mpc": 500, "wbc": 2000}[args.target]
     if args.ticks is not None and args.ticks < minimum:
         raise InputError("--ticks", None, f"{args.ticks} is not allowed: ≥ {minimum} for bench {args.target}")
@@ -303,12 +316,17 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument("--force", action="store_true")
     r.set_defaults(fn=cmd_reproduce)
 
-    be = sub.add_parser("bench", help="benchmarks (median/p99 against a baseline in the same run)")
-    be.add_argument("target", choices=["planner", "mpc", "wbc"])
+    be = sub.add_parser("bench", help="benchmarks (median/p99 against a baseline in the same run, "
+                                      "one JSON shape)")
+    be.add_argument("target", choices=["planner", "mpc", "wbc", "loop"],
+                    help="one layer's tick, or loop: the MuJoCo pair with all three layers against "
+                         "its physics alone")
     be.add_argument("--json", action="store_true")
     be.add_argument("--ticks", type=int, default=None,
                     help="recorded ticks to time (planner: ≥ 2000, default 4000; mpc: ≥ 500, "
                          "default 1000; wbc: ≥ 2000, default 3000)")
+    be.add_argument("--duration", type=float, default=None,
+                    help="bench loop only: simulated seconds, 0.5 … 600 (default 5)")
     be.add_argument("--scenario", default="paper-4")
     be.set_defaults(fn=cmd_bench)
 

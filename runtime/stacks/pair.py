@@ -24,6 +24,12 @@ wobble of the mounts (6.8 cm above the COMs of trotting trunks) turns into antis
 GRFs; in MuJoCo that excites the rod-yaw mode until the pair falls (a pure 45° rotation of
 the rod: 1.15 m RMS error and a fall within 6 s). With R_λ = 10⁻² the same run tracks to
 2.5 cm, as does a pair of single-agent MPCs; on the SRB plant both values work.
+
+A second one, measured under pushes: the paper weighs the lateral COM position with
+Q_y = 3·10⁷, ten times the height (Q_z = 3·10⁶). Under a 60 N sideways push the MPC then buys
+lateral friction with normal force — 340 N on a diagonal pair (2.8 m g) for 200 N sideways —
+and throws the trunk 10 cm up into a flight phase; pushed at t = 16 s the pair fell. With
+Q_y = Q_z = 3·10⁶ the same push at t = 15, 16, 17 or 18 s is survived, clear by truth.
 """
 
 from __future__ import annotations
@@ -45,6 +51,7 @@ from ..srb import SrbParams
 from ..wbc import WbcTargets, WholeBodyController
 
 ROD_MULTIPLIER_WEIGHT = 1e-2  # R_λ for the MuJoCo pair (paper: 1e4; see the module docstring)
+POSITION_WEIGHTS = (3e5, 3e6, 3e6)  # Q_φCOM for the MuJoCo pair (paper: 10⁵·diag(3, 300, 30); docstring)
 
 
 class PairStack:
@@ -59,7 +66,7 @@ class PairStack:
         self.every_planner, self.every_mpc = rates.every("planner"), rates.every("mpc")
         self.planner_period = rates.period("planner")
         self.mpc = SrbMpc(srb, self.params, 2, dt=rates.period("mpc"),
-                          weights=MpcWeights(multiplier=ROD_MULTIPLIER_WEIGHT))
+                          weights=MpcWeights(position=POSITION_WEIGHTS, multiplier=ROD_MULTIPLIER_WEIGHT))
         a1_library = load_a1_library()
         self.terms = [A1Terms(a1_library) for _ in range(2)]
         self.wbc = [WholeBodyController(t) for t in self.terms]
