@@ -17,11 +17,12 @@ force has to pass through the COM, so the feet stand h F / (m g) downwind of it:
 
 added to the Raibert footholds (`gait.Gait.footholds`). With the feet under the hips instead
 (±0.13 m), a trotting diagonal can hold at most m g · 0.13 / h ≈ 60 N sideways on one A1
-before its downwind foot unloads: measured, 45 N for 1 s was the most one A1 survived without
-the lean, 60 N with it. The dead band F_0 = DEADBAND keeps the footholds where they were
-for what the MPC carries anyway: walking, the observer reads 2 ± 3 N (the legs' momentum, the
-IMU's bias), and leaning into that raised the estimator's drift over 30 s from 0.02–0.05 m
-to 0.04–0.07 m (two seeds).
+before its downwind foot unloads. Measured on one A1 pushed sideways for 1 s (controller on
+the simulator's state, no dead band): 45 N survived without the lean, 60 N with it; on the
+filter and with the dead band one A1 survives 50 N and the pair 60 N. The dead band
+F_0 = DEADBAND keeps the footholds where they were for what the MPC carries anyway: walking,
+the observer reads 2 ± 3 N (the legs' momentum, the IMU's bias), and leaning into that raised
+the estimator's drift over 30 s from 0.02–0.05 m to 0.04–0.07 m (two seeds).
 """
 
 from __future__ import annotations
