@@ -8,7 +8,8 @@ single-rigid-body model m a = Σ_ℓ f_ℓ + F_ext + m g, so
 with R the estimated orientation and Σ f the ground forces the whole-body QP applied on the
 previous tick. A first-order low-pass (time constant TAU [s]) keeps what lasts — a push, a
 rod pulling — and averages out the gait's oscillation (the legs' own momentum, ≈ ±10 N at a
-trot) and the sensor noise. Everything that is not a ground force is in F_ext.
+trot, before the filter) and the sensor noise. Everything that is not a ground force is in
+F_ext — in the pair also the rod's pull, which the feet have to carry as much as a push.
 
 Lean: to carry a horizontal force F at COM height h without tipping, the resultant ground
 force has to pass through the COM, so the feet stand h F / (m g) downwind of it:
@@ -21,8 +22,9 @@ before its downwind foot unloads. Measured on one A1 pushed sideways for 1 s (co
 the simulator's state, no dead band): 45 N survived without the lean, 60 N with it; on the
 filter and with the dead band one A1 survives 50 N and the pair 60 N. The dead band
 F_0 = DEADBAND keeps the footholds where they were for what the MPC carries anyway: walking,
-the observer reads 2 ± 3 N (the legs' momentum, the IMU's bias), and leaning into that raised
-the estimator's drift over 30 s from 0.02–0.05 m to 0.04–0.07 m (two seeds).
+the filtered observer reads 2 ± 3 N (the legs' momentum, the IMU's bias), and leaning into
+that raised the estimator's drift over 30 s at 0.3 m/s from 0.02–0.05 m to 0.04–0.07 m (two
+noise seeds, measured before the estimator's rolling radius and landing delay were re-fitted).
 """
 
 from __future__ import annotations
@@ -35,10 +37,12 @@ DEADBAND = 10.0  # [N]
 
 
 class ExternalForceObserver:
-    def __init__(self, mass: float, dt: float, tau: float = TAU):
+    """F̂_ext of one trunk (module docstring) and the lean it asks for at COM height `height` [m]."""
+
+    def __init__(self, mass: float, dt: float, height: float, gravity: float, tau: float = TAU):
         if not tau >= dt > 0:
             raise ValueError(f"observer needs tau ≥ dt > 0, got tau {tau}, dt {dt}")
-        self.mass, self._gain = mass, dt / tau
+        self.mass, self.height, self.gravity, self._gain = mass, height, gravity, dt / tau
         self.force = np.zeros(3)  # F̂_ext, world frame [N]
 
     def update(self, accelerometer: np.ndarray, R: np.ndarray, ground_forces: np.ndarray) -> np.ndarray:
@@ -46,6 +50,10 @@ class ExternalForceObserver:
         measured = self.mass * (R @ accelerometer) - ground_forces.reshape(4, 3).sum(axis=0)
         self.force += self._gain * (measured - self.force)
         return self.force
+
+    def lean(self) -> np.ndarray:
+        """The foothold offset [m] against the current F̂_ext (`lean`)."""
+        return lean(self.force, self.height, self.mass, self.gravity)
 
 
 def lean(force: np.ndarray, height: float, mass: float, gravity: float) -> np.ndarray:

@@ -121,7 +121,8 @@ class KfNoise:
     # attitude smoothing (0: the IMU quaternion as is)
     attitude_time_constant: float = 0.02  # [s]
     # trust in a scheduled stance foot
-    touchdown_delay: float = 0.0  # [s] after the contact flag rises before any trust (a landing lag)
+    touchdown_delay: float = 0.0  # [s] after the contact flag rises before any trust (a landing
+    # lag; 0 for sensed contact, ≈0.02 when the flag is the schedule: module docstring)
     touchdown_ramp: float = 0.05  # [s] from there to full trust (0: none)
     gate: float | None = 16.3  # χ²(3) at 99.9 %; above it a foot's weight falls as χ²/d² (None: off)
     gate_velocity_z: float = 0.03  # [m/s]: σ of the vertical no-slip residual in the gate

@@ -100,7 +100,7 @@ class Legs:
         a late foot carries nothing in the first step (it is expected to land after it)."""
         feet, contacts = foot_horizon(self.gait, t, dt, n, feet_now, self._scheduled == 0, self.footholds)
         feet = feet.reshape(n, 4, 3)
-        feet[:, self.late] = self._landing[self.late]
+        feet[:, self.late] = self._landing[self.late]  # the horizon (30 ms) ends before its lift-off
         contacts[0, self.late] = 0.0
         return feet.reshape(n, 12), contacts
 

@@ -12,8 +12,9 @@ Decision variables (v̇ ∈ R¹⁸, τ ∈ R¹², f ∈ R¹² (four feet), δ_b 
 
 D_a = diag(0₆, I_a), H_a = (0₆, d_a q̇) are the actuators beyond the URDF's links (rotor
 inertia reflected through the gearbox I_a [kg m²], gearbox damping d_a [N m s/rad],
-`models.a1`): without them a swing leg, whose rotors weigh 3–5× its calf, follows its
-planned acceleration ≈25 ms late and lands late. τ and δ_b are defined by equalities, so the QP is solved in z = (v̇, f, δ_ℓ) ∈ R⁴² with them
+`models.a1`): without them a swing leg, whose rotors' inertia is 3–5× its calf's, follows its
+planned acceleration ≈25 ms late and lands late. (MuJoCo's 0.1 N m dry gearbox friction is
+not modelled.) τ and δ_b are defined by equalities, so the QP is solved in z = (v̇, f, δ_ℓ) ∈ R⁴² with them
 substituted (same optimum, (42/60)³ of the factorization cost). The outputs
 y = (c, log(R_desᵀR), swing feet) make the virtual constraints ÿ = −K_P y −
 K_D ẏ + δ; the orientation error is the rotation vector (no Euler-angle singularity; body
@@ -37,7 +38,7 @@ from .library import A1Terms
 from .srb import log_so3
 
 NV, NJ, NF = 18, 12, 12
-# z = (v̇, f, δ_ℓ): τ = S(D v̇ + H − Jᵀ f) and the COM/orientation slack δ_b = J_b v̇ − r_b are
+# z = (v̇, f, δ_ℓ): τ = S((D + D_a) v̇ + H + H_a − Jᵀ f) and the COM/orientation slack δ_b = J_b v̇ − r_b are
 # eliminated (they are defined by equalities), which leaves the same optimum in 42 variables.
 IDX_VDOT, IDX_F, IDX_DL = slice(0, 18), slice(18, 30), slice(30, 42)
 IDX_VF = slice(0, 30)

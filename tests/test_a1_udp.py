@@ -191,7 +191,8 @@ def test_backend_talks_to_the_mock_robot_over_loopback():
         assert isinstance(y, u.A1Measurement) and isinstance(y, Measurement)
         np.testing.assert_allclose(y.joint_q, np.tile([0.0, 0.9, -1.8], 4), atol=1e-6)
         np.testing.assert_allclose(y.quaternion_xyzw, [0, 0, 0, 1])  # (x, y, z, w) from the IMU's (w, x, y, z)
-        np.testing.assert_array_equal(y.foot_force, np.full(4, 100.0))
+        np.testing.assert_array_equal(y.foot_force_raw, np.full(4, 100.0))
+        assert y.foot_force is None  # counts, not newtons: no contact threshold applies to them
         assert 0 <= y.age_s < 0.1 and y.tick > 0 and 0 <= backend.state_age_s < 0.1
         packets = _received(robot, backend)
         assert backend.bad_length == backend.bad_crc == 0 and robot.bad_commands == 0 and {len(c) for c in packets} == {610}

@@ -61,7 +61,7 @@ def test_the_estimates_stay_near_the_truth(paper4):
 
 def test_a_push_toward_an_obstacle_is_survived_clear_by_truth(paper_scenarios):
     """Robot 1 pushed with 60 N for 1 s toward the obstacle at (1.5, −0.5) while the pair passes
-    below it (the issue's criterion; 80 N makes the pair fall, see README): upright, and the
+    below it (the issue's criterion; 70 N makes the pair fall, see README): upright, and the
     true rod stays clear."""
     s = paper_scenarios["paper-4"]
     log = cooperative.run(s, 20.0, pushes=(Push(0, 17.0, 1.0, (0.0, 60.0, 0.0)),))

@@ -147,6 +147,14 @@ def test_trust_ramps_after_touchdown_and_drops_in_swing(a1_library):
     for _ in range(ramp // 2):
         kf.update(m, np.ones(4))
     assert kf.trust[1] == pytest.approx(0.5, abs=0.05)
+    # the default (sensed contact: no delay) ramps from the first stance tick
+    kf = _filter(a1_library, backend)
+    for _ in range(ramp + 5):
+        kf.update(m, np.ones(4))
+    kf.update(m, np.array([1.0, 0.0, 0.0, 1.0]))
+    for _ in range(ramp // 2):
+        kf.update(m, np.ones(4))
+    assert KfNoise().touchdown_delay == 0.0 and kf.trust[1] == pytest.approx(0.5, abs=0.05)
 
 
 def test_gate_ignores_a_stance_foot_that_moves(a1_library):

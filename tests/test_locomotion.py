@@ -70,18 +70,34 @@ def test_without_force_sensors_the_schedule_is_the_contact():
 
 
 def test_the_observer_reads_a_constant_push_from_the_accelerometer():
-    """A trunk held still by its feet against a 40 N push: the feet push back (−40 N) and carry
-    the weight, the accelerometer reads +g. The observer converges to the push with its time
-    constant (5 τ: within 1 %)."""
-    mass, dt = 12.45, 0.001
-    obs = disturbance.ExternalForceObserver(mass, dt)
+    """A trunk held still (rolled 10° and yawed 30°) by its feet against a 40 N push: the feet
+    push back (−40 N) and carry the weight, the accelerometer reads g in the trunk frame. The
+    observer converges to the push with its time constant (5 τ: within 1 %), world frame."""
+    mass, dt, g = 12.45, 0.001, 9.81
+    obs = disturbance.ExternalForceObserver(mass, dt, 0.3, g)
+    c, s = np.cos(np.radians(30)), np.sin(np.radians(30))
+    cr, sr = np.cos(np.radians(10)), np.sin(np.radians(10))
+    R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
     push = np.array([0.0, 40.0, 0.0])
     feet = np.zeros(12)
-    feet[2::3] = mass * 9.81 / 4
+    feet[2::3] = mass * g / 4
     feet[1::3] = -push[1] / 4
     for _ in range(int(5 * disturbance.TAU / dt)):
-        force = obs.update(np.array([0.0, 0.0, 9.81]), np.eye(3), feet)
-    np.testing.assert_allclose(force[:2], push[:2], atol=0.01 * 40)
+        force = obs.update(R.T @ np.array([0.0, 0.0, g]), R, feet)
+    np.testing.assert_allclose(force, push, atol=0.01 * 40)
+    np.testing.assert_allclose(obs.lean(), disturbance.lean(force, 0.3, mass, g))
+
+
+def test_footholds_shift_by_the_lean():
+    gait, legs = Gait(), Legs(Gait(), NOMINAL)
+    legs.sense(0.1, None)
+    args = (0.1, NOMINAL + [0, 0, 0.3], np.zeros(3), np.zeros(3), np.zeros(3), 0.0, np.zeros(3))
+    legs.update(*args)
+    plain = legs.footholds.copy()
+    legs.update(*args, lean=np.array([0.03, -0.02, 0.0]))
+    np.testing.assert_allclose(legs.footholds - plain, np.tile([0.03, -0.02, 0.0], (4, 1)), atol=1e-12)
+    np.testing.assert_allclose(legs.footholds[:, 2], a1.FOOT_RADIUS)  # on the ground at stance height
+    assert gait.footholds(0.1, np.zeros(3), np.zeros(3), np.zeros(3), 0.0, NOMINAL)[:, 2].max() == 0.0
 
 
 def test_the_lean_puts_the_ground_force_through_the_com_beyond_the_dead_band():

@@ -14,8 +14,8 @@ from safecoop.runtime.wbc import WbcTargets, WholeBodyController
 def test_planned_accelerations_are_what_mujoco_produces_for_a_robot_in_the_air(rng):
     """All four feet swinging (no contact anywhere): the QP's v̇ and τ, applied in MuJoCo
     (rotor armature and gearbox damping included, dry friction off: it has no model), give
-    MuJoCo's joint and trunk accelerations to 1e-6. Without the armature in the QP the joint
-    accelerations are off by tens of rad/s²."""
+    MuJoCo's joint and trunk accelerations to 1e-6 (`notebooks/a1_full_order.ipynb` shows the
+    same check failing by ≈200 rad/s² without the armature in the QP)."""
     backend = MujocoBackend.from_scene(ms.SceneSpec(bases=((0.0, 0.0, 1.0),)))
     m, d = backend.model, backend.data
     m.dof_frictionloss[:] = 0.0

@@ -176,10 +176,14 @@ class LowState:
 
 @dataclass
 class A1Measurement(Measurement):
-    """A `Measurement` with the link's view of it."""
+    """A `Measurement` with the link's view of it. `foot_force` [N] stays None: the A1 reports
+    raw sensor counts (`foot_force_raw`), whose offset and scale differ per foot and robot, and
+    the controllers' contact threshold is in newtons (`locomotion.TOUCH_FORCE`); until a
+    calibration exists the controllers use the gait's schedule as contact."""
 
     age_s: float = 0.0  # time since this state arrived [s]
     tick: int = 0  # the robot's clock [µs]
+    foot_force_raw: np.ndarray | None = None  # (4,) model order, the sensors' counts
 
 
 def _low_state(state: np.ndarray) -> LowState:
@@ -528,7 +532,7 @@ class A1UdpBackend(Backend):
         if self.estimator is None:
             return [A1Measurement(joint_q=s.q.copy(), joint_v=s.dq.copy(), quaternion_xyzw=np.array([x, y, z, w]),
                                   gyro=s.gyroscope.copy(), accelerometer=s.accelerometer.copy(),
-                                  foot_force=s.foot_force.copy(), age_s=age, tick=s.tick)]
+                                  foot_force_raw=s.foot_force.copy(), age_s=age, tick=s.tick)]
         position, velocity = self.estimator(s)
         q = np.concatenate([position, [x, y, z, w], s.q])
         v = np.concatenate([velocity, s.gyroscope, s.dq])

@@ -26,7 +26,7 @@ FOOT_FRICTION = (1.0, 0.02, 0.01)  # sliding, torsional, rolling
 # (20 ms time constant, impedance 0.9–0.95) lets the 20 mm ball sink 4–12 mm under a trotting A1
 # and creep backwards by 2–4 cm/s while it rises out again, which no leg odometry can tell from
 # walking (measured: 10 s trotting in place, 0.9 cm/s of estimator drift; 0.1 cm/s with these
-# values, 0.01 cm/s with the filter's landing delay as well).
+# values).
 # A 5 ms time constant keeps ≥ 5 physics steps per contact time constant.
 FOOT_SOLREF = (0.005, 1.0)  # time constant [s], damping ratio
 FOOT_SOLIMP = (0.95, 0.99, 0.001)  # impedance at zero and full width, width [m]

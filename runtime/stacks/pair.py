@@ -71,7 +71,6 @@ class PairStack:
         self.terms = [A1Terms(a1_library) for _ in range(2)]
         self.wbc = [WholeBodyController(t) for t in self.terms]
         self.legs = [Legs(gait, self.params.nominal_feet) for _ in range(2)]
-        self.observers = [disturbance.ExternalForceObserver(self.params.mass, rates.dt) for _ in range(2)]
         self._applied = [np.zeros(12), np.zeros(12)]  # last tick's ground forces per robot [N]
         self.gait = gait
         self.open_loop = open_loop
@@ -82,6 +81,8 @@ class PairStack:
         self.measured_phi = planner.scenario.starts.astype(float).copy()  # the planner's input
         self.u = np.zeros(4)  # its safe velocity [m/s]
         self.com_height = a1.NOMINAL_HEIGHT + com_in_base[2]
+        self.observers = [disturbance.ExternalForceObserver(self.params.mass, rates.dt, self.com_height,
+                                                            self.params.gravity) for _ in range(2)]
         self._x_des = np.zeros((self.mpc.N, 24))
         self._f_des = np.zeros(24)
         self._lam = 0.0
@@ -127,9 +128,9 @@ class PairStack:
         feet_now = [Ti.p_feet.reshape(4, 3).copy() for Ti in T]
         for i in range(2):
             yaw = float(np.arctan2(T[i].R[1, 0], T[i].R[0, 0]))
-            push = self.observers[i].update(measurements[i].accelerometer, T[i].R, self._applied[i])
-            lean = disturbance.lean(push, self.com_height, self.params.mass, self.params.gravity)
-            self.legs[i].update(t, feet_now[i], com[i], com_vel[i], v_des[i], yaw, com[i] - ref[i], lean)
+            self.observers[i].update(measurements[i].accelerometer, T[i].R, self._applied[i])
+            self.legs[i].update(t, feet_now[i], com[i], com_vel[i], v_des[i], yaw, com[i] - ref[i],
+                                self.observers[i].lean())
         if k % self.every_mpc == 0:
             N, dt = self.mpc.N, self.mpc.dt
             horizon = [legs.horizon(t, dt, N, f) for legs, f in zip(self.legs, feet_now)]
@@ -157,7 +158,7 @@ class PairStack:
             result = self.wbc[i].solve(self.states[i].q, self.states[i].v, contacts_now[i], targets,
                                        evaluated=True)
             self.wbc_status[i] = result.status
-            self._applied[i] = f_i if result.forces is None else result.forces
+            self._applied[i] = f_i if result.forces is None else result.forces  # failed: the MPC's plan
             torques.append(result.tau)
         self.torques = torques
         self.control_us = (time.perf_counter_ns() - t0) / 1e3

@@ -44,9 +44,10 @@ class SingleRobotStack:
         self.legs = Legs(gait, self.params.nominal_feet)
         self.gait, self.dt = gait, rates.dt
         self.estimator = estimator
-        self.observer = disturbance.ExternalForceObserver(self.params.mass, rates.dt)
         self.command = command  # t → Command
         self.com_height = a1.NOMINAL_HEIGHT + srb.entry["robot"]["com_in_base"][2]
+        self.observer = disturbance.ExternalForceObserver(self.params.mass, rates.dt, self.com_height,
+                                                          self.params.gravity)
         self._ref = None
         self._f_des = np.zeros(12)
         self._x_des = np.zeros((self.mpc.N, 12))
@@ -71,9 +72,8 @@ class SingleRobotStack:
         v_ref = rot_z(ref["yaw"]) @ np.array([cmd.vx, cmd.vy, 0.0])
         feet_now = T.p_feet.reshape(4, 3).copy()
         applied = self._f_des if self.last is None or self.last.forces is None else self.last.forces
-        push = self.observer.update(m.accelerometer, R, applied)
-        lean = disturbance.lean(push, self.com_height, self.params.mass, self.params.gravity)
-        self.legs.update(t, feet_now, com, com_vel, v_ref, yaw, com - ref["p"], lean)
+        self.observer.update(m.accelerometer, R, applied)
+        self.legs.update(t, feet_now, com, com_vel, v_ref, yaw, com - ref["p"], self.observer.lean())
         if k % self.every_mpc == 0:
             feet, contacts = self.legs.horizon(t, self.mpc.dt, self.mpc.N, feet_now)
             horizon_reference(self._x_des, 0, ref["p"], v_ref, R, self.mpc.dt, ref["yaw"], cmd.wz)
