@@ -43,6 +43,7 @@ class CooperativeLog:
     open_loop: bool = False
     model: object = None
     qpos: list = field(default_factory=list)  # MuJoCo qpos every `record_every` ticks (video)
+    control_us: np.ndarray | None = None  # the controller's time on every tick [µs]
 
     def arrays(self) -> dict:
         return self.columns
@@ -93,11 +94,20 @@ def run(scenario: Scenario, duration: float = 60.0, gait: Gait = Gait(), progres
 
     recorder = Recorder(sample)
     wall = time.perf_counter()
-    stop = None
+    # every tick's controller time: the 200 Hz log samples only the MPC's ticks
+    control_us = np.zeros(int(round(duration / rates.dt)))
+
+    def after_tick(k):
+        control_us[k] = stack.control_us
+        if on_tick is not None:
+            on_tick(backend, stack)
+        return False
+
     if on_tick is not None:
         on_tick(backend, stack)
-        stop = lambda k: on_tick(backend, stack) and False  # noqa: E731 — never stops the run
-    log.ticks = loop.run(backend, stack, rates, duration, recorder, pushes=pushes, progress=progress, stop=stop)
+    log.ticks = loop.run(backend, stack, rates, duration, recorder, pushes=pushes, progress=progress,
+                         stop=after_tick)
+    log.control_us = control_us[:log.ticks]
     log.wall_s = time.perf_counter() - wall
     log.columns = recorder.arrays()
     log.mpc_failures = stack.mpc.failures
@@ -149,8 +159,8 @@ def summary(log: CooperativeLog, scenario: Scenario) -> dict:
         "planner_status_counts": {k: int(np.sum(status == k)) for k in np.unique(status)},
         "deadlocks_resolved": stats.deadlocks_resolved,
         "deadlocks_detected": stats.deadlocks_detected,
-        "control_tick_us": {"median": float(np.median(a["control_us"])),
-                            "p99": float(np.percentile(a["control_us"], 99))},
+        "control_tick_us": {"median": float(np.median(log.control_us)),  # every tick
+                            "p99": float(np.percentile(log.control_us, 99))},
         "real_time_factor": log.ticks * log.dt / log.wall_s,
     }
 
@@ -181,6 +191,7 @@ def write_csv(path, log: CooperativeLog, scenario: Scenario) -> None:
              np.linalg.norm(a["mounts"][:, 0] - a["mounts"][:, 1], axis=1)[:, None]]
     names += [f"contact{i + 1}_{leg}" for i in range(2) for leg in a1.LEGS]
     cols.append(a["contact"])
+    # control_us at 200 Hz: the MPC's ticks (summary.json's control_tick_us is over every tick)
     names += ["planner_solved", "planner_relaxed", "mpc_ok", "wbc1_solved", "wbc2_solved", "control_us"]
     cols += [(a["planner_status"] == "solved")[:, None], (a["planner_status"] == "relaxed")[:, None],
              a["mpc_ok"][:, None], (a["wbc_status"] == "solved"), a["control_us"][:, None]]

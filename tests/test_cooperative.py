@@ -36,6 +36,10 @@ def test_the_pair_walks_around_the_obstacles_to_the_goal_on_estimated_state(pape
     assert summary["mpc_failures"] == 0
     assert summary["torque_max_N_m"] <= 33.5 + 1e-9
     assert summary["qp_failures"] <= 0.01 * summary["planner_ticks"]
+    # the controller's time is every tick's, not the 200 Hz log's (which lands on the MPC's ticks)
+    assert len(log.control_us) == log.ticks and log.control_us.min() > 0
+    assert summary["control_tick_us"]["median"] == pytest.approx(float(np.median(log.control_us)))
+    assert summary["control_tick_us"]["median"] < np.median(log.arrays()["control_us"])
 
 
 def test_the_real_robots_keep_clear_of_the_obstacles_and_hold_the_rod(paper4):

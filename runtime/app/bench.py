@@ -546,17 +546,16 @@ def pair_loop(duration: float = 5.0, scenario_name: str = "paper-4") -> dict:
         raise ValueError(f"duration must be in {low} … {high} s")
     s = scenarios.load(scenario_name)
     clock = time.perf_counter_ns
-    stamps, control, contacts = [], [], []
+    stamps, contacts = [], []
 
     def on_tick(backend, controller):
         stamps.append(clock())
-        control.append(getattr(controller, "control_us", math.nan))
         contacts.append(backend.data.ncon)
 
     log = cooperative.run(s, duration, on_tick=on_tick)
     summary = cooperative.summary(log, s)
     tick_us = np.diff(np.asarray(stamps, dtype=float)) / 1e3  # the whole loop, every tick
-    control_us = np.asarray(control[1:], dtype=float)
+    control_us = log.control_us  # the controller's part of every tick
     contacts_mean = float(np.mean(contacts[1:]))
     per_tick = "every tick"
     physics = _physics_only(s, log.ticks)
