@@ -25,6 +25,7 @@ from .backends.mujoco_backend import MujocoBackend, SensorNoise, standing_state
 from .gait import Gait
 from .loop import Rates, Recorder
 from .planner import Planner
+from .srb import cross3
 from .stacks import estimators
 from .stacks.pair import PairStack
 
@@ -75,7 +76,7 @@ def run(scenario: Scenario, duration: float = 60.0, gait: Gait = Gait(), progres
         mounts = np.array([backend.trunk_point(i, mount) for i in range(2)])
         # mount velocity: v + ω × (R b), world frame
         rotations = [st.rotation for st in truth]
-        mount_vel = np.array([R @ (st.v[0:3] + np.cross(st.v[3:6], mount)) for R, st in zip(rotations, truth)])
+        mount_vel = np.array([R @ (st.v[0:3] + cross3(st.v[3:6], mount)) for R, st in zip(rotations, truth)])
         phi = mounts[:, :2].ravel()
         if record_every and k % (record_every) == 0:
             log.qpos.append(backend.data.qpos.copy())

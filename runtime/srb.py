@@ -42,10 +42,15 @@ def exp_so3(w: np.ndarray) -> np.ndarray:
 
 def log_so3(R: np.ndarray) -> np.ndarray:
     """vee(log R) [rad], valid away from rotations by π."""
-    c = np.clip(0.5 * (np.trace(R) - 1.0), -1.0, 1.0)
+    c = min(max(0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0), -1.0), 1.0)  # scalar: np.clip costs µs
     th = np.arccos(c)
     v = 0.5 * np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
     return v if th < 1e-9 else v * th / np.sin(th)
+
+
+def cross3(a, b) -> np.ndarray:
+    """a × b for 3-vectors (np.cross's generality costs ≈20 µs a call in the 1 kHz path)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
 def rot_z(yaw: float) -> np.ndarray:

@@ -35,7 +35,7 @@ from safecoop.models import a1
 from safecoop.models.world import GROUND_FRICTION
 
 from .library import A1Terms
-from .srb import log_so3
+from .srb import cross3, log_so3
 
 NV, NJ, NF = 18, 12, 12
 # z = (v̇, f, δ_ℓ): τ = S((D + D_a) v̇ + H + H_a − Jᵀ f) and the COM/orientation slack δ_b = J_b v̇ − r_b are
@@ -152,7 +152,7 @@ class WholeBodyController:
             # base rows of J_mᵀ F, J_m = R [I, −[r]×, 0] (base-frame linear/angular velocity)
             F_body = T.R.T @ t.external_force
             b[0:3] += F_body
-            b[3:6] += np.cross(t.external_point, F_body)
+            b[3:6] += cross3(t.external_point, F_body)
         # feet: J_ℓ v̇ − δ_ℓ = a_ℓ − J̇_ℓ v
         A[6:18, IDX_VDOT] = T.J_feet
         feet = T.p_feet.reshape(4, 3)
