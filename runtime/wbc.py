@@ -115,7 +115,7 @@ class WholeBodyController:
         self._Jb[3:6, 3:6] = np.eye(3)
         self._M_tau = np.zeros((NJ, 30))
         self._h_tau = np.zeros(NJ)
-        self._joints = np.arange(NJ)
+        self._armature_diagonal = (np.arange(NJ), 6 + np.arange(NJ))  # (row, column) in M_τ
         if gains.solver not in ("daqp", "piqp"):
             raise ValueError(f"WBC solver must be daqp or piqp, got {gains.solver!r}")
         # DAQP takes bounds first, then the rows (equalities flagged by `sense`)
@@ -139,7 +139,7 @@ class WholeBodyController:
         # τ = M_τ (v̇, f) + h_τ
         M_tau = self._M_tau
         M_tau[:, IDX_VDOT] = T.D[6:18]
-        M_tau[self._joints, 6 + self._joints] += a1.JOINT_ARMATURE
+        M_tau[self._armature_diagonal] += a1.JOINT_ARMATURE
         M_tau[:, IDX_F] = -T.J_feet[:, 6:18].T
         h_tau = self._h_tau
         np.multiply(v[6:18], a1.JOINT_DAMPING, out=h_tau)

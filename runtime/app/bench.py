@@ -557,7 +557,6 @@ def pair_loop(duration: float = 5.0, scenario_name: str = "paper-4") -> dict:
     tick_us = np.diff(np.asarray(stamps, dtype=float)) / 1e3  # the whole loop, every tick
     control_us = log.control_us  # the controller's part of every tick
     contacts_mean = float(np.mean(contacts[1:]))
-    per_tick = "every tick"
     physics = _physics_only(s, log.ticks)
     control_stats = _stats(control_us)
     return _result(
@@ -570,7 +569,7 @@ def pair_loop(duration: float = 5.0, scenario_name: str = "paper-4") -> dict:
          "real_time_factor": float(physics["real_time_factor"]), "wall_s": physics["wall_s"]},
         None, None, LOOP_TARGET,
         scenario=s.name, duration_s=float(duration), ticks=int(log.ticks), dt_s=float(log.dt),
-        per_tick_timing=per_tick,
+        per_tick_timing="every tick",
         physics_torques="constant zero torques (the robots settle onto the ground)",
         contacts_mean={"ours": contacts_mean, "baseline": physics["contacts_mean"]},
         fell=bool(summary["fell"]), mpc_failures=int(summary["mpc_failures"]),
