@@ -1,6 +1,7 @@
 """Emit `generated/` from the symbolic models: CasADi C + jinja2 glue + manifest.json.
 
-Each library (the planner's CBFs, the SRB dynamics) goes through the same stages in
+Each library (the planner's CBFs, the SRB dynamics, one full-order library per robot of
+`GenerationOptions.robots`) goes through the same stages in
 `render`: build its CasADi functions, emit them with `casadi.CodeGenerator`, render its glue
 templates, describe it in the manifest. Output is a pure function of the model sources, the
 templates, the generation-time options and the CasADi version (no dates), so regenerating
@@ -19,13 +20,16 @@ from typing import Callable
 import casadi as ca
 import jinja2
 
-from . import a1_model, a1_properties, planner_model, srb_model
+from safecoop.models import robot as robots
+
+from . import planner_model, robot_model, robot_properties, srb_model
 from .paths import GENERATED_DIR, TEMPLATE_DIR
 
-GENERATOR_VERSION = 2
+GENERATOR_VERSION = 3
 MANIFEST = "manifest.json"
 PLANNER_GAINS = ["alpha_agent", "alpha_co", "alpha_hc", "psi", "eps", "dt", "w_max"]
 MPC_HORIZON_MAX = 32  # the SRB glue linearizes at most this many steps per call
+DEFAULT_ROBOTS = ("a1", "go1", "go2")
 
 
 @dataclass(frozen=True)
@@ -33,10 +37,19 @@ class GenerationOptions:
     """Generation-time choices (everything else is a runtime parameter)."""
 
     eta: int = planner_model.DEFAULT_ETA  # interior rod points carrying a coordination CBF
+    robots: tuple = DEFAULT_ROBOTS  # robots of models/robots/ with a full-order library
 
     def __post_init__(self):
         if not (isinstance(self.eta, int) and 0 <= self.eta <= 64):
             raise ValueError(f"eta must be an integer in 0..64, got {self.eta!r}")
+        if not self.robots or any(not isinstance(r, str) for r in self.robots):
+            raise ValueError(f"robots must be a non-empty list of names, got {self.robots!r}")
+        object.__setattr__(self, "robots", tuple(sorted(set(self.robots))))
+        for name in self.robots:
+            robots.load(name)  # a clear error for an unknown robot
+
+    def manifest(self) -> dict:
+        return {"eta": self.eta, "robots": list(self.robots)}
 
 
 @dataclass(frozen=True)
@@ -49,10 +62,17 @@ class Library:
     build_functions: Callable[[GenerationOptions], list]
     context: Callable[[list, GenerationOptions], dict]  # template context and manifest layouts
     data: Callable[[], dict] | None = None  # model data (e.g. from the URDF): hashed, in manifest
+    template_stem: str | None = None  # glue templates `<stem>.h.j2`, `<stem>.c.j2` (default: name)
+    template_context: dict | None = None  # extra template variables (hashed)
 
     @property
     def templates(self) -> tuple[str, str]:
-        return (f"{self.name}.h.j2", f"{self.name}.c.j2")
+        stem = self.template_stem or self.name
+        return (f"{stem}.h.j2", f"{stem}.c.j2")
+
+    def output_name(self, template: str) -> str:
+        """`safecoop_robot.c.j2` → `safecoop_go1.c` for the robot library `safecoop_go1`."""
+        return template[:-3].replace(self.template_stem or self.name, self.name)
 
 
 def _planner_context(functions, options):
@@ -118,7 +138,7 @@ def _srb_context(functions, options):
     return template, layouts, {"sparsity": patterns, "horizon_max": MPC_HORIZON_MAX}
 
 
-def _a1_context(functions, options):
+def _robot_context(functions, options):
     layouts = {
         "q": ["base_x", "base_y", "base_z", "quat_x", "quat_y", "quat_z", "quat_w"]
              + [f"{leg}_{part}" for leg in ("FL", "FR", "RL", "RR") for part in ("hip", "thigh", "calf")],
@@ -130,14 +150,23 @@ def _a1_context(functions, options):
     return {}, layouts, {}
 
 
-LIBRARIES = [
-    Library("safecoop_planner", planner_model, "planner_cbf.c",
-            lambda o: planner_model.build_functions(o.eta), _planner_context),
-    Library("safecoop_srb", srb_model, "srb_dynamics.c",
-            lambda o: srb_model.build_functions(), _srb_context, a1_properties.srb_properties),
-    Library("safecoop_a1", a1_model, "a1_terms.c",
-            lambda o: a1_model.build_functions(), _a1_context, a1_properties.urdf_identity),
-]
+def _robot_library(name: str) -> Library:
+    robot = robots.load(name)
+    return Library(robot.library, robot_model, f"{name}_terms.c",
+                   lambda o: robot_model.build_functions(robot), _robot_context,
+                   lambda: robot_properties.srb_properties(robot), template_stem="safecoop_robot",
+                   template_context={"robot": name, "robot_title": name.upper()})
+
+
+def libraries(options: GenerationOptions) -> list[Library]:
+    """Every library `generated/` holds under these options."""
+    return [
+        Library("safecoop_planner", planner_model, "planner_cbf.c",
+                lambda o: planner_model.build_functions(o.eta), _planner_context),
+        Library("safecoop_srb", srb_model, "srb_dynamics.c",
+                lambda o: srb_model.build_functions(), _srb_context),
+        *(_robot_library(name) for name in options.robots),
+    ]
 
 
 def model_hash(library: Library, options: GenerationOptions, data: dict | None = None) -> str:
@@ -146,8 +175,11 @@ def model_hash(library: Library, options: GenerationOptions, data: dict | None =
     digest = hashlib.sha256()
     if data is not None:
         digest.update(json.dumps(data, sort_keys=True).encode())
+    if library.template_context:
+        digest.update(json.dumps(library.template_context, sort_keys=True).encode())
     partials = sorted(TEMPLATE_DIR.glob("_*.j2"))  # shared pieces every library's glue includes
-    for path in [Path(library.model.__file__), Path(__file__)] + [TEMPLATE_DIR / t for t in library.templates] + partials:
+    sources = [Path(library.model.__file__), Path(__file__)] + [TEMPLATE_DIR / t for t in library.templates]
+    for path in sources + partials:
         digest.update(path.name.encode())
         digest.update(path.read_bytes())
     digest.update(json.dumps({"eta": options.eta, "casadi": ca.__version__,
@@ -193,13 +225,14 @@ def _render_library(env: jinja2.Environment, library: Library, options: Generati
         "max_arg": max(f.sz_arg() for f in functions),
         "max_res": max(f.sz_res() for f in functions),
         **template_ctx,
+        **(library.template_context or {}),
     }
     for template in library.templates:
         text = env.get_template(template).render(context)
         if "{{" in text or "{%" in text:
             raise RuntimeError(f"template {template} left unrendered jinja2 markup")
-        files[template[:-3]] = text
-    header, source = (t[:-3] for t in library.templates)
+        files[library.output_name(template)] = text
+    header, source = (library.output_name(t) for t in library.templates)
     entry = {
         "model_hash": digest,
         "model_source": context["model_source"],
@@ -219,12 +252,12 @@ def render(options: GenerationOptions | None = None) -> dict[str, str]:
     options = options or GenerationOptions()
     env = jinja2.Environment(loader=jinja2.FileSystemLoader(TEMPLATE_DIR),
                              undefined=jinja2.StrictUndefined, keep_trailing_newline=True)
-    files, libraries = {}, {}
-    for library in LIBRARIES:
-        lib_files, libraries[library.name] = _render_library(env, library, options)
+    files, entries = {}, {}
+    for library in libraries(options):
+        lib_files, entries[library.name] = _render_library(env, library, options)
         files.update(lib_files)
     manifest = {"generator_version": GENERATOR_VERSION, "casadi_version": ca.__version__,
-                "options": {"eta": options.eta}, "libraries": libraries}
+                "options": options.manifest(), "libraries": entries}
     files[MANIFEST] = json.dumps(manifest, indent=2, sort_keys=True) + "\n"
     return files
 
@@ -256,4 +289,5 @@ def options_from_manifest(out_dir: Path = GENERATED_DIR) -> GenerationOptions:
     path = out_dir / MANIFEST
     if not path.exists():
         return GenerationOptions()
-    return GenerationOptions(**json.loads(path.read_text())["options"])
+    options = json.loads(path.read_text())["options"]
+    return GenerationOptions(eta=options["eta"], robots=tuple(options.get("robots", DEFAULT_ROBOTS)))

@@ -16,7 +16,9 @@ virtual work it pushes agent i with (p_i^m − p_j^m) λ and agent j with the op
     ξ̇_i = ω_i + ½ ξ_i × ω_i                        (J_r(ξ)⁻¹ ω to first order; = ω at ξ = 0)
     ω̇_i = I⁻¹ (R_iᵀ τ_i − ω_i × I ω_i),  τ_i = Σ_ℓ c^ℓ (r^ℓ − p_i) × f^ℓ + (p_i^m − p_i) × (p_i^m − p_j^m) λ
 
-with mass m [kg], body inertia I [kg m²] about the COM and g = (0, 0, −g). The holonomic
+with mass m [kg], body inertia I [kg m²] about the COM and g = (0, 0, −g). Each agent has its
+own parameters (mass, inertia, mount b): the pair functions take `params` = (agent 1's, agent 2's),
+so two different robots can share a rod. The holonomic
 constraint is Λ(x) = ‖d‖ = √ψ, d = p_1^m − p_2^m; along solutions Λ̈(x, f, λ) = 0. With
 Ṙ = R[ω]× the mounts move as ṗ^m = v + R(ω × b) and p̈^m = v̇ + R(ω̇ × b + ω × (ω × b)), so
 
@@ -86,18 +88,19 @@ def agent_rates(x_i, f_i, feet_i, contact_i, R_op_flat, params, extra_force, ext
 def pair_dynamics(x, f, lam, feet, contact, R_op, params):
     """Γ(x, f, λ) ∈ R²⁴ and (Λ, Λ̇, Λ̈) of the interconnected pair."""
     x1, x2 = x[0:12], x[12:24]
-    m1 = mount_point(x1, R_op[0:9], params)
-    m2 = mount_point(x2, R_op[9:18], params)
+    params1, params2 = params[0:N_PARAMS], params[N_PARAMS:2 * N_PARAMS]
+    m1 = mount_point(x1, R_op[0:9], params1)
+    m2 = mount_point(x2, R_op[9:18], params2)
     d = m1 - m2
     gamma = ca.vertcat(
-        agent_rates(x1, f[0:12], feet[0:12], contact[0:4], R_op[0:9], params, d * lam, m1),
-        agent_rates(x2, f[12:24], feet[12:24], contact[4:8], R_op[9:18], params, -d * lam, m2))
+        agent_rates(x1, f[0:12], feet[0:12], contact[0:4], R_op[0:9], params1, d * lam, m1),
+        agent_rates(x2, f[12:24], feet[12:24], contact[4:8], R_op[9:18], params2, -d * lam, m2))
     # Mount velocities and accelerations from the rigid-body kinematics, Ṙ = R[ω]×, not from
     # differentiating the first-order R_op(I + [ξ]×) (that loses the centripetal R[ω]×²b).
     d_dot, d_ddot = ca.SX.zeros(3), ca.SX.zeros(3)
-    b = params[8:11]
-    for x_i, R_flat, rates, sign in ((x1, R_op[0:9], gamma[0:12], 1.0), (x2, R_op[9:18], gamma[12:24], -1.0)):
-        R = _rotation(R_flat, x_i[6:9])
+    agents = ((x1, R_op[0:9], gamma[0:12], params1, 1.0), (x2, R_op[9:18], gamma[12:24], params2, -1.0))
+    for x_i, R_flat, rates, params_i, sign in agents:
+        R, b = _rotation(R_flat, x_i[6:9]), params_i[8:11]
         w, v_dot, w_dot = x_i[9:12], rates[3:6], rates[9:12]
         d_dot = d_dot + sign * (x_i[3:6] + R @ ca.cross(w, b))
         d_ddot = d_ddot + sign * (v_dot + R @ (ca.cross(w_dot, b) + ca.cross(w, ca.cross(w, b))))
@@ -115,7 +118,7 @@ def single_dynamics(x, f, feet, contact, R_op, params):
 def build_functions() -> list[ca.Function]:
     x, f, lam = ca.SX.sym("x", 24), ca.SX.sym("f", 24), ca.SX.sym("lam", 1)
     feet, contact = ca.SX.sym("feet", 24), ca.SX.sym("contact", 8)
-    R_op, params, dt = ca.SX.sym("R_op", 18), ca.SX.sym("params", N_PARAMS), ca.SX.sym("dt", 1)
+    R_op, params, dt = ca.SX.sym("R_op", 18), ca.SX.sym("params", 2 * N_PARAMS), ca.SX.sym("dt", 1)
     gamma, Lam, Lam_dot, Lam_ddot = pair_dynamics(x, f, lam, feet, contact, R_op, params)
     Gx, Gf, Gl = (ca.jacobian(gamma, v) for v in (x, f, lam))
     Lx, Lf, Ll = (ca.jacobian(Lam_ddot, v) for v in (x, f, lam))
@@ -127,9 +130,10 @@ def build_functions() -> list[ca.Function]:
 
     xs, fs = ca.SX.sym("x", 12), ca.SX.sym("f", 12)
     feet_s, contact_s, R_op_s = ca.SX.sym("feet", 12), ca.SX.sym("contact", 4), ca.SX.sym("R_op", 9)
-    gamma_s = single_dynamics(xs, fs, feet_s, contact_s, R_op_s, params)
+    params_s = ca.SX.sym("params", N_PARAMS)
+    gamma_s = single_dynamics(xs, fs, feet_s, contact_s, R_op_s, params_s)
     Gx_s, Gf_s = ca.jacobian(gamma_s, xs), ca.jacobian(gamma_s, fs)
-    args_s = [xs, fs, feet_s, contact_s, R_op_s, params]
+    args_s = [xs, fs, feet_s, contact_s, R_op_s, params_s]
     names_s = ["x", "f", "feet", "contact", "R_op", "params"]
     return [
         ca.Function("srb_pair_dynamics", args, [gamma, Lam, Lam_dot, Lam_ddot, Gl, Ll], names,

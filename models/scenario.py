@@ -8,6 +8,7 @@ A scenario is a TOML file in `models/scenarios/` (referred to by name) or anywhe
     [[agents]]                        # exactly two; agent 1 first
     start = [0.0, 0.0]                # [m]
     goal = [4.0, 0.5]                 # [m]
+    robot = "a1"                      # optional: a robot of models/robots/ (default a1)
     [[obstacles]]
     center = [1.5, 0.7]               # [m]
     radius = 0.3                      # [m]
@@ -27,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
+from .robot import available as robot_names
 
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 ROD_ROWS = ("sampled-data", "paper")
@@ -83,6 +85,7 @@ class Scenario:
     obstacles: tuple[Obstacle, ...]
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     source: str = "<memory>"
+    robots: tuple = ("a1", "a1")  # who carries the rod (MuJoCo runs), agent 1 first
 
     @property
     def psi(self) -> float:
@@ -133,12 +136,17 @@ def parse(data: dict, src: str = "<memory>") -> Scenario:
     agents = data.get("agents")
     if not isinstance(agents, list) or len(agents) != 2 or not all(isinstance(a, dict) for a in agents):
         raise InputError(src, "agents", "must be exactly two [[agents]] tables (agent 1, agent 2)")
-    starts, goals = [], []
+    starts, goals, robots = [], [], []
+    known_robots = robot_names()
     for k, agent in enumerate(agents):
         prefix = f"agents[{k}]."
-        _known(agent, {"start", "goal"}, src, prefix)
+        _known(agent, {"start", "goal", "robot"}, src, prefix)
         starts.append(_point(agent, "start", src, prefix))
         goals.append(_point(agent, "goal", src, prefix))
+        robot = agent.get("robot", "a1")
+        if robot not in known_robots:
+            raise InputError(src, f"{prefix}robot", f"{robot!r} is not allowed: one of {', '.join(known_robots)}")
+        robots.append(robot)
 
     obstacles_data = data.get("obstacles", [])
     if not isinstance(obstacles_data, list) or not all(isinstance(o, dict) for o in obstacles_data):
@@ -153,7 +161,7 @@ def parse(data: dict, src: str = "<memory>") -> Scenario:
     planner = _planner(_table(data, "planner", src, "", required=False), src)
     scenario = Scenario(name=name, rod_length=length, starts=np.array(starts[0] + starts[1]),
                         goals=np.array(goals[0] + goals[1]), obstacles=tuple(obstacles),
-                        planner=planner, source=src)
+                        planner=planner, source=src, robots=tuple(robots))
     _check_geometry(scenario, src)
     return scenario
 

@@ -1,4 +1,4 @@
-"""Both A1s on the rod in MuJoCo under all three layers: the run, its summary, mujoco.csv.
+"""Two quadrupeds on the rod (A1s by default; any of `models/robots/`, mixed) in MuJoCo under all three layers: the run, its summary, mujoco.csv.
 
 The one loop (`runtime.loop`) at 1 kHz with `stacks.pair.PairStack` (estimators → planner →
 pair MPC → two WBCs; its docstring has the references and the planner feed) against
@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from safecoop.models import a1
+from safecoop.models import robot as robot_models
 from safecoop.models.scenario import Scenario
 from safecoop.models.world import ROBOT_GOAL_TOLERANCE
 
@@ -42,6 +42,8 @@ class CooperativeLog:
     dt: float = 0.001  # base period [s]
     estimator: str = "kf"
     open_loop: bool = False
+    robots: tuple = ("a1", "a1")
+    fall_heights: tuple = (0.15, 0.15)  # [m], per robot
     model: object = None
     qpos: list = field(default_factory=list)  # MuJoCo qpos every `record_every` ticks (video)
     control_us: np.ndarray | None = None  # the controller's time on every tick [µs]
@@ -53,30 +55,37 @@ class CooperativeLog:
 def run(scenario: Scenario, duration: float = 60.0, gait: Gait = Gait(), progress=None,
         estimator: str = "kf", pushes: tuple = (), open_loop: bool = False,
         noise: SensorNoise = SensorNoise(), record_every: int = 0,
-        planner: Planner | None = None, on_tick=None) -> CooperativeLog:
-    """`on_tick(backend, stack)`, if given, is called before the first tick and after every tick
-    (benchmarks time the loop with it)."""
+        planner: Planner | None = None, on_tick=None, robots: tuple | None = None) -> CooperativeLog:
+    """`robots` (names of `models/robots/`, default the scenario's agents' `robot`) say who
+    carries the rod. `on_tick(backend, stack)`, if given, is called before the first tick and
+    after every tick (benchmarks time the loop with it)."""
     rates = Rates.for_scenario(scenario)
+    robots = tuple(robots or scenario.robots)
+    team = [robot_models.load(name) for name in robots]
+    rod_mounts = np.array(robot_models.rod_mounts(team))
     s = scenario.starts
     starts = [(s[0], s[1]), (s[2], s[3])]
+    bases = [(*p, r.start_height) for p, r in zip(starts, team)]
     backend = MujocoBackend.from_scene(mujoco_scene.SceneSpec(
-        bases=tuple((*p, a1.START_HEIGHT) for p in starts), rod_length=scenario.rod_length,
-        obstacles=tuple((*o.center, o.radius) for o in scenario.obstacles)), noise)
-    backend.set_state([standing_state(p) for p in starts])
-    ests = [estimators.make(estimator, backend, i, rates.dt, (*starts[i], a1.START_HEIGHT)) for i in range(2)]
+        bases=tuple(bases), rod_length=scenario.rod_length,
+        obstacles=tuple((*o.center, o.radius) for o in scenario.obstacles), robots=robots,
+        rod_mounts=tuple(map(tuple, rod_mounts))), noise)
+    backend.set_state([standing_state(p, robot=r) for p, r in zip(starts, team)])
+    ests = [estimators.make(estimator, backend, i, rates.dt, bases[i], robots[i]) for i in range(2)]
     planner = planner or Planner(scenario)
-    stack = PairStack(planner, ests, rates, gait, open_loop=open_loop)
+    stack = PairStack(planner, ests, rates, gait, open_loop=open_loop, robots=robots)
     log = CooperativeLog(planner_stats=planner.stats, eta=planner.library.eta, estimator=estimator,
-                         open_loop=open_loop, model=backend.model, dt=rates.dt)
-    mount = np.array(a1.ROD_MOUNT)
+                         open_loop=open_loop, model=backend.model, dt=rates.dt, robots=robots,
+                         fall_heights=tuple(r.fall_height for r in team))
     obstacles = scenario.obstacle_array()
 
     def sample(k, t, y):
         truth = backend.truth()
-        mounts = np.array([backend.trunk_point(i, mount) for i in range(2)])
+        mounts = np.array([backend.trunk_point(i, rod_mounts[i]) for i in range(2)])
         # mount velocity: v + ω × (R b), world frame
         rotations = [st.rotation for st in truth]
-        mount_vel = np.array([R @ (st.v[0:3] + cross3(st.v[3:6], mount)) for R, st in zip(rotations, truth)])
+        mount_vel = np.array([R @ (st.v[0:3] + cross3(st.v[3:6], b))
+                              for R, st, b in zip(rotations, truth, rod_mounts)])
         phi = mounts[:, :2].ravel()
         if record_every and k % (record_every) == 0:
             log.qpos.append(backend.data.qpos.copy())
@@ -129,11 +138,12 @@ def summary(log: CooperativeLog, scenario: Scenario) -> dict:
     status = a["planner_status"]
     return {
         "layers": "planner,mpc,wbc (MuJoCo)",
+        "robots": list(log.robots),
         "estimator": log.estimator,
         "planner_feed": "open-loop" if log.open_loop else "measured",
         "reached_goal": goal_error <= ROBOT_GOAL_TOLERANCE,
         "goal_error_m": goal_error,
-        "fell": bool(a["base"][:, :, 2].min() < a1.FALL_HEIGHT),
+        "fell": bool((a["base"][:, :, 2].min(axis=0) < np.array(log.fall_heights)).any()),
         "base_height_min_m": float(a["base"][:, :, 2].min()),
         "truth_min_agent_h_m": h["min_agent_h"],
         "truth_min_coordination_h_m": h["min_coordination_h"],
@@ -190,7 +200,7 @@ def write_csv(path, log: CooperativeLog, scenario: Scenario) -> None:
     names += ["rod_residual", "rod_length"]
     cols += [a["rod_error"][:, None],
              np.linalg.norm(a["mounts"][:, 0] - a["mounts"][:, 1], axis=1)[:, None]]
-    names += [f"contact{i + 1}_{leg}" for i in range(2) for leg in a1.LEGS]
+    names += [f"contact{i + 1}_{leg}" for i in range(2) for leg in robot_models.LEGS]
     cols.append(a["contact"])
     # control_us at 200 Hz: the MPC's ticks (summary.json's control_tick_us is over every tick)
     names += ["planner_solved", "planner_relaxed", "mpc_ok", "wbc1_solved", "wbc2_solved", "control_us"]

@@ -33,7 +33,7 @@ in MuJoCo, replayed: 0.68/0.58 m without rolling, 0.32/0.28 m at 10 mm; with tod
 diagonal: Q = Δt diag(σ_p², σ_a², σ_s,i² (per foot), σ_b²) with σ_s,i² = w_i σ_stance² +
 (1 − w_i) σ_swing²: a foot of trust 0 moves freely, a trusted stance foot only creeps.
 
-Measurements per foot i, from the legs at base position 0 (`A1Terms` with q = (0, q, joints),
+Measurements per foot i, from the legs at base position 0 (`RobotTerms` with q = (0, q, joints),
 v = (0, ω_gyro, q̇)): r_i = R r_i^B (foot from base, world axes) and u_i = R(ω × r_i^B + ṙ_i^B)
 (foot velocity relative to the base, world axes):
 
@@ -87,19 +87,28 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import lapack
 
-from safecoop.models import a1
+from safecoop.models import robot as robots
 from safecoop.models.world import GRAVITY
 
 from .backends.base import Measurement, RobotState
-from .library import A1Terms
+from .library import RobotTerms
 
 NX, NY = 21, 28
 IDX_P, IDX_V, IDX_FEET, IDX_B = slice(0, 3), slice(3, 6), slice(6, 18), slice(18, 21)
 ROWS_POS, ROWS_VEL, ROWS_HEIGHT = slice(0, 12), slice(12, 24), slice(24, 28)
 
-# A loaded foot's centre above the ground [m]: the 20 mm ball sinks 0.2–0.8 mm into the
-# ground contact of `mujoco_scene` (the A1's rubber foot compresses by about as much).
-STANCE_FOOT_HEIGHT = a1.FOOT_RADIUS - 0.0005
+# A loaded foot's centre sits this far below its ball's radius [m]: the 20 mm ball sinks
+# 0.2–0.8 mm into the ground contact of `mujoco_scene` (the A1's rubber foot compresses by about
+# as much).
+FOOT_SINK = 0.0005
+
+
+def stance_foot_height(robot: robots.Robot) -> float:
+    """h_c [m]: a loaded foot's centre above flat ground (also the rolling radius ρ_roll)."""
+    return robot.foot_radius - FOOT_SINK
+
+
+STANCE_FOOT_HEIGHT = stance_foot_height(robots.load("a1"))  # the A1's 19.5 mm
 ROLLING_RADIUS = STANCE_FOOT_HEIGHT  # [m] (module docstring); 0 turns rolling off
 
 
@@ -135,13 +144,13 @@ class KfNoise:
 class LegKalmanFilter:
     """Base position and linear velocity of one A1 from its legs and IMU (module docstring).
 
-    `terms` must be this filter's own `A1Terms` (it is overwritten every update), `dt` [s] the
+    `terms` must be this filter's own `RobotTerms` (it is overwritten every update), `dt` [s] the
     update period, `position0` [m] the base position (world) at the first update, at rest.
     `stance_foot_height` [m] is a stance foot centre's height above the ground (h_c),
     `rolling_radius` [m] the effective radius its centre rolls on.
     """
 
-    def __init__(self, terms: A1Terms, dt: float, position0, noise: KfNoise = KfNoise(),
+    def __init__(self, terms: RobotTerms, dt: float, position0, noise: KfNoise = KfNoise(),
                  stance_foot_height: float = STANCE_FOOT_HEIGHT, rolling_radius: float = ROLLING_RADIUS):
         if not dt > 0:
             raise ValueError(f"dt must be positive, got {dt}")
@@ -323,7 +332,7 @@ class LegKalmanFilter:
         q /= np.sqrt(np.dot(q, q))
         return q
 
-    def _legs(self, m: Measurement, quaternion_xyzw) -> A1Terms:
+    def _legs(self, m: Measurement, quaternion_xyzw) -> RobotTerms:
         """The terms at base position 0: p_feet = r_i, J_feet v = u_i for v = (0, ω_gyro, q̇)."""
         qk, vk = self._qk, self._vk
         qk[3:7] = quaternion_xyzw
@@ -375,8 +384,8 @@ def fuse_rod_length(a: LegKalmanFilter, b: LegKalmanFilter, mount, length: float
                     sigma: float = ROD_LENGTH_SIGMA) -> float:
     """Both filters corrected by the rod between them; returns the innovation [m].
 
-    The mounts m_a = p_a + R_a b, m_b = p_b + R_b b (b = `mount` [m], trunk frame; R from each
-    filter's last update) are a rigid rod's `length` L [m] apart: the scalar measurement
+    The mounts m_a = p_a + R_a b_a, m_b = p_b + R_b b_b (b = `mount` [m], trunk frame, one for
+    both or one per robot; R from each filter's last update) are a rigid rod's `length` L [m] apart: the scalar measurement
     L = ‖m_a − m_b‖ + ν, ν ~ N(0, σ²), with ∂‖m_a − m_b‖/∂p_a = dᵀ = −∂/∂p_b, d the unit
     vector from m_b to m_a. The exact Kalman update of the stacked state (x_a, x_b) with the
     block-diagonal prior diag(P_a, P_b):
@@ -392,7 +401,8 @@ def fuse_rod_length(a: LegKalmanFilter, b: LegKalmanFilter, mount, length: float
     paper-4 ended 5 cm longer than the rod after 60 s and the two MPCs pulled against each
     other instead of turning the rod (goal error 0.22 m by truth)."""
     mount = np.asarray(mount, dtype=float)
-    delta = (a.x[IDX_P] + a.R @ mount) - (b.x[IDX_P] + b.R @ mount)
+    mount_a, mount_b = (mount, mount) if mount.ndim == 1 else mount
+    delta = (a.x[IDX_P] + a.R @ mount_a) - (b.x[IDX_P] + b.R @ mount_b)
     distance = float(np.sqrt(delta @ delta))
     d = delta / distance
     Pa_d, Pb_d = a.P[:, IDX_P] @ d, b.P[:, IDX_P] @ d

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from safecoop.models import a1
+from safecoop.models import robot as robot_models
 from safecoop.models.scenario import Scenario
 
 from safecoop.models.world import GOAL_TOLERANCE, GROUND_FRICTION
@@ -20,7 +20,7 @@ from safecoop.models.world import GOAL_TOLERANCE, GROUND_FRICTION
 from . import clearance, loop
 from .backends.srb_backend import SrbPairBackend
 from .gait import Gait
-from .library import load_srb_library
+from .library import load_robot_library, load_srb_library
 from .loop import Rates, Recorder
 from .mpc import MpcWeights, SrbMpc
 from .planner import Planner
@@ -58,12 +58,13 @@ def run(scenario: Scenario, duration: float = 60.0, mass: float | None = None,
     """Simulate on the one loop; `record`, if given, receives each MPC tick's inputs (benchmarks)."""
     rates = Rates.for_scenario(scenario)
     srb = load_srb_library()
-    params = SrbParams.from_library(srb, mass=mass)  # the rod 5 cm above each COM (srb.MOUNT)
+    params = SrbParams.from_library(load_robot_library("a1"), mass=mass)  # rod 5 cm above each COM (srb.MOUNT)
     planner = planner or Planner(scenario)
     mpc = SrbMpc(srb, params, 2, dt=rates.period("mpc"), mu=GROUND_FRICTION, weights=weights)
     mount_xy = np.asarray(params.mount)[:2]
     s = scenario.starts
-    starts = np.array([[*(s[0:2] - mount_xy), a1.NOMINAL_HEIGHT], [*(s[2:4] - mount_xy), a1.NOMINAL_HEIGHT]])
+    z0 = robot_models.load("a1").nominal_height
+    starts = np.array([[*(s[0:2] - mount_xy), z0], [*(s[2:4] - mount_xy), z0]])
     plant = SrbPlant(srb, params, starts, rod_length=scenario.rod_length)
     stack = SrbPairStack(planner, mpc, rates, starts, gait, open_loop=open_loop, record=record)
 

@@ -213,18 +213,23 @@ class FunctionCall:
         return self.outputs
 
 
-def load_a1_library(generated_dir: Path = GENERATED_DIR, build_dir: Path = BUILD_DIR,
-                    rebuild: bool = True) -> GeneratedLibrary:
-    library = load_library("safecoop_a1", generated_dir, build_dir, rebuild)
-    library.lib.safecoop_a1_terms.restype = ctypes.c_int
-    library.lib.safecoop_a1_terms.argtypes = [ctypes.c_void_p] * 11
-    library.lib.safecoop_a1_dynamics.restype = ctypes.c_int
-    library.lib.safecoop_a1_dynamics.argtypes = [ctypes.c_void_p] * 4
+def load_robot_library(robot: str = "a1", generated_dir: Path = GENERATED_DIR,
+                       build_dir: Path = BUILD_DIR, rebuild: bool = True) -> GeneratedLibrary:
+    """The full-order library of `robot` (`safecoop_<robot>`; its manifest entry's `robot`
+    holds the SRB properties Pinocchio computed from the URDF)."""
+    name = f"safecoop_{robot}"
+    if name not in _read_manifest(generated_dir)["libraries"]:
+        raise LibraryError(f"generated/ has no library for robot {robot!r}: run "
+                           f"`safecoop generate --robot {robot}`")
+    library = load_library(name, generated_dir, build_dir, rebuild)
+    for suffix, n_args in (("terms", 11), ("dynamics", 4)):
+        fn = getattr(library.lib, f"{name}_{suffix}")
+        fn.restype, fn.argtypes = ctypes.c_int, [ctypes.c_void_p] * n_args
     return library
 
 
-class A1Terms:
-    """One call of `safecoop_a1_terms` with preallocated outputs (column-major numpy views)."""
+class RobotTerms:
+    """One call of `safecoop_<robot>_terms` with preallocated outputs (column-major numpy views)."""
 
     def __init__(self, library: GeneratedLibrary):
         self.q, self.v = np.zeros(19), np.zeros(18)
@@ -237,18 +242,19 @@ class A1Terms:
         self.J_c = np.zeros((3, 18), order="F")
         self.Jdot_v_c = np.zeros(3)
         self.R = np.zeros((3, 3), order="F")
-        self._fn = library.lib.safecoop_a1_terms
-        self._dyn = library.lib.safecoop_a1_dynamics
+        self._fn = getattr(library.lib, f"{library.name}_terms")
+        self._dyn = getattr(library.lib, f"{library.name}_dynamics")
         self._dyn_args = (self.q.ctypes.data, self.v.ctypes.data, self.D.ctypes.data, self.H.ctypes.data)
         self._args = tuple(a.ctypes.data for a in (self.q, self.v, self.D, self.H, self.p_feet,
                                                     self.J_feet, self.Jdot_v_feet, self.c, self.J_c,
                                                     self.Jdot_v_c, self.R))
+        self._name = library.name
 
-    def __call__(self, q: np.ndarray, v: np.ndarray) -> "A1Terms":
+    def __call__(self, q: np.ndarray, v: np.ndarray) -> "RobotTerms":
         self.q[:] = q
         self.v[:] = v
         if self._fn(*self._args) != 0:
-            raise LibraryError("safecoop_a1_terms failed")
+            raise LibraryError(f"{self._name}_terms failed")
         return self
 
     def dynamics(self, q: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -256,5 +262,5 @@ class A1Terms:
         self.q[:] = q
         self.v[:] = v
         if self._dyn(*self._dyn_args) != 0:
-            raise LibraryError("safecoop_a1_dynamics failed")
+            raise LibraryError(f"{self._name}_dynamics failed")
         return self.D, self.H

@@ -1,7 +1,7 @@
 """Feet and references of a walking robot, shared by every stack (beside `gait.py`).
 
 Swing feet follow Bézier curves from their lift-off point to the Raibert foothold at stance
-height h_f (the ball's centre, `models.a1.FOOT_RADIUS`): smoothstep in x, y (cubic Bézier
+height h_f (the ball's centre, the robot's `foot_radius`): smoothstep in x, y (cubic Bézier
 0, 0, 1, 1, zero velocity at both ends) and in z
 
     z(s) = z₀ + (h_f − z₀) b(s) + 16 H s²(1 − s)² + v_td T s²(1 − s),   s ∈ [0, 1]
@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from safecoop.models import a1
+from safecoop.models import robot as robot_models
 
 from .gait import Gait, foot_horizon
 from .srb import log_so3, rot_z
@@ -63,7 +63,9 @@ class Legs:
     """One robot's feet: sensed contacts, lift-off points, Raibert footholds, swing targets, the
     MPC's foot horizon."""
 
-    def __init__(self, gait: Gait, nominal: np.ndarray, foot_height: float = a1.FOOT_RADIUS):
+    def __init__(self, gait: Gait, nominal: np.ndarray, foot_height: float | None = None):
+        # stance foot points stand at the ball's radius (default the A1's)
+        foot_height = robot_models.load("a1").foot_radius if foot_height is None else foot_height
         self.gait, self.nominal, self.foot_height = gait, nominal, foot_height
         self._lift = np.zeros((4, 3))
         self._landing = np.zeros((4, 3))  # the foothold each stance foot was sent to

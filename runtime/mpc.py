@@ -31,7 +31,7 @@ import scipy.sparse as sp
 from safecoop.models.world import GROUND_FRICTION
 
 from .library import GeneratedLibrary, LibraryError
-from .srb import SrbParams
+from .srb import SrbParams, per_agent, stacked_vector
 
 EQ_TOLERANCE = 1e-6  # accepted ‖A z − b‖∞ [state units]
 INEQ_TOLERANCE = 1e-6  # accepted friction-cone / bound violation [N]
@@ -68,14 +68,16 @@ class MpcSolution:
 
 
 class SrbMpc:
-    def __init__(self, library: GeneratedLibrary, params: SrbParams, n_agents: int,
+    def __init__(self, library: GeneratedLibrary, params: SrbParams | tuple, n_agents: int,
                  horizon: int = 6, dt: float = 0.005, mu: float = GROUND_FRICTION, f_max: float = 250.0,
                  weights: MpcWeights = MpcWeights()):
         if n_agents not in (1, 2):
             raise ValueError("the MPC handles one agent or the pair")
         if not 1 <= horizon <= library.entry["horizon_max"]:
             raise ValueError(f"horizon must be in 1..{library.entry['horizon_max']}")
-        self.library, self.params, self.n = library, params, n_agents
+        self.library, self.n = library, n_agents
+        self.agent_params = per_agent(params, n_agents)  # per agent: the robots may differ
+        self.params = self.agent_params[0]
         self.N, self.dt, self.mu, self.f_max = horizon, dt, mu, f_max
         self.nx = self.nf = 12 * n_agents
         self.nl = 1 if n_agents == 2 else 0
@@ -102,7 +104,7 @@ class SrbMpc:
         self._feet = np.zeros((self.N, self.nf))
         self._contact = np.zeros((self.N, 4 * n_agents))
         self._R_op = np.zeros(9 * n_agents)
-        self._params = params.vector()
+        self._params = stacked_vector(self.agent_params)
 
         self._build_structure(weights)
         self._solver = None
@@ -211,7 +213,8 @@ class SrbMpc:
         for i in range(self.n):
             c = contact[4 * i:4 * i + 4]
             if c.sum():
-                f[12 * i + 2:12 * i + 12:3] = c * self.params.mass * self.params.gravity / c.sum()
+                weight = self.agent_params[i].mass * self.agent_params[i].gravity
+                f[12 * i + 2:12 * i + 12:3] = c * weight / c.sum()
         return f
 
     def solve(self, x0: np.ndarray, R_op: np.ndarray, feet: np.ndarray, contact: np.ndarray,

@@ -60,7 +60,8 @@ def rot_z(yaw: float) -> np.ndarray:
 
 @dataclass(frozen=True)
 class SrbParams:
-    """Physical parameters in the generated layout (manifest: libraries.safecoop_srb.layouts.params)."""
+    """One agent's physical parameters in the generated layout (manifest:
+    libraries.safecoop_srb.layouts.params)."""
 
     mass: float  # [kg]
     inertia: np.ndarray  # 3×3 about the COM, trunk frame [kg m²]
@@ -71,8 +72,9 @@ class SrbParams:
     @classmethod
     def from_library(cls, library: GeneratedLibrary, mass: float | None = None,
                      mount: tuple = MOUNT) -> "SrbParams":
-        """The A1 from the URDF (manifest 'robot'); `mass` overrides the URDF's 13.741 kg
-        (inertia scaled with it)."""
+        """A robot from its URDF: `library` is its full-order library (`load_robot_library`),
+        whose manifest entry's 'robot' Pinocchio computed; `mass` overrides the URDF's (the
+        A1's 13.741 kg; inertia scaled with it)."""
         robot = library.entry["robot"]
         inertia = np.array(robot["inertia"])
         if mass is not None:
@@ -87,6 +89,19 @@ class SrbParams:
         I = self.inertia
         return np.array([self.mass, I[0, 0], I[1, 1], I[2, 2], I[0, 1], I[0, 2], I[1, 2],
                          self.gravity, *self.mount])
+
+
+def stacked_vector(params) -> np.ndarray:
+    """The generated `params` input for a sequence of agents (the pair: agent 1's, agent 2's)."""
+    return np.concatenate([p.vector() for p in params])
+
+
+def per_agent(params, n: int) -> tuple:
+    """One SrbParams per agent: a single SrbParams means every agent is the same robot."""
+    agents = (params,) * n if isinstance(params, SrbParams) else tuple(params)
+    if len(agents) != n:
+        raise ValueError(f"expected SRB parameters for {n} agents, got {len(agents)}")
+    return agents
 
 
 class SrbPlant:
@@ -107,7 +122,7 @@ class SrbPlant:
         self.omega_n, self.zeta = baumgarte
         self.lam = 0.0
         self._call = FunctionCall(library, "srb_pair_dynamics" if self.n == 2 else "srb_single_dynamics")
-        self._call.inputs[-1][:] = params.vector()
+        self._call.inputs[-1][:] = stacked_vector(per_agent(params, self.n))
 
     def state(self) -> np.ndarray:
         """x with ξ = 0 (the operating point R_op = R): (p, v, 0, ω) per agent."""

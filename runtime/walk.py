@@ -1,4 +1,4 @@
-"""One A1 in MuJoCo following a velocity command: the run, its summary and walk.csv.
+"""One quadruped (default the A1; any of `models/robots/`) in MuJoCo following a velocity command: the run, its summary and walk.csv.
 
 The one loop (`runtime.loop`) at 1 kHz with `stacks.single.SingleRobotStack` (estimator → MPC →
 whole-body QP; its docstring has the math) against `MujocoBackend`. The robot settles for
@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from safecoop.models import a1
+from safecoop.models import robot as robot_models
 
 from . import loop
 from .backends import mujoco_scene
@@ -34,6 +34,7 @@ class WalkLog:
     model: object = None  # the MuJoCo model the run used
     qpos: list = field(default_factory=list)  # MuJoCo qpos every `record_every` ticks (video)
     estimator: str = "kf"
+    robot: str = "a1"
 
     def arrays(self) -> dict:
         return self.columns
@@ -41,17 +42,21 @@ class WalkLog:
 
 def run(command: Command = Command(), duration: float = 10.0, pushes: tuple = (),
         gait: Gait = Gait(), settle: float = 0.5, progress=None, record_every: int = 0,
-        open_viewer=None, estimator: str = "kf", noise: SensorNoise = SensorNoise()) -> WalkLog:
+        open_viewer=None, estimator: str = "kf", noise: SensorNoise = SensorNoise(),
+        robot: str = "a1") -> WalkLog:
     """Settle for `settle` s trotting in place, then follow `command` for `duration` s.
     `record_every` > 0 stores MuJoCo's qpos every that many ticks; `open_viewer(model, data)`,
     if given, returns a passive MuJoCo viewer that is synced every 20 ms."""
     rates = Rates(loop.BASE_RATE_HZ, mpc_hz=loop.MPC_RATE_HZ, record_hz=loop.BASE_RATE_HZ)
-    backend = MujocoBackend.from_scene(mujoco_scene.SceneSpec(bases=((0.0, 0.0, a1.START_HEIGHT),)), noise)
-    backend.set_state([standing_state()])
-    est = estimators.make(estimator, backend, 0, rates.dt, (0.0, 0.0, a1.START_HEIGHT))
-    stack = SingleRobotStack(est, rates, gait, command=lambda t: command if t >= settle else Command())
+    model = robot_models.load(robot)
+    base = (0.0, 0.0, model.start_height)
+    backend = MujocoBackend.from_scene(mujoco_scene.SceneSpec(bases=(base,), robots=(robot,)), noise)
+    backend.set_state([standing_state(robot=model)])
+    est = estimators.make(estimator, backend, 0, rates.dt, base, robot)
+    stack = SingleRobotStack(est, rates, gait, command=lambda t: command if t >= settle else Command(),
+                             robot=robot)
     viewer = open_viewer(backend.model, backend.data) if open_viewer else None
-    log = WalkLog(model=backend.model, estimator=estimator)
+    log = WalkLog(model=backend.model, estimator=estimator, robot=robot)
 
     def sample(k, t, y):
         true, e = backend.truth()[0], stack.state
@@ -91,7 +96,9 @@ def summary(log: WalkLog, settle: float = 0.5) -> dict:
     vel, cmd = a["velocity"][k], a["command"][k]
     status = a["wbc_status"]
     duration = float(a["t"][-1] - a["t"][0] + (a["t"][1] - a["t"][0]))
+    robot = robot_models.load(log.robot)
     return {
+        "robot": log.robot,
         "command": {"vx": float(cmd[0, 0]), "vy": float(cmd[0, 1]), "wz": float(cmd[0, 2])},
         "duration_s": float(a["t"][k][-1] - settle),
         "velocity_rms_error_m_per_s": {"vx": float(np.sqrt(np.mean((vel[:, 0] - cmd[:, 0]) ** 2))),
@@ -99,9 +106,10 @@ def summary(log: WalkLog, settle: float = 0.5) -> dict:
         "yaw_rate_rms_error_rad_per_s": float(np.sqrt(np.mean((a["yaw_rate"][k] - cmd[:, 2]) ** 2))),
         "base_height_m": {"min": float(a["base"][k, 2].min()), "max": float(a["base"][k, 2].max()),
                           "mean": float(a["base"][k, 2].mean())},
-        "fell": bool(a["base"][:, 2].min() < a1.FALL_HEIGHT),
+        "fell": bool(a["base"][:, 2].min() < robot.fall_height),
         "torque_max_N_m": float(np.abs(a["tau"]).max()),
-        "torque_limit_N_m": a1.TORQUE_LIMIT,
+        "torque_limit_N_m": max(robot.torque_limits),
+        "torque_limit_fraction_max": float((np.abs(a["tau"]) / robot.torque_limit_array).max()),
         "wbc_ticks": int(len(status)),
         "wbc_failures": int(np.sum(status != "solved")),
         "wbc_success_rate": float(np.mean(status == "solved")),
@@ -126,10 +134,10 @@ def estimator_errors(base, est_base, v_world, est_v_world) -> dict:
 
 def write_csv(path, log: WalkLog) -> None:
     a = log.arrays()
-    names = [f"{leg}_{part}" for leg in a1.LEGS for part in ("hip", "thigh", "calf")]
+    names = [j[:-len("_joint")] for j in robot_models.JOINTS]
     header = (["t", "base_x", "base_y", "base_z", "v_x", "v_y", "v_z", "est_base_x", "est_base_y", "est_base_z",
                "est_v_x", "est_v_y", "est_v_z", "yaw_rate", "cmd_vx", "cmd_vy",
-               "cmd_wz"] + [f"tau_{n}" for n in names] + [f"contact_{leg}" for leg in a1.LEGS]
+               "cmd_wz"] + [f"tau_{n}" for n in names] + [f"contact_{leg}" for leg in robot_models.LEGS]
               + ["wbc_solved", "control_us"])
     table = np.column_stack([a["t"], a["base"], a["velocity"], a["est_base"], a["est_velocity"], a["yaw_rate"],
                              a["command"], a["tau"], a["contact"], (a["wbc_status"] == "solved").astype(float),

@@ -1,4 +1,4 @@
-"""Whole-body QP with virtual constraints for one A1 (paper Sec. IV), 1 kHz.
+"""Whole-body QP with virtual constraints for one quadruped (paper Sec. IV), 1 kHz.
 
 Decision variables (v̇ ∈ R¹⁸, τ ∈ R¹², f ∈ R¹² (four feet), δ_b ∈ R⁶, δ_ℓ ∈ R¹²):
 
@@ -8,11 +8,11 @@ Decision variables (v̇ ∈ R¹⁸, τ ∈ R¹², f ∈ R¹² (four feet), δ_b 
          v̇_ω = −K_P^R log(R_desᵀ R) − K_D^R (ω − ω_des) + δ_b[3:6]     (trunk orientation)
          J_ℓ v̇ + J̇_ℓ v = p̈_ℓ,des − K_P^ℓ (p_ℓ − p_ℓ,des) − K_D^ℓ (ṗ_ℓ − ṗ_ℓ,des) + δ_ℓ  (swing feet)
          J_ℓ v̇ + J̇_ℓ v = 0 (δ_ℓ = 0)                                      (stance feet: no slip)
-         |τ| ≤ 33.5 N m,  |f_x|, |f_y| ≤ μ f_z, f_z ≥ 0 (stance),  f_ℓ = 0 (swing)
+         |τ_j| ≤ τ_max,j (the URDF's, A1 33.5 N m),  |f_x|, |f_y| ≤ μ f_z, f_z ≥ 0 (stance),  f_ℓ = 0 (swing)
 
 D_a = diag(0₆, I_a), H_a = (0₆, d_a q̇) are the actuators beyond the URDF's links (rotor
 inertia reflected through the gearbox I_a [kg m²], gearbox damping d_a [N m s/rad],
-`models.a1`): without them a swing leg, whose rotors' inertia is 3–5× its calf's, follows its
+`models/robots/`): without them a swing leg, whose rotors' inertia is 3–5× its calf's, follows its
 planned acceleration ≈25 ms late and lands late. (MuJoCo's 0.1 N m dry gearbox friction is
 not modelled.) τ and δ_b are defined by equalities, so the QP is solved in z = (v̇, f, δ_ℓ) ∈ R⁴² with them
 substituted (same optimum, (42/60)³ of the factorization cost). The outputs
@@ -31,10 +31,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from safecoop.models import a1
+from safecoop.models import robot as robots
 from safecoop.models.world import GROUND_FRICTION
 
-from .library import A1Terms
+from .library import RobotTerms
 from .srb import cross3, log_so3
 
 NV, NJ, NF = 18, 12, 12
@@ -88,8 +88,10 @@ class WbcResult:
 
 
 class WholeBodyController:
-    def __init__(self, terms: A1Terms, gains: WbcGains = WbcGains()):
+    def __init__(self, terms: RobotTerms, gains: WbcGains = WbcGains(), robot: robots.Robot | None = None):
         self.terms, self.gains = terms, gains
+        self.robot = robot or robots.load("a1")
+        self._tau_max = self.robot.torque_limit_array
         g = gains
         base = np.zeros(NZ)
         base[IDX_VDOT] = 1e-8  # regularization: v̇ is determined by the constraints anyway
@@ -139,10 +141,10 @@ class WholeBodyController:
         # τ = M_τ (v̇, f) + h_τ
         M_tau = self._M_tau
         M_tau[:, IDX_VDOT] = T.D[6:18]
-        M_tau[self._armature_diagonal] += a1.JOINT_ARMATURE
+        M_tau[self._armature_diagonal] += self.robot.joint_armature
         M_tau[:, IDX_F] = -T.J_feet[:, 6:18].T
         h_tau = self._h_tau
-        np.multiply(v[6:18], a1.JOINT_DAMPING, out=h_tau)
+        np.multiply(v[6:18], self.robot.joint_damping, out=h_tau)
         h_tau += T.H[6:18]
         # base dynamics: D_b v̇ − J_bᵀ f = −H_b
         A[0:6, IDX_VDOT] = T.D[0:6]
@@ -181,8 +183,8 @@ class WholeBodyController:
         c[IDX_F] -= g.zeta_force * t.forces
         # torque limits −τ_max ≤ M_τ z + h_τ ≤ τ_max
         G[0:12, IDX_VF] = M_tau
-        self._h_l[0:12] = -a1.TORQUE_LIMIT - h_tau
-        self._h_u[0:12] = a1.TORQUE_LIMIT - h_tau
+        np.subtract(-self._tau_max, h_tau, out=self._h_l[0:12])
+        np.subtract(self._tau_max, h_tau, out=self._h_u[0:12])
         # bounds: swing feet carry no force, stance feet have no slack
         self._lb[IDX_F] = np.where(stance[:, None], [[-np.inf, -np.inf, 0.0]], 0.0).ravel()
         self._ub[IDX_F] = np.where(stance[:, None], np.full((4, 3), np.inf), 0.0).ravel()
@@ -232,7 +234,7 @@ class WholeBodyController:
                   and (Gz - self._h_u).max() <= 1e-6 and (self._h_l - Gz).max() <= 1e-6
                   and (self._lb - z).max() <= 1e-6 and (z - self._ub).max() <= 1e-6)
         if ok:
-            tau = np.clip(M_tau @ z[IDX_VF] + h_tau, -a1.TORQUE_LIMIT, a1.TORQUE_LIMIT)
+            tau = np.clip(M_tau @ z[IDX_VF] + h_tau, -self._tau_max, self._tau_max)
             self.last_tau = tau
             self._failed_in_row = 0
             return WbcResult("solved", tau.copy(), z[IDX_F].copy(), z[IDX_VDOT].copy())

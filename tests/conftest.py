@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from safecoop.models import scenario as scenarios
-from safecoop.runtime.library import load_planner_library, load_srb_library
+from safecoop.runtime.library import load_planner_library, load_robot_library, load_srb_library
 from safecoop.runtime.srb import SrbParams
 
 
@@ -30,4 +30,4 @@ def srb():
 
 @pytest.fixture(scope="session")
 def params(srb):
-    return SrbParams.from_library(srb)
+    return SrbParams.from_library(load_robot_library("a1"))

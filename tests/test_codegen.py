@@ -99,9 +99,11 @@ def test_render_is_deterministic_and_matches_committed_files():
 
 def test_manifest_describes_functions_layouts_and_hash():
     manifest = json.loads((GENERATED_DIR / "manifest.json").read_text())
-    options = emitter.GenerationOptions(**manifest["options"])
-    assert set(manifest["libraries"]) == {lib.name for lib in emitter.LIBRARIES}
-    for library in emitter.LIBRARIES:
+    options = emitter.GenerationOptions(eta=manifest["options"]["eta"], robots=tuple(manifest["options"]["robots"]))
+    libraries = emitter.libraries(options)
+    assert set(manifest["libraries"]) == {lib.name for lib in libraries}
+    assert {"safecoop_a1", "safecoop_go1", "safecoop_go2"} <= set(manifest["libraries"])
+    for library in libraries:
         entry = manifest["libraries"][library.name]
         assert entry["model_hash"] == emitter.model_hash(library, options, entry.get("robot"))
         for name, digest in entry["files"].items():

@@ -8,29 +8,31 @@ import mujoco
 import numpy as np
 import pytest
 
-from safecoop.models import a1
+from safecoop.models import robot as robot_models
 from safecoop.runtime.backends import mujoco_scene
 from safecoop.runtime.backends.base import Measurement, RobotState
 from safecoop.runtime.backends.mujoco_backend import MujocoBackend, SensorNoise, standing_pd, standing_state
 from safecoop.runtime.estimation import KfNoise, LegKalmanFilter
-from safecoop.runtime.library import A1Terms, load_a1_library
+from safecoop.runtime.library import RobotTerms, load_robot_library
+
+A1 = robot_models.load("a1")
 from safecoop.runtime.srb import log_so3
 
 
 @pytest.fixture(scope="module")
 def a1_library():
-    return load_a1_library()
+    return load_robot_library()
 
 
 def _backend(yaw=0.0, noise=SensorNoise()):
-    backend = MujocoBackend.from_scene(mujoco_scene.SceneSpec(bases=((0.0, 0.0, a1.START_HEIGHT),), yaws=(yaw,)),
+    backend = MujocoBackend.from_scene(mujoco_scene.SceneSpec(bases=((0.0, 0.0, A1.start_height),), yaws=(yaw,)),
                                        noise)
     backend.set_state([standing_state(yaw=yaw)])
     return backend
 
 
 def _filter(library, backend, noise=KfNoise()):
-    return LegKalmanFilter(A1Terms(library), backend.dt, np.array([0.0, 0.0, a1.START_HEIGHT]), noise)
+    return LegKalmanFilter(RobotTerms(library), backend.dt, np.array([0.0, 0.0, A1.start_height]), noise)
 
 
 def _stand(backend, kf, ticks, forces=(), corrupt=None):
@@ -98,8 +100,8 @@ def test_leg_kinematics_match_mujoco(a1_library):
     kf = _filter(a1_library, backend)
     model, data = backend.model, backend.data
     base = model.body("r0_base").id
-    feet = [model.body(f"r0_{leg}_foot").id for leg in a1.LEGS]
-    calves = [model.body(f"r0_{leg}_calf").id for leg in a1.LEGS]
+    feet = [model.body(f"r0_{leg}_foot").id for leg in robot_models.LEGS]
+    calves = [model.body(f"r0_{leg}_calf").id for leg in robot_models.LEGS]
     rng = np.random.default_rng(7)
     vel = np.zeros(6)
     worst = {"r": 0.0, "u": 0.0, "calf": 0.0}
@@ -181,7 +183,7 @@ def test_reset_restarts_at_a_position(a1_library):
     backend = _backend()
     kf = _filter(a1_library, backend)
     _stand(backend, kf, 200)
-    kf.reset(np.array([1.0, 2.0, a1.START_HEIGHT]))
+    kf.reset(np.array([1.0, 2.0, A1.start_height]))
     m = backend.read()[0]
     state = kf.update(m, np.ones(4))
     assert np.allclose(state.q[0:2], [1.0, 2.0], atol=1e-3)
@@ -199,16 +201,16 @@ def test_rod_fusion_is_the_joint_kalman_update(a1_library):
     rng = np.random.default_rng(3)
     filters = []
     for start in ((0.0, 0.0), (0.1, -0.99)):
-        backend = MujocoBackend.from_scene(mujoco_scene.SceneSpec(bases=((*start, a1.START_HEIGHT),)), SensorNoise())
+        backend = MujocoBackend.from_scene(mujoco_scene.SceneSpec(bases=((*start, A1.start_height),)), SensorNoise())
         backend.set_state([standing_state(base_xy=start)])
-        kf = LegKalmanFilter(A1Terms(a1_library), backend.dt, np.array([*start, a1.START_HEIGHT]))
+        kf = LegKalmanFilter(RobotTerms(a1_library), backend.dt, np.array([*start, A1.start_height]))
         for _ in range(50):
             kf.update(backend.read()[0], np.ones(4))
         A = rng.normal(size=(21, 21)) * 1e-3
         kf.P += A @ A.T  # a dense, distinct covariance per filter
         filters.append(kf)
     a, b = filters
-    mount, L, sigma = np.array(a1.ROD_MOUNT), 1.0, 0.002
+    mount, L, sigma = np.array(A1.rod_mount), 1.0, 0.002
 
     def h(xa, xb):
         return np.linalg.norm((xa[0:3] + a.R @ mount) - (xb[0:3] + b.R @ mount))

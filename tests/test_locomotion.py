@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from safecoop.models import a1
+from safecoop.models import robot as robot_models
 from safecoop.runtime import disturbance
 from safecoop.runtime.gait import Gait
 from safecoop.runtime.locomotion import TOUCH_FORCE, TOUCHDOWN_VELOCITY, Legs, bezier_swing
@@ -53,7 +53,7 @@ def test_a_scheduled_foot_carries_load_only_from_its_first_touch_until_lift_off(
     _step(legs, later, air)
     pos, vel, _ = legs.swing_targets(later)
     assert vel[0, 2] == -TOUCHDOWN_VELOCITY
-    assert pos[0, 2] == pytest.approx(a1.FOOT_RADIUS - TOUCHDOWN_VELOCITY * 0.01, abs=1e-9)
+    assert pos[0, 2] == pytest.approx(robot_models.load("a1").foot_radius - TOUCHDOWN_VELOCITY * 0.01, abs=1e-9)
     touched = np.array([TOUCH_FORCE + 1, 0.0, 0.0, 0.0])
     assert _step(legs, later + dt, touched)[0] == 1 and not legs.late[0]
     assert _step(legs, later + 2 * dt, air)[0] == 1  # latched while scheduled
@@ -96,7 +96,7 @@ def test_footholds_shift_by_the_lean():
     plain = legs.footholds.copy()
     legs.update(*args, lean=np.array([0.03, -0.02, 0.0]))
     np.testing.assert_allclose(legs.footholds - plain, np.tile([0.03, -0.02, 0.0], (4, 1)), atol=1e-12)
-    np.testing.assert_allclose(legs.footholds[:, 2], a1.FOOT_RADIUS)  # on the ground at stance height
+    np.testing.assert_allclose(legs.footholds[:, 2], robot_models.load("a1").foot_radius)  # on the ground at stance height
     assert gait.footholds(0.1, np.zeros(3), np.zeros(3), np.zeros(3), 0.0, NOMINAL)[:, 2].max() == 0.0
 
 

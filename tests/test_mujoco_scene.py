@@ -5,10 +5,12 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from safecoop.models import a1
+from safecoop.models import robot as robot_models
 from safecoop.runtime.backends import mujoco_scene as ms
 from safecoop.runtime.backends.base import RobotState
 from safecoop.runtime.backends.mujoco_backend import MujocoBackend, standing_pd, standing_state
+
+A1 = robot_models.load("a1")
 
 
 @pytest.fixture(scope="module")
@@ -22,9 +24,9 @@ def test_two_robot_scene_has_robots_rod_and_obstacles(pair_scene):
     assert (m.nq, m.nv, m.nu, m.neq) == (42, 39, 24, 1)
     assert m.opt.timestep == pytest.approx(0.001)
     assert sum(m.body_mass) == pytest.approx(2 * 13.741 + ms.ROD_MASS, abs=1e-6)
-    assert np.all(m.actuator_ctrlrange == [[-a1.TORQUE_LIMIT, a1.TORQUE_LIMIT]] * 24)
+    assert np.all(m.actuator_ctrlrange == [[-33.5, 33.5]] * 24)
     assert sum(1 for i in range(m.ngeom) if m.geom(i).name.startswith("obstacle")) == 2
-    assert m.dof_armature[6] == pytest.approx(a1.JOINT_ARMATURE)
+    assert m.dof_armature[6] == pytest.approx(A1.joint_armature)
 
 
 def test_rod_must_fit_the_start(pair_scene):
@@ -41,7 +43,7 @@ def _random_state(rng):
 
 def test_state_conversion_round_trips_and_agrees_with_pinocchio(rng):
     backend = MujocoBackend.from_scene(ms.SceneSpec(bases=((0.0, 0.0, 0.3),)))
-    model = pin.buildModelFromUrdf(str(a1.urdf_path()), pin.JointModelFreeFlyer())
+    model = pin.buildModelFromUrdf(str(A1.urdf), pin.JointModelFreeFlyer())
     data = model.createData()
     m, d = backend.model, backend.data
     for _ in range(20):
@@ -53,7 +55,7 @@ def test_state_conversion_round_trips_and_agrees_with_pinocchio(rng):
         # the same (q, v) means the same feet and foot velocities in both libraries
         pin.forwardKinematics(model, data, state.q, state.v)
         pin.updateFramePlacements(model, data)
-        for leg in a1.LEGS:
+        for leg in robot_models.LEGS:
             fid = model.getFrameId(f"{leg}_foot")
             body = m.body(f"r0_{leg}_foot").id
             np.testing.assert_allclose(d.xpos[body], data.oMf[fid].translation, atol=1e-9)
@@ -66,7 +68,7 @@ def test_state_conversion_round_trips_and_agrees_with_pinocchio(rng):
 def test_torques_are_clipped_and_checked():
     backend = MujocoBackend.from_scene(ms.SceneSpec(bases=((0.0, 0.0, 0.3),)))
     backend.write([np.full(12, 100.0)])
-    assert np.all(backend.data.ctrl == a1.TORQUE_LIMIT)
+    assert np.all(backend.data.ctrl == 33.5)
     with pytest.raises(ValueError, match="finite"):
         backend.write([np.full(12, np.nan)])
 
@@ -84,7 +86,7 @@ def test_two_robots_and_the_rod_hold_still_under_gravity(pair_scene):
         backend.step()
         m1 = backend.data.site_xpos[backend.model.site("rod_end").id]
         trunk1 = backend.model.body("r1_trunk").id
-        target = backend.data.xpos[trunk1] + backend.data.xmat[trunk1].reshape(3, 3) @ np.array(ms.ROD_MOUNT)
+        target = backend.data.xpos[trunk1] + backend.data.xmat[trunk1].reshape(3, 3) @ np.array(A1.rod_mount)
         rod_errors.append(np.linalg.norm(m1 - target))
     final = backend.truth()
     assert backend.time == pytest.approx(2.5)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from safecoop.codegen import srb_model
-from safecoop.runtime.library import FunctionCall
+from safecoop.runtime.library import FunctionCall, load_robot_library
 from safecoop.runtime.srb import SrbParams, SrbPlant, exp_so3, hat
 
 REL_TOL = 1e-12
@@ -31,12 +31,28 @@ def _random_pair_inputs(rng, params):
     feet += rng.normal(0, 0.02, 24)
     contact = rng.integers(0, 2, 8).astype(float)
     R_op = np.concatenate([_random_rotation(rng).ravel(order="F") for _ in range(2)])
-    return [x, f, lam, feet, contact, R_op, params.vector()]
+    return [x, f, lam, feet, contact, R_op, np.tile(params.vector(), 2)]
 
 
 def _single_inputs(pair_inputs):
     x, f, _, feet, contact, R_op, p = pair_inputs
-    return [x[:12], f[:12], feet[:12], contact[:4], R_op[:9], p]
+    return [x[:12], f[:12], feet[:12], contact[:4], R_op[:9], p[:len(p) // 2]]
+
+
+def test_pair_agents_have_their_own_parameters(srb, functions, rng):
+    """Mixed pairs: with λ = 0 the pair's rates are each agent's single-agent rates under its
+    own mass, inertia and mount (an A1 and a Go2)."""
+    a1, go2 = (SrbParams.from_library(load_robot_library(name)) for name in ("a1", "go2"))
+    assert abs(a1.mass - go2.mass) > 2
+    x, f, lam, feet, contact, R_op, _ = _random_pair_inputs(rng, a1)
+    params = np.concatenate([a1.vector(), go2.vector()])
+    xdot = np.asarray(functions["srb_pair_dynamics"](x, f, 0.0, feet, contact, R_op, params)[0]).ravel()
+    single = functions["srb_single_dynamics"]
+    for i, p in enumerate((a1, go2)):
+        rows = slice(12 * i, 12 * i + 12)
+        want = np.asarray(single(x[rows], f[rows], feet[rows], contact[4 * i:4 * i + 4],
+                                 R_op[9 * i:9 * i + 9], p.vector())).ravel()
+        np.testing.assert_allclose(xdot[rows], want, atol=1e-12)
 
 
 def _compare(call, f, inputs):
@@ -239,12 +255,12 @@ def test_exp_so3_is_a_rotation():
     np.testing.assert_allclose(hat([1, 2, 3]) @ [4, 5, 6], np.cross([1, 2, 3], [4, 5, 6]))
 
 
-def test_srb_parameters_come_from_the_urdf(srb):
-    robot = srb.entry["robot"]
-    assert robot["mass"] == pytest.approx(13.741, abs=1e-6)  # the URDF, not the paper's 12.45
-    p = SrbParams.from_library(srb)
+def test_srb_parameters_come_from_the_urdf():
+    a1 = load_robot_library("a1")
+    assert a1.entry["robot"]["mass"] == pytest.approx(13.741, abs=1e-6)  # the URDF, not the paper's 12.45
+    p = SrbParams.from_library(a1)
     assert p.mass == pytest.approx(13.741, abs=1e-6)
-    heavy = SrbParams.from_library(srb, mass=12.45)
+    heavy = SrbParams.from_library(a1, mass=12.45)
     np.testing.assert_allclose(heavy.inertia, p.inertia * 12.45 / p.mass)
     np.testing.assert_allclose(p.nominal_feet[:, :2].mean(axis=0), 0, atol=1e-12)
 

@@ -11,7 +11,7 @@ import sys
 import numpy as np
 import pytest
 
-from safecoop.models import a1
+from safecoop.models import robot as robot_models
 from safecoop.runtime import walk
 from safecoop.runtime.gait import Gait
 
@@ -20,7 +20,7 @@ def _check_common(log):
     s = walk.summary(log)
     assert not s["fell"]
     assert s["wbc_success_rate"] >= 0.999, s["wbc_failures"]
-    assert s["torque_max_N_m"] <= a1.TORQUE_LIMIT + 1e-9
+    assert s["torque_max_N_m"] <= 33.5 + 1e-9
     assert np.all(np.isfinite(log.arrays()["tau"]))
     assert s["mpc_failures"] == 0
     return s
@@ -29,8 +29,8 @@ def _check_common(log):
 def test_stands_ten_seconds_at_the_nominal_height():
     log = walk.run(walk.Command(), 10.0, gait=Gait(duty=1.0), estimator="truth")
     s = _check_common(log)
-    assert abs(s["base_height_m"]["min"] - a1.NOMINAL_HEIGHT) <= 0.01
-    assert abs(s["base_height_m"]["max"] - a1.NOMINAL_HEIGHT) <= 0.01
+    assert abs(s["base_height_m"]["min"] - robot_models.load("a1").nominal_height) <= 0.01
+    assert abs(s["base_height_m"]["max"] - robot_models.load("a1").nominal_height) <= 0.01
 
 
 def test_trots_in_place_for_twenty_seconds():

@@ -3,11 +3,11 @@
 import mujoco
 import numpy as np
 
-from safecoop.models import a1
+from safecoop.models import robot as robot_models
 from safecoop.runtime.backends import mujoco_scene as ms
 from safecoop.runtime.backends.base import RobotState
 from safecoop.runtime.backends.mujoco_backend import MujocoBackend, standing_state
-from safecoop.runtime.library import A1Terms, load_a1_library
+from safecoop.runtime.library import RobotTerms, load_robot_library
 from safecoop.runtime.wbc import WbcTargets, WholeBodyController
 
 
@@ -19,8 +19,8 @@ def test_planned_accelerations_are_what_mujoco_produces_for_a_robot_in_the_air(r
     backend = MujocoBackend.from_scene(ms.SceneSpec(bases=((0.0, 0.0, 1.0),)))
     m, d = backend.model, backend.data
     m.dof_frictionloss[:] = 0.0
-    assert m.dof_armature[6] == a1.JOINT_ARMATURE and a1.JOINT_ARMATURE > 0
-    terms = A1Terms(load_a1_library())
+    assert m.dof_armature[6] == robot_models.load("a1").joint_armature and robot_models.load("a1").joint_armature > 0
+    terms = RobotTerms(load_robot_library())
     wbc = WholeBodyController(terms)
     joint_dofs = backend._joint_v[0]
     for _ in range(5):
@@ -35,7 +35,7 @@ def test_planned_accelerations_are_what_mujoco_produces_for_a_robot_in_the_air(r
                              feet_dot=np.zeros((4, 3)), feet_ddot=np.zeros((4, 3)), forces=np.zeros(12))
         result = wbc.solve(q, v, np.zeros(4), targets, evaluated=True)
         assert result.status == "solved"
-        assert np.abs(result.tau).max() < a1.TORQUE_LIMIT  # not clipped
+        assert np.abs(result.tau).max() < 33.5  # not clipped
         d.ctrl[backend._ctrl[0]] = result.tau
         mujoco.mj_forward(m, d)
         np.testing.assert_allclose(d.qacc[joint_dofs], result.vdot[6:18], atol=1e-6)

@@ -255,7 +255,7 @@ def mpc(ticks: int = 1000, scenario_name: str = "paper-4") -> dict:
     import scipy.sparse as sp
 
     from .. import layered, loop
-    from ..library import load_srb_library
+    from ..library import load_robot_library, load_srb_library
     from ..mpc import SrbMpc
     from ..srb import SrbParams
 
@@ -271,7 +271,8 @@ def mpc(ticks: int = 1000, scenario_name: str = "paper-4") -> dict:
     srb = load_srb_library()
 
     def replay():
-        return SrbMpc(srb, SrbParams.from_library(srb), 2, dt=1.0 / loop.MPC_RATE_HZ, mu=GROUND_FRICTION)
+        return SrbMpc(srb, SrbParams.from_library(load_robot_library()), 2, dt=1.0 / loop.MPC_RATE_HZ,
+                      mu=GROUND_FRICTION)
 
     ours, baseline = replay(), replay()  # each replays the whole sequence in order (warm start)
     clock = time.perf_counter_ns
@@ -378,11 +379,11 @@ def wbc(ticks: int = 3000) -> dict:
     recording loop."""
     import pinocchio as pin
 
-    from safecoop.codegen import a1_model
-    from safecoop.models import a1 as a1_data
+    from safecoop.codegen import robot_model
+    from safecoop.models import robot as robot_models
 
     from .. import walk
-    from ..library import A1Terms, load_a1_library
+    from ..library import RobotTerms, load_robot_library
     from ..wbc import WholeBodyController
 
     if ticks < 2000:
@@ -395,7 +396,8 @@ def wbc(ticks: int = 3000) -> dict:
     from ..stacks.estimators import TruthEstimator
     from ..stacks.single import SingleRobotStack
 
-    backend = MujocoBackend.from_scene(mujoco_scene.SceneSpec(bases=((0.0, 0.0, a1_data.START_HEIGHT),)))
+    a1 = robot_models.load("a1")
+    backend = MujocoBackend.from_scene(mujoco_scene.SceneSpec(bases=((0.0, 0.0, a1.start_height),)))
     backend.set_state([standing_state()])
     rates = loop.Rates(loop.BASE_RATE_HZ, mpc_hz=loop.MPC_RATE_HZ, record_hz=loop.BASE_RATE_HZ)
     settle = 500
@@ -413,8 +415,8 @@ def wbc(ticks: int = 3000) -> dict:
     loop_wall = time.perf_counter() - wall
     real_time_factor = (settle + ticks) * backend.dt / loop_wall
 
-    library = load_a1_library()
-    ours, baseline = WholeBodyController(A1Terms(library)), WholeBodyController(A1Terms(library))
+    library = load_robot_library("a1")
+    ours, baseline = WholeBodyController(RobotTerms(library)), WholeBodyController(RobotTerms(library))
     clock = time.perf_counter_ns
     t_ours, t_base, diffs = [], [], []
     failures = {"ours": 0, "baseline": 0}
@@ -436,9 +438,9 @@ def wbc(ticks: int = 3000) -> dict:
                 diffs.append(float(np.abs(tau - result.tau).max()))
 
     # the dynamics terms D(q), H(q, v) alone, three ways, on the recorded states
-    dyn = A1Terms(library)
-    symbolic = {f.name(): f for f in a1_model.build_functions()}["a1_dynamics"]
-    model = pin.buildModelFromUrdf(str(a1_data.urdf_path()), pin.JointModelFreeFlyer())
+    dyn = RobotTerms(library)
+    symbolic = {f.name(): f for f in robot_model.build_functions(a1)}["a1_dynamics"]
+    model = pin.buildModelFromUrdf(str(a1.urdf), pin.JointModelFreeFlyer())
     data = model.createData()
     zero = np.zeros(18)
     states = [(q, v) for q, v, _, _ in backend_log[:2000]]
@@ -511,7 +513,7 @@ def _physics_only(scenario, ticks: int) -> dict:
     """The scene `cooperative.run` builds (both robots standing, rod, obstacles) stepped alone:
     constant zero torques, no read, no controller, every `MujocoBackend.step` (mj_step2 +
     mj_step1 = one mj_step) timed."""
-    from safecoop.models import a1
+    from safecoop.models import robot as robot_models
 
     from ..backends import mujoco_scene
     from ..backends.mujoco_backend import MujocoBackend, standing_state
@@ -519,7 +521,7 @@ def _physics_only(scenario, ticks: int) -> dict:
     s = scenario.starts
     starts = [(s[0], s[1]), (s[2], s[3])]
     backend = MujocoBackend.from_scene(mujoco_scene.SceneSpec(
-        bases=tuple((*p, a1.START_HEIGHT) for p in starts), rod_length=scenario.rod_length,
+        bases=tuple((*p, robot_models.load("a1").start_height) for p in starts), rod_length=scenario.rod_length,
         obstacles=tuple((*o.center, o.radius) for o in scenario.obstacles)))
     backend.set_state([standing_state(p) for p in starts])
     backend.write([np.zeros(12) for _ in starts])

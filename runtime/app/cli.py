@@ -7,12 +7,14 @@ controllers needs the compiled libraries, numpy, a QP solver and MuJoCo.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
 import sys
 from pathlib import Path
 
+from safecoop.models import robot as robot_models
 from safecoop.models import scenario as scenarios
 from safecoop.models.errors import InputError, SafecoopError
 
@@ -66,7 +68,21 @@ def _load_scenario(args) -> scenarios.Scenario:
         overrides.update(rod_rows="paper", deadlock_resolution=False)
     if getattr(args, "solver", None):
         overrides["solver"] = args.solver
-    return s.with_planner(**overrides) if overrides else s
+    s = s.with_planner(**overrides) if overrides else s
+    if getattr(args, "robots", None):
+        names = [name.strip() for name in args.robots.split(",")]
+        known = robot_models.available()
+        if len(names) != 2 or any(name not in known for name in names):
+            raise InputError("--robots", None, f"{args.robots!r} is not allowed: two of {', '.join(known)}, "
+                             "agent 1 first (e.g. a1,go2)")
+        s = dataclasses.replace(s, robots=tuple(names))
+    return s
+
+
+def _robot(name: str) -> str:
+    if name not in robot_models.available():
+        raise InputError("--robot", None, f"{name!r} is not allowed: one of {', '.join(robot_models.available())}")
+    return name
 
 
 # -- commands ------------------------------------------------------------------------------
@@ -75,8 +91,9 @@ def cmd_generate(args) -> int:
 
     if args.eta is not None and not 0 <= args.eta <= 64:
         raise InputError("--eta", None, f"{args.eta} is not allowed: an integer in 0..64")
-    options = emitter.GenerationOptions(eta=args.eta) if args.eta is not None \
-        else emitter.options_from_manifest()
+    current = emitter.options_from_manifest()
+    robots = tuple(current.robots) + tuple(_robot(name) for name in args.robot or ())
+    options = emitter.GenerationOptions(eta=current.eta if args.eta is None else args.eta, robots=robots)
     if args.check:
         stale = emitter.stale_files(options=options)
         if stale:
@@ -112,9 +129,9 @@ def cmd_plan(args) -> int:
     if layers not in (["planner"], ["planner", "mpc"], ["planner", "mpc", "wbc"]):
         raise InputError("--layers", None,
                          f"{args.layers!r} is not allowed: planner, planner,mpc or planner,mpc,wbc")
-    if (args.push or args.video) and "wbc" not in layers:
-        raise InputError("--push" if args.push else "--video", None,
-                         "needs the robots: use --layers planner,mpc,wbc")
+    for flag, given in (("--push", args.push), ("--video", args.video), ("--robots", args.robots)):
+        if given and "wbc" not in layers:
+            raise InputError(flag, None, "needs the robots: use --layers planner,mpc,wbc")
     pushes = _pushes(args)
     if args.video:
         from . import video
@@ -190,7 +207,7 @@ def cmd_walk(args) -> int:
     fps = 25.0
     log = walk.run(walk.Command(args.vx, args.vy, args.wz), args.duration, pushes=pushes,
                    progress=_progress_bar("walk"), record_every=int(1000 / fps) if args.video else 0,
-                   open_viewer=open_viewer, estimator=args.estimator)
+                   open_viewer=open_viewer, estimator=args.estimator, robot=_robot(args.robot))
     summary = walk.summary(log)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     walk.write_csv(out / "walk.csv", log)
@@ -284,6 +301,9 @@ def parser() -> argparse.ArgumentParser:
     g = sub.add_parser("generate", help="regenerate generated/ from the CasADi models, then build")
     g.add_argument("--check", action="store_true", help="exit 1 and name stale files instead of writing")
     g.add_argument("--eta", type=int, default=None, help="rod points with a coordination CBF (default: as in manifest, else 4)")
+    g.add_argument("--robot", action="append", metavar="NAME",
+                   help="also generate this robot's full-order library (a file of models/robots/; "
+                        "repeatable; the manifest keeps the list)")
     g.set_defaults(fn=cmd_generate)
 
     b = sub.add_parser("build", help="compile generated/ into .build/")
@@ -302,6 +322,9 @@ def parser() -> argparse.ArgumentParser:
                     help="planner (default); planner,mpc (MPC on the nonlinear SRB plant, mpc.csv); "
                          "planner,mpc,wbc (both A1s on the rod in MuJoCo, mujoco.csv, Fig. 10-12)")
     _robot_options(pl)
+    pl.add_argument("--robots", default=None, metavar="R1,R2",
+                    help="who carries the rod in MuJoCo, agent 1 first (default: the scenario's "
+                         f"agents' robot, else a1; known: {', '.join(robot_models.available())})")
     pl.add_argument("--open-loop-planner", action="store_true",
                     help="the planner integrates its own plan instead of reading the robots (MuJoCo runs)")
     pl.add_argument("--force", action="store_true", help="write into a non-empty foreign --out")
@@ -330,7 +353,8 @@ def parser() -> argparse.ArgumentParser:
     be.add_argument("--scenario", default="paper-4")
     be.set_defaults(fn=cmd_bench)
 
-    w = sub.add_parser("walk", help="one A1 in MuJoCo: MPC + whole-body QP following a velocity command")
+    w = sub.add_parser("walk", help="one robot in MuJoCo: MPC + whole-body QP following a velocity command")
+    w.add_argument("--robot", default="a1", help=f"one of {', '.join(robot_models.available())} (default a1)")
     w.add_argument("--vx", type=_finite, default=0.0, help="forward velocity, body frame [m/s]")
     w.add_argument("--vy", type=_finite, default=0.0, help="sideways velocity, body frame [m/s]")
     w.add_argument("--wz", type=_finite, default=0.0, help="yaw rate [rad/s]")

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from safecoop.models import a1
+from safecoop.models import robot as robot_models
 from safecoop.models import scenario as scenarios
 from safecoop.models.errors import SafecoopError
 
@@ -54,7 +54,7 @@ def write_mpc_csv(path: Path, run) -> None:
         cols += [run.com[:, i, :], run.com_ref[:, i, :], run.rotation_error[:, i:i + 1]]
         header += [f"{a}_{c}" for c in ("x", "y", "z")] + [f"{a}_{c}_ref" for c in ("x", "y", "z")]
         header += [f"{a}_rot_err"]
-    legs = a1.LEGS
+    legs = robot_models.LEGS
     cols += [run.f, run.lam[:, None], run.rod_length[:, None], run.contact, run.mpc_us[:, None]]
     header += [f"a{i + 1}_{leg}_f{c}" for i in range(2) for leg in legs for c in "xyz"]
     header += ["lambda", "rod_length"] + [f"a{i + 1}_{leg}_contact" for i in range(2) for leg in legs]
@@ -78,8 +78,8 @@ VIDEO_FPS = 25.0  # [frames/s]
 
 def plan_mujoco(s: scenarios.Scenario, out: Path, duration: float, progress=None, estimator: str = "kf",
                 pushes: tuple = (), open_loop: bool = False, video: bool = False, prefix: str = "") -> dict:
-    """Both A1s on the rod in MuJoCo under all three layers, one run: mujoco.csv, Fig. 10/11/12,
-    and with `video` pair.mp4 and snapshots.png; returns the summary's `mujoco` section."""
+    """Two robots (the scenario's; A1s by default) on the rod in MuJoCo under all three layers,
+    one run: mujoco.csv, Fig. 10/11/12, and with `video` pair.mp4 and snapshots.png; returns the summary's `mujoco` section."""
     from .. import cooperative
 
     every = int(round(1000 / VIDEO_FPS)) if video else 0

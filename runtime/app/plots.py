@@ -10,7 +10,7 @@ matplotlib.use("Agg")  # files only; never needs a display
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from safecoop.models import a1  # noqa: E402
+from safecoop.models import robot as robot_models  # noqa: E402
 
 from ..simulate import Run, rod_safe_band  # noqa: E402
 
@@ -118,7 +118,7 @@ def save_mpc(out: Path, run) -> list[str]:
 
     fig, axes = plt.subplots(2, 1, figsize=(10, 5), sharex=True)
     window = run.t <= min(run.t[-1], 2.0)
-    legs = a1.LEGS
+    legs = robot_models.LEGS
     for i, ax in enumerate(axes):
         for leg in range(4):
             ax.plot(run.t[window], run.f[window, 12 * i + 3 * leg + 2], lw=1, label=legs[leg])
@@ -161,7 +161,7 @@ def save_walk(out: Path, log) -> list[str]:
     _save(fig, out / "velocity.png", 120)
 
     fig, ax = plt.subplots(figsize=(10, 4))
-    names = [f"{leg}_{part}" for leg in a1.LEGS for part in ("hip", "thigh", "calf")]
+    names = [f"{leg}_{part}" for leg in robot_models.LEGS for part in ("hip", "thigh", "calf")]
     for j in range(12):
         ax.plot(t, a["tau"][:, j], lw=0.6, label=names[j])
     ax.axhline(33.5, color="k", ls="--", lw=0.8)
@@ -177,7 +177,7 @@ def save_walk(out: Path, log) -> list[str]:
     for leg in range(4):
         ax.fill_between(t[window], leg - 0.4, leg + 0.4, where=a["contact"][window, leg] > 0, step="post",
                         color="tab:blue")
-    ax.set_yticks(range(4), list(a1.LEGS))
+    ax.set_yticks(range(4), list(robot_models.LEGS))
     ax.set_xlabel("t [s] (first 2 s; filled: stance)")
     _save(fig, out / "contacts.png", 120)
     return ["velocity.png", "torques.png", "contacts.png"]

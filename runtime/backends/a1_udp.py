@@ -66,7 +66,7 @@ after the reset damping goes out until the controller writes a new one. `latched
 Commands. `write()` refuses, with a one-line `CommandError` (a SafecoopError and a ValueError),
 a wrong count, a wrong shape and any non-finite value: a NaN or inf has no nearest safe value and
 means the controller is broken. Nothing is stored, so the previous command goes out only until it
-is 5 ms old, then damping. Finite torques beyond ±33.5 N·m (`models.a1.TORQUE_LIMIT`) are
+is 5 ms old, then damping. Finite torques beyond ±33.5 N·m (the A1 URDF's effort limit, `models/robots/a1.toml`) are
 clamped, not refused: a controller saturating at the edge of its envelope is normal, the motor
 saturates there anyway, and refusing would drop to damping just when the robot carries the most
 load. Everything sent is encoded by `LowCmdCodec.encode_clamped`, so nothing non-finite or
@@ -89,7 +89,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from safecoop.models import a1
+from safecoop.models import robot as robot_models
 from safecoop.models.errors import SafecoopError
 
 from .a1_wire import LowCmdCodec, LowStateCodec, WireCrcError, WireLengthError
@@ -104,9 +104,10 @@ DEFAULT_ROBOT = ("192.168.123.10", 8007)
 
 # SDK motor slot k ↔ model joint index; model order FL, FR, RL, RR (hip, thigh, calf)
 _SDK_LEGS = ("FR", "FL", "RR", "RL")
-SDK_TO_MODEL = np.array([3 * a1.LEGS.index(leg) + j for leg in _SDK_LEGS for j in range(3)])
-_SDK_FOOT_TO_MODEL = np.array([a1.LEGS.index(leg) for leg in _SDK_LEGS])
-JOINT_NAMES = tuple(f"{leg}_{joint}" for leg in a1.LEGS for joint in ("hip", "thigh", "calf"))  # model order
+A1_TORQUE_LIMITS = robot_models.load("a1").torque_limit_array  # [N m], model order
+SDK_TO_MODEL = np.array([3 * robot_models.LEGS.index(leg) + j for leg in _SDK_LEGS for j in range(3)])
+_SDK_FOOT_TO_MODEL = np.array([robot_models.LEGS.index(leg) for leg in _SDK_LEGS])
+JOINT_NAMES = tuple(f"{leg}_{joint}" for leg in robot_models.LEGS for joint in ("hip", "thigh", "calf"))  # model order
 JOINT_LOWER = np.tile([-0.802, -1.05, -2.7], 4)  # [rad], a1_const.h (≈ the URDF's)
 JOINT_UPPER = np.tile([0.802, 4.19, -0.916], 4)
 VELOCITY_LIMIT = 21.0  # [rad/s], URDF
@@ -553,7 +554,7 @@ class A1UdpBackend(Backend):
         tau, problem = checked_torques(torques[0])
         if problem:
             raise CommandError(f"torques[0] {problem} (nothing sent)")
-        np.clip(tau, -a1.TORQUE_LIMIT, a1.TORQUE_LIMIT, out=tau)
+        np.clip(tau, -A1_TORQUE_LIMITS, A1_TORQUE_LIMITS, out=tau)
         with self._cond:
             if self.latched:
                 self.ignored_writes += 1

@@ -1,6 +1,6 @@
 """MuJoCo backend: the scene of `mujoco_scene`, stepped at 1 kHz, in the model's conventions.
 
-`read()` returns what an A1 measures (`base.Measurement`): encoders and the trunk IMU, with the
+`read()` returns what an A1-class robot measures (`base.Measurement`): encoders and the trunk IMU, with the
 noise of `SensorNoise` (white noise on every channel, a constant bias per gyro and accelerometer
 axis drawn once per run, a small orientation error of the IMU's own filter); the base position
 and linear velocity are not measured. `truth()` is the simulator's state, for logs only.
@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from safecoop.models import a1
+from safecoop.models import robot as robots
 
 from . import mujoco_scene
 from .base import Backend, Measurement, RobotState
@@ -41,7 +41,7 @@ class SensorNoise:
     def none(cls) -> "SensorNoise":
         return cls(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
-JOINT_ORDER = [f"{leg}_{part}_joint" for leg in a1.LEGS for part in ("hip", "thigh", "calf")]
+JOINT_ORDER = list(robots.JOINTS)
 
 
 def quat_wxyz_to_matrix(q: np.ndarray) -> np.ndarray:
@@ -63,9 +63,11 @@ class MujocoBackend(Backend):
         self._imu, self._touch, self._trunk = [], [], []
         rod_ends = [i for i in range(model.nsite) if model.site(i).name == "rod_end"]
         self._rod_end = rod_ends[0] if rod_ends else None
+        # the rod's mount on robot 1 (trunk frame): the connect equality's second anchor
+        self._rod_mount1 = np.array(model.eq_data[0][3:6]) if rod_ends else None
         for r in range(self.n_robots):
             self._imu.append(tuple(model.sensor(f"r{r}_imu_{k}").adr[0] for k in ("quat", "gyro", "acc")))
-            self._touch.append(np.array([model.sensor(f"r{r}_{leg}_touch").adr[0] for leg in a1.LEGS]))
+            self._touch.append(np.array([model.sensor(f"r{r}_{leg}_touch").adr[0] for leg in robots.LEGS]))
             self._trunk.append(model.body(f"r{r}_trunk").id)
             root = model.joint(f"r{r}_root")
             self._root_q.append(root.qposadr[0])
@@ -74,6 +76,7 @@ class MujocoBackend(Backend):
             self._joint_q.append(np.array([j.qposadr[0] for j in joints]))
             self._joint_v.append(np.array([j.dofadr[0] for j in joints]))
             self._ctrl.append(np.array([model.actuator(f"r{r}_{name[:-6]}").id for name in JOINT_ORDER]))
+        self._tau_max = [model.actuator_ctrlrange[ids, 1].copy() for ids in self._ctrl]  # the URDFs' limits
 
     @classmethod
     def from_scene(cls, scene: mujoco_scene.SceneSpec, noise: SensorNoise = SensorNoise()) -> "MujocoBackend":
@@ -144,7 +147,7 @@ class MujocoBackend(Backend):
         """Distance between the rod's free end and robot 1's mount [m] (0 for a rigid rod)."""
         if self._rod_end is None:
             raise ValueError("this scene has no rod")
-        return float(np.linalg.norm(self.data.site_xpos[self._rod_end] - self.trunk_point(1, mujoco_scene.ROD_MOUNT)))
+        return float(np.linalg.norm(self.data.site_xpos[self._rod_end] - self.trunk_point(1, self._rod_mount1)))
 
     def set_state(self, states: list[RobotState]) -> None:
         """Teleport (for initialization and tests), then recompute derived quantities."""
@@ -157,7 +160,7 @@ class MujocoBackend(Backend):
             tau = np.asarray(tau, dtype=float)
             if tau.shape != (12,) or not np.all(np.isfinite(tau)):
                 raise ValueError(f"robot {r}: torques must be 12 finite numbers, got {tau!r}")
-            self.data.ctrl[self._ctrl[r]] = np.clip(tau, -a1.TORQUE_LIMIT, a1.TORQUE_LIMIT)
+            self.data.ctrl[self._ctrl[r]] = np.clip(tau, -self._tau_max[r], self._tau_max[r])
 
     def step(self) -> None:
         # mj_step2 finishes this step (accelerations, integration), mj_step1 evaluates the new
@@ -172,9 +175,13 @@ class MujocoBackend(Backend):
         return float(self.data.time)
 
 
-def standing_state(base_xy=(0.0, 0.0), yaw: float = 0.0, height: float = a1.START_HEIGHT) -> RobotState:
-    """The standing pose of `models.a1` with the base at `height` [m] (feet just touching)."""
-    joints = np.tile([a1.STANDING_JOINTS["hip"], a1.STANDING_JOINTS["thigh"], a1.STANDING_JOINTS["calf"]], 4)
+def standing_state(base_xy=(0.0, 0.0), yaw: float = 0.0, height: float | None = None,
+                   robot: robots.Robot | None = None) -> RobotState:
+    """The robot's (default the A1's) standing pose with the base at `height` [m] (default its
+    start height: feet just touching)."""
+    robot = robot or robots.load("a1")
+    height = robot.start_height if height is None else height
+    joints = robot.standing_joint_array
     quat_xyzw = [0.0, 0.0, np.sin(yaw / 2), np.cos(yaw / 2)]
     return RobotState(np.concatenate([[*base_xy, height], quat_xyzw, joints]), np.zeros(18))
 

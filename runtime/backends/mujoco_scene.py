@@ -1,7 +1,9 @@
-"""MuJoCo worlds built with `mujoco.MjSpec` from the same A1 URDF the models use.
+"""MuJoCo worlds built with `mujoco.MjSpec` from the same URDFs the models use (A1, Go1, Go2, …).
 
-Per robot: a free joint on `base` (the URDF root, fixed to `trunk`), 12 torque motors with the
-URDF's ±33.5 N·m, joint damping / armature / friction loss (`models.a1`), sphere feet with
+Per robot (`models.robot`): its URDF without visuals and mesh collisions (`models.robot.clean_urdf`:
+the feet become spheres of the robot's foot radius), a free joint on the URDF's root link, the link
+the legs hang from named `trunk`, 12 torque motors with the URDF's effort limits, joint
+damping / armature / friction loss (the robot file's), sphere feet with
 rubber-like friction, a near-rigid ground contact (values below) and a touch sensor each (the
 A1's foot force sensors: the normal force [N] inside a site 20 % larger than the ball), and the trunk IMU (the
 URDF's imu_link sits at the trunk origin): a site `imu` with an orientation (framequat), a gyro
@@ -18,7 +20,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from safecoop.models import a1
+from safecoop.models import robot as robots
 
 TIMESTEP = 0.001  # [s]
 FOOT_FRICTION = (1.0, 0.02, 0.01)  # sliding, torsional, rolling
@@ -30,7 +32,6 @@ FOOT_FRICTION = (1.0, 0.02, 0.01)  # sliding, torsional, rolling
 # A 5 ms time constant keeps ≥ 5 physics steps per contact time constant.
 FOOT_SOLREF = (0.005, 1.0)  # time constant [s], damping ratio
 FOOT_SOLIMP = (0.95, 0.99, 0.001)  # impedance at zero and full width, width [m]
-ROD_MOUNT = a1.ROD_MOUNT
 ROD_RADIUS = 0.01  # [m]
 ROD_MASS = 0.2  # [kg]
 OBSTACLE_HEIGHT = 0.5  # [m]
@@ -39,34 +40,44 @@ ROD_SOLREF = (0.004, 1.0)  # connect equality: time constant [s], damping ratio
 
 @dataclass(frozen=True)
 class SceneSpec:
-    """Where robots start (base position [m], yaw [rad]), the rod, the obstacles (x, y, r)."""
+    """Where robots start (base position [m], yaw [rad]), which robots, the rod, the obstacles
+    (x, y, r)."""
 
     bases: tuple  # ((x, y, z), ...)
     yaws: tuple | None = None
     rod_length: float | None = None  # join robots 0 and 1
     obstacles: tuple = ()
+    robots: tuple | None = None  # names of models/robots/ per base (default: all "a1")
+    rod_mounts: tuple | None = None  # the rod's mount on robots 0 and 1, trunk frames [m]
+
+    def robot(self, i: int) -> robots.Robot:
+        return robots.load(self.robots[i] if self.robots else "a1")
+
+    def rod_mount(self, i: int) -> tuple:
+        return self.rod_mounts[i] if self.rod_mounts else self.robot(i).rod_mount
 
 
-def robot_spec() -> mujoco.MjSpec:
-    """One A1 from the URDF, with a free joint, motors and joint/foot properties."""
-    spec = mujoco.MjSpec.from_file(str(a1.urdf_path()))
+def robot_spec(robot: robots.Robot | None = None) -> mujoco.MjSpec:
+    """One robot (default the A1) from its URDF, with a free joint, motors and joint/foot
+    properties."""
+    robot = robot or robots.load("a1")
+    spec = mujoco.MjSpec.from_string(robots.clean_urdf(robot))
     spec.compiler.discardvisual = True
-    base = spec.body("base")
-    base.add_freejoint(name="root")
+    spec.body(robots.Urdf(robot.urdf).root).add_freejoint(name="root")
+    trunk = spec.body(robot.trunk)
+    trunk.name = "trunk"  # one name for every robot (the IMU and the rod live on it)
     for joint in spec.joints:
         if joint.name == "root":
             continue
-        joint.damping = [a1.JOINT_DAMPING, 0.0, 0.0]  # MuJoCo 4: polynomial damping coefficients
-        joint.armature = a1.JOINT_ARMATURE
-        joint.frictionloss = a1.JOINT_FRICTIONLOSS
-    for leg in a1.LEGS:  # actuators in the model's leg order FL, FR, RL, RR
-        for part in ("hip", "thigh", "calf"):
-            act = spec.add_actuator(name=f"{leg}_{part}", target=f"{leg}_{part}_joint",
-                                    trntype=mujoco.mjtTrn.mjTRN_JOINT)
-            act.ctrlrange = [-a1.TORQUE_LIMIT, a1.TORQUE_LIMIT]
-            act.ctrllimited = True
-            act.gainprm[0] = 1.0  # motor: torque = ctrl
-    imu = spec.body("trunk").add_site(name="imu", pos=[0, 0, 0])
+        joint.damping = [robot.joint_damping, 0.0, 0.0]  # MuJoCo 4: polynomial damping coefficients
+        joint.armature = robot.joint_armature
+        joint.frictionloss = robot.joint_frictionloss
+    for name, limit in zip(robots.JOINTS, robot.torque_limits):  # the model's joint order
+        act = spec.add_actuator(name=name[:-len("_joint")], target=name, trntype=mujoco.mjtTrn.mjTRN_JOINT)
+        act.ctrlrange = [-limit, limit]
+        act.ctrllimited = True
+        act.gainprm[0] = 1.0  # motor: torque = ctrl
+    imu = trunk.add_site(name="imu", pos=[0, 0, 0])
     spec.add_sensor(name="imu_quat", type=mujoco.mjtSensor.mjSENS_FRAMEQUAT,
                     objtype=mujoco.mjtObj.mjOBJ_SITE, objname=imu.name)
     spec.add_sensor(name="imu_gyro", type=mujoco.mjtSensor.mjSENS_GYRO,
@@ -78,7 +89,7 @@ def robot_spec() -> mujoco.MjSpec:
             geom.friction = FOOT_FRICTION
             geom.condim = 3
             geom.solref, geom.solimp[:3] = FOOT_SOLREF, FOOT_SOLIMP
-    for leg in a1.LEGS:
+    for leg in robots.LEGS:
         foot = spec.body(f"{leg}_foot")
         ball = next(g for g in foot.geoms if g.type == mujoco.mjtGeom.mjGEOM_SPHERE)
         site = foot.add_site(name=f"{leg}_touch", pos=list(ball.pos), size=[1.2 * ball.size[0], 0, 0])
@@ -98,7 +109,7 @@ def build(scene: SceneSpec) -> mujoco.MjModel:
     yaws = scene.yaws or (0.0,) * len(scene.bases)
     for i, (pos, yaw) in enumerate(zip(scene.bases, yaws)):
         frame = world.worldbody.add_frame(pos=list(pos), quat=[np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)])
-        world.attach(robot_spec(), frame=frame, prefix=f"r{i}_")
+        world.attach(robot_spec(scene.robot(i)), frame=frame, prefix=f"r{i}_")
     for k, (x, y, r) in enumerate(scene.obstacles):
         world.worldbody.add_geom(name=f"obstacle{k}", type=mujoco.mjtGeom.mjGEOM_CYLINDER,
                                  pos=[x, y, OBSTACLE_HEIGHT / 2], size=[r, OBSTACLE_HEIGHT / 2, 0],
@@ -109,21 +120,22 @@ def build(scene: SceneSpec) -> mujoco.MjModel:
 
 
 def _add_rod(world: mujoco.MjSpec, scene: SceneSpec) -> None:
-    p0 = np.array(scene.bases[0]) + ROD_MOUNT
-    p1 = np.array(scene.bases[1]) + ROD_MOUNT
+    mount0, mount1 = (np.array(scene.rod_mount(i)) for i in (0, 1))
+    p0 = np.array(scene.bases[0]) + mount0
+    p1 = np.array(scene.bases[1]) + mount1
     d = p1 - p0
     length = float(np.linalg.norm(d))
     if abs(length - scene.rod_length) > 1e-6:
         raise ValueError(f"robots 0 and 1 are {length:.6f} m apart at the mounts, rod is {scene.rod_length} m")
     trunk = world.body("r0_trunk")
-    rod = trunk.add_body(name="rod", pos=list(ROD_MOUNT))
+    rod = trunk.add_body(name="rod", pos=list(mount0))
     rod.add_joint(name="rod_ball", type=mujoco.mjtJoint.mjJNT_BALL, damping=0.0)
     rod.add_geom(name="rod_geom", type=mujoco.mjtGeom.mjGEOM_CAPSULE, fromto=[0, 0, 0, *d],
                  size=[ROD_RADIUS, 0, 0], mass=ROD_MASS, contype=0, conaffinity=0,
                  rgba=[0.1, 0.1, 0.1, 1])
     rod.add_site(name="rod_end", pos=list(d))
     eq = world.add_equality(type=mujoco.mjtEq.mjEQ_CONNECT, name1="rod", name2="r1_trunk",
-                            objtype=mujoco.mjtObj.mjOBJ_BODY, data=[*d, *ROD_MOUNT, *([0.0] * 6)])
+                            objtype=mujoco.mjtObj.mjOBJ_BODY, data=[*d, *mount1, *([0.0] * 6)])
     # MuJoCo's constraints are soft; the default (0.02 s time constant) lets the rod stretch by
     # ~1 cm under walking loads. A 4 ms time constant (≥ 2 physics steps) keeps it near rigid.
     eq.solref = ROD_SOLREF

@@ -24,13 +24,19 @@ class TruthEstimator:
         return self.backend.truth()[self.robot]
 
 
-def make(kind: str, backend, robot: int, dt: float, start_position):
-    """The estimator `kind` ("kf" or "truth") for `robot`, starting at `start_position` [m]."""
+def make(kind: str, backend, robot: int, dt: float, start_position, model: str = "a1"):
+    """The estimator `kind` ("kf" or "truth") for robot number `robot` (a `model`, e.g. "go1"),
+    starting at `start_position` [m]."""
     if kind == "truth":
         return TruthEstimator(backend, robot)
     if kind == "kf":
-        from ..estimation import LegKalmanFilter
-        from ..library import A1Terms, load_a1_library
+        from safecoop.models import robot as robots
 
-        return LegKalmanFilter(A1Terms(load_a1_library()), dt, np.asarray(start_position, dtype=float))
+        from ..estimation import LegKalmanFilter, stance_foot_height
+        from ..library import RobotTerms, load_robot_library
+
+        h_c = stance_foot_height(robots.load(model))
+        return LegKalmanFilter(RobotTerms(load_robot_library(model)), dt,
+                               np.asarray(start_position, dtype=float),
+                               stance_foot_height=h_c, rolling_radius=h_c)
     raise InputError("--estimator", None, f"{kind!r} is not allowed: one of {', '.join(ESTIMATORS)}")

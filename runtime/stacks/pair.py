@@ -1,8 +1,9 @@
-"""Both A1s on the rod: estimators → planner → pair MPC → two whole-body QPs.
+"""Two quadrupeds on the rod (two A1s, or any two robots of `models/robots/`): estimators →
+planner → pair MPC → two whole-body QPs.
 
 Rates (`loop.Rates`): estimators and WBCs every base tick (1 kHz), the planner at the scenario's
 rate, the interconnected-SRB MPC at 200 Hz. Each planner tick takes the estimated rod mounts
-m_i = p_i + R_i b (p_i the base, b `a1.ROD_MOUNT`), projects them on the
+m_i = p_i + R_i b_i (p_i the base, b_i the robot's `rod_mount`), projects them on the
 rod (`planner.project_on_rod`: why, in its docstring) and plans from there, so a push or a
 tracking error is seen by the CBFs — the paper's ISSf setting, in which the robots' tracking
 error is the planner's input disturbance. The robots track the plan leashed to the
@@ -38,12 +39,12 @@ import time
 
 import numpy as np
 
-from safecoop.models import a1
+from safecoop.models import robot as robot_models
 
 from .. import disturbance
 from ..estimation import LegKalmanFilter, fuse_rod_length
 from ..gait import Gait
-from ..library import A1Terms, load_a1_library, load_srb_library
+from ..library import RobotTerms, load_robot_library, load_srb_library
 from ..locomotion import Legs, com_acceleration, horizon_reference
 from ..mpc import MpcWeights, SrbMpc
 from ..planner import LEASH, LeashedReference, Planner, project_on_rod
@@ -56,21 +57,22 @@ POSITION_WEIGHTS = (3e5, 3e6, 3e6)  # Q_φCOM for the MuJoCo pair (paper: 10⁵�
 
 class PairStack:
     def __init__(self, planner: Planner, estimators: list, rates, gait: Gait = Gait(),
-                 open_loop: bool = False):
+                 open_loop: bool = False, robots: tuple = ("a1", "a1")):
         srb = load_srb_library()
-        com_in_base = np.array(srb.entry["robot"]["com_in_base"])
-        self._rod_mount = np.array(a1.ROD_MOUNT)  # trunk frame [m]
-        self.mount = self._rod_mount - com_in_base  # from the COM, trunk frame (the SRB model's)
-        self.params = SrbParams.from_library(srb, mount=tuple(self.mount))
+        self.robots = [robot_models.load(name) for name in robots]
+        full_order = [load_robot_library(name) for name in robots]
+        com_in_base = np.array([lib.entry["robot"]["com_in_base"] for lib in full_order])
+        self._rod_mount = np.array(robot_models.rod_mounts(self.robots))  # per robot, trunk frame [m]
+        self.mount = self._rod_mount - com_in_base  # from each COM, trunk frame (the SRB model's)
+        self.params = [SrbParams.from_library(lib, mount=tuple(b)) for lib, b in zip(full_order, self.mount)]
         self.planner, self.estimators = planner, estimators
         self.every_planner, self.every_mpc = rates.every("planner"), rates.every("mpc")
         self.planner_period = rates.period("planner")
         self.mpc = SrbMpc(srb, self.params, 2, dt=rates.period("mpc"),
                           weights=MpcWeights(position=POSITION_WEIGHTS, multiplier=ROD_MULTIPLIER_WEIGHT))
-        a1_library = load_a1_library()
-        self.terms = [A1Terms(a1_library) for _ in range(2)]
-        self.wbc = [WholeBodyController(t) for t in self.terms]
-        self.legs = [Legs(gait, self.params.nominal_feet) for _ in range(2)]
+        self.terms = [RobotTerms(lib) for lib in full_order]
+        self.wbc = [WholeBodyController(t, robot=r) for t, r in zip(self.terms, self.robots)]
+        self.legs = [Legs(gait, p.nominal_feet, r.foot_radius) for p, r in zip(self.params, self.robots)]
         self._applied = [np.zeros(12), np.zeros(12)]  # last tick's ground forces per robot [N]
         self.gait = gait
         self.open_loop = open_loop
@@ -80,9 +82,9 @@ class PairStack:
         self.phi = self.reference.phi  # what the robots track
         self.measured_phi = planner.scenario.starts.astype(float).copy()  # the planner's input
         self.u = np.zeros(4)  # its safe velocity [m/s]
-        self.com_height = a1.NOMINAL_HEIGHT + com_in_base[2]
-        self.observers = [disturbance.ExternalForceObserver(self.params.mass, rates.dt, self.com_height,
-                                                            self.params.gravity) for _ in range(2)]
+        self.com_height = np.array([r.nominal_height for r in self.robots]) + com_in_base[:, 2]
+        self.observers = [disturbance.ExternalForceObserver(p.mass, rates.dt, h, p.gravity)
+                          for p, h in zip(self.params, self.com_height)]
         self._x_des = np.zeros((self.mpc.N, 24))
         self._f_des = np.zeros(24)
         self._lam = 0.0
@@ -119,7 +121,7 @@ class PairStack:
         com = [Ti.c.copy() for Ti in T]
         com_vel = [Ti.J_c @ s.v for Ti, s in zip(T, self.states)]
         for i in range(2):  # from the base (exact), not the COM (it moves with the legs)
-            self.mounts[i] = self.states[i].q[0:3] + T[i].R @ self._rod_mount
+            self.mounts[i] = self.states[i].q[0:3] + T[i].R @ self._rod_mount[i]
         if k % self.every_planner == 0:
             self._plan(k)
         u = self.u
@@ -152,9 +154,9 @@ class PairStack:
             f_i = self._f_des[12 * i:12 * i + 12]
             pos, vel, acc = self.legs[i].swing_targets(t)
             targets = WbcTargets(c=ref[i], c_dot=v_des[i],
-                                 c_ddot=com_acceleration(f_i, self.params.mass, self.params.gravity, rod[i]),
+                                 c_ddot=com_acceleration(f_i, self.params[i].mass, self.params[i].gravity, rod[i]),
                                  R=self._identity, omega=self._zero, feet=pos, feet_dot=vel, feet_ddot=acc,
-                                 forces=f_i, external_force=rod[i], external_point=self._rod_mount)
+                                 forces=f_i, external_force=rod[i], external_point=self._rod_mount[i])
             result = self.wbc[i].solve(self.states[i].q, self.states[i].v, contacts_now[i], targets,
                                        evaluated=True)
             self.wbc_status[i] = result.status

@@ -1,4 +1,4 @@
-"""One A1 following a velocity command: estimator → single-agent MPC → whole-body QP.
+"""One quadruped (the A1, Go1, Go2, …) following a velocity command: estimator → single-agent MPC → whole-body QP.
 
 The planner is bypassed: a body-frame command (v_x, v_y, ω_z) is integrated into the
 reference at the base rate, p_ref ← p_ref + Δt R_z(ψ_ref)(v_x, v_y), ψ_ref ← ψ_ref + Δt ω_z, at
@@ -15,11 +15,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from safecoop.models import a1
+from safecoop.models import robot as robots
 
 from .. import disturbance
 from ..gait import Gait
-from ..library import A1Terms, load_a1_library, load_srb_library
+from ..library import RobotTerms, load_robot_library, load_srb_library
 from ..locomotion import Legs, com_acceleration, horizon_reference
 from ..mpc import SrbMpc
 from ..srb import SrbParams, rot_z
@@ -34,18 +34,20 @@ class Command:
 
 
 class SingleRobotStack:
-    def __init__(self, estimator, rates, gait: Gait = Gait(), command=lambda t: Command()):
-        srb = load_srb_library()
-        self.params = SrbParams.from_library(srb)
+    def __init__(self, estimator, rates, gait: Gait = Gait(), command=lambda t: Command(),
+                 robot: str = "a1"):
+        srb, full_order = load_srb_library(), load_robot_library(robot)
+        self.robot = robots.load(robot)
+        self.params = SrbParams.from_library(full_order, mount=self.robot.rod_mount)
         self.every_mpc = rates.every("mpc")
         self.mpc = SrbMpc(srb, self.params, 1, dt=rates.period("mpc"))
-        self.terms = A1Terms(load_a1_library())
-        self.wbc = WholeBodyController(self.terms)
-        self.legs = Legs(gait, self.params.nominal_feet)
+        self.terms = RobotTerms(full_order)
+        self.wbc = WholeBodyController(self.terms, robot=self.robot)
+        self.legs = Legs(gait, self.params.nominal_feet, self.robot.foot_radius)
         self.gait, self.dt = gait, rates.dt
         self.estimator = estimator
         self.command = command  # t → Command
-        self.com_height = a1.NOMINAL_HEIGHT + srb.entry["robot"]["com_in_base"][2]
+        self.com_height = self.robot.nominal_height + full_order.entry["robot"]["com_in_base"][2]
         self.observer = disturbance.ExternalForceObserver(self.params.mass, rates.dt, self.com_height,
                                                           self.params.gravity)
         self._ref = None

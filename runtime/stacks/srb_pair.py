@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 
-from safecoop.models import a1
+from safecoop.models import robot as robot_models
 
 from ..gait import FootPlan, Gait
 from ..locomotion import horizon_reference
@@ -34,7 +34,7 @@ class SrbPairStack:
         self.record = record  # receives each MPC tick's inputs (benchmarks)
         self.rod_length = planner.scenario.rod_length
         self.mount_xy = np.asarray(mpc.params.mount)[:2]
-        self.z0 = a1.NOMINAL_HEIGHT
+        self.z0 = robot_models.load("a1").nominal_height  # the SRB pair is two A1s
         self.reference = LeashedReference(planner.scenario.starts, self.rod_length, LEASH)
         self.phi = self.reference.phi
         self.u = np.zeros(4)

@@ -1,4 +1,5 @@
-"""Full-order A1 terms in CasADi, built from Pinocchio's parsed model (paper Sec. IV).
+"""Full-order terms of a quadruped (the A1, Go1, Go2, …) in CasADi, built from Pinocchio's
+parsed model of its URDF (paper Sec. IV).
 
 `pin`'s PyPI wheel has no `pinocchio.casadi`, so the recursions are written here in
 Pinocchio's conventions, from the joint placements, joint types and link inertias Pinocchio
@@ -28,7 +29,7 @@ import casadi as ca
 import numpy as np
 import pinocchio as pin
 
-from safecoop.models import a1
+from safecoop.models import robot as robots
 
 NQ, NV = 19, 18
 
@@ -61,14 +62,25 @@ def _act_force(R, p, f, n):
     return Rf, R @ n + ca.cross(p, Rf)
 
 
-class A1Symbolic:
+def pinocchio_model(robot: robots.Robot) -> pin.Model:
+    """The robot's URDF with a free flyer, as Pinocchio parses it (joint order checked)."""
+    model = pin.buildModelFromXML(robots.clean_urdf(robot), pin.JointModelFreeFlyer())
+    if (model.nq, model.nv) != (NQ, NV):
+        raise ValueError(f"{robot.name}: expected a quadruped with a free flyer (nq 19, nv 18), "
+                         f"got {model.nq}, {model.nv}")
+    order = [model.names[i] for i in range(2, model.njoints)]
+    if order != list(robots.JOINTS):
+        raise ValueError(f"{robot.name}: joints {order} are not in the order {list(robots.JOINTS)}")
+    return model
+
+
+class QuadrupedSymbolic:
     """The recursions over Pinocchio's model, evaluated on CasADi symbols."""
 
-    def __init__(self, model: pin.Model | None = None):
-        self.model = model or pin.buildModelFromUrdf(str(a1.urdf_path()), pin.JointModelFreeFlyer())
+    def __init__(self, robot: robots.Robot, model: pin.Model | None = None):
+        self.robot = robot
+        self.model = model or pinocchio_model(robot)
         m = self.model
-        if (m.nq, m.nv) != (NQ, NV):
-            raise ValueError(f"expected the A1 with a free flyer (nq 19, nv 18), got {m.nq}, {m.nv}")
         self.joints = []
         for i in range(1, m.njoints):
             kind = m.joints[i].shortname()
@@ -84,7 +96,7 @@ class A1Symbolic:
                 "I_com": np.array(inertia.inertia),
             })
         self.feet = []
-        for leg in a1.LEGS:
+        for leg in robots.LEGS:
             frame = m.frames[m.getFrameId(f"{leg}_foot")]
             self.feet.append({"joint": frame.parentJoint, "R": np.array(frame.placement.rotation),
                               "p": np.array(frame.placement.translation)})
@@ -179,8 +191,10 @@ class A1Symbolic:
         return feet, (com_p / M, com_v / M, com_a / M), pose[1][0]
 
 
-def build_functions(symbolic: A1Symbolic | None = None) -> list[ca.Function]:
-    s = symbolic or A1Symbolic()
+def build_functions(robot: robots.Robot, symbolic: QuadrupedSymbolic | None = None) -> list[ca.Function]:
+    """`<name>_dynamics`, `<name>_feet`, `<name>_com`, `<name>_rnea` of the robot `name`."""
+    s = symbolic or QuadrupedSymbolic(robot)
+    n = robot.name
     q, v, a = ca.SX.sym("q", NQ), ca.SX.sym("v", NV), ca.SX.sym("a", NV)
     tau = s.rnea(q, v, a)
     D = ca.densify(ca.jacobian(tau, a))
@@ -191,11 +205,11 @@ def build_functions(symbolic: A1Symbolic | None = None) -> list[ca.Function]:
     drift_feet = ca.vertcat(*[f[2] for f in feet])
     dense = ca.densify
     return [
-        ca.Function("a1_dynamics", [q, v], [D, dense(H)], ["q", "v"], ["D", "H"]),
-        ca.Function("a1_feet", [q, v], [dense(p_feet), dense(ca.jacobian(v_feet, v)), dense(drift_feet)],
+        ca.Function(f"{n}_dynamics", [q, v], [D, dense(H)], ["q", "v"], ["D", "H"]),
+        ca.Function(f"{n}_feet", [q, v], [dense(p_feet), dense(ca.jacobian(v_feet, v)), dense(drift_feet)],
                     ["q", "v"], ["p", "J", "Jdot_v"]),
-        ca.Function("a1_com", [q, v], [dense(c), dense(ca.jacobian(c_dot, v)), dense(c_drift),
+        ca.Function(f"{n}_com", [q, v], [dense(c), dense(ca.jacobian(c_dot, v)), dense(c_drift),
                                        dense(ca.reshape(R, 9, 1))],
                     ["q", "v"], ["c", "J", "Jdot_v", "R_base"]),
-        ca.Function("a1_rnea", [q, v, a], [dense(tau)], ["q", "v", "a"], ["tau"]),
+        ca.Function(f"{n}_rnea", [q, v, a], [dense(tau)], ["q", "v", "a"], ["tau"]),
     ]
