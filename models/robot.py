@@ -87,7 +87,7 @@ def available() -> list[str]:
     return sorted(p.stem for p in ROBOT_DIR.glob("*.toml"))
 
 
-def _package_file(relative: str) -> Path:
+def _package_file(relative: str) -> Path | None:
     try:
         dist = importlib.metadata.distribution("example-robot-data")
     except importlib.metadata.PackageNotFoundError:
@@ -97,7 +97,7 @@ def _package_file(relative: str) -> Path:
             path = Path(dist.locate_file(file))
             if path.exists():
                 return path
-    raise SafecoopError(f"example-robot-data {dist.version} has no {relative}")
+    return None
 
 
 def _origin(element) -> np.ndarray:
@@ -199,7 +199,14 @@ def load(name: str = "a1") -> Robot:
     """The robot `name` (a file of `models/robots/`)."""
     path = ROBOT_DIR / f"{name}.toml"
     if not path.exists():
-        raise InputError("--robot", None, f"unknown robot {name!r}; available: {', '.join(available())}")
+        raise InputError("--robot", None, f"{name!r} is not allowed: one of {', '.join(available())}")
+    return from_file(path)
+
+
+def from_file(path: Path) -> Robot:
+    """A robot file (`models/robots/<name>.toml` layout, module docstring); its name is the stem."""
+    path = Path(path)
+    name = path.stem
     source = str(path)
     try:
         data = tomllib.loads(path.read_text())
@@ -213,6 +220,9 @@ def load(name: str = "a1") -> Robot:
     urdf_path = Path(data["urdf"]).expanduser()
     if not urdf_path.is_absolute():
         urdf_path = (path.parent / urdf_path) if (path.parent / urdf_path).exists() else _package_file(data["urdf"])
+    if urdf_path is None or not urdf_path.is_file():
+        raise InputError(source, "urdf", f"{data['urdf']!r}: no such file (absolute, beside the robot "
+                         "file, or inside example-robot-data)")
     urdf = Urdf(urdf_path)
 
     standing = dict(DEFAULT_STANDING)

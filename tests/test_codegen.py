@@ -176,3 +176,16 @@ def test_build_is_strict_about_warnings(tmp_path):
     glue.write_text(glue.read_text() + "\nstatic int unused_helper(int a) { return a; }\n")
     with pytest.raises(build.BuildError, match="unused"):
         build.build(gen, tmp_path / "build")
+
+
+def test_generation_options_choose_the_robot_libraries():
+    only_a1 = emitter.GenerationOptions(robots=("a1",))
+    assert [lib.name for lib in emitter.libraries(only_a1)] == ["safecoop_planner", "safecoop_srb", "safecoop_a1"]
+    assert emitter.GenerationOptions(robots=("go2", "a1", "go2")).robots == ("a1", "go2")
+    with pytest.raises(Exception, match="'spot' is not allowed"):
+        emitter.GenerationOptions(robots=("spot",))
+    manifest = json.loads((GENERATED_DIR / "manifest.json").read_text())
+    assert manifest["options"]["robots"] == ["a1", "go1", "go2"]
+    go2 = manifest["libraries"]["safecoop_go2"]
+    assert go2["robot"]["mass"] == pytest.approx(16.085, abs=1e-6)
+    assert [f["name"] for f in go2["functions"]] == ["go2_dynamics", "go2_feet", "go2_com", "go2_rnea"]

@@ -166,3 +166,21 @@ def test_cli_plan_with_all_layers_is_one_mujoco_run_with_truth_logs(tmp_path):
     assert not (out / "trajectory.csv").exists()  # no separate planner-only simulation
     for png in ("fig10_trajectories.png", "fig11_velocities.png", "fig12_cbf.png"):
         assert (out / png).stat().st_size > 10_000
+
+
+def test_cli_robot_choices_are_checked(tmp_path):
+    for args, message in [
+        (("plan", "paper-2", "--robots", "a1", "--layers", "planner,mpc,wbc"), "--robots: 'a1' is not allowed: two of a1, go1, go2"),
+        (("plan", "paper-2", "--robots", "a1,spot", "--layers", "planner,mpc,wbc"), "two of a1, go1, go2"),
+        (("plan", "paper-2", "--robots", "a1,go2"), "--robots: needs the robots: use --layers planner,mpc,wbc"),
+        (("generate", "--check", "--robot", "spot"), "--robot: 'spot' is not allowed: one of a1, go1, go2"),
+    ]:
+        r = run_cli(*args, "--out", tmp_path / "o") if args[0] == "plan" else run_cli(*args)
+        assert r.returncode == 2 and message in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_cli_plan_carries_the_rod_with_the_robots_named(tmp_path):
+    r = run_cli("plan", "paper-2", "--layers", "planner,mpc,wbc", "--robots", "go1,a1", "--duration", "0.5",
+                "--out", tmp_path / "p")
+    assert r.returncode == 0, r.stderr
+    assert json.loads((tmp_path / "p" / "summary.json").read_text())["mujoco"]["robots"] == ["go1", "a1"]

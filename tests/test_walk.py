@@ -100,3 +100,25 @@ def test_walk_command_writes_its_outputs(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "safecoop.runtime.app.cli", "walk", "--vx", "3", "--out",
                           str(tmp_path / "x")], capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "--vx" in bad.stderr and "Traceback" not in bad.stderr
+
+
+@pytest.mark.parametrize("robot", ["go1", "go2"])
+def test_other_robots_walk_on_estimated_state(robot):
+    """Go1 and Go2 from their URDFs, on the Kalman filter, with the A1's gains: 0.3 m/s for 5 s,
+    each joint within its own URDF limit (Go1/Go2: 23.7 N m hip and thigh)."""
+    log = walk.run(walk.Command(vx=0.3), 5.0, robot=robot)
+    s = walk.summary(log)
+    print(robot, s["velocity_rms_error_m_per_s"], s["base_height_m"], s["torque_limit_fraction_max"])
+    assert s["robot"] == robot and not s["fell"] and s["wbc_success_rate"] >= 0.999 and s["mpc_failures"] == 0
+    assert s["torque_limit_fraction_max"] <= 1 + 1e-9
+    assert s["velocity_rms_error_m_per_s"]["vx"] <= 0.05 and s["velocity_rms_error_m_per_s"]["vy"] <= 0.05
+    nominal = robot_models.load(robot).nominal_height
+    assert abs(s["base_height_m"]["mean"] - nominal) < 0.02
+    assert log.arrays()["base"][-1, 0] - log.arrays()["base"][0, 0] == pytest.approx(1.5, rel=0.15)
+
+
+def test_walk_rejects_an_unknown_robot(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "safecoop.runtime.app.cli", "walk", "--robot", "spot", "--out",
+                        str(tmp_path / "w")], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and r.stderr.strip() == (
+        "safecoop: error: --robot: 'spot' is not allowed: one of a1, go1, go2")
