@@ -52,7 +52,7 @@ class PlannerConfig:
     # zero-order hold; "paper": the continuous-time rows of the paper, which drift under Euler.
     rod_rows: str = "sampled-data"
     tangential_speed_max: float = 0.5  # |tᵀ(u₁−u₂)| bound of the sampled-data rows [m/s]
-    solver: str = "daqp"  # "daqp" / "piqp" (direct) or any qpsolvers backend name
+    solver: str = "generated"  # the C tick; "daqp" / "piqp" (direct) or any qpsolvers backend name
     deadlock_resolution: bool = True  # detect stalls, follow an SE(2) waypoint path out
     deadlock_window_s: float = 4.0  # stall detector window [s]
     deadlock_progress: float = 0.2  # stalled if moved < this fraction of the nominal [-]

@@ -58,6 +58,16 @@ class PlannerLibrary(GeneratedLibrary):
         return self.layouts["gains"]
 
 
+class TickIO(ctypes.Structure):
+    """`safecoop_planner_tick_io` of safecoop_planner.h (field order and types as there)."""
+
+    _p = ctypes.c_void_p
+    _fields_ = [("phi", _p), ("goal", _p), ("gain", ctypes.c_double), ("kd", _p), ("obstacles", _p),
+                ("n_obstacles", ctypes.c_int), ("gains", _p), ("sampled_data", ctypes.c_int),
+                ("weight", ctypes.c_double), ("tolerance", ctypes.c_double), ("G", _p), ("b", _p),
+                ("h", _p), ("u", _p), ("lambda_", _p), ("iterations", ctypes.c_int)]
+
+
 def _declare_planner(lib: ctypes.CDLL) -> None:
     lib.safecoop_planner_n_rows.restype = ctypes.c_int
     lib.safecoop_planner_n_rows.argtypes = [ctypes.c_int, ctypes.c_int]
@@ -66,6 +76,10 @@ def _declare_planner(lib: ctypes.CDLL) -> None:
     lib.safecoop_planner_rows.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int,
                                           ctypes.c_void_p, ctypes.c_int, ctypes.c_void_p,
                                           ctypes.c_void_p, ctypes.c_void_p]
+
+
+    lib.safecoop_planner_tick.restype = ctypes.c_int
+    lib.safecoop_planner_tick.argtypes = [ctypes.POINTER(TickIO)]
 
 
 def _declare_srb(lib: ctypes.CDLL) -> None:
@@ -169,6 +183,45 @@ class RowsCall:
         m = self.library.n_rows(count, self.sampled_data)
         G = self.G.reshape(-1, order="F")[:4 * m].reshape((m, 4), order="F")
         return G, self.b[:m]
+
+
+class PlannerTick:
+    """One preallocated call of `safecoop_planner_tick` (rows, nominal, QP and its acceptance in
+    C) on a `RowsCall`'s buffers: afterwards `rows.G`, `rows.b`, `rows.h` hold the rows as
+    `RowsCall.__call__` leaves them, `u` the velocity, `kd` the nominal, `multipliers` one
+    per row (of w‖u − k_d‖²)."""
+
+    STATUS = ("solved", "infeasible", "max_iter", "inaccurate", "rows failed")
+
+    def __init__(self, rows: RowsCall, goal: np.ndarray, gain: float, weight: float, tolerance: float):
+        self.rows = rows
+        self.goal = np.array(goal, dtype=float)
+        self.kd, self.u = np.zeros(4), np.zeros(4)
+        self.multipliers = np.zeros(rows.m)
+        self.io = TickIO(rows.phi.ctypes.data, self.goal.ctypes.data, gain, self.kd.ctypes.data,
+                         rows.obstacles.ctypes.data, rows.n_obstacles, rows.gains.ctypes.data,
+                         rows.sampled_data, weight, tolerance, rows.G.ctypes.data, rows.b.ctypes.data,
+                         rows.h.ctypes.data, self.u.ctypes.data, self.multipliers.ctypes.data, 0)
+        self._io = ctypes.byref(self.io)
+        self._goal = self.io.goal
+        self._fn = rows.library.lib.safecoop_planner_tick
+
+    @property
+    def iterations(self) -> int:
+        return self.io.iterations
+
+    def __call__(self, phi: np.ndarray, count: int | None = None, nominal: np.ndarray | None = None) -> str:
+        """Solve at `phi` with the first `count` obstacles of `rows.obstacles` (default all);
+        the nominal k_d = gain·(goal − φ) unless `nominal` is given. Returns the status."""
+        self.rows.phi[:] = phi
+        io = self.io
+        io.n_obstacles = self.rows.n_obstacles if count is None else count
+        if nominal is None:
+            io.goal = self._goal
+        else:
+            self.kd[:] = nominal
+            io.goal = None
+        return self.STATUS[self._fn(self._io)]
 
 
 class FunctionCall:

@@ -7,10 +7,14 @@ At configuration φ = (x1, y1, x2, y2) [m] each tick solves
 
 i.e. ½ uᵀ(2P_s)u − (2P_s k_d)ᵀu, where the rows G u ≤ b are ∇h(φ)ᵀu ≥ −α h(φ) for every
 agent and coordination CBF of every obstacle and for the holonomic pair (see
-`safecoop.codegen.planner_model` for the CBFs and the sampled-data rod rows). G, b and the
-CBF values come from the generated C library in one call; the QP is DAQP (dual active set,
-called directly), PIQP (set up once, updated in place), or any qpsolvers backend by name.
-With DAQP and at least `culling.MIN_OBSTACLES` obstacles, only obstacles that can matter this
+`safecoop.codegen.planner_model` for the CBFs and the sampled-data rod rows). By default
+(`solver = "generated"`) the whole tick is one call into the generated C library
+(`safecoop_planner_tick`): the rows, the nominal, the QP — with P_s a multiple of the
+identity, the projection of k_d onto the polyhedron, by a dual active set on the ≤ 4 active
+rows — and its acceptance at a KKT point. The reference paths stay selectable: the rows in C
+and the QP by DAQP (dual active set, called directly), PIQP (set up once, updated in place),
+or any qpsolvers backend by name.
+With the generated tick or DAQP and at least `culling.MIN_OBSTACLES` obstacles, only obstacles that can matter this
 tick become rows (`runtime/culling.py`: the bound, and the check that the dropped rows hold at
 the solution, else every obstacle again): the same velocity, at a cost set by the nearby ones.
 
@@ -41,8 +45,8 @@ from safecoop.models.world import GOAL_TOLERANCE
 
 from . import culling, rod_path
 from .deadlock import StallDetector
-from .library import PlannerLibrary, RowsCall, load_planner_library
-from .qp import MinimumViolation, SolverError, make_solver
+from .library import PlannerLibrary, PlannerTick, RowsCall, load_planner_library
+from .qp import PRIMAL_TOLERANCE, MinimumViolation, SolverError, make_solver
 
 
 
@@ -141,18 +145,23 @@ class Planner:
                              np.array([gains[k] for k in self.library.gains_layout()]),
                              self.sampled_data)
         self._two_ps = 2.0 * cfg.weight
-        try:
-            self.solver = make_solver(cfg.solver, self._two_ps * np.eye(4), self.rows.m)
-        except SolverError as exc:
-            raise InputError(scenario.source, "planner.solver", str(exc)) from None
+        self.goal = scenario.goals.copy()
+        self.tick = self.solver = None
+        if cfg.solver == "generated":
+            self.tick = PlannerTick(self.rows, self.goal, cfg.gain, cfg.weight, PRIMAL_TOLERANCE)
+        else:
+            try:
+                self.solver = make_solver(cfg.solver, self._two_ps * np.eye(4), self.rows.m)
+            except SolverError as exc:
+                raise InputError(scenario.source, "planner.solver", str(exc)) from None
         self._relaxation = MinimumViolation(self._two_ps * np.eye(4), self.rows.m)
         self._obstacles = scenario.obstacle_array().reshape(-1, 3)
         self._culling = (culling.ObstacleCulling(self._obstacles, min(cfg.alpha_agent, cfg.alpha_co))
-                         if cull and cfg.solver == "daqp" and len(self._obstacles) >= culling.MIN_OBSTACLES
+                         if cull and cfg.solver in ("generated", "daqp")
+                         and len(self._obstacles) >= culling.MIN_OBSTACLES
                          else None)
         self._phi = np.zeros(4)  # the last step's φ (for `h`)
         self._rows_hold_all = True  # rows.obstacles is every obstacle in order, rows.h complete
-        self.goal = scenario.goals.copy()
         self.stats = PlannerStats()
         self.u = np.zeros(4)
         self.status = "solved"  # how the last tick's velocity came about: solved, relaxed or zero
@@ -180,6 +189,8 @@ class Planner:
     # -- one tick --------------------------------------------------------------------------
     def step(self, phi: np.ndarray) -> np.ndarray:
         """Safe velocity φ̇_s [m/s] at φ; the minimum-violation velocity (counted) if the QP fails."""
+        if self.tick is not None:
+            return self._step_generated(phi)
         kd = self.nominal(phi)
         np.multiply(kd, -self._two_ps, out=self._q)
         self._phi[:] = phi
@@ -198,13 +209,46 @@ class Planner:
         if sol is None:
             self._evaluate_every_obstacle(phi)
             sol = self.solver.solve(self._q, self.rows.G, self.rows.b)
+        self._finish(phi, kd, sol.x if sol.ok else None, sol.status)
+        return self.u
+
+    def _step_generated(self, phi: np.ndarray) -> np.ndarray:
+        """`step` as one C call: the nominal (unless a waypoint path leads), rows, QP, acceptance."""
+        tick = self.tick
+        nominal = None if self._path is None else self._path.nominal(phi)
+        self._phi[:] = phi
+        status = None
+        if self._culling is not None:
+            changed, speed = self._culling.update(phi, self.u)
+            kept = self._culling.kept
+            if changed or self._rows_hold_all:
+                self.rows.obstacles[:len(kept)] = self._obstacles[kept]
+            self._rows_hold_all = False
+            status = tick(phi, len(kept), nominal)
+            u = tick.u
+            if not (status == "solved" and np.sqrt(u @ u) < speed):  # a dropped row might bind
+                self.stats.culling_retries += 1
+                status = None
+        if status is None:
+            if not self._rows_hold_all:
+                self.rows.obstacles[:] = self._obstacles
+                self._rows_hold_all = True
+            status = tick(phi, None, nominal)
+        kd = tick.kd
+        if status != "solved":
+            np.multiply(kd, -self._two_ps, out=self._q)  # the relaxation's linear term
+        self._finish(phi, kd, tick.u if status == "solved" else None, status)
+        return self.u
+
+    def _finish(self, phi: np.ndarray, kd: np.ndarray, u: np.ndarray | None, status: str) -> None:
+        """Use an accepted velocity, or answer a failed QP with the relaxation (then zero)."""
         self.stats.ticks += 1
         self.status = "solved"
-        if sol.ok:
-            self.u[:] = sol.x
+        if u is not None:
+            self.u[:] = u
         else:
             self.stats.qp_failures += 1
-            self.stats.failure_statuses[sol.status] = self.stats.failure_statuses.get(sol.status, 0) + 1
+            self.stats.failure_statuses[status] = self.stats.failure_statuses.get(status, 0) + 1
             relaxed, violation = self._relaxation.solve(self._q, self.rows.G, self.rows.b)
             if relaxed.ok:
                 self.u[:] = relaxed.x
@@ -217,7 +261,6 @@ class Planner:
                 self.stats.zero_velocity += 1
         if self._detector is not None:
             self._watch_deadlock(phi, kd)
-        return self.u
 
     @property
     def h(self) -> np.ndarray:

@@ -15,11 +15,12 @@ import time
 import numpy as np
 import pytest
 
-from safecoop.models import a1
 from safecoop.models.errors import SafecoopError
 from safecoop.runtime.backends import a1_udp as u
 from safecoop.runtime.backends import a1_wire as wire
 from safecoop.runtime.backends.base import Measurement, RobotState
+
+A1_TORQUE_LIMIT = 33.5  # [N m], the A1 URDF's effort limit
 
 BOUND = u.LATCH_BOUND  # 20 ms from a fault's onset to the latch
 
@@ -197,7 +198,7 @@ def test_backend_talks_to_the_mock_robot_over_loopback():
         packets = _received(robot, backend)
         assert backend.bad_length == backend.bad_crc == 0 and robot.bad_commands == 0 and {len(c) for c in packets} == {610}
         taus = {_decoded(c)[0][0] for c in packets}
-        assert {-a1.TORQUE_LIMIT, 5.0} <= taus  # clipped before it left
+        assert {-A1_TORQUE_LIMIT, 5.0} <= taus  # clipped before it left
         assert not backend.latched and backend.latch_reason is None
 
 
@@ -466,10 +467,10 @@ def test_nothing_non_finite_or_over_the_torque_limit_reaches_the_wire():
         for packet in packets:
             tau, kp, kd, q, dq = _decoded(packet)
             assert np.isfinite(q).all() and np.isfinite(dq).all() and (kp == 0).all()
-            assert np.abs(tau).max() <= a1.TORQUE_LIMIT
+            assert np.abs(tau).max() <= A1_TORQUE_LIMIT
         last = [p for p in packets if not _is_damping(p)][-1]  # (the watchdog may have damped since)
         last = _decoded(last)[0][u.SDK_TO_MODEL.argsort()]  # back to model order
-        np.testing.assert_array_equal(last[:3], [a1.TORQUE_LIMIT, -a1.TORQUE_LIMIT, a1.TORQUE_LIMIT])
+        np.testing.assert_array_equal(last[:3], [A1_TORQUE_LIMIT, -A1_TORQUE_LIMIT, A1_TORQUE_LIMIT])
 
 
 # --- the sender: fixed period, watchdog ----------------------------------------------------------

@@ -103,7 +103,7 @@ obstacle_st = st.tuples(st.floats(-2.5, 2.5), st.floats(-2.5, 2.5), st.floats(0.
        center=st.tuples(st.floats(-2, 2), st.floats(-2, 2)), theta=st.floats(-np.pi, np.pi),
        goal_shift=st.tuples(st.floats(-3, 3), st.floats(-3, 3)),
        rod_rows=st.sampled_from(["paper", "sampled-data"]),
-       solver=st.sampled_from(["piqp", "daqp"]))
+       solver=st.sampled_from(["piqp", "daqp", "generated"]))
 def test_every_cbf_condition_holds_whenever_the_qp_succeeds(library, obstacles, center, theta,
                                                             goal_shift, rod_rows, solver):
     phi = _phi_on_rod(np.array(center), theta)
@@ -173,13 +173,14 @@ def test_infeasible_qp_falls_back_to_the_minimum_violation_velocity_and_is_count
 
 def test_qpsolvers_backends_agree_with_piqp(paper_scenarios, rng):
     s = paper_scenarios["paper-3"].with_planner(deadlock_resolution=False)
-    planners = {name: Planner(s.with_planner(solver=name)) for name in ("piqp", "daqp", "osqp")}
+    planners = {name: Planner(s.with_planner(solver=name)) for name in ("piqp", "daqp", "osqp", "generated")}
     for _ in range(50):
         phi = _phi_on_rod(rng.uniform([0.0, -1.5], [4.0, 1.5]), rng.uniform(-np.pi, np.pi))
         us = {name: p.step(phi).copy() for name, p in planners.items()}
         if any(p.stats.qp_failures for p in planners.values()):
             continue
         np.testing.assert_allclose(us["daqp"], us["piqp"], atol=1e-7)
+        np.testing.assert_allclose(us["generated"], us["daqp"], atol=1e-9)
         np.testing.assert_allclose(us["osqp"], us["piqp"], atol=1e-3)  # first-order solver
 
 
@@ -233,3 +234,32 @@ def test_culling_falls_back_when_a_dropped_row_could_bind(paper_scenarios, monke
     assert np.linalg.norm(u) > 0.1 * 0.3  # the answer is faster than α·(the nearest clearance)
     assert planner.stats.culling_retries == 1
     np.testing.assert_allclose(u, Planner(s, cull=False).step(s.starts.astype(float)), atol=1e-12)
+
+
+@pytest.mark.parametrize("name", ["paper-2", "paper-3", "paper-4", "stuck-field"])
+def test_the_generated_tick_is_the_kkt_point_daqp_finds(paper_scenarios, name):
+    """Along a closed loop of each scenario: the C tick's velocity = DAQP's on the same rows
+    (1e-9 m/s), the KKT conditions hold with the tick's own multipliers (≥ 0, stationarity of
+    w‖u − k_d‖², complementarity), and also with multipliers fitted independently of any solver."""
+    s = (paper_scenarios[name] if name in paper_scenarios else scenarios.load(name)).with_planner(
+        deadlock_resolution=False)
+    generated, daqp = Planner(s), Planner(s.with_planner(solver="daqp"))
+    assert generated.tick is not None and daqp.tick is None
+    cfg = s.planner
+    P = 2 * cfg.weight * np.eye(4)
+    phi, worst, iterations = s.starts.astype(float).copy(), 0.0, []
+    for k in range(2000):  # 10 s at 200 Hz
+        u = generated.step(phi).copy()
+        worst = max(worst, np.abs(u - daqp.step(phi)).max())
+        if k % 50 == 0:
+            G, b, lam, kd = generated.rows.G, generated.rows.b, generated.tick.multipliers, generated.tick.kd
+            assert np.all(lam >= 0) and np.max(G @ u - b) <= 1e-7
+            np.testing.assert_allclose(P @ u - P @ kd + G.T @ lam, 0.0, atol=1e-9)
+            assert np.max(np.abs(lam * (G @ u - b))) <= 1e-9
+            fitted = kkt_residuals(P, -P @ kd, G, b, u)
+            assert fitted.stationarity <= 1e-8 and fitted.complementarity <= 1e-8
+        iterations.append(generated.tick.iterations)
+        phi = phi + cfg.dt * u
+    assert worst < 1e-9, worst
+    assert generated.stats.qp_failures == daqp.stats.qp_failures == 0
+    assert max(iterations) <= 16

@@ -20,9 +20,11 @@ recorded from a noise-free closed-loop run of the scenario, so the QPs are the o
 planner really meets (active sets change along the way). The two paths run in alternating
 blocks of BLOCK ticks (each warm, as in a control loop; drifting machine load hits both alike):
 
-  * ours:     `Planner.step` — one call into the generated C library for all rows, the
-    nominal, the QP (the scenario's solver: DAQP by default), the residual check (stall
+  * ours:     `Planner.step` — one call into the generated C library (`safecoop_planner_tick`:
+    every row, the nominal, the QP by its dual active set, the KKT acceptance; stall
     detection off: the replayed ticks are not a continuous run);
+  * reference: the same rows in C with the QP by DAQP through its Python wrapper (the path
+    before the generated tick), timed in the same blocks (`reference_path`);
   * baseline: `casadi.Function` per obstacle and for the rod (the symbolic source of the same
     rows), numpy assembly, `qpsolvers.solve_qp(..., solver="piqp")`.
 
@@ -163,14 +165,15 @@ def planner(ticks: int = 4000, scenario_name: str = "paper-4") -> dict:
     picks = recorded[np.linspace(0, len(recorded) - 1, ticks).astype(int)]
 
     fast = Planner(s.with_planner(deadlock_resolution=False))
+    daqp_path = Planner(s.with_planner(deadlock_resolution=False, solver="daqp"))
     functions = planner_model.build_functions(fast.library.eta)
     obstacles = s.obstacle_array()
     gains = [cfg.alpha_agent, cfg.alpha_co, cfg.alpha_hc_value, s.psi, cfg.epsilon, cfg.dt,
              cfg.tangential_speed_max]
     P = 2.0 * cfg.weight * np.eye(4)
     clock = time.perf_counter_ns
-    t_fast, t_naive = np.empty(ticks), np.empty(ticks)
-    max_diff, naive_failures = None, 0
+    t_fast, t_naive, t_daqp = np.empty(ticks), np.empty(ticks), np.empty(ticks)
+    max_diff, naive_failures, reference_diff = None, 0, 0.0
     for k in range(20):  # warm up both paths
         fast.step(picks[k])
         _naive_tick(functions, obstacles, gains, picks[k], P, cfg.gain, s.goals, cfg.weight)
@@ -183,6 +186,12 @@ def planner(ticks: int = 4000, scenario_name: str = "paper-4") -> dict:
             fast.step(picks[k])
             t_fast[k] = (clock() - t0) / 1e3
         u_fast = [fast.step(picks[k]).copy() for k in block]
+        for k in block:
+            t0 = clock()
+            daqp_path.step(picks[k])
+            t_daqp[k] = (clock() - t0) / 1e3
+        reference_diff = max(reference_diff, max(float(np.max(np.abs(daqp_path.step(picks[k]) - u)))
+                                                 for k, u in zip(block, u_fast)))
         for j, k in enumerate(block):
             t0 = clock()
             x = _naive_tick(functions, obstacles, gains, picks[k], P, cfg.gain, s.goals, cfg.weight)
@@ -193,24 +202,28 @@ def planner(ticks: int = 4000, scenario_name: str = "paper-4") -> dict:
                 d = float(np.max(np.abs(u_fast[j] - x)))
                 max_diff = d if max_diff is None else max(max_diff, d)
 
-    solver = fast.solver.name.upper()
     return _result(
         "planner tick",
-        {"name": f"safecoop: generated C rows + {solver} (Planner.step)", **_stats(t_fast)},
+        {"name": "safecoop: generated C tick: rows, nominal, active-set QP, KKT check (Planner.step)",
+         **_stats(t_fast)},
         {"name": "naive: casadi.Function per obstacle + qpsolvers.solve_qp(solver='piqp')",
          **_stats(t_naive)},
         max_diff, "m/s", PLANNER_TARGET,
-        scenario=s.name, obstacles=len(s.obstacles), qp_rows=fast.rows.m, solver=solver,
-        ticks=ticks, failures={"ours": fast.stats.qp_failures, "baseline": naive_failures})
+        scenario=s.name, obstacles=len(s.obstacles), qp_rows=fast.rows.m, solver="generated",
+        ticks=ticks, failures={"ours": fast.stats.qp_failures, "baseline": naive_failures},
+        reference_path={"name": "generated C rows + DAQP via its Python wrapper (solver = daqp)",
+                        **_stats(t_daqp), "max_difference": reference_diff,
+                        "failures": daqp_path.stats.qp_failures})
 
 
 def format_table(r: dict) -> str:
-    f, n = r["ours"], r["baseline"]
+    f, n, d = r["ours"], r["baseline"], r["reference_path"]
     return "\n".join([
         f"planner tick, {r['scenario']} ({r['obstacles']} obstacles, {r['qp_rows']} QP rows), "
         f"{r['ticks']} recorded ticks",
         f"  {'path':46s} {'median [µs]':>12s} {'p99 [µs]':>10s}",
-        f"  {'ours: generated C rows + ' + r['solver']:46s} {f['median_us']:12.1f} {f['p99_us']:10.1f}",
+        f"  {'ours: generated C tick (rows + QP + check)':46s} {f['median_us']:12.1f} {f['p99_us']:10.1f}",
+        f"  {'reference: C rows + DAQP (Python wrapper)':46s} {d['median_us']:12.1f} {d['p99_us']:10.1f}",
         f"  {'baseline: casadi.Function + qpsolvers (piqp)':46s} {n['median_us']:12.1f} {n['p99_us']:10.1f}",
         f"  ours/baseline (median) {r['ratio_median']:.3f} ({1 / r['ratio_median']:.1f}x faster); "
         f"max |Δu| between paths {_difference(r)}; QP failures {r['failures']}",

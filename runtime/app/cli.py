@@ -80,8 +80,7 @@ def _load_scenario(args) -> scenarios.Scenario:
 
 
 def _robot(name: str) -> str:
-    if name not in robot_models.available():
-        raise InputError("--robot", None, f"{name!r} is not allowed: one of {', '.join(robot_models.available())}")
+    robot_models.load(name)  # a one-line error naming the known robots
     return name
 
 
