@@ -33,10 +33,14 @@ MARGIN = 0.1  # [m] the mounts may move before the obstacles are chosen again
 
 
 class ObstacleCulling:
+    """The choice (here) and the per-tick test (`update`; the generated planner tick does the
+    same test in C, `safecoop_planner_tick`, and asks for `choose` when it fails)."""
+
     def __init__(self, obstacles: np.ndarray, alpha: float):
         obstacles = np.asarray(obstacles, dtype=float).reshape(-1, 3)
         self.cx, self.cy, self.radii = (obstacles[:, k].copy() for k in range(3))
         self.alpha = float(alpha)
+        self.speed, self.margin = SPEED, MARGIN  # read at construction (tests patch them)
         self.kept = np.zeros(0, dtype=int)
         self.choices = 0  # how often the obstacles were chosen
         self._at = None  # φ_c
@@ -45,23 +49,31 @@ class ObstacleCulling:
 
     def update(self, phi: np.ndarray, u_prev: np.ndarray) -> tuple[bool, float]:
         """(whether `kept` changed, the speed [m/s] below which every dropped row holds at φ)."""
-        bound = max(SPEED, 2.0 * math.sqrt(float(u_prev @ u_prev)))
+        bound = max(self.speed, 2.0 * math.sqrt(float(u_prev @ u_prev)))
         moved = math.inf if self._at is None else max(
             math.hypot(phi[0] - self._at[0], phi[1] - self._at[1]),
             math.hypot(phi[2] - self._at[2], phi[3] - self._at[3]))
-        changed = moved > MARGIN or bound > self._bound
+        changed = moved > self.margin or bound > self._bound
         if changed:
-            self._choose(phi, bound)
+            self.choose(phi, bound)
             moved = 0.0
-        return changed, self.alpha * (self._dropped_gap - moved)
+        return changed, self.alpha * (self.dropped_gap - moved)
 
-    def _choose(self, phi: np.ndarray, bound: float) -> None:
+    @property
+    def dropped_gap(self) -> float:
+        """min over the dropped obstacles of g_z(φ_c) [m] (∞ if none is dropped)."""
+        return self._dropped_gap
+
+    def choose(self, phi: np.ndarray, speed: float) -> float:
+        """Keep the obstacles that can matter at φ below U = max(SPEED, speed); returns U."""
+        bound = max(self.speed, speed)
         dx, dy = phi[0] - phi[2], phi[1] - phi[3]
         ex, ey = self.cx - phi[2], self.cy - phi[3]
         t = np.clip((ex * dx + ey * dy) / (dx * dx + dy * dy), 0.0, 1.0)
         gap = np.hypot(ex - t * dx, ey - t * dy) - self.radii  # g_z(φ_c)
-        keep = self.alpha * (gap - MARGIN) <= bound
+        keep = self.alpha * (gap - self.margin) <= bound
         self.kept = np.flatnonzero(keep)
         self._dropped_gap = float(gap[~keep].min(initial=math.inf))
         self._at, self._bound = phi.copy(), bound
         self.choices += 1
+        return bound

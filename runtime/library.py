@@ -65,7 +65,11 @@ class TickIO(ctypes.Structure):
     _fields_ = [("phi", _p), ("goal", _p), ("gain", ctypes.c_double), ("kd", _p), ("obstacles", _p),
                 ("n_obstacles", ctypes.c_int), ("gains", _p), ("sampled_data", ctypes.c_int),
                 ("weight", ctypes.c_double), ("tolerance", ctypes.c_double), ("G", _p), ("b", _p),
-                ("h", _p), ("u", _p), ("lambda_", _p), ("iterations", ctypes.c_int)]
+                ("h", _p), ("u", _p), ("lambda_", _p), ("iterations", ctypes.c_int),
+                ("kept_obstacles", _p), ("n_kept", ctypes.c_int), ("u_prev", _p), ("cull_at", _p),
+                ("cull_margin", ctypes.c_double), ("cull_alpha", ctypes.c_double),
+                ("cull_speed_min", ctypes.c_double), ("cull_bound", ctypes.c_double),
+                ("cull_dropped_gap", ctypes.c_double), ("culled", ctypes.c_int), ("retries", ctypes.c_int)]
 
 
 def _declare_planner(lib: ctypes.CDLL) -> None:
@@ -188,20 +192,35 @@ class RowsCall:
 class PlannerTick:
     """One preallocated call of `safecoop_planner_tick` (rows, nominal, QP and its acceptance in
     C) on a `RowsCall`'s buffers: afterwards `rows.G`, `rows.b`, `rows.h` hold the rows as
-    `RowsCall.__call__` leaves them, `u` the velocity, `kd` the nominal, `multipliers` one
-    per row (of w‖u − k_d‖²)."""
+    `RowsCall.__call__` leaves them (only the kept obstacles' if `io.culled`), `u` the velocity,
+    `kd` the nominal, `multipliers` one per row (of w‖u − k_d‖²).
 
-    STATUS = ("solved", "infeasible", "max_iter", "inaccurate", "rows failed")
+    With `culling` (a `culling.ObstacleCulling`) the C tick decides from `u_prev` (the caller's
+    last commanded velocity, read in place) whether the kept obstacles still hold; when it
+    asks, they are chosen here (`ObstacleCulling.choose`) and the tick runs again."""
 
-    def __init__(self, rows: RowsCall, goal: np.ndarray, gain: float, weight: float, tolerance: float):
+    STATUS = ("solved", "infeasible", "max_iter", "inaccurate", "rows failed", "choose")
+
+    def __init__(self, rows: RowsCall, goal: np.ndarray, gain: float, weight: float, tolerance: float,
+                 culling=None, u_prev: np.ndarray | None = None):
         self.rows = rows
         self.goal = np.array(goal, dtype=float)
         self.kd, self.u = np.zeros(4), np.zeros(4)
         self.multipliers = np.zeros(rows.m)
+        self.kept_obstacles = np.zeros_like(rows.obstacles)
+        self.cull_at = np.zeros(4)
+        self.culling, self._u_prev = culling, (u_prev if u_prev is not None else np.zeros(4))
+        self._all_obstacles = rows.obstacles.copy()
         self.io = TickIO(rows.phi.ctypes.data, self.goal.ctypes.data, gain, self.kd.ctypes.data,
                          rows.obstacles.ctypes.data, rows.n_obstacles, rows.gains.ctypes.data,
                          rows.sampled_data, weight, tolerance, rows.G.ctypes.data, rows.b.ctypes.data,
-                         rows.h.ctypes.data, self.u.ctypes.data, self.multipliers.ctypes.data, 0)
+                         rows.h.ctypes.data, self.u.ctypes.data, self.multipliers.ctypes.data, 0,
+                         self.kept_obstacles.ctypes.data, -1, self._u_prev.ctypes.data,
+                         self.cull_at.ctypes.data, 0.0, 0.0, 0.0, 0.0, 0.0, 0, 0)
+        if culling is not None:
+            io = self.io
+            io.n_kept, io.cull_margin, io.cull_alpha = 0, culling.margin, culling.alpha
+            io.cull_speed_min, io.cull_bound = culling.speed, -1.0  # the first tick chooses
         self._io = ctypes.byref(self.io)
         self._goal = self.io.goal
         self._fn = rows.library.lib.safecoop_planner_tick
@@ -210,18 +229,26 @@ class PlannerTick:
     def iterations(self) -> int:
         return self.io.iterations
 
-    def __call__(self, phi: np.ndarray, count: int | None = None, nominal: np.ndarray | None = None) -> str:
-        """Solve at `phi` with the first `count` obstacles of `rows.obstacles` (default all);
-        the nominal k_d = gain·(goal − φ) unless `nominal` is given. Returns the status."""
+    def __call__(self, phi: np.ndarray, nominal: np.ndarray | None = None) -> str:
+        """Solve at `phi`; the nominal k_d = gain·(goal − φ) unless `nominal` is given.
+        Returns the status ("solved", or why not)."""
         self.rows.phi[:] = phi
         io = self.io
-        io.n_obstacles = self.rows.n_obstacles if count is None else count
         if nominal is None:
             io.goal = self._goal
         else:
             self.kd[:] = nominal
             io.goal = None
-        return self.STATUS[self._fn(self._io)]
+        status = self._fn(self._io)
+        if status == 5:  # choose the kept obstacles at φ, then solve
+            u = self._u_prev
+            bound = self.culling.choose(phi, 2.0 * float(np.sqrt(u @ u)))
+            kept = self.culling.kept
+            self.kept_obstacles[:len(kept)] = self._all_obstacles[kept]
+            self.cull_at[:] = phi
+            io.n_kept, io.cull_bound, io.cull_dropped_gap = len(kept), bound, self.culling.dropped_gap
+            status = self._fn(self._io)
+        return self.STATUS[status]
 
 
 class FunctionCall:

@@ -147,9 +147,7 @@ class Planner:
         self._two_ps = 2.0 * cfg.weight
         self.goal = scenario.goals.copy()
         self.tick = self.solver = None
-        if cfg.solver == "generated":
-            self.tick = PlannerTick(self.rows, self.goal, cfg.gain, cfg.weight, PRIMAL_TOLERANCE)
-        else:
+        if cfg.solver != "generated":
             try:
                 self.solver = make_solver(cfg.solver, self._two_ps * np.eye(4), self.rows.m)
             except SolverError as exc:
@@ -160,10 +158,13 @@ class Planner:
                          if cull and cfg.solver in ("generated", "daqp")
                          and len(self._obstacles) >= culling.MIN_OBSTACLES
                          else None)
+        self.u = np.zeros(4)
+        if cfg.solver == "generated":
+            self.tick = PlannerTick(self.rows, self.goal, cfg.gain, cfg.weight, PRIMAL_TOLERANCE,
+                                    self._culling, self.u)
         self._phi = np.zeros(4)  # the last step's φ (for `h`)
         self._rows_hold_all = True  # rows.obstacles is every obstacle in order, rows.h complete
         self.stats = PlannerStats()
-        self.u = np.zeros(4)
         self.status = "solved"  # how the last tick's velocity came about: solved, relaxed or zero
         self._q = np.zeros(4)
         self._kd = np.zeros(4)
@@ -213,31 +214,17 @@ class Planner:
         return self.u
 
     def _step_generated(self, phi: np.ndarray) -> np.ndarray:
-        """`step` as one C call: the nominal (unless a waypoint path leads), rows, QP, acceptance."""
+        """`step` as one C call: the nominal (unless a waypoint path leads), the culling test,
+        rows, QP, acceptance."""
         tick = self.tick
         nominal = None if self._path is None else self._path.nominal(phi)
         self._phi[:] = phi
-        status = None
-        if self._culling is not None:
-            changed, speed = self._culling.update(phi, self.u)
-            kept = self._culling.kept
-            if changed or self._rows_hold_all:
-                self.rows.obstacles[:len(kept)] = self._obstacles[kept]
-            self._rows_hold_all = False
-            status = tick(phi, len(kept), nominal)
-            u = tick.u
-            if not (status == "solved" and np.sqrt(u @ u) < speed):  # a dropped row might bind
-                self.stats.culling_retries += 1
-                status = None
-        if status is None:
-            if not self._rows_hold_all:
-                self.rows.obstacles[:] = self._obstacles
-                self._rows_hold_all = True
-            status = tick(phi, None, nominal)
-        kd = tick.kd
+        status = tick(phi, nominal)
+        self._rows_hold_all = not tick.io.culled
+        self.stats.culling_retries = tick.io.retries
         if status != "solved":
-            np.multiply(kd, -self._two_ps, out=self._q)  # the relaxation's linear term
-        self._finish(phi, kd, tick.u if status == "solved" else None, status)
+            np.multiply(tick.kd, -self._two_ps, out=self._q)  # the relaxation's linear term
+        self._finish(phi, tick.kd, tick.u if status == "solved" else None, status)
         return self.u
 
     def _finish(self, phi: np.ndarray, kd: np.ndarray, u: np.ndarray | None, status: str) -> None:

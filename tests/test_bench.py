@@ -23,7 +23,7 @@ TICKS = {"planner": 2000, "mpc": 500, "wbc": 2000, "loop": 1000}
 UNITS = {"planner": "m/s", "mpc": "N", "wbc": "N·m", "loop": None}
 # issue 8, "done when"
 TARGETS = {
-    "planner": {"median_us": 5.0, "ratio_median": 0.05},
+    "planner": {"median_us": 5.0, "ratio_median": 0.05, "far_obstacles_ratio": 2.0},
     "mpc": {"median_us": 100.0, "ratio_median": 0.15, "max_difference": 0.05},
     "wbc": {"median_us": 20.0, "ratio_median": 0.15, "max_difference": 1e-6},
     "loop": {"real_time_factor": 5.0},
@@ -55,7 +55,8 @@ def results():
 def recomputed_meets(target, r):
     o = r["ours"]
     if target == "planner":
-        return o["median_us"] <= 5.0 and r["ratio_median"] <= 0.05
+        return (o["median_us"] <= 5.0 and r["ratio_median"] <= 0.05
+                and r["far_obstacles"]["ratio_to_scenario"] <= 2.0)
     if target == "mpc":
         return o["median_us"] <= 100.0 and r["ratio_median"] <= 0.15 and r["max_difference"] <= 0.05
     if target == "wbc":
@@ -92,6 +93,18 @@ def test_the_two_paths_agree(results, target, bound):
     assert d is not None and math.isfinite(d) and 0 <= d <= bound, d
     assert all(isinstance(n, int) and n >= 0 for n in r["failures"].values()), r["failures"]
     assert r["failures"]["ours"] < TICKS[target] and r["failures"]["baseline"] < TICKS[target]
+
+
+def test_planner_reports_its_reference_path_and_far_obstacles(results):
+    """The generated tick against the DAQP path it replaced (same rows: the same velocities),
+    and culled against every row with 300 far obstacles (the same velocities)."""
+    r = results("planner")
+    ref, far = r["reference_path"], r["far_obstacles"]
+    assert 0 < ref["median_us"] <= ref["p99_us"] and ref["max_difference"] < 1e-9 and ref["failures"] == 0
+    assert far["obstacles"] == r["obstacles"] + 300
+    assert far["ratio_to_scenario"] == pytest.approx(far["culled_us"]["median_us"] / far["scenario_us"]["median_us"])
+    assert far["culled_vs_every_row_max_difference"] < 1e-9 and far["qp_failures"] == 0
+    assert far["every_row_us"]["median_us"] > far["culled_us"]["median_us"]
 
 
 def test_mpc_keeps_the_other_solvers(results):

@@ -63,7 +63,8 @@ BLOCK = 500  # ticks per alternating block
 MPC_BLOCK = 100  # MPC ticks cost ≈ 1 ms: shorter blocks, still alternating
 LOOP_DURATION_RANGE = (0.5, 600.0)  # `bench loop --duration` [s]
 
-PLANNER_TARGET = {"median_us": 5.0, "ratio_median": 0.05}
+PLANNER_TARGET = {"median_us": 5.0, "ratio_median": 0.05, "far_obstacles_ratio": 2.0}
+FAR_OBSTACLES = 300  # added 15–40 m from the scenario (obstacle culling's case)
 MPC_TARGET = {"median_us": 100.0, "ratio_median": 0.15, "max_difference": 0.05}
 WBC_TARGET = {"median_us": 20.0, "ratio_median": 0.15, "max_difference": 1e-6}
 LOOP_TARGET = {"real_time_factor": 5.0}
@@ -94,6 +95,8 @@ def _meets(result: dict) -> bool:
         checks.append(d is not None and math.isfinite(d) and d <= target["max_difference"])
     if "real_time_factor" in target:
         checks.append(ours["real_time_factor"] >= target["real_time_factor"])
+    if "far_obstacles_ratio" in target:
+        checks.append(result["far_obstacles"]["ratio_to_scenario"] <= target["far_obstacles_ratio"])
     return bool(checks) and all(checks)
 
 
@@ -129,6 +132,8 @@ def _target_text(r: dict, what: str) -> str:
     parts = [f"median ≤ {t['median_us']:g} µs", f"≤ {t['ratio_median']:g}× the baseline"]
     if "max_difference" in t:
         parts.append(f"{what} within {t['max_difference']:g} {r['max_difference_unit']}")
+    if "far_obstacles_ratio" in t:
+        parts.append(f"{FAR_OBSTACLES} far obstacles ≤ {t['far_obstacles_ratio']:g}× the tick")
     return f"  target: {', '.join(parts)} → {_verdict(r)}"
 
 
@@ -213,7 +218,40 @@ def planner(ticks: int = 4000, scenario_name: str = "paper-4") -> dict:
         ticks=ticks, failures={"ours": fast.stats.qp_failures, "baseline": naive_failures},
         reference_path={"name": "generated C rows + DAQP via its Python wrapper (solver = daqp)",
                         **_stats(t_daqp), "max_difference": reference_diff,
-                        "failures": daqp_path.stats.qp_failures})
+                        "failures": daqp_path.stats.qp_failures},
+        far_obstacles=_far_obstacles(s, picks))
+
+
+def _far_obstacles(s, picks) -> dict:
+    """The same ticks with FAR_OBSTACLES more obstacles 15–40 m away: culled (the default)
+    against the scenario alone and against every row, in alternating blocks."""
+    import dataclasses
+
+    rng = np.random.default_rng(1)
+    angle, radius = rng.uniform(0, 2 * np.pi, FAR_OBSTACLES), rng.uniform(15.0, 40.0, FAR_OBSTACLES)
+    far = tuple(scenarios.Obstacle((float(2 + r * np.cos(a)), float(r * np.sin(a))), 0.3)
+                for a, r in zip(angle, radius))
+    crowded = dataclasses.replace(s, obstacles=s.obstacles + far).with_planner(deadlock_resolution=False)
+    paths = {"scenario": Planner(s.with_planner(deadlock_resolution=False)), "culled": Planner(crowded),
+             "every_row": Planner(crowded, cull=False)}
+    times = {name: np.empty(len(picks)) for name in paths}
+    worst = 0.0
+    clock = time.perf_counter_ns
+    for start in range(0, len(picks), BLOCK):
+        block = range(start, min(start + BLOCK, len(picks)))
+        for name, planner in paths.items():
+            for k in block:
+                t0 = clock()
+                planner.step(picks[k])
+                times[name][k] = (clock() - t0) / 1e3
+        worst = max(worst, max(float(np.max(np.abs(paths["culled"].step(picks[k])
+                                                   - paths["every_row"].step(picks[k])))) for k in block))
+    stats = {name: _stats(t) for name, t in times.items()}
+    culled = paths["culled"].stats
+    return {"obstacles": len(crowded.obstacles), **{f"{name}_us": v for name, v in stats.items()},
+            "ratio_to_scenario": stats["culled"]["median_us"] / stats["scenario"]["median_us"],
+            "culled_vs_every_row_max_difference": worst, "culling_retries": culled.culling_retries,
+            "qp_failures": culled.qp_failures}
 
 
 def format_table(r: dict) -> str:
@@ -228,6 +266,12 @@ def format_table(r: dict) -> str:
         f"  ours/baseline (median) {r['ratio_median']:.3f} ({1 / r['ratio_median']:.1f}x faster); "
         f"max |Δu| between paths {_difference(r)}; QP failures {r['failures']}",
         _target_text(r, "velocities"),
+        f"  + {r['far_obstacles']['obstacles'] - r['obstacles']} obstacles 15–40 m away: culled "
+        f"{r['far_obstacles']['culled_us']['median_us']:.1f} µs median "
+        f"({r['far_obstacles']['ratio_to_scenario']:.2f}× the scenario's "
+        f"{r['far_obstacles']['scenario_us']['median_us']:.1f} µs in the same run), every row "
+        f"{r['far_obstacles']['every_row_us']['median_us']:.1f} µs; culled = every row to "
+        f"{r['far_obstacles']['culled_vs_every_row_max_difference']:.1e} m/s",
     ])
 
 
