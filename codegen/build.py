@@ -17,7 +17,7 @@ from pathlib import Path
 
 from .paths import BUILD_DIR, GENERATED_DIR
 
-CFLAGS = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O2", "-fPIC", "-shared"]
+CFLAGS = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O3", "-fPIC", "-shared"]
 
 
 class BuildError(RuntimeError):

@@ -329,6 +329,7 @@ class RobotTerms:
                                                     self.J_feet, self.Jdot_v_feet, self.c, self.J_c,
                                                     self.Jdot_v_c, self.R))
         self._name = library.name
+        self.library = library
 
     def __call__(self, q: np.ndarray, v: np.ndarray) -> "RobotTerms":
         self.q[:] = q

@@ -27,6 +27,7 @@ always finite and clipped to the limits, and counts it.
 
 from __future__ import annotations
 
+import ctypes
 from dataclasses import dataclass
 
 import numpy as np
@@ -59,7 +60,9 @@ class WbcGains:
     zeta_slack: float = 1e-1  # ζ₃ on the COM and orientation slack [s⁴/m²]
     zeta_slack_swing: float = 1e2  # ζ₃ on the swing-foot slack [s⁴/m²]
     mu: float = GROUND_FRICTION
-    solver: str = "daqp"  # "daqp" (dual active set) or "piqp" (interior point)
+    # "generated": the whole tick in the robot's generated C (`GeneratedWbcTick`); the reference
+    # paths assemble in numpy and solve with "daqp" (dual active set) or "piqp" (interior point)
+    solver: str = "generated"
 
 
 @dataclass
@@ -85,6 +88,64 @@ class WbcResult:
     tau: np.ndarray  # always finite and within limits
     forces: np.ndarray | None
     vdot: np.ndarray | None
+
+
+class WbcIO(ctypes.Structure):
+    """`safecoop_<robot>_wbc_io` of the generated robot header (field order and types as there)."""
+
+    _p, _d, _i = ctypes.c_void_p, ctypes.c_double, ctypes.c_int
+    _fields_ = [("q", _p), ("v", _p), ("contact", _p), ("c", _p), ("c_dot", _p), ("c_ddot", _p),
+                ("R", _p), ("omega", _p), ("feet", _p), ("feet_dot", _p), ("feet_ddot", _p),
+                ("forces", _p), ("has_external", _i), ("external_force", _p), ("external_point", _p),
+                ("kp_com", _p), ("kd_com", _p), ("kp_rot", _d), ("kd_rot", _d), ("kp_swing", _d),
+                ("kd_swing", _d), ("zeta_tau", _d), ("zeta_force", _d), ("zeta_slack", _d),
+                ("zeta_slack_swing", _d), ("mu", _d), ("tau_max", _p), ("armature", _d),
+                ("damping", _d), ("tau", _p), ("forces_out", _p), ("vdot", _p), ("iterations", _i)]
+
+
+class GeneratedWbcTick:
+    """One preallocated call of the generated `safecoop_<robot>_wbc` (terms, assembly, solve
+    and acceptance in C): the targets are copied into fixed buffers, one call, one status."""
+
+    STATUS = ("solved", "infeasible", "max_iter", "numerics", "inaccurate", "terms failed")
+    # the buffer's layout: name → length; the inputs first, in the order `__call__` writes them
+    LAYOUT = (("q", 19), ("v", 18), ("contact", 4), ("c", 3), ("c_dot", 3), ("c_ddot", 3), ("R", 9),
+              ("omega", 3), ("feet", 12), ("feet_dot", 12), ("feet_ddot", 12), ("forces", 12),
+              ("external_force", 3), ("external_point", 3), ("kp_com", 3), ("kd_com", 3),
+              ("tau_max", 12), ("tau", 12), ("forces_out", 12), ("vdot", 18))
+    N_INPUTS = 19 + 18 + 4 + 3 + 3 + 3 + 9 + 3 + 12 + 12 + 12 + 12  # up to `forces`
+
+    def __init__(self, library, robot, gains: WbcGains):
+        self.buffer = np.zeros(sum(n for _, n in self.LAYOUT))
+        self.views, start = {}, 0
+        for name, n in self.LAYOUT:
+            self.views[name] = self.buffer[start:start + n]
+            start += n
+        b = self.views
+        b["kp_com"][:], b["kd_com"][:], b["tau_max"][:] = gains.kp_com, gains.kd_com, robot.torque_limits
+        ptr = {name: view.ctypes.data for name, view in b.items()}
+        self.io = WbcIO(**ptr, has_external=0, kp_rot=gains.kp_rot, kd_rot=gains.kd_rot,
+                        kp_swing=gains.kp_swing, kd_swing=gains.kd_swing, zeta_tau=gains.zeta_tau,
+                        zeta_force=gains.zeta_force, zeta_slack=gains.zeta_slack,
+                        zeta_slack_swing=gains.zeta_slack_swing, mu=gains.mu,
+                        armature=robot.joint_armature, damping=robot.joint_damping, iterations=0)
+        self._io = ctypes.byref(self.io)
+        fn = getattr(library.lib, f"{library.name}_wbc")
+        fn.restype, fn.argtypes = ctypes.c_int, [ctypes.POINTER(WbcIO)]
+        self._fn = fn
+        self._inputs = self.buffer[:self.N_INPUTS]
+        self._external = self.buffer[self.N_INPUTS:self.N_INPUTS + 6]
+
+    def __call__(self, q, v, contact, t: WbcTargets) -> str:
+        """Copy the state and targets in (one concatenation), call, return the status."""
+        np.concatenate((q, v, contact, t.c, t.c_dot, t.c_ddot, np.ravel(t.R), t.omega, np.ravel(t.feet),
+                        np.ravel(t.feet_dot), np.ravel(t.feet_ddot), t.forces), out=self._inputs)
+        if t.external_force is None:
+            self.io.has_external = 0
+        else:
+            self.io.has_external = 1
+            np.concatenate((t.external_force, t.external_point), out=self._external)
+        return self.STATUS[self._fn(self._io)]
 
 
 class WholeBodyController:
@@ -118,8 +179,9 @@ class WholeBodyController:
         self._M_tau = np.zeros((NJ, 30))
         self._h_tau = np.zeros(NJ)
         self._armature_diagonal = (np.arange(NJ), 6 + np.arange(NJ))  # (row, column) in M_τ
-        if gains.solver not in ("daqp", "piqp"):
-            raise ValueError(f"WBC solver must be daqp or piqp, got {gains.solver!r}")
+        if gains.solver not in ("generated", "daqp", "piqp"):
+            raise ValueError(f"WBC solver must be generated, daqp or piqp, got {gains.solver!r}")
+        self._tick = GeneratedWbcTick(terms.library, self.robot, gains) if gains.solver == "generated" else None
         # DAQP takes bounds first, then the rows (equalities flagged by `sense`)
         self._stack = np.zeros((18 + 28, NZ))
         self._bu = np.zeros(NZ + 46)
@@ -134,7 +196,18 @@ class WholeBodyController:
 
     def solve(self, q: np.ndarray, v: np.ndarray, contact: np.ndarray, t: WbcTargets,
               evaluated: bool = False) -> WbcResult:
-        """One tick; `evaluated` says self.terms already holds the terms at (q, v)."""
+        """One tick; `evaluated` says self.terms already holds the terms at (q, v) (the
+        generated tick evaluates them itself, in C)."""
+        if self._tick is not None:
+            self.ticks += 1
+            status = self._tick(q, v, contact, t)
+            if status != "solved":
+                return self._failed(status)
+            out = self._tick.views
+            tau = out["tau"].copy()
+            self.last_tau = tau
+            self._failed_in_row = 0
+            return WbcResult("solved", tau.copy(), out["forces_out"].copy(), out["vdot"].copy())
         g = self.gains
         T = self.terms if evaluated else self.terms(q, v)
         A, b, G = self._A, self._b, self._G
@@ -238,9 +311,13 @@ class WholeBodyController:
             self.last_tau = tau
             self._failed_in_row = 0
             return WbcResult("solved", tau.copy(), z[IDX_F].copy(), z[IDX_VDOT].copy())
+        return self._failed("inaccurate" if status == "solved" else status)
+
+    def _failed(self, status: str) -> WbcResult:
+        """A failed or inaccurate solve is never used: resend the last good torques, then decay
+        them towards zero."""
         self.failures += 1
         self._failed_in_row += 1
-        # ordered fallback: resend the last good torques, then decay them towards zero
         if self._failed_in_row > 10:
             self.last_tau = 0.9 * self.last_tau
-        return WbcResult("inaccurate" if status == "solved" else status, self.last_tau.copy(), None, None)
+        return WbcResult(status, self.last_tau.copy(), None, None)

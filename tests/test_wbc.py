@@ -1,6 +1,7 @@
 """The whole-body QP's dynamics are the simulator's: what it plans is what MuJoCo does."""
 
 import mujoco
+import pytest
 import numpy as np
 
 from safecoop.models import robot as robot_models
@@ -40,3 +41,68 @@ def test_planned_accelerations_are_what_mujoco_produces_for_a_robot_in_the_air(r
         mujoco.mj_forward(m, d)
         np.testing.assert_allclose(d.qacc[joint_dofs], result.vdot[6:18], atol=1e-6)
         np.testing.assert_allclose(d.qacc[3:6], result.vdot[3:6], atol=1e-6)  # body angular
+
+
+def _recorded_trot(robot: str, seconds: float = 1.5):
+    """(q, v, contact, targets) of every WBC tick of a 0.3 m/s trot (truth-fed controller)."""
+    from safecoop.runtime import loop, walk
+    from safecoop.runtime.stacks.estimators import TruthEstimator
+    from safecoop.runtime.stacks.single import SingleRobotStack
+
+    model = robot_models.load(robot)
+    backend = MujocoBackend.from_scene(ms.SceneSpec(bases=((0.0, 0.0, model.start_height),), robots=(robot,)))
+    backend.set_state([standing_state(robot=model)])
+    rates = loop.Rates(loop.BASE_RATE_HZ, mpc_hz=loop.MPC_RATE_HZ, record_hz=loop.BASE_RATE_HZ)
+    stack = SingleRobotStack(TruthEstimator(backend, 0), rates, robot=robot,
+                             command=lambda t: walk.Command(vx=0.3) if t >= 0.5 else walk.Command())
+    ticks = []
+    loop.run(backend, stack, rates, seconds, loop.Recorder(
+        lambda k, t, y: ticks.append((stack.state.q.copy(), stack.state.v.copy(), *stack.last_inputs)) or {}))
+    return ticks[300:]
+
+
+@pytest.mark.parametrize("robot", ["a1", "go2"])
+def test_the_generated_tick_is_the_numpy_daqp_qp(robot, rng):
+    """On a recorded trot (stance changes, swing feet, the MPC's forces), with and without a
+    known external force on the trunk: the generated C tick's torques, forces and v̇ are the
+    numpy + DAQP path's (the reference) to 1e-9."""
+    import dataclasses
+
+    from safecoop.runtime.wbc import WbcGains
+
+    model = robot_models.load(robot)
+    library = load_robot_library(robot)
+    generated = WholeBodyController(RobotTerms(library), robot=model)
+    reference = WholeBodyController(RobotTerms(library), WbcGains(solver="daqp"), robot=model)
+    assert generated._tick is not None and reference._tick is None
+    worst = {"tau": 0.0, "forces": 0.0, "vdot": 0.0}
+    for k, (q, v, contact, targets) in enumerate(_recorded_trot(robot)[::3]):
+        if k % 2:  # the pair's case: the rod's planned force at the mount
+            targets = dataclasses.replace(targets, external_force=rng.normal(0, 30, 3),
+                                          external_point=np.array(model.rod_mount))
+        a, b = generated.solve(q, v, contact, targets), reference.solve(q, v, contact, targets)
+        assert a.status == b.status == "solved", (a.status, b.status)
+        for key in worst:
+            worst[key] = max(worst[key], float(np.abs(getattr(a, key) - getattr(b, key)).max()))
+    print(robot, worst)
+    assert worst["tau"] < 1e-9 and worst["forces"] < 1e-8 and worst["vdot"] < 1e-8
+
+
+def test_a_non_finite_target_is_refused_and_the_last_torques_resent():
+    """A NaN in the COM target (a broken upstream layer): the generated tick refuses it, as the
+    reference path does, and the controller resends its last good torques."""
+    import dataclasses
+
+    from safecoop.runtime.wbc import WbcGains
+
+    library = load_robot_library("a1")
+    q, v, contact, targets = _recorded_trot("a1", 0.7)[0]
+    broken = dataclasses.replace(targets, c=np.array([np.nan, 0.0, 0.26]))
+    for solver in ("generated", "daqp"):
+        wbc = WholeBodyController(RobotTerms(library), WbcGains(solver=solver))
+        good = wbc.solve(q, v, contact, targets)
+        assert good.status == "solved"
+        result = wbc.solve(q, v, contact, broken)
+        assert result.status != "solved" and result.forces is None, (solver, result.status)
+        np.testing.assert_array_equal(result.tau, good.tau)
+        assert wbc.failures == 1 and np.all(np.isfinite(result.tau))

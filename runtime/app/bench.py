@@ -34,8 +34,9 @@ generated MPC tick yet, so ours is that same path, timed on a second instance in
 blocks (`ours_is_reference_path`); the recorded QPs are also solved with OSQP (qpsolvers) and,
 if installed, qpSWIFT (`other_solvers`).
 
-wbc: one whole-body QP tick of one A1 (generated terms, numpy assembly, DAQP) on a recorded
-trot. Ours is again today's path until a generated WBC tick exists; the generated dynamics
+wbc: one whole-body QP tick of one A1 on a recorded trot: ours the generated C tick
+(`safecoop_a1_wbc`: terms, assembly, null-space elimination and the active-set QP, acceptance),
+the baseline the numpy assembly + DAQP path (`WbcGains(solver="daqp")`); the generated dynamics
 terms are timed against `casadi.Function` and Pinocchio as extra fields.
 
 loop: both A1s on the rod in MuJoCo under all three layers (`cooperative.run`), every tick
@@ -430,8 +431,8 @@ def format_mpc_table(r: dict) -> str:
 
 # -- WBC -----------------------------------------------------------------------------------------
 def wbc(ticks: int = 3000) -> dict:
-    """One WBC tick (generated terms + QP assembly + DAQP) on a recorded trot, ours against
-    today's numpy + DAQP path (the same code until a generated WBC tick exists); the
+    """One WBC tick on a recorded trot: ours the generated C tick (terms, assembly, solve and
+    acceptance in one call), the baseline the numpy assembly + DAQP path it replaced; the
     generated dynamics call against casadi.Function and Pinocchio; the real-time factor of the
     recording loop."""
     import pinocchio as pin
@@ -441,7 +442,7 @@ def wbc(ticks: int = 3000) -> dict:
 
     from .. import walk
     from ..library import RobotTerms, load_robot_library
-    from ..wbc import WholeBodyController
+    from ..wbc import WbcGains, WholeBodyController
 
     if ticks < 2000:
         raise ValueError("ticks must be ≥ 2000")
@@ -473,7 +474,8 @@ def wbc(ticks: int = 3000) -> dict:
     real_time_factor = (settle + ticks) * backend.dt / loop_wall
 
     library = load_robot_library("a1")
-    ours, baseline = WholeBodyController(RobotTerms(library)), WholeBodyController(RobotTerms(library))
+    ours = WholeBodyController(RobotTerms(library))
+    baseline = WholeBodyController(RobotTerms(library), WbcGains(solver="daqp"))
     clock = time.perf_counter_ns
     t_ours, t_base, diffs = [], [], []
     failures = {"ours": 0, "baseline": 0}
@@ -526,11 +528,10 @@ def wbc(ticks: int = 3000) -> dict:
     dynamics_generated = _stats(t_gen)
     return _result(
         "WBC tick (one A1)",
-        {"name": "safecoop: generated terms + numpy QP assembly + DAQP (WholeBodyController."
-                 "solve; no generated WBC tick yet, so today's path)", **_stats(t_ours)},
-        {"name": "today's path: generated terms + numpy QP assembly + DAQP", **_stats(t_base)},
+        {"name": "safecoop: generated C tick: terms, assembly, null-space + active-set QP, "
+                 "acceptance (WholeBodyController.solve)", **_stats(t_ours)},
+        {"name": "reference: generated terms + numpy QP assembly + DAQP (solver = daqp)", **_stats(t_base)},
         max(diffs) if diffs else None, "N·m", WBC_TARGET,
-        ours_is_reference_path=True,
         ticks=len(t_ours),
         failures={k: int(v) for k, v in failures.items()},
         dynamics_generated=dynamics_generated,
@@ -544,8 +545,8 @@ def wbc(ticks: int = 3000) -> dict:
 
 
 def format_wbc_table(r: dict) -> str:
-    rows = [("ours: generated terms + QP assembly + DAQP", r["ours"]),
-            ("baseline: today's numpy assembly + DAQP", r["baseline"]),
+    rows = [("ours: generated C tick (terms + QP + check)", r["ours"]),
+            ("baseline: generated terms + numpy + DAQP", r["baseline"]),
             ("D(q), H(q, v): generated C (ctypes)", r["dynamics_generated"]),
             ("D(q), H(q, v): casadi.Function", r["dynamics_casadi_function"]),
             ("D(q), H(q, v): Pinocchio crba + rnea (Python)", r["dynamics_pinocchio_python"])]

@@ -316,7 +316,7 @@ def parser() -> argparse.ArgumentParser:
     pl.add_argument("--seed", type=_seed, default=0, help="noise seed (default 0)")
     pl.add_argument("--paper-plain", action="store_true",
                     help="the paper's continuous-time rod rows and no deadlock resolution")
-    pl.add_argument("--solver", default=None, help="daqp (default), piqp or any qpsolvers backend")
+    pl.add_argument("--solver", default=None, help="generated (the C tick, default), daqp, piqp or any qpsolvers backend")
     pl.add_argument("--layers", default="planner",
                     help="planner (default); planner,mpc (MPC on the nonlinear SRB plant, mpc.csv); "
                          "planner,mpc,wbc (both A1s on the rod in MuJoCo, mujoco.csv, Fig. 10-12)")
