@@ -100,7 +100,9 @@ class WbcIO(ctypes.Structure):
                 ("kp_com", _p), ("kd_com", _p), ("kp_rot", _d), ("kd_rot", _d), ("kp_swing", _d),
                 ("kd_swing", _d), ("zeta_tau", _d), ("zeta_force", _d), ("zeta_slack", _d),
                 ("zeta_slack_swing", _d), ("mu", _d), ("tau_max", _p), ("armature", _d),
-                ("damping", _d), ("tau", _p), ("forces_out", _p), ("vdot", _p), ("iterations", _i)]
+                ("damping", _d), ("tau", _p), ("forces_out", _p), ("vdot", _p), ("iterations", _i),
+                ("terms_given", _i), ("D", _p), ("H", _p), ("p_feet", _p), ("J_feet", _p),
+                ("Jdot_v_feet", _p), ("com", _p), ("J_com", _p), ("Jdot_v_com", _p), ("R_base", _p)]
 
 
 class GeneratedWbcTick:
@@ -115,7 +117,8 @@ class GeneratedWbcTick:
               ("tau_max", 12), ("tau", 12), ("forces_out", 12), ("vdot", 18))
     N_INPUTS = 19 + 18 + 4 + 3 + 3 + 3 + 9 + 3 + 12 + 12 + 12 + 12  # up to `forces`
 
-    def __init__(self, library, robot, gains: WbcGains):
+    def __init__(self, library, robot, gains: WbcGains, terms=None):
+        """`terms` (a `RobotTerms`): where `__call__(…, evaluated=True)` finds the terms at (q, v)."""
         self.buffer = np.zeros(sum(n for _, n in self.LAYOUT))
         self.views, start = {}, 0
         for name, n in self.LAYOUT:
@@ -129,6 +132,13 @@ class GeneratedWbcTick:
                         zeta_force=gains.zeta_force, zeta_slack=gains.zeta_slack,
                         zeta_slack_swing=gains.zeta_slack_swing, mu=gains.mu,
                         armature=robot.joint_armature, damping=robot.joint_damping, iterations=0)
+        if terms is not None:
+            for field, array in (("D", terms.D), ("H", terms.H), ("p_feet", terms.p_feet),
+                                 ("J_feet", terms.J_feet), ("Jdot_v_feet", terms.Jdot_v_feet),
+                                 ("com", terms.c), ("J_com", terms.J_c), ("Jdot_v_com", terms.Jdot_v_c),
+                                 ("R_base", terms.R)):
+                setattr(self.io, field, array.ctypes.data)
+        self._has_terms = terms is not None
         self._io = ctypes.byref(self.io)
         fn = getattr(library.lib, f"{library.name}_wbc")
         fn.restype, fn.argtypes = ctypes.c_int, [ctypes.POINTER(WbcIO)]
@@ -136,8 +146,10 @@ class GeneratedWbcTick:
         self._inputs = self.buffer[:self.N_INPUTS]
         self._external = self.buffer[self.N_INPUTS:self.N_INPUTS + 6]
 
-    def __call__(self, q, v, contact, t: WbcTargets) -> str:
-        """Copy the state and targets in (one concatenation), call, return the status."""
+    def __call__(self, q, v, contact, t: WbcTargets, evaluated: bool = False) -> str:
+        """Copy the state and targets in (one concatenation), call, return the status;
+        `evaluated`: the `terms` given at construction already hold the terms at (q, v)."""
+        self.io.terms_given = evaluated and self._has_terms
         np.concatenate((q, v, contact, t.c, t.c_dot, t.c_ddot, np.ravel(t.R), t.omega, np.ravel(t.feet),
                         np.ravel(t.feet_dot), np.ravel(t.feet_ddot), t.forces), out=self._inputs)
         if t.external_force is None:
@@ -181,7 +193,8 @@ class WholeBodyController:
         self._armature_diagonal = (np.arange(NJ), 6 + np.arange(NJ))  # (row, column) in M_τ
         if gains.solver not in ("generated", "daqp", "piqp"):
             raise ValueError(f"WBC solver must be generated, daqp or piqp, got {gains.solver!r}")
-        self._tick = GeneratedWbcTick(terms.library, self.robot, gains) if gains.solver == "generated" else None
+        self._tick = (GeneratedWbcTick(terms.library, self.robot, gains, terms)
+                      if gains.solver == "generated" else None)
         # DAQP takes bounds first, then the rows (equalities flagged by `sense`)
         self._stack = np.zeros((18 + 28, NZ))
         self._bu = np.zeros(NZ + 46)
@@ -200,7 +213,7 @@ class WholeBodyController:
         generated tick evaluates them itself, in C)."""
         if self._tick is not None:
             self.ticks += 1
-            status = self._tick(q, v, contact, t)
+            status = self._tick(q, v, contact, t, evaluated)
             if status != "solved":
                 return self._failed(status)
             out = self._tick.views

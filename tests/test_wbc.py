@@ -64,8 +64,8 @@ def _recorded_trot(robot: str, seconds: float = 1.5):
 @pytest.mark.parametrize("robot", ["a1", "go2"])
 def test_the_generated_tick_is_the_numpy_daqp_qp(robot, rng):
     """On a recorded trot (stance changes, swing feet, the MPC's forces), with and without a
-    known external force on the trunk: the generated C tick's torques, forces and v̇ are the
-    numpy + DAQP path's (the reference) to 1e-9."""
+    known external force on the trunk, with the terms evaluated in C or given: the generated C
+    tick's torques, forces and v̇ are the numpy + DAQP path's (the reference) to 1e-9."""
     import dataclasses
 
     from safecoop.runtime.wbc import WbcGains
@@ -80,7 +80,12 @@ def test_the_generated_tick_is_the_numpy_daqp_qp(robot, rng):
         if k % 2:  # the pair's case: the rod's planned force at the mount
             targets = dataclasses.replace(targets, external_force=rng.normal(0, 30, 3),
                                           external_point=np.array(model.rod_mount))
-        a, b = generated.solve(q, v, contact, targets), reference.solve(q, v, contact, targets)
+        if k % 3 == 0:  # the stacks' way: the terms evaluated already (the tick reads them)
+            generated.terms(q, v)
+            a = generated.solve(q, v, contact, targets, evaluated=True)
+        else:
+            a = generated.solve(q, v, contact, targets)
+        b = reference.solve(q, v, contact, targets)
         assert a.status == b.status == "solved", (a.status, b.status)
         for key in worst:
             worst[key] = max(worst[key], float(np.abs(getattr(a, key) - getattr(b, key)).max()))
