@@ -21,6 +21,7 @@ import casadi as ca
 import jinja2
 
 from safecoop.models import robot as robots
+from safecoop.models.world import GRAVITY
 
 from . import planner_model, robot_model, robot_properties, srb_model
 from .paths import GENERATED_DIR, TEMPLATE_DIR
@@ -155,7 +156,7 @@ def _robot_library(name: str) -> Library:
     return Library(robot.library, robot_model, f"{name}_terms.c",
                    lambda o: robot_model.build_functions(robot), _robot_context,
                    lambda: robot_properties.srb_properties(robot), template_stem="safecoop_robot",
-                   template_context={"robot": name, "robot_title": name.upper()})
+                   template_context={"robot": name, "robot_title": name.upper(), "gravity": repr(GRAVITY)})
 
 
 def libraries(options: GenerationOptions) -> list[Library]:

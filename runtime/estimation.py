@@ -82,6 +82,7 @@ here reads the simulator: the estimator sees only `Measurement`s and contact fla
 
 from __future__ import annotations
 
+import ctypes
 from dataclasses import dataclass
 
 import numpy as np
@@ -147,11 +148,14 @@ class LegKalmanFilter:
     `terms` must be this filter's own `RobotTerms` (it is overwritten every update), `dt` [s] the
     update period, `position0` [m] the base position (world) at the first update, at rest.
     `stance_foot_height` [m] is a stance foot centre's height above the ground (h_c),
-    `rolling_radius` [m] the effective radius its centre rolls on.
+    `rolling_radius` [m] the effective radius its centre rolls on. `generated` (default): each
+    update is one call into the robot's generated library (`safecoop_<robot>_kf_update`, the
+    same model in C, on the same arrays); False: the numpy reference below.
     """
 
     def __init__(self, terms: RobotTerms, dt: float, position0, noise: KfNoise = KfNoise(),
-                 stance_foot_height: float = STANCE_FOOT_HEIGHT, rolling_radius: float = ROLLING_RADIUS):
+                 stance_foot_height: float = STANCE_FOOT_HEIGHT, rolling_radius: float = ROLLING_RADIUS,
+                 generated: bool = True):
         if not dt > 0:
             raise ValueError(f"dt must be positive, got {dt}")
         self.terms, self.dt, self.noise = terms, float(dt), noise
@@ -192,6 +196,7 @@ class LegKalmanFilter:
         self.R = np.eye(3)  # attitude of the last update, world ← trunk
         self._quat = np.array([0.0, 0.0, 0.0, 1.0])
         self.ticks = 0
+        self._generated = _GeneratedUpdate(self) if generated else None
         self.reset(position0)
 
     # -- public -------------------------------------------------------------------------------
@@ -216,6 +221,8 @@ class LegKalmanFilter:
         self.trust[:] = 0.0
         self._placed = False
         self._attitude_ready = False
+        if self._generated is not None:
+            self._generated.io.placed = self._generated.io.attitude_ready = 0
 
     @property
     def position(self) -> np.ndarray:
@@ -261,6 +268,10 @@ class LegKalmanFilter:
     def update(self, measurement: Measurement, contact) -> RobotState:
         """One tick: predict with the accelerometer, correct with the legs. `contact` (4,) is the
         gait's stance flag per leg (1 stance, 0 swing; values in between scale the trust)."""
+        if self._generated is not None:
+            self._generated(measurement, contact)
+            self.ticks += 1
+            return self.state(measurement)
         m, n, dt = measurement, self.noise, self.dt
         contact = np.asarray(contact, dtype=float)
         x, P = self.x, self.P
@@ -375,6 +386,52 @@ class LegKalmanFilter:
         v[3:6] = m.gyro
         v[6:18] = m.joint_v
         return RobotState(q, v)
+
+
+class _KfIO(ctypes.Structure):
+    """`safecoop_<robot>_kf_io` of the generated robot header (field order and types as there)."""
+
+    _p, _d, _i = ctypes.c_void_p, ctypes.c_double, ctypes.c_int
+    _fields_ = [("joint_q", _p), ("joint_v", _p), ("gyro", _p), ("accelerometer", _p),
+                ("quaternion_xyzw", _p), ("contact", _p), ("dt", _d), ("stance_foot_height", _d),
+                ("rolling_radius", _d), ("attitude_time_constant", _d), ("delay_ticks", _d),
+                ("ramp_ticks", _d), ("gate", _d), ("var_gate", _p), ("q_base", _p), ("q_stance", _d),
+                ("q_swing", _d), ("q_bias", _d), ("inv_sigma", _p), ("x", _p), ("P", _p), ("quat", _p),
+                ("since", _p), ("trust", _p), ("R", _p), ("placed", _i), ("attitude_ready", _i)]
+
+
+class _GeneratedUpdate:
+    """`LegKalmanFilter.update` as one call into the robot's generated library, on the filter's
+    own arrays (x, P, the quaternion, the counters, the trust and R are shared, so
+    `fuse_rod_length`, `state` and `reset` see and change what C sees)."""
+
+    def __init__(self, kf: "LegKalmanFilter"):
+        library, n = kf.terms.library, kf.noise
+        self._inputs = np.zeros(12 + 12 + 3 + 3 + 4 + 4)
+        views = np.split(self._inputs, np.cumsum([12, 12, 3, 3, 4]))
+        self._params = [kf._var_gate, kf._q_base, kf._inv_sigma]  # kept alive: C reads them
+        for name, array in (("x", kf.x), ("P", kf.P), ("_quat", kf._quat), ("_since", kf._since),
+                            ("trust", kf.trust), ("R", kf.R)):
+            if not (array.flags.c_contiguous and array.dtype == np.float64):
+                raise ValueError(f"the filter's {name} must be C-contiguous float64")
+        self.io = _KfIO(*(v.ctypes.data for v in views), kf.dt, kf.stance_foot_height, kf.rolling_radius,
+                        n.attitude_time_constant, kf._delay_ticks, kf._ramp_ticks,
+                        n.gate if n.gate is not None else 0.0, kf._var_gate.ctypes.data,
+                        kf._q_base.ctypes.data, kf._q_stance, kf._q_swing, kf._q_bias,
+                        kf._inv_sigma.ctypes.data, kf.x.ctypes.data, kf.P.ctypes.data,
+                        kf._quat.ctypes.data, kf._since.ctypes.data, kf.trust.ctypes.data,
+                        kf.R.ctypes.data, 0, 0)
+        self._io = ctypes.byref(self.io)
+        fn = getattr(library.lib, f"{library.name}_kf_update")
+        fn.restype, fn.argtypes = ctypes.c_int, [ctypes.POINTER(_KfIO)]
+        self._fn = fn
+
+    def __call__(self, m: Measurement, contact) -> None:
+        np.concatenate((m.joint_q, m.joint_v, m.gyro, m.accelerometer, m.quaternion_xyzw, contact),
+                       out=self._inputs)
+        status = self._fn(self._io)
+        if status != 0:
+            raise np.linalg.LinAlgError(f"generated Kalman update failed with status {status}")
 
 
 ROD_LENGTH_SIGMA = 0.002  # [m]: the rod's stretch (0.1 mm) and both legs' kinematics (2 mm)

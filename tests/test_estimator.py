@@ -234,3 +234,39 @@ def test_rod_fusion_is_the_joint_kalman_update(a1_library):
     for _ in range(5):
         fuse_rod_length(a, b, mount, L, sigma)
     assert abs(h(a.x, b.x) - L) < 1e-3
+
+
+def test_the_generated_update_is_the_numpy_filter(a1_library):
+    """The filter's update in C (`safecoop_a1_kf_update`, the default) against the numpy
+    reference on the same measurements — a trot that turns, with sensor noise, contact from
+    the schedule: the state to 1e-12 m, the covariance to 1e-14, the trust to 1e-12."""
+    from safecoop.runtime import loop, walk
+    from safecoop.runtime.stacks.estimators import TruthEstimator
+    from safecoop.runtime.stacks.single import SingleRobotStack
+
+    backend = MujocoBackend.from_scene(mujoco_scene.SceneSpec(bases=((0.0, 0.0, A1.start_height),)), SensorNoise())
+    backend.set_state([standing_state()])
+    rates = loop.Rates(loop.BASE_RATE_HZ, mpc_hz=loop.MPC_RATE_HZ, record_hz=loop.BASE_RATE_HZ)
+    stack = SingleRobotStack(TruthEstimator(backend, 0), rates,
+                             command=lambda t: walk.Command(vx=0.3, wz=0.3) if t >= 0.5 else walk.Command())
+    generated = LegKalmanFilter(RobotTerms(a1_library), backend.dt, np.array([0.0, 0.0, A1.start_height]))
+    reference = LegKalmanFilter(RobotTerms(a1_library), backend.dt, np.array([0.0, 0.0, A1.start_height]),
+                                generated=False)
+    assert generated._generated is not None and reference._generated is None
+    worst = {"x": 0.0, "P": 0.0, "q": 0.0, "v": 0.0}
+
+    class Both:
+        def update(self, m, contact):
+            a, b = generated.update(m, contact), reference.update(m, contact)
+            worst["x"] = max(worst["x"], np.abs(generated.x - reference.x).max())
+            worst["P"] = max(worst["P"], np.abs(generated.P - reference.P).max())
+            worst["q"] = max(worst["q"], np.abs(a.q - b.q).max())
+            worst["v"] = max(worst["v"], np.abs(a.v - b.v).max())
+            np.testing.assert_allclose(generated.trust, reference.trust, atol=1e-12)
+            return backend.truth()[0]
+
+    stack.estimator = Both()
+    loop.run(backend, stack, rates, 2.5, loop.Recorder(lambda k, t, y: {}))
+    print(worst)
+    assert worst["x"] < 1e-12 and worst["P"] < 1e-14 and worst["q"] < 1e-12 and worst["v"] < 1e-12
+    assert generated.ticks == reference.ticks == 2500
