@@ -31,6 +31,7 @@ from __future__ import annotations
 import functools
 import importlib.metadata
 import math
+import re
 import tomllib
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
@@ -41,6 +42,7 @@ import numpy as np
 from .errors import InputError, SafecoopError
 
 ROBOT_DIR = Path(__file__).resolve().parent / "robots"
+NAME = re.compile(r"[a-z][a-z0-9_]*")  # a robot's name is part of C identifiers
 LEGS = ("FL", "FR", "RL", "RR")  # the URDF's and the models' leg order
 PARTS = ("hip", "thigh", "calf")
 JOINTS = tuple(f"{leg}_{part}_joint" for leg in LEGS for part in PARTS)  # model order
@@ -198,7 +200,7 @@ def _ceil_cm(x: float) -> float:
 def load(name: str = "a1") -> Robot:
     """The robot `name` (a file of `models/robots/`)."""
     path = ROBOT_DIR / f"{name}.toml"
-    if not path.exists():
+    if not (NAME.fullmatch(name) and path.exists()):
         raise InputError("--robot", None, f"{name!r} is not allowed: one of {', '.join(available())}")
     return from_file(path)
 
@@ -208,6 +210,16 @@ def from_file(path: Path) -> Robot:
     path = Path(path)
     name = path.stem
     source = str(path)
+    if not NAME.fullmatch(name):
+        raise InputError(source, None, f"robot name {name!r} (the file's stem) must match "
+                         f"{NAME.pattern}: it names the generated C functions")
+    try:
+        return _from_file(path, name, source)
+    except (AttributeError, KeyError, TypeError, ValueError) as exc:  # a URDF missing a tag or a number
+        raise InputError(source, "urdf", f"the URDF is malformed ({type(exc).__name__}: {exc})") from None
+
+
+def _from_file(path: Path, name: str, source: str) -> Robot:
     try:
         data = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as exc:
@@ -267,11 +279,12 @@ def from_file(path: Path) -> Robot:
 def rod_mounts(team: list[Robot]) -> tuple:
     """The rod's mount on each robot of a team (trunk frames [m]): each robot's `rod_mount`,
     with the posts of the shorter robots raised so that every mount is at the same height
-    while walking (nominal_height + b_z equal), which keeps the rod level: the planner is
-    planar, and a 2 cm step between the mounts would shorten the rod's planar length by
-    0.2 mm, eight times the planner's rod band."""
-    top = max(r.nominal_height + r.rod_mount[2] for r in team)
-    return tuple((r.rod_mount[0], r.rod_mount[1], round(top - r.nominal_height, 9)) for r in team)
+    standing (start_height + b_z equal; also while walking when the robots' start − nominal
+    gaps agree, as the derived heights' do), which keeps the rod level: the planner is planar,
+    and a 2 cm step between the mounts would shorten the rod's planar length by 0.2 mm, eight
+    times the planner's rod band."""
+    top = max(r.start_height + r.rod_mount[2] for r in team)
+    return tuple((r.rod_mount[0], r.rod_mount[1], round(top - r.start_height, 9)) for r in team)
 
 
 def clean_urdf(robot: Robot) -> str:

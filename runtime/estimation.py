@@ -1,4 +1,4 @@
-"""Base-state estimation for one A1 from what it measures: encoders, the trunk IMU, the gait.
+"""Base-state estimation for one quadruped from what it measures: encoders, the trunk IMU, the gait.
 
 The MIT Cheetah / legged_control linear Kalman filter in the world frame, plus an accelerometer
 bias, a rolling foot, and a per-foot trust that does not take the gait's schedule for contact
@@ -145,22 +145,26 @@ class KfNoise:
 
 
 class LegKalmanFilter:
-    """Base position and linear velocity of one A1 from its legs and IMU (module docstring).
+    """Base position and linear velocity of one quadruped from its legs and IMU (module docstring).
 
     `terms` must be this filter's own `RobotTerms` (it is overwritten every update), `dt` [s] the
     update period, `position0` [m] the base position (world) at the first update, at rest.
     `stance_foot_height` [m] is a stance foot centre's height above the ground (h_c),
-    `rolling_radius` [m] the effective radius its centre rolls on. `generated` (default): each
+    `rolling_radius` [m] the effective radius its centre rolls on (both default to the robot's
+    h_c, the robot being the one `terms` belong to). `generated` (default): each
     update is one call into the robot's generated library (`safecoop_<robot>_kf_update`, the
     same model in C, on the same arrays); False: the numpy reference below.
     """
 
     def __init__(self, terms: RobotTerms, dt: float, position0, noise: KfNoise = KfNoise(),
-                 stance_foot_height: float = STANCE_FOOT_HEIGHT, rolling_radius: float = ROLLING_RADIUS,
+                 stance_foot_height: float | None = None, rolling_radius: float | None = None,
                  generated: bool = True):
         if not dt > 0:
             raise ValueError(f"dt must be positive, got {dt}")
         self.terms, self.dt, self.noise = terms, float(dt), noise
+        h_c = robots.load(terms.library.name.removeprefix("safecoop_")).foot_radius - FOOT_SINK
+        stance_foot_height = h_c if stance_foot_height is None else stance_foot_height
+        rolling_radius = h_c if rolling_radius is None else rolling_radius
         self.stance_foot_height, self.rolling_radius = float(stance_foot_height), float(rolling_radius)
         n = noise
         self.x = np.zeros(NX)
@@ -294,7 +298,7 @@ class LegKalmanFilter:
         # trust: schedule × touchdown ramp × no-slip gate (against the predicted velocity)
         y = self._y
         y[ROWS_VEL] = (self._roll - self._u.reshape(4, 3)).ravel()
-        self._since = np.where(contact > 0, self._since + 1.0, 0.0)
+        self._since[:] = np.where(contact > 0, self._since + 1.0, 0.0)
         w = contact.copy()
         settled = self._since - self._delay_ticks
         w *= np.clip(settled / self._ramp_ticks, 0.0, 1.0) if self._ramp_ticks > 0 else settled > 0

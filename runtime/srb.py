@@ -114,6 +114,7 @@ class SrbPlant:
         if self.n not in (1, 2):
             raise ValueError("the SRB plant has 1 or 2 agents")
         self.params = params
+        self._mounts = np.array([p.mount for p in per_agent(params, self.n)])  # per agent [m]
         self.p = np.array(positions, dtype=float).reshape(self.n, 3)
         self.v = np.zeros((self.n, 3))
         self.R = np.array(rotations, dtype=float) if rotations is not None else np.tile(np.eye(3), (self.n, 1, 1))
@@ -134,7 +135,7 @@ class SrbPlant:
         return np.concatenate([R.ravel(order="F") for R in self.R])
 
     def mount_points(self) -> np.ndarray:
-        return self.p + np.einsum("nij,j->ni", self.R, np.asarray(self.params.mount))
+        return self.p + np.einsum("nij,nj->ni", self.R, self._mounts)
 
     def _evaluate(self, f, feet, contact):
         call = self._call
@@ -168,7 +169,7 @@ class SrbPlant:
 
     def _rod_after(self, dt, xdot):
         p, _, R, _ = self._advance(dt, xdot)
-        m = p + np.einsum("nij,j->ni", R, np.asarray(self.params.mount))
+        m = p + np.einsum("nij,nj->ni", R, self._mounts)
         return np.linalg.norm(m[0] - m[1]) - self.rod_length
 
     def step(self, dt: float, f: np.ndarray, feet: np.ndarray, contact: np.ndarray) -> None:

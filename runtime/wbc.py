@@ -19,8 +19,10 @@ substituted (same optimum, (42/60)³ of the factorization cost). The outputs
 y = (c, log(R_desᵀR), swing feet) make the virtual constraints ÿ = −K_P y −
 K_D ẏ + δ; the orientation error is the rotation vector (no Euler-angle singularity; body
 angular velocity v[3:6] makes its Jacobian [0 I 0]). The structure is fixed: contacts change
-bounds only. DAQP (dual active set) by default: on this machine it solves the 42-variable QP
-in ≈35 µs where PIQP (dense, set up once, updated) takes ≈90 µs; PIQP stays selectable. A failed or inaccurate solve is never
+bounds only. By default the whole tick is the robot's generated C (`GeneratedWbcTick`: the
+equalities eliminated by a QR, a dual active set in the remaining 12 dimensions, ≈19 µs with
+the terms); the numpy assembly above with DAQP (≈35 µs for the solve) or PIQP (≈90 µs) stays
+selectable as the reference. A failed or inaccurate solve is never
 used: the controller sends the last good torques (then damping after 10 failures in a row),
 always finite and clipped to the limits, and counts it.
 """
@@ -115,7 +117,6 @@ class GeneratedWbcTick:
               ("omega", 3), ("feet", 12), ("feet_dot", 12), ("feet_ddot", 12), ("forces", 12),
               ("external_force", 3), ("external_point", 3), ("kp_com", 3), ("kd_com", 3),
               ("tau_max", 12), ("tau", 12), ("forces_out", 12), ("vdot", 18))
-    N_INPUTS = 19 + 18 + 4 + 3 + 3 + 3 + 9 + 3 + 12 + 12 + 12 + 12  # up to `forces`
 
     def __init__(self, library, robot, gains: WbcGains, terms=None):
         """`terms` (a `RobotTerms`): where `__call__(…, evaluated=True)` finds the terms at (q, v)."""
@@ -143,8 +144,9 @@ class GeneratedWbcTick:
         fn = getattr(library.lib, f"{library.name}_wbc")
         fn.restype, fn.argtypes = ctypes.c_int, [ctypes.POINTER(WbcIO)]
         self._fn = fn
-        self._inputs = self.buffer[:self.N_INPUTS]
-        self._external = self.buffer[self.N_INPUTS:self.N_INPUTS + 6]
+        inputs = sum(n for _, n in self.LAYOUT[:self.LAYOUT.index(("forces", 12)) + 1])
+        self._inputs = self.buffer[:inputs]  # what `__call__` concatenates, in LAYOUT order
+        self._external = self.buffer[inputs:inputs + 6]  # external_force, external_point
 
     def __call__(self, q, v, contact, t: WbcTargets, evaluated: bool = False) -> str:
         """Copy the state and targets in (one concatenation), call, return the status;
@@ -163,7 +165,7 @@ class GeneratedWbcTick:
 class WholeBodyController:
     def __init__(self, terms: RobotTerms, gains: WbcGains = WbcGains(), robot: robots.Robot | None = None):
         self.terms, self.gains = terms, gains
-        self.robot = robot or robots.load("a1")
+        self.robot = robot or robots.load(terms.library.name.removeprefix("safecoop_"))
         self._tau_max = self.robot.torque_limit_array
         g = gains
         base = np.zeros(NZ)

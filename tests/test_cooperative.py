@@ -79,15 +79,19 @@ def test_a_push_toward_an_obstacle_is_survived_clear_by_truth(paper_scenarios):
     assert drift[1] - drift[0] > 0.01, drift
 
 
-@pytest.mark.parametrize("robots", [("go1", "go2"), ("a1", "go2")], ids=["go1-go2", "a1-go2"])
-def test_other_and_mixed_pairs_carry_the_rod_on_estimated_state(paper_scenarios, robots):
-    """Go1 + Go2, and an A1 + a Go2 (13.7 and 16.1 kg), each robot with its own SRB parameters
-    and WBC, mounts at one height: 15 s of paper-4, judged by truth."""
+@pytest.mark.parametrize("robots, duration", [(("go1", "go2"), 60.0), (("a1", "go2"), 15.0)],
+                         ids=["go1-go2-to-the-goal", "a1-go2"])
+def test_other_and_mixed_pairs_carry_the_rod_on_estimated_state(paper_scenarios, robots, duration):
+    """Go1 + Go2 through paper-4 to its goal (60 s), and an A1 + a Go2 (13.7 and 16.1 kg) for
+    15 s: each robot with its own SRB parameters and WBC, mounts at one height, judged by truth."""
     s = paper_scenarios["paper-4"]
-    log = cooperative.run(s, 15.0, robots=robots)
+    log = cooperative.run(s, duration, robots=robots)
     summary = cooperative.summary(log, s)
-    print({k: summary[k] for k in ("robots", "truth_min_whole_rod_h_m", "mount_distance_m", "base_height_min_m")})
+    print({k: summary[k] for k in ("robots", "goal_error_m", "truth_min_whole_rod_h_m", "mount_distance_m",
+                                   "base_height_min_m")})
     assert summary["robots"] == list(robots) and not summary["fell"] and summary["clear_by_truth"]
+    if duration >= 60:
+        assert summary["reached_goal"] and summary["goal_error_m"] <= 0.1
     assert summary["wbc_success_rate"] >= 0.999 and summary["mpc_failures"] == 0
     lo, hi = summary["mount_distance_m"]
     assert 0.995 < lo and hi < 1.005  # the rod is held (and level: its mounts are 1 m apart in 3-D)

@@ -58,8 +58,24 @@ def test_bad_robot_files_name_file_field_and_rule(tmp_path, text, field, message
 
 
 def test_unknown_robot_names_list_the_known_ones():
-    with pytest.raises(InputError, match="a1, go1, go2"):
-        robots.load("spot")
+    for name in ("spot", "../robots/a1", "A1"):
+        with pytest.raises(InputError, match="a1, go1, go2"):
+            robots.load(name)
+
+
+def test_a_robot_name_must_be_a_c_identifier_and_a_broken_urdf_one_line(tmp_path):
+    """The name becomes part of generated C symbols; a URDF missing a tag or a number is an
+    InputError naming the robot file, not a traceback."""
+    bad_name = tmp_path / "b2-w.toml"
+    bad_name.write_text(f'urdf = "{A1_URDF}"\n')
+    with pytest.raises(InputError, match="must match"):
+        robots.from_file(bad_name)
+    text = robots.load("a1").urdf.read_text().replace('effort="33.5"', 'effort="strong"', 1)
+    (tmp_path / "broken.urdf").write_text(text)
+    (tmp_path / "broken.toml").write_text('urdf = "broken.urdf"\n')
+    with pytest.raises(InputError, match="malformed") as err:
+        robots.from_file(tmp_path / "broken.toml")
+    assert err.value.field == "urdf" and len(str(err.value).splitlines()) == 1
 
 
 def test_clean_urdf_keeps_the_kinematics_and_makes_the_feet_spheres():
@@ -76,6 +92,7 @@ def test_clean_urdf_keeps_the_kinematics_and_makes_the_feet_spheres():
 def test_rod_mounts_are_level_for_a_mixed_pair():
     a1, go2 = robots.load("a1"), robots.load("go2")
     mounts = robots.rod_mounts([a1, go2])
+    assert a1.start_height + mounts[0][2] == pytest.approx(go2.start_height + mounts[1][2])
     assert a1.nominal_height + mounts[0][2] == pytest.approx(go2.nominal_height + mounts[1][2])
     assert mounts[1] == go2.rod_mount  # the taller robot keeps its post
     assert robots.rod_mounts([a1, a1]) == (a1.rod_mount, a1.rod_mount)

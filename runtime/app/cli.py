@@ -182,6 +182,7 @@ WALK_LIMITS = {"vx": 0.6, "vy": 0.4, "wz": 1.0}  # commands the controller is te
 
 
 def cmd_walk(args) -> int:
+    robot = _robot(args.robot)
     for name, limit in WALK_LIMITS.items():
         value = getattr(args, name)
         if abs(value) > limit:
@@ -206,7 +207,7 @@ def cmd_walk(args) -> int:
     fps = 25.0
     log = walk.run(walk.Command(args.vx, args.vy, args.wz), args.duration, pushes=pushes,
                    progress=_progress_bar("walk"), record_every=int(1000 / fps) if args.video else 0,
-                   open_viewer=open_viewer, estimator=args.estimator, robot=_robot(args.robot))
+                   open_viewer=open_viewer, estimator=args.estimator, robot=robot)
     summary = walk.summary(log)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     walk.write_csv(out / "walk.csv", log)
@@ -319,7 +320,7 @@ def parser() -> argparse.ArgumentParser:
     pl.add_argument("--solver", default=None, help="generated (the C tick, default), daqp, piqp or any qpsolvers backend")
     pl.add_argument("--layers", default="planner",
                     help="planner (default); planner,mpc (MPC on the nonlinear SRB plant, mpc.csv); "
-                         "planner,mpc,wbc (both A1s on the rod in MuJoCo, mujoco.csv, Fig. 10-12)")
+                         "planner,mpc,wbc (two robots on the rod in MuJoCo, mujoco.csv, Fig. 10-12)")
     _robot_options(pl)
     pl.add_argument("--robots", default=None, metavar="R1,R2",
                     help="who carries the rod in MuJoCo, agent 1 first (default: the scenario's "

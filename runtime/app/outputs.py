@@ -93,7 +93,7 @@ def plan_mujoco(s: scenarios.Scenario, out: Path, duration: float, progress=None
         path = vid.write_video(log.model, log.qpos, out / f"{prefix}pair.mp4", VIDEO_FPS, pair=True)
         picks = np.linspace(0, len(log.qpos) - 1, 5).astype(int)
         vid.save_snapshots(log.model, [log.qpos[k] for k in picks], [k / VIDEO_FPS for k in picks],
-                           out / f"{prefix}snapshots.png", f"{s.name}: both A1s in MuJoCo")
+                           out / f"{prefix}snapshots.png", f"{s.name}: {' + '.join(log.robots)} in MuJoCo")
         written += [path.name, f"{prefix}snapshots.png"]
     summary = cooperative.summary(log, s)
     summary["pushes"] = [{"agent": p.robot + 1, "t_s": p.start, "duration_s": p.duration,

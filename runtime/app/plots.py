@@ -164,8 +164,9 @@ def save_walk(out: Path, log) -> list[str]:
     names = [f"{leg}_{part}" for leg in robot_models.LEGS for part in ("hip", "thigh", "calf")]
     for j in range(12):
         ax.plot(t, a["tau"][:, j], lw=0.6, label=names[j])
-    ax.axhline(33.5, color="k", ls="--", lw=0.8)
-    ax.axhline(-33.5, color="k", ls="--", lw=0.8)
+    for limit in sorted(set(robot_models.load(log.robot).torque_limits)):  # the URDF's, per joint kind
+        ax.axhline(limit, color="k", ls="--", lw=0.8)
+        ax.axhline(-limit, color="k", ls="--", lw=0.8)
     ax.set_xlabel("t [s]")
     ax.set_ylabel("τ [N m]")
     ax.legend(fontsize=6, ncol=6)
@@ -231,7 +232,7 @@ def save_mujoco_figures(out: Path, log, scenario, prefix: str = "") -> list[str]
     """fig10_trajectories.png, fig11_velocities.png, fig12_cbf.png of one MuJoCo pair run."""
     names = [f"{prefix}fig10_trajectories.png", f"{prefix}fig11_velocities.png", f"{prefix}fig12_cbf.png"]
     fig, ax = plt.subplots(figsize=(7, 4))
-    draw_fig10(ax, log, scenario, f"{scenario.name}: both A1s in MuJoCo (true mounts)")
+    draw_fig10(ax, log, scenario, f"{scenario.name}: {' + '.join(log.robots)} in MuJoCo (true mounts)")
     ax.legend(fontsize=7)
     _save(fig, out / names[0], 120)
     fig, axes = plt.subplots(4, 1, figsize=(9, 7), sharex=True)

@@ -7,7 +7,7 @@ damping / armature / friction loss (the robot file's), sphere feet with
 rubber-like friction, a near-rigid ground contact (values below) and a touch sensor each (the
 A1's foot force sensors: the normal force [N] inside a site 20 % larger than the ball), and the trunk IMU (the
 URDF's imu_link sits at the trunk origin): a site `imu` with an orientation (framequat), a gyro
-and an accelerometer sensor, noise-free here (the backend adds the noise a real IMU has). The
+and an accelerometer sensor (at the trunk origin for every robot, not the URDF's own IMU link), noise-free here (the backend adds the noise a real IMU has). The
 world: a ground plane, a 1 ms physics step (the 1 kHz control rate), optional obstacles as
 cylinders, and optionally the rod between robots 0 and 1: a capsule body on a ball joint at
 robot 0's mount, tied to robot 1's mount by a `connect` equality.

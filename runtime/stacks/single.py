@@ -38,7 +38,7 @@ class SingleRobotStack:
                  robot: str = "a1"):
         srb, full_order = load_srb_library(), load_robot_library(robot)
         self.robot = robots.load(robot)
-        self.params = SrbParams.from_library(full_order, mount=self.robot.rod_mount)
+        self.params = SrbParams.from_library(full_order)  # one robot: no rod, the mount unused
         self.every_mpc = rates.every("mpc")
         self.mpc = SrbMpc(srb, self.params, 1, dt=rates.period("mpc"))
         self.terms = RobotTerms(full_order)
