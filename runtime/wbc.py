@@ -147,6 +147,8 @@ class GeneratedWbcTick:
         inputs = sum(n for _, n in self.LAYOUT[:self.LAYOUT.index(("forces", 12)) + 1])
         self._inputs = self.buffer[:inputs]  # what `__call__` concatenates, in LAYOUT order
         self._external = self.buffer[inputs:inputs + 6]  # external_force, external_point
+        start = sum(n for name, n in self.LAYOUT[:[name for name, _ in self.LAYOUT].index("tau")])
+        self.outputs = self.buffer[start:start + 42]  # tau, forces_out, vdot (contiguous in LAYOUT)
 
     def __call__(self, q, v, contact, t: WbcTargets, evaluated: bool = False) -> str:
         """Copy the state and targets in (one concatenation), call, return the status;
@@ -218,11 +220,10 @@ class WholeBodyController:
             status = self._tick(q, v, contact, t, evaluated)
             if status != "solved":
                 return self._failed(status)
-            out = self._tick.views
-            tau = out["tau"].copy()
-            self.last_tau = tau
+            result = self._tick.outputs.copy()  # τ, forces, v̇: one copy, then views
+            self.last_tau = result[0:12].copy()
             self._failed_in_row = 0
-            return WbcResult("solved", tau.copy(), out["forces_out"].copy(), out["vdot"].copy())
+            return WbcResult("solved", result[0:12], result[12:24], result[24:42])
         g = self.gains
         T = self.terms if evaluated else self.terms(q, v)
         A, b, G = self._A, self._b, self._G
