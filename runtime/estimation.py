@@ -26,7 +26,7 @@ so F = I + [Δt E_pv − ½Δt² R E_pb − Δt R E_vb] (E_xy: identity block fr
 foot's centre rolls: the contact point does not slip, so the centre moves with the calf,
 u_roll,i = ω_calf,i × (0, 0, ρ_roll), ω_calf,i = R (ω + q̇_hip e_x + (q̇_thigh + q̇_calf)
 (0, cos q_hip, sin q_hip)) [rad/s] (the hip axis is the trunk's x; thigh and calf axes are
-parallel), ρ_roll = ROLLING_RADIUS = the loaded ball's centre height h_c = 19.5 mm, its
+parallel), ρ_roll = the loaded ball's centre height h_c (the A1's 19.5 mm), its
 distance to the contact point (final horizontal error after 30 s at 0.3 m/s / 15 s at 0.5 m/s
 in MuJoCo, replayed: 0.68/0.58 m without rolling, 0.32/0.28 m at 10 mm; with today's landing,
 0.023 m at the unloaded 20 mm and 0.005 m at 19.5 mm). Process noise per tick,
@@ -39,7 +39,7 @@ v = (0, ω_gyro, q̇)): r_i = R r_i^B (foot from base, world axes) and u_i = R(�
 
     s_i − p = r_i                  every foot (kinematics)
     v       = −u_i + u_roll,i      stance: the contact point does not slip
-    s_i,z   = h_c                  stance: flat ground at z = 0; h_c = STANCE_FOOT_HEIGHT
+    s_i,z   = h_c                  stance: flat ground at z = 0; h_c = `stance_foot_height`
 
 i.e. y = H x with a constant H (28 × 21). Swing feet keep the first row (their large process
 noise makes it move only their own foot, so a foot lands where its leg says). The other rows
@@ -111,8 +111,8 @@ def stance_foot_height(robot: robots.Robot) -> float:
     return robot.foot_radius - FOOT_SINK
 
 
-STANCE_FOOT_HEIGHT = stance_foot_height(robots.load("a1"))  # the A1's 19.5 mm
-ROLLING_RADIUS = STANCE_FOOT_HEIGHT  # [m] (module docstring); 0 turns rolling off
+_stance_foot_height = stance_foot_height  # for `LegKalmanFilter`, whose argument has the name
+
 
 
 @dataclass(frozen=True)
@@ -162,7 +162,7 @@ class LegKalmanFilter:
         if not dt > 0:
             raise ValueError(f"dt must be positive, got {dt}")
         self.terms, self.dt, self.noise = terms, float(dt), noise
-        h_c = robots.load(terms.library.name.removeprefix("safecoop_")).foot_radius - FOOT_SINK
+        h_c = _stance_foot_height(robots.load(terms.library.name.removeprefix("safecoop_")))
         stance_foot_height = h_c if stance_foot_height is None else stance_foot_height
         rolling_radius = h_c if rolling_radius is None else rolling_radius
         self.stance_foot_height, self.rolling_radius = float(stance_foot_height), float(rolling_radius)

@@ -30,13 +30,10 @@ def make(kind: str, backend, robot: int, dt: float, start_position, model: str =
     if kind == "truth":
         return TruthEstimator(backend, robot)
     if kind == "kf":
-        from safecoop.models import robot as robots
-
-        from ..estimation import LegKalmanFilter, stance_foot_height
+        from ..estimation import LegKalmanFilter
         from ..library import RobotTerms, load_robot_library
 
-        h_c = stance_foot_height(robots.load(model))
+        # h_c and the rolling radius default to the robot the terms belong to
         return LegKalmanFilter(RobotTerms(load_robot_library(model)), dt,
-                               np.asarray(start_position, dtype=float),
-                               stance_foot_height=h_c, rolling_radius=h_c)
+                               np.asarray(start_position, dtype=float))
     raise InputError("--estimator", None, f"{kind!r} is not allowed: one of {', '.join(ESTIMATORS)}")
