@@ -136,6 +136,20 @@ def _srb_context(functions, options):
             sp = f.sparsity_out(i)
             patterns[f"{f.name()}.{f.name_out(i)}"] = {
                 "shape": [sp.size1(), sp.size2()], "colind": list(sp.colind()), "row": list(sp.row())}
+
+    def mpc_variant(kind, f, vals, step_values, rhs, step_rhs, n_agents):
+        """The MPC tick's view of one step: dimensions, patterns and offsets of its outputs."""
+        segments = {s["name"]: s for s in vals + rhs}
+        offsets = [segments[name]["offset"] if name in segments else 0
+                   for name in ("A", "B", "C", "Lx", "Lf", "Llam", "e", "beta")]
+        return {"kind": kind, "nx": 12 * n_agents, "nf": 12 * n_agents, "nl": n_agents - 1,
+                "legs": 4 * n_agents, "step_values": step_values, "step_rhs": step_rhs,
+                "patterns": {name: patterns[f"{f.name()}.{name}"] for name in segments},
+                "offsets": offsets}
+
+    template["mpc_variants"] = [
+        mpc_variant("pair", pair, pair_vals, pair_step, pair_rhs, pair_rhs_step, 2),
+        mpc_variant("single", single, single_vals, single_step, single_rhs, single_rhs_step, 1)]
     return template, layouts, {"sparsity": patterns, "horizon_max": MPC_HORIZON_MAX}
 
 

@@ -13,16 +13,26 @@ R_op = R_t) and the generated discrete model (codegen/srb_model.py):
 with Q = diag(Q_p, Q_v, Q_ξ, Q_ω) per agent, P = 0.1 Q (paper Sec. V-B). Each step's model
 uses that step's foot positions and contact flags (the gait's schedule and footholds).
 
-The QP keeps one sparsity pattern: the equality matrix is assembled once and its values are
-rewritten in place each tick (one generated call linearizes the whole horizon, one `take`
-scatters the nonzeros); the friction pyramid is constant; contacts only change bounds. PIQP
-(sparse) is set up once and updated. A failed or inaccurate solve is never used: the MPC then
-applies the previous solution shifted by one step (forces zeroed on feet now in swing), and
-counts the failure.
+Two solvers, one QP (`solver`):
+
+* "generated" (the default): one call of the generated `safecoop_srb_{pair,single}_mpc`
+  (codegen/templates/_mpc.c.j2). It linearizes the horizon, eliminates λ_k exactly through
+  its scalar equality (∂Λ̈/∂λ > 0), drops the swing forces (fixed at 0), condenses the states
+  away, solves the QP over the stance forces alone (72 variables in a trot of the pair) by a
+  dual active set, accepts it at a KKT point and rolls it out through the original equations
+  into z. The friction rows then touch two variables each.
+* "piqp" (the reference): the full QP above. It keeps one sparsity pattern: the equality
+  matrix is assembled once and its values are rewritten in place each tick (one generated call
+  linearizes the whole horizon, one `take` scatters the nonzeros); the friction pyramid is
+  constant; contacts only change bounds. PIQP (sparse) is set up once and updated.
+
+A failed or inaccurate solve is never used: the MPC then applies the previous solution
+shifted by one step (forces zeroed on feet now in swing), and counts the failure.
 """
 
 from __future__ import annotations
 
+import ctypes
 from dataclasses import dataclass
 
 import numpy as np
@@ -54,6 +64,53 @@ class MpcWeights:
                                [self.angular_velocity] * 3])
 
 
+class MpcIO(ctypes.Structure):
+    """`safecoop_srb_mpc_io` of generated/safecoop_srb.h (field order and types as there)."""
+
+    _p, _d, _i = ctypes.c_void_p, ctypes.c_double, ctypes.c_int
+    _fields_ = [("horizon", _i), ("dt", _d), ("mu", _d), ("f_max", _d), ("x0", _p), ("R_op", _p),
+                ("feet", _p), ("contact", _p), ("x_des", _p), ("params", _p), ("weights", _p),
+                ("f_op", _p), ("lam_op", _p), ("z", _p), ("work", _p), ("iterations", _i),
+                ("active", _i), ("kkt_residual", _d)]
+
+
+class GeneratedMpcTick:
+    """One preallocated call of the generated MPC tick: the inputs are copied into fixed
+    buffers, one call, one status; the solution alternates between two z buffers, so the
+    previous one stays valid for the fallback."""
+
+    STATUS = ("solved", "infeasible", "max_iter", "numerics", "inaccurate", "linearization failed",
+              "bad input")
+
+    def __init__(self, mpc: "SrbMpc"):
+        kind = "pair" if mpc.n == 2 else "single"
+        lib = mpc.library.lib
+        size = getattr(lib, f"safecoop_srb_{kind}_mpc_workspace")
+        size.restype, size.argtypes = ctypes.c_size_t, [ctypes.c_int]
+        self._work = np.zeros(size(mpc.N) // 8 + 1)
+        self._x_des = np.zeros((mpc.N, mpc.nx))
+        self._z = (np.zeros(mpc.nz), np.zeros(mpc.nz))
+        self._which = 0
+        self.io = MpcIO(horizon=mpc.N, dt=mpc.dt, mu=mpc.mu, f_max=mpc.f_max,
+                        x0=mpc._x_op.ctypes.data, R_op=mpc._R_op.ctypes.data,
+                        feet=mpc._feet.ctypes.data, contact=mpc._contact.ctypes.data,
+                        x_des=self._x_des.ctypes.data, params=mpc._params.ctypes.data,
+                        weights=mpc._w.ctypes.data, f_op=mpc._f_op.ctypes.data,
+                        lam_op=mpc._lam_op.ctypes.data, work=self._work.ctypes.data)
+        fn = getattr(lib, f"safecoop_srb_{kind}_mpc")
+        fn.restype, fn.argtypes = ctypes.c_int, [ctypes.POINTER(MpcIO)]
+        self._fn, self._io = fn, ctypes.byref(self.io)
+
+    def __call__(self, x_des: np.ndarray):
+        """Solve with the state, rotations, feet and contacts already in the MPC's buffers;
+        returns (status, z): z is this call's buffer (valid until the call after next)."""
+        self._x_des[:] = x_des
+        self._which ^= 1
+        z = self._z[self._which]
+        self.io.z = z.ctypes.data
+        return self.STATUS[self._fn(self._io)], z
+
+
 @dataclass
 class MpcSolution:
     status: str  # "solved" or why not (then the values are the shifted fallback)
@@ -70,9 +127,11 @@ class MpcSolution:
 class SrbMpc:
     def __init__(self, library: GeneratedLibrary, params: SrbParams | tuple, n_agents: int,
                  horizon: int = 6, dt: float = 0.005, mu: float = GROUND_FRICTION, f_max: float = 250.0,
-                 weights: MpcWeights = MpcWeights()):
+                 weights: MpcWeights = MpcWeights(), solver: str = "generated"):
         if n_agents not in (1, 2):
             raise ValueError("the MPC handles one agent or the pair")
+        if solver not in ("generated", "piqp"):
+            raise ValueError(f"MPC solver must be 'generated' or 'piqp', not {solver!r}")
         if not 1 <= horizon <= library.entry["horizon_max"]:
             raise ValueError(f"horizon must be in 1..{library.entry['horizon_max']}")
         self.library, self.n = library, n_agents
@@ -107,6 +166,8 @@ class SrbMpc:
         self._params = stacked_vector(self.agent_params)
 
         self._build_structure(weights)
+        self.solver = solver
+        self._tick = GeneratedMpcTick(self) if solver == "generated" else None
         self._solver = None
         self._previous: np.ndarray | None = None
         self.failures = 0
@@ -227,6 +288,9 @@ class SrbMpc:
         self._contact[:] = contact
         if self._previous is None:
             self._f_op[:] = self.gravity_forces(contact[0])
+        if self._tick is not None:
+            status, z = self._tick(x_des)
+            return self._accept(z) if status == "solved" else self._fallback(status, contact[0])
         status = self._horizon_fn(self._x_op.ctypes.data, self._f_op.ctypes.data,
                                   *([self._lam_op.ctypes.data] if self.nl else []),
                                   self._feet.ctypes.data, self._contact.ctypes.data,
@@ -262,14 +326,16 @@ class SrbMpc:
         self._x_u[self._fxy] = np.where(xy_open, np.inf, 0.0)
 
         z, status = self._solve_qp()
-        if status == "solved":
-            self._previous = z
-            f0 = z[self._f(0):self._f(0) + self.nf]
-            lam0 = float(z[self._lam(0)]) if self.nl else 0.0
-            self._f_op[:] = f0
-            self._lam_op[:] = lam0
-            return MpcSolution("solved", f0.copy(), lam0, z[self._x(1):self._x(1) + nx].copy(), z)
-        return self._fallback(status, contact[0])
+        return self._accept(z) if status == "solved" else self._fallback(status, contact[0])
+
+    def _accept(self, z: np.ndarray) -> MpcSolution:
+        """z solves the QP: apply its first step, and linearize around it next tick."""
+        self._previous = z
+        f0 = z[self._f(0):self._f(0) + self.nf]
+        lam0 = float(z[self._lam(0)]) if self.nl else 0.0
+        self._f_op[:] = f0
+        self._lam_op[:] = lam0
+        return MpcSolution("solved", f0.copy(), lam0, z[self._x(1):self._x(1) + self.nx].copy(), z)
 
     def _solve_qp(self):
         import piqp

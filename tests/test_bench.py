@@ -83,11 +83,11 @@ def test_every_benchmark_has_the_shared_shape(results, target):
     assert r["machine"]
 
 
-@pytest.mark.parametrize("target,bound", [("planner", 1e-3), ("mpc", math.inf), ("wbc", 1e-6)])
+@pytest.mark.parametrize("target,bound", [("planner", 1e-3), ("mpc", 1e-2), ("wbc", 1e-6)])
 def test_the_two_paths_agree(results, target, bound):
     """max_difference is the largest |Δ| of the solutions over the ticks both paths solved:
-    planner DAQP against PIQP ≈ 4e-5 m/s today; MPC and WBC have no generated tick yet, so
-    ours is today's path on a second instance (0 today; the MPC's bound is its target's job)."""
+    planner generated against PIQP ≈ 4e-5 m/s, MPC generated against PIQP ≈ 1.4e-4 N, WBC
+    generated against numpy + DAQP ≈ 2e-12 N·m today."""
     r = results(target)
     d = r["max_difference"]
     assert d is not None and math.isfinite(d) and 0 <= d <= bound, d
@@ -113,6 +113,8 @@ def test_mpc_keeps_the_other_solvers(results):
     assert 0 < osqp["median_us"] <= osqp["p99_us"]
     assert r["force_difference_N"]["baseline"]["max"] == pytest.approx(r["max_difference"])
     assert r["variables"] == 294 and str(r["variables"]) in r["benchmark"]
+    assert r["condensed_variables"] == 72  # a trot: two stance feet per robot, six steps
+    assert 0 <= r["active_rows"]["median"] <= r["active_rows"]["max"]
 
 
 def test_wbc_keeps_the_dynamics_timings(results):

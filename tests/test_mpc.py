@@ -33,7 +33,7 @@ def _pair(srb, params):
 
 
 def test_pair_qp_has_294_variables_and_a_fixed_pattern(srb, params):
-    mpc = SrbMpc(srb, params, 2)
+    mpc = SrbMpc(srb, params, 2, solver="piqp")
     assert mpc.nz == 294
     plant, feet, pos = _pair(srb, params)
     indices, indptr = mpc._A.indices.copy(), mpc._A.indptr.copy()
@@ -46,7 +46,7 @@ def test_pair_qp_has_294_variables_and_a_fixed_pattern(srb, params):
 
 def test_mpc_solution_is_the_qp_optimum(srb, params):
     """The same QP (P, c, A, b, G, bounds) solved by Clarabel via qpsolvers, independently."""
-    mpc = SrbMpc(srb, params, 2)
+    mpc = SrbMpc(srb, params, 2, solver="piqp")
     plant, feet, pos = _pair(srb, params)
     plant.v[:] = [[0.1, 0.05, 0.0], [0.1, 0.05, 0.0]]
     sol = mpc.solve(*_standing_problem(mpc, plant, feet, 0.07, np.array([0.2, 0.0, 0.0]), pos))
@@ -66,7 +66,7 @@ def test_mpc_solution_is_the_qp_optimum(srb, params):
 
 
 def test_failed_solve_applies_the_previous_solution_shifted(srb, params):
-    mpc = SrbMpc(srb, params, 2)
+    mpc = SrbMpc(srb, params, 2, solver="piqp")
     plant, feet, pos = _pair(srb, params)
     problem = _standing_problem(mpc, plant, feet, 0.0, np.zeros(3), pos)
     first = mpc.solve(*problem)
@@ -76,6 +76,97 @@ def test_failed_solve_applies_the_previous_solution_shifted(srb, params):
     assert not second.ok and "MAX_ITER" in second.status and mpc.failures == 1
     expect = first.z[mpc._f(1):mpc._f(1) + 24] * np.repeat(problem[3][0], 3)
     np.testing.assert_allclose(second.f, expect)
+
+
+@pytest.fixture(scope="module")
+def recorded_pair_qps(paper_scenarios):
+    """The MPC's inputs along 1.5 s of planner + MPC + SRB plant on paper-4 (300 ticks)."""
+    recorded = []
+    layered.run(paper_scenarios["paper-4"], duration=1.5, record=recorded)
+    return recorded
+
+
+def _full_qp_objective(mpc, z):
+    return float(0.5 * z @ (mpc._P @ z) + mpc._c @ z)
+
+
+def test_generated_tick_solves_the_full_qp_like_piqp(srb, params, recorded_pair_qps):
+    """Along a recorded sequence (each instance warm, linearized at its own previous solution),
+    the generated tick's z satisfies the full 294-variable QP's equalities, bounds and friction
+    rows, its forces equal PIQP's, and its objective is no worse."""
+    gen, ref = SrbMpc(srb, params, 2), SrbMpc(srb, params, 2, solver="piqp")
+    assert gen.solver == "generated"
+    worst_force, active = 0.0, 0
+    for inputs in recorded_pair_qps:
+        a, b = gen.solve(*inputs), ref.solve(*inputs)
+        assert a.ok and b.ok, (a.status, b.status)
+        # ref's matrices hold this tick's QP (same operating point: both took the same steps)
+        assert np.abs(ref._A @ a.z - ref._b).max() <= 1e-6
+        assert (ref._G @ a.z).max() <= 1e-6
+        assert (ref._x_l - a.z).max() <= 1e-9 and (a.z - ref._x_u).max() <= 1e-9
+        assert _full_qp_objective(ref, a.z) <= _full_qp_objective(ref, b.z) + 1e-7 * (
+            1.0 + abs(_full_qp_objective(ref, b.z)))
+        worst_force = max(worst_force, np.abs(a.f - b.f).max())
+        np.testing.assert_allclose(a.x_next, b.x_next, atol=1e-5)
+        active = max(active, gen._tick.io.active)
+        assert gen._tick.io.kkt_residual <= 1e-7
+    assert worst_force <= 1e-2  # [N]; the issue asks 0.05 N
+    assert active >= 1  # the active-set path was exercised, not only the unconstrained solve
+
+
+def test_generated_tick_with_friction_active_equals_clarabel(srb, params):
+    """A low friction coefficient makes many pyramid rows active: the generated solution is the
+    full QP's optimum found independently by Clarabel."""
+    mpc = SrbMpc(srb, params, 2, mu=0.05)
+    plant, feet, pos = _pair(srb, params)
+    plant.v[:] = [[0.3, -0.2, 0.0], [0.3, -0.2, 0.0]]
+    problem = _standing_problem(mpc, plant, feet, 0.07, np.array([0.0, 0.3, 0.0]), pos)
+    sol = mpc.solve(*problem)
+    assert sol.ok and mpc._tick.io.active >= 8, (sol.status, mpc._tick.io.active)
+    ref = SrbMpc(srb, params, 2, mu=0.05, solver="piqp")
+    ref.solve(*problem)  # fills its QP data at the same operating point (gravity forces)
+    z = qpsolvers.solve_qp(ref._P, ref._c, ref._G, ref._h_u, ref._A, ref._b, ref._x_l, ref._x_u,
+                           solver="clarabel", tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12)
+    assert z is not None
+    np.testing.assert_allclose(sol.z[:24], z[:24], atol=1e-3)
+    assert _full_qp_objective(ref, sol.z) <= _full_qp_objective(ref, z) + 1e-6 * (
+        1.0 + abs(_full_qp_objective(ref, z)))
+
+
+def test_generated_tick_failure_applies_the_previous_solution_shifted(srb, params):
+    mpc = SrbMpc(srb, params, 2)
+    plant, feet, pos = _pair(srb, params)
+    problem = _standing_problem(mpc, plant, feet, 0.0, np.zeros(3), pos)
+    first = mpc.solve(*problem)
+    assert first.ok
+    kept = first.z.copy()
+    x0 = problem[0].copy()
+    x0[3] = np.nan  # a non-finite state: the tick refuses it, nothing NaN comes out
+    second = mpc.solve(x0, *problem[1:])
+    assert second.status == "numerics" and mpc.failures == 1
+    expect = kept[mpc._f(1):mpc._f(1) + 24] * np.repeat(problem[3][0], 3)
+    np.testing.assert_allclose(second.f, expect)
+    no_stance = (problem[0], problem[1], problem[2], np.zeros_like(problem[3]), problem[4])
+    assert mpc.solve(*no_stance).status == "bad input"
+
+
+def test_single_agent_generated_tick_equals_piqp(srb, params):
+    pos = np.array([[0.0, 0.0, 0.26]])
+    plant = SrbPlant(srb, params, pos)
+    plant.v[0] = [0.2, 0.1, 0.0]
+    feet = [FootPlan(Gait(), params.nominal_feet, pos[0])]
+    gen, ref = SrbMpc(srb, params, 1), SrbMpc(srb, params, 1, solver="piqp")
+    for tick in range(8):
+        problem = _standing_problem(gen, plant, feet, 0.03 * tick, np.array([0.3, 0.0, 0.0]), pos)
+        a, b = gen.solve(*problem), ref.solve(*problem)
+        assert a.ok and b.ok
+        assert np.abs(ref._A @ a.z - ref._b).max() <= 1e-6
+        np.testing.assert_allclose(a.f, b.f, atol=1e-2)
+
+
+def test_mpc_solver_name_is_checked(srb, params):
+    with pytest.raises(ValueError, match="generated"):
+        SrbMpc(srb, params, 2, solver="osqp")
 
 
 def test_single_agent_mode_trots_in_place_and_walks(srb, params):

@@ -28,11 +28,16 @@ blocks of BLOCK ticks (each warm, as in a control loop; drifting machine load hi
   * baseline: `casadi.Function` per obstacle and for the rod (the symbolic source of the same
     rows), numpy assembly, `qpsolvers.solve_qp(..., solver="piqp")`.
 
-mpc: one MPC tick of the pair on a recorded closed-loop sequence. The baseline is today's path
-(generated horizon linearization, the full 294-variable QP updated in place, PIQP). There is no
-generated MPC tick yet, so ours is that same path, timed on a second instance in alternating
-blocks (`ours_is_reference_path`); the recorded QPs are also solved with OSQP (qpsolvers) and,
-if installed, qpSWIFT (`other_solvers`).
+mpc: one MPC tick of the pair on a recorded closed-loop sequence, in alternating blocks:
+
+  * ours:     `SrbMpc.solve` with the generated tick (`safecoop_srb_pair_mpc`: linearization,
+    λ eliminated, swing forces dropped, condensed onto the stance forces, dual active set, KKT
+    acceptance, roll-out);
+  * baseline: the path before it (`solver="piqp"`: generated horizon linearization, the full
+    294-variable QP updated in place, PIQP with its multistage KKT solver).
+
+The baseline's QPs are also solved with OSQP (qpsolvers) and, if installed, qpSWIFT
+(`other_solvers`), outside the timed blocks.
 
 wbc: one whole-body QP tick of one A1 on a recorded trot: ours the generated C tick
 (`safecoop_a1_wbc`: terms, assembly, null-space elimination and the active-set QP, acceptance),
@@ -306,9 +311,9 @@ def _difference_stats(values) -> dict | None:
 
 
 def mpc(ticks: int = 1000, scenario_name: str = "paper-4") -> dict:
-    """One MPC tick on a recorded closed-loop sequence: ours against the full 294-variable PIQP
-    path (today's, the same code until a generated MPC tick exists), and the baseline's QPs
-    solved by OSQP (qpsolvers) and qpSWIFT (if installed)."""
+    """One MPC tick on a recorded closed-loop sequence: the generated tick against the full
+    294-variable PIQP path, and the baseline's QPs solved by OSQP (qpsolvers) and qpSWIFT (if
+    installed)."""
     import qpsolvers
     import scipy.sparse as sp
 
@@ -328,13 +333,14 @@ def mpc(ticks: int = 1000, scenario_name: str = "paper-4") -> dict:
         qpswift = None
     srb = load_srb_library()
 
-    def replay():
+    def replay(solver):
         return SrbMpc(srb, SrbParams.from_library(load_robot_library()), 2, dt=1.0 / loop.MPC_RATE_HZ,
-                      mu=GROUND_FRICTION)
+                      mu=GROUND_FRICTION, solver=solver)
 
-    ours, baseline = replay(), replay()  # each replays the whole sequence in order (warm start)
+    # each replays the whole sequence in order (warm: linearized at its own previous solution)
+    ours, baseline = replay("generated"), replay("piqp")
     clock = time.perf_counter_ns
-    t_ours, t_base, t_osqp, t_swift = [], [], [], []
+    t_ours, t_base, t_osqp, t_swift, active = [], [], [], [], []
     diff = {"baseline": [], "osqp": [], "qpswift": []}  # per tick max |Δf| over the first step's forces
     failures = {"ours": 0, "baseline": 0, "osqp": 0, "qpswift": 0}
     for start in range(0, len(recorded), MPC_BLOCK):
@@ -345,6 +351,7 @@ def mpc(ticks: int = 1000, scenario_name: str = "paper-4") -> dict:
             sol = ours.solve(*inputs)
             t_ours.append((clock() - t0) / 1e3)
             failures["ours"] += not sol.ok
+            active.append(ours._tick.io.active)
             f_ours.append(sol.f.copy() if sol.ok else None)
         snapshots = []
         for inputs, f in zip(block, f_ours):
@@ -386,13 +393,14 @@ def mpc(ticks: int = 1000, scenario_name: str = "paper-4") -> dict:
 
     return _result(
         f"MPC tick ({baseline.nz} variables)",
-        {"name": "safecoop: generated linearization + PIQP in place (SrbMpc.solve; no generated "
-                 "MPC tick yet, so today's path)", **_stats(t_ours)},
+        {"name": "safecoop: the generated MPC tick (condensed onto the stance forces, dual active "
+                 "set, one C call)", **_stats(t_ours)},
         {"name": f"today's path: generated linearization + full {baseline.nz}-variable QP, PIQP "
                  "(multistage KKT) in place", **_stats(t_base)},
         max(diff["baseline"]) if diff["baseline"] else None, "N", MPC_TARGET,
-        ours_is_reference_path=True,
         scenario=s.name, ticks=len(recorded), variables=baseline.nz,
+        condensed_variables=int(3 * np.count_nonzero(recorded[0][3] > 0)),
+        active_rows={"median": float(np.median(active)), "max": int(np.max(active))},
         other_solvers={
             "osqp_qpsolvers": other(t_osqp),
             "qpswift": other(t_swift) if qpswift is not None
@@ -405,7 +413,7 @@ def mpc(ticks: int = 1000, scenario_name: str = "paper-4") -> dict:
 def format_mpc_table(r: dict) -> str:
     lines = [f"MPC tick, {r['scenario']} ({r['variables']} variables), {r['ticks']} recorded ticks",
              f"  {'path':52s} {'median [µs]':>12s} {'p99 [µs]':>10s}"]
-    rows = [("ours: generated linearization + PIQP in place", r["ours"]),
+    rows = [(f"ours: generated tick, condensed ({r['condensed_variables']} variables)", r["ours"]),
             (f"baseline: full {r['variables']}-variable QP, PIQP in place", r["baseline"])]
     others = r["other_solvers"]
     if others["osqp_qpsolvers"]:
@@ -414,8 +422,8 @@ def format_mpc_table(r: dict) -> str:
         rows.append(("qpSWIFT run_sparse, cost ×1e-6 (QP only)", others["qpswift"]))
     for name, st in rows:
         lines.append(f"  {name:52s} {st['median_us']:12.0f} {st['p99_us']:10.0f}")
-    if r.get("ours_is_reference_path"):
-        lines.append("  (no generated MPC tick yet: ours is today's path on a second instance)")
+    lines.append(f"  active rows at the solution: median {r['active_rows']['median']:.0f}, "
+                 f"max {r['active_rows']['max']}")
     if not isinstance(others["qpswift"], dict):
         lines.append(f"  qpSWIFT: {others['qpswift']}")
     lines.append(f"  ours/baseline (median) {r['ratio_median']:.3f}; max |Δf| ours vs baseline "
@@ -553,8 +561,6 @@ def format_wbc_table(r: dict) -> str:
     lines = [f"WBC, one A1 trotting at 0.3 m/s, {r['ticks']} recorded ticks",
              f"  {'path':48s} {'median [µs]':>12s} {'p99 [µs]':>10s}"]
     lines += [f"  {name:48s} {st['median_us']:12.1f} {st['p99_us']:10.1f}" for name, st in rows]
-    if r.get("ours_is_reference_path"):
-        lines.append("  (no generated WBC tick yet: ours is today's path on a second instance)")
     lines.append(f"  ours/baseline (median) {r['ratio_median']:.3f}; max |Δτ| ours vs baseline "
                  f"{_difference(r)}; failures {r['failures']}")
     dt = r["dynamics_target"]
