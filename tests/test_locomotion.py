@@ -108,3 +108,37 @@ def test_the_lean_puts_the_ground_force_through_the_com_beyond_the_dead_band():
     assert np.linalg.norm(lean) == pytest.approx((50.0 - disturbance.DEADBAND) * h / (mass * g))
     np.testing.assert_allclose(lean[:2] / np.linalg.norm(lean), F[:2] / 50.0)  # downwind of the push
     assert np.linalg.norm(disturbance.lean(np.array([0.0, 1000.0, 0.0]), h, mass, g)) == pytest.approx(disturbance.LEAN_MAX)
+
+
+@pytest.mark.parametrize("sensed", [True, False])
+def test_generated_legs_equal_the_numpy_reference(sensed):
+    """Every method of the generated Legs against the numpy one along 3 s of random inputs:
+    noisy foot forces (late feet, early touches), a moving, turning, pushed COM."""
+    from safecoop.runtime.library import load_robot_library
+
+    gait, rng = Gait(), np.random.default_rng(7)
+    ref = Legs(gait, NOMINAL)
+    gen = Legs(gait, NOMINAL, library=load_robot_library("a1"))
+    worst, late_seen = 0.0, 0
+    for k in range(3000):
+        t = 0.001 * k
+        force = (rng.choice([0.0, TOUCH_FORCE - 1, TOUCH_FORCE + 1, 80.0], size=4, p=[0.45, 0.45, 0.05, 0.05])
+                 if sensed else None)
+        feet = rng.normal(0, 0.2, (4, 3))
+        com, vel, v_ref = rng.normal(0, 0.5, 3), rng.normal(0, 0.3, 3), rng.normal(0, 0.3, 3)
+        yaw, err, lean = rng.uniform(-3, 3), rng.normal(0, 0.05, 3), rng.normal(0, 0.02, 3)
+        c_ref, c_gen = ref.sense(t, force), gen.sense(t, force)
+        np.testing.assert_array_equal(c_gen, c_ref)
+        np.testing.assert_array_equal(np.asarray(gen.late, bool), ref.late)
+        late_seen += int(ref.late.any())
+        ref.update(t, feet, com, vel, v_ref, yaw, err, lean)
+        gen.update(t, feet, com, vel, v_ref, yaw, err, lean)
+        worst = max(worst, np.abs(gen.footholds - ref.footholds).max())
+        for a, b in zip(gen.swing_targets(t), ref.swing_targets(t)):
+            worst = max(worst, np.abs(a - b).max())
+        if k % 5 == 0:
+            (f_gen, c_gen_h), (f_ref, c_ref_h) = gen.horizon(t, 0.005, 6, feet), ref.horizon(t, 0.005, 6, feet)
+            np.testing.assert_array_equal(c_gen_h, c_ref_h)
+            worst = max(worst, np.abs(f_gen - f_ref).max())
+    assert worst <= 1e-12, worst
+    assert late_seen > 100 if sensed else late_seen == 0

@@ -72,7 +72,8 @@ class PairStack:
                           weights=MpcWeights(position=POSITION_WEIGHTS, multiplier=ROD_MULTIPLIER_WEIGHT))
         self.terms = [RobotTerms(lib) for lib in full_order]
         self.wbc = [WholeBodyController(t, robot=r) for t, r in zip(self.terms, self.robots)]
-        self.legs = [Legs(gait, p.nominal_feet, r.foot_radius) for p, r in zip(self.params, self.robots)]
+        self.legs = [Legs(gait, p.nominal_feet, r.foot_radius, library=lib)
+                     for p, r, lib in zip(self.params, self.robots, full_order)]
         self._applied = [np.zeros(12), np.zeros(12)]  # last tick's ground forces per robot [N]
         self.gait = gait
         self.open_loop = open_loop

@@ -43,7 +43,7 @@ class SingleRobotStack:
         self.mpc = SrbMpc(srb, self.params, 1, dt=rates.period("mpc"))
         self.terms = RobotTerms(full_order)
         self.wbc = WholeBodyController(self.terms, robot=self.robot)
-        self.legs = Legs(gait, self.params.nominal_feet, self.robot.foot_radius)
+        self.legs = Legs(gait, self.params.nominal_feet, self.robot.foot_radius, library=full_order)
         self.gait, self.dt = gait, rates.dt
         self.estimator = estimator
         self.command = command  # t → Command
