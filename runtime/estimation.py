@@ -431,6 +431,17 @@ class _GeneratedUpdate:
         fn = getattr(library.lib, f"{library.name}_kf_update")
         fn.restype, fn.argtypes = ctypes.c_int, [ctypes.POINTER(_KfIO)]
         self._fn = fn
+        fuse = getattr(library.lib, f"{library.name}_kf_fuse_rod")
+        fuse.restype = ctypes.c_double
+        fuse.argtypes = [ctypes.c_void_p] * 8 + [ctypes.c_double, ctypes.c_double]
+        self._fuse = fuse
+        self._arrays = (kf.x.ctypes.data, kf.P.ctypes.data, kf.R.ctypes.data)
+
+    def fuse_rod(self, other: "_GeneratedUpdate", mount_a, mount_b, length: float, sigma: float) -> float:
+        """`fuse_rod_length` in C, on both filters' arrays."""
+        xa, Pa, Ra = self._arrays
+        xb, Pb, Rb = other._arrays
+        return self._fuse(xa, Pa, Ra, mount_a.ctypes.data, xb, Pb, Rb, mount_b.ctypes.data, length, sigma)
 
     def __call__(self, m: Measurement, contact) -> None:
         np.concatenate((m.joint_q, m.joint_v, m.gyro, m.accelerometer, m.quaternion_xyzw, contact),
@@ -463,8 +474,10 @@ def fuse_rod_length(a: LegKalmanFilter, b: LegKalmanFilter, mount, length: float
     independently (≈0.1–0.2 cm/s each), the rod does not; without this the measured mounts of
     paper-4 ended 5 cm longer than the rod after 60 s and the two MPCs pulled against each
     other instead of turning the rod (goal error 0.22 m by truth)."""
-    mount = np.asarray(mount, dtype=float)
+    mount = np.ascontiguousarray(mount, dtype=float)
     mount_a, mount_b = (mount, mount) if mount.ndim == 1 else mount
+    if a._generated is not None and b._generated is not None:  # the same update in C
+        return a._generated.fuse_rod(b._generated, mount_a, mount_b, length, sigma)
     delta = (a.x[IDX_P] + a.R @ mount_a) - (b.x[IDX_P] + b.R @ mount_b)
     distance = float(np.sqrt(delta @ delta))
     d = delta / distance

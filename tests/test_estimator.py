@@ -192,10 +192,11 @@ def test_reset_restarts_at_a_position(a1_library):
     assert np.allclose(kf.feet - kf.position, r, atol=2e-3)  # the feet moved with the base
 
 
-def test_rod_fusion_is_the_joint_kalman_update(a1_library):
-    """fuse_rod_length against the textbook update of the stacked (x_a, x_b) with a numerically
-    differentiated rod-length measurement; then repeated fusion holds two drifting filters a rod
-    apart."""
+@pytest.mark.parametrize("generated", [True, False], ids=["generated", "numpy"])
+def test_rod_fusion_is_the_joint_kalman_update(a1_library, generated):
+    """fuse_rod_length (in C for generated filters, numpy otherwise) against the textbook update
+    of the stacked (x_a, x_b) with a numerically differentiated rod-length measurement; then
+    repeated fusion holds two drifting filters a rod apart."""
     from safecoop.runtime.estimation import fuse_rod_length
 
     rng = np.random.default_rng(3)
@@ -203,7 +204,8 @@ def test_rod_fusion_is_the_joint_kalman_update(a1_library):
     for start in ((0.0, 0.0), (0.1, -0.99)):
         backend = MujocoBackend.from_scene(mujoco_scene.SceneSpec(bases=((*start, A1.start_height),)), SensorNoise())
         backend.set_state([standing_state(base_xy=start)])
-        kf = LegKalmanFilter(RobotTerms(a1_library), backend.dt, np.array([*start, A1.start_height]))
+        kf = LegKalmanFilter(RobotTerms(a1_library), backend.dt, np.array([*start, A1.start_height]),
+                             generated=generated)
         for _ in range(50):
             kf.update(backend.read()[0], np.ones(4))
         A = rng.normal(size=(21, 21)) * 1e-3

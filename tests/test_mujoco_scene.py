@@ -65,12 +65,24 @@ def test_state_conversion_round_trips_and_agrees_with_pinocchio(rng):
             np.testing.assert_allclose(vel[3:], expect, atol=1e-9)
 
 
-def test_torques_are_clipped_and_checked():
+def test_torques_are_clipped_and_checked(pair_scene):
     backend = MujocoBackend.from_scene(ms.SceneSpec(bases=((0.0, 0.0, 0.3),)))
     backend.write([np.full(12, 100.0)])
     assert np.all(backend.data.ctrl == 33.5)
     with pytest.raises(ValueError, match="finite"):
         backend.write([np.full(12, np.nan)])
+    pair = MujocoBackend.from_scene(pair_scene)
+    tau = np.linspace(-40.0, 40.0, 24)
+    pair.write([tau[:12], tau[12:]])
+    for r, part in enumerate((tau[:12], tau[12:])):
+        np.testing.assert_array_equal(pair.data.ctrl[pair._ctrl[r]], np.clip(part, -33.5, 33.5))
+    bad = tau.copy()
+    bad[15] = np.inf
+    with pytest.raises(ValueError, match="robot 1: torques must be 12 finite"):
+        pair.write([bad[:12], bad[12:]])
+    for wrong in ([tau[:12]], [tau[:12], tau[:11]], [tau[:12], tau[12:], tau[:12]]):
+        with pytest.raises(ValueError, match=r"one \(12,\) torque vector per robot \(2\)"):
+            pair.write(wrong)
 
 
 def test_two_robots_and_the_rod_hold_still_under_gravity(pair_scene):

@@ -12,6 +12,8 @@ angular); the model uses (position, quaternion x y z w) and (body linear, body a
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 
 import mujoco
@@ -77,6 +79,20 @@ class MujocoBackend(Backend):
             self._joint_v.append(np.array([j.dofadr[0] for j in joints]))
             self._ctrl.append(np.array([model.actuator(f"r{r}_{name[:-6]}").id for name in JOINT_ORDER]))
         self._tau_max = [model.actuator_ctrlrange[ids, 1].copy() for ids in self._ctrl]  # the URDFs' limits
+        # every robot's white noise of a tick in one draw, in the order of `_measure`'s use:
+        # orientation (if any), joint q, joint v, gyro, accelerometer, foot forces
+        scales = ([noise.orientation] * 3 if noise.orientation > 0 else []) + [noise.joint_q] * 12 \
+            + [noise.joint_v] * 12 + [noise.gyro] * 3 + [noise.accelerometer] * 3 + [noise.foot_force] * 4
+        self._noise_scale = np.tile(scales, self.n_robots)
+        self._noise_per_robot = len(scales)
+        # per robot, where its gyro, accelerometer and foot forces sit in sensordata, and their
+        # constant biases in the same layout (joints: none)
+        self._sensor_rows = [np.concatenate([np.arange(imu[1], imu[1] + 3), np.arange(imu[2], imu[2] + 3), touch])
+                             for imu, touch in zip(self._imu, self._touch)]
+        self._offsets = [np.concatenate([np.zeros(24), gb, ab, np.zeros(4)]) for gb, ab in self._bias]
+        self._ctrl_all = np.concatenate(self._ctrl)
+        self._tau_max_all = np.concatenate(self._tau_max)
+        self._ctrl_buffer = np.zeros(len(self._ctrl_all))
 
     @classmethod
     def from_scene(cls, scene: mujoco_scene.SceneSpec, noise: SensorNoise = SensorNoise()) -> "MujocoBackend":
@@ -105,31 +121,33 @@ class MujocoBackend(Backend):
         self.data.qvel[b + 3:b + 6] = v[3:6]
         self.data.qvel[self._joint_v[r]] = v[6:18]
 
-    def _measure(self, r: int) -> Measurement:
-        n, rng, s = self.noise, self._rng, self.data.sensordata
-        iq, ig, ia = self._imu[r]
-        gyro_bias, acc_bias = self._bias[r]
-        w, x, y, z = s[iq:iq + 4]
-        quat = np.array([x, y, z, w])
-        if n.orientation > 0:  # q ⊗ exp(δ/2), δ ~ N(0, σ²I) in the trunk frame
-            d = rng.normal(0.0, n.orientation, 3) / 2
-            dw, (dx, dy, dz) = 1.0, d
-            quat = np.array([w * dx + x * dw + y * dz - z * dy, w * dy - x * dz + y * dw + z * dx,
-                             w * dz + x * dy - y * dx + z * dw, w * dw - x * dx - y * dy - z * dz])
-            quat /= np.linalg.norm(quat)
-        qpos, qvel = self.data.qpos, self.data.qvel
-        return Measurement(
-            joint_q=qpos[self._joint_q[r]] + rng.normal(0.0, n.joint_q, 12),
-            joint_v=qvel[self._joint_v[r]] + rng.normal(0.0, n.joint_v, 12),
-            quaternion_xyzw=quat,
-            gyro=s[ig:ig + 3] + gyro_bias + rng.normal(0.0, n.gyro, 3),
-            accelerometer=s[ia:ia + 3] + acc_bias + rng.normal(0.0, n.accelerometer, 3),
-            foot_force=s[self._touch[r]] + rng.normal(0.0, n.foot_force, 4))
+    def _measure(self, r: int, white: np.ndarray) -> Measurement:
+        """Robot r's sensors with this tick's white noise `white` (its slice of one draw)."""
+        s = self.data.sensordata
+        iq = self._imu[r][0]
+        w, x, y, z = s[iq:iq + 4].tolist()
+        if self.noise.orientation > 0:  # q ⊗ exp(δ/2), δ ~ N(0, σ²I) in the trunk frame
+            dx, dy, dz = (white[0:3] / 2).tolist()
+            white = white[3:]
+            x, y, z, w = (w * dx + x + y * dz - z * dy, w * dy - x * dz + y + z * dx,
+                          w * dz + x * dy - y * dx + z, w - x * dx - y * dy - z * dz)
+            norm = math.sqrt(x * x + y * y + z * z + w * w)
+            x, y, z, w = x / norm, y / norm, z / norm, w / norm
+        # joint q, joint v, gyro, accelerometer, foot forces: one array, the noise and biases added
+        raw = np.concatenate((self.data.qpos[self._joint_q[r]], self.data.qvel[self._joint_v[r]],
+                              s[self._sensor_rows[r]]))
+        raw += self._offsets[r]
+        raw += white
+        return Measurement(joint_q=raw[0:12], joint_v=raw[12:24], quaternion_xyzw=np.array([x, y, z, w]),
+                           gyro=raw[24:27], accelerometer=raw[27:30], foot_force=raw[30:34])
 
     # -- Backend ---------------------------------------------------------------------------------
     def read(self) -> list[Measurement]:
         """What the robots measure (no base position or linear velocity)."""
-        return [self._measure(r) for r in range(self.n_robots)]
+        white = self._rng.standard_normal(len(self._noise_scale))
+        white *= self._noise_scale
+        k = self._noise_per_robot
+        return [self._measure(r, white[r * k:(r + 1) * k]) for r in range(self.n_robots)]
 
     def truth(self) -> list[RobotState]:
         """The simulator's state in the model's conventions (logs and debugging only)."""
@@ -156,11 +174,15 @@ class MujocoBackend(Backend):
         mujoco.mj_forward(self.model, self.data)
 
     def write(self, torques: list[np.ndarray]) -> None:
-        for r, tau in enumerate(torques):
-            tau = np.asarray(tau, dtype=float)
-            if tau.shape != (12,) or not np.all(np.isfinite(tau)):
-                raise ValueError(f"robot {r}: torques must be 12 finite numbers, got {tau!r}")
-            self.data.ctrl[self._ctrl[r]] = np.clip(tau, -self._tau_max[r], self._tau_max[r])
+        """Every robot's torques, clipped to its model's limits, in one assignment."""
+        if len(torques) != self.n_robots or any(np.shape(tau) != (12,) for tau in torques):
+            raise ValueError(f"expected one (12,) torque vector per robot ({self.n_robots}), got {torques!r}")
+        tau = np.concatenate(torques, out=self._ctrl_buffer)
+        if not np.isfinite(tau).all():
+            r = int(np.flatnonzero(~np.isfinite(tau))[0]) // 12
+            raise ValueError(f"robot {r}: torques must be 12 finite numbers, got {torques[r]!r}")
+        np.clip(tau, -self._tau_max_all, self._tau_max_all, out=tau)
+        self.data.ctrl[self._ctrl_all] = tau
 
     def step(self) -> None:
         # mj_step2 finishes this step (accelerations, integration), mj_step1 evaluates the new
