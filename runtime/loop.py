@@ -12,6 +12,12 @@ the benchmarks, a hardware backend — is this loop at the backend's base rate 1
 `Rates` owns every rate: the layers' rates must be integer dividers of the base rate, since a
 layer that ticks every n base ticks holds its output for exactly n·dt — the period the
 planner's sampled-data rows and its stall window are derived for.
+
+A real-time backend (one with `ticks`: its sender's 1 kHz grid, e.g. `A1UdpBackend`) sets the
+pace: after each iteration k becomes the tick the robot is at, so t, the gait and the layers
+follow the robot's time, and the ticks an iteration overran are skipped (the backend counts
+them) instead of stretching the controller's clock. A layer is due once per block of its n
+ticks (`Every`), so a skipped tick never loses an MPC or planner tick.
 """
 
 from __future__ import annotations
@@ -106,6 +112,19 @@ class Push:
         return cls(agent - 1, t, duration, (fx, fy, 0.0))
 
 
+class Every:
+    """Is a layer that runs every `n` base ticks due at tick k? At the first tick seen of each
+    block of n: k % n == 0 when no tick is skipped, and never lost when one is."""
+
+    def __init__(self, n: int):
+        self.n, self._block = n, -1
+
+    def __call__(self, k: int) -> bool:
+        block = k // self.n
+        due, self._block = block != self._block, block
+        return due
+
+
 class Recorder:
     """Samples `sample(k, t, y) → dict` every record tick; `arrays()` stacks each field."""
 
@@ -123,15 +142,18 @@ class Recorder:
 
 def run(backend, controller, rates: Rates, duration: float, recorder: Recorder | None = None,
         pushes: tuple = (), progress=None, stop=None) -> int:
-    """Run `duration` seconds; returns the number of ticks run. `progress(k, n)` now and then;
-    `stop(k)` → True ends the run early (e.g. a closed viewer)."""
+    """Run `duration` seconds; returns the number of iterations run. `progress(k, n)` now and
+    then; `stop(k)` → True ends the run early (e.g. a closed viewer)."""
     if abs(backend.dt - rates.dt) > 1e-12:
         raise ValueError(f"backend steps {backend.dt} s but the rates say {rates.dt} s")
     n = int(round(duration / rates.dt))
-    every_record = rates.every("record") if rates.record_hz else 0
+    realtime = hasattr(backend, "ticks")
+    start = backend.ticks if realtime else 0
+    record = Every(rates.every("record")) if rates.record_hz else None
     active = [False] * len(pushes)
     report = max(1, n // 200)
-    for k in range(n):
+    k, iterations = 0, 0
+    while k < n:
         t = k * rates.dt
         y = backend.read()
         backend.write(controller.step(k, t, y))
@@ -142,13 +164,15 @@ def run(backend, controller, rates: Rates, duration: float, recorder: Recorder |
                                or [(0.0, 0.0, 0.0)], axis=0)
                 backend.apply_wrench(robot, force)
             active = now
-        if recorder is not None and every_record and k % every_record == 0:
+        if recorder is not None and record is not None and record(k):
             recorder(k, t, y)
         backend.step()
+        iterations += 1
         if progress is not None and k % report == 0:
             progress(k, n)
         if stop is not None and stop(k):
-            return k + 1
+            return iterations
+        k = backend.ticks - start if realtime else k + 1
     if progress is not None:
         progress(n, n)
-    return n
+    return iterations

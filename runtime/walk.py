@@ -1,9 +1,13 @@
 """One quadruped (default the A1; any of `models/robots/`) in MuJoCo following a velocity command: the run, its summary and walk.csv.
 
 The one loop (`runtime.loop`) at 1 kHz with `stacks.single.SingleRobotStack` (estimator → MPC →
-whole-body QP; its docstring has the math) against `MujocoBackend`. The robot settles for
-`settle` s trotting in place, then follows the command; pushes are world-frame forces on the
-trunk at simulation times. The log holds the simulator's truth beside the estimate.
+whole-body QP; its docstring has the math) against a backend: `MujocoBackend` in this process
+(`backend="mujoco"`, the default), or the UDP twin (`backend="twin"`: MuJoCo in its own process
+behind the A1's wire protocol, `backends/twin.py`, driven through `A1UdpBackend` in real time,
+as a real A1 would be). The robot settles for `settle` s trotting in place, then follows the
+command; pushes are world-frame forces on the trunk at simulation times. The log holds the
+simulator's truth beside the estimate; with the twin the truth comes from its log, joined
+through the tick of the state each control tick used.
 """
 
 from __future__ import annotations
@@ -16,6 +20,8 @@ import numpy as np
 from safecoop.models import robot as robot_models
 
 from . import loop
+from safecoop.models.errors import InputError
+
 from .backends import mujoco_scene
 from .backends.mujoco_backend import MujocoBackend, SensorNoise, standing_state
 from .gait import Gait
@@ -35,39 +41,63 @@ class WalkLog:
     qpos: list = field(default_factory=list)  # MuJoCo qpos every `record_every` ticks (video)
     estimator: str = "kf"
     robot: str = "a1"
+    backend: str = "mujoco"
+    link: dict = field(default_factory=dict)  # twin: the sender's period, the link's and twin's counters
 
     def arrays(self) -> dict:
         return self.columns
 
 
+BACKENDS = ("mujoco", "twin")
+
+
+def check_backend(backend: str, robot: str, estimator: str, video: bool = False) -> None:
+    """What the twin allows: the A1 (its wire protocol), the Kalman filter (the truth is in the
+    twin's process), no video or viewer (so is the physics). One-line InputError otherwise."""
+    if backend not in BACKENDS:
+        raise InputError("--backend", None, f"{backend!r} is not allowed: one of {', '.join(BACKENDS)}")
+    if backend != "twin":
+        return
+    if robot != "a1":
+        raise InputError("--robot", None, f"{robot!r} is not allowed with --backend twin: the twin "
+                                          "speaks the A1's protocol (a1)")
+    if estimator != "kf":
+        raise InputError("--estimator", None, f"{estimator!r} is not allowed with --backend twin: "
+                                              "the truth is in the twin's process (kf)")
+    if video:
+        raise InputError("--backend", None, "twin is not allowed with --video or --viewer: the "
+                                            "physics runs in the twin's process")
+
+
 def run(command: Command = Command(), duration: float = 10.0, pushes: tuple = (),
         gait: Gait = Gait(), settle: float = 0.5, progress=None, record_every: int = 0,
         open_viewer=None, estimator: str = "kf", noise: SensorNoise = SensorNoise(),
-        robot: str = "a1") -> WalkLog:
+        robot: str = "a1", backend: str = "mujoco", faults=None) -> WalkLog:
     """Settle for `settle` s trotting in place, then follow `command` for `duration` s.
     `record_every` > 0 stores MuJoCo's qpos every that many ticks; `open_viewer(model, data)`,
-    if given, returns a passive MuJoCo viewer that is synced every 20 ms."""
+    if given, returns a passive MuJoCo viewer that is synced every 20 ms. `backend`: "mujoco"
+    or "twin" (`faults`: the twin's `TwinFaults`)."""
+    check_backend(backend, robot, estimator, video=bool(record_every or open_viewer))
     rates = Rates(loop.BASE_RATE_HZ, mpc_hz=loop.MPC_RATE_HZ, record_hz=loop.BASE_RATE_HZ)
     model = robot_models.load(robot)
     base = (0.0, 0.0, model.start_height)
-    backend = MujocoBackend.from_scene(mujoco_scene.SceneSpec(bases=(base,), robots=(robot,)), noise)
-    backend.set_state([standing_state(robot=model)])
-    est = estimators.make(estimator, backend, 0, rates.dt, base, robot)
+    scene = mujoco_scene.SceneSpec(bases=(base,), robots=(robot,))
+    if backend == "twin":
+        return _run_twin(command, duration, pushes, gait, settle, progress, noise, faults, rates, scene, base)
+    plant = MujocoBackend.from_scene(scene, noise)
+    plant.set_state([standing_state(robot=model)])
+    est = estimators.make(estimator, plant, 0, rates.dt, base, robot)
     stack = SingleRobotStack(est, rates, gait, command=lambda t: command if t >= settle else Command(),
                              robot=robot)
-    viewer = open_viewer(backend.model, backend.data) if open_viewer else None
-    log = WalkLog(model=backend.model, estimator=estimator, robot=robot)
+    viewer = open_viewer(plant.model, plant.data) if open_viewer else None
+    log = WalkLog(model=plant.model, estimator=estimator, robot=robot)
 
     def sample(k, t, y):
-        true, e = backend.truth()[0], stack.state
-        cmd = stack.command(t)
+        true = plant.truth()[0]
         if record_every and k % record_every == 0:
-            log.qpos.append(backend.data.qpos.copy())
-        return {"t": t, "base": true.q[0:3].copy(), "velocity": true.v[0:3].copy(), "yaw_rate": true.v[5],
-                "v_world": true.world_velocity, "est_base": e.q[0:3].copy(), "est_velocity": e.v[0:3].copy(),
-                "est_v_world": e.world_velocity,
-                "command": (cmd.vx, cmd.vy, cmd.wz), "tau": stack.last.tau, "contact": stack.legs.contact.copy(),
-                "wbc_status": stack.last.status, "wbc_us": stack.control_us}
+            log.qpos.append(plant.data.qpos.copy())
+        return {"base": true.q[0:3].copy(), "velocity": true.v[0:3].copy(), "yaw_rate": true.v[5],
+                "v_world": true.world_velocity, **_controller_sample(stack, t)}
 
     def stop(k):
         if viewer is None or k % 20:
@@ -79,7 +109,7 @@ def run(command: Command = Command(), duration: float = 10.0, pushes: tuple = ()
 
     wall = time.perf_counter()
     recorder = Recorder(sample)
-    loop.run(backend, stack, rates, settle + duration, recorder, pushes=pushes, progress=progress,
+    loop.run(plant, stack, rates, settle + duration, recorder, pushes=pushes, progress=progress,
              stop=stop if viewer is not None else None)
     if viewer is not None:
         viewer.close()
@@ -87,6 +117,75 @@ def run(command: Command = Command(), duration: float = 10.0, pushes: tuple = ()
     log.columns = recorder.arrays()
     log.mpc_failures = stack.mpc.failures
     return log
+
+
+def _controller_sample(stack, t) -> dict:
+    """What the controller knew and did at t (the estimate, the command, the torques)."""
+    e, cmd = stack.state, stack.command(t)
+    return {"t": t, "est_base": e.q[0:3].copy(), "est_velocity": e.v[0:3].copy(), "est_v_world": e.world_velocity,
+            "command": (cmd.vx, cmd.vy, cmd.wz), "tau": stack.last.tau, "contact": stack.legs.contact.copy(),
+            "wbc_status": stack.last.status, "wbc_us": stack.control_us}
+
+
+def _run_twin(command, duration, pushes, gait, settle, progress, noise, faults, rates, scene, base) -> WalkLog:
+    """The walk against the UDP twin, in real time; the truth joined from the twin's log."""
+    import tempfile
+
+    from .backends.a1_udp import A1UdpBackend
+    from .backends.twin import TwinFaults, TwinProcess, TwinSpec, read_truth, wait_for_state
+
+    est = estimators.make("kf", None, 0, rates.dt, base, "a1")
+    stack = SingleRobotStack(est, rates, gait, command=lambda t: command if t >= settle else Command(),
+                             robot="a1")
+    log = WalkLog(estimator="kf", robot="a1", backend="twin")
+    ticks = []
+
+    def sample(k, t, y):
+        ticks.append(y[0].tick)
+        return _controller_sample(stack, t)
+
+    with tempfile.TemporaryDirectory() as tmp:
+        truth_path = f"{tmp}/truth.csv"
+        spec = TwinSpec(scene=scene, states=(standing_state(robot=robot_models.load("a1")),), noise=noise,
+                        faults=faults or TwinFaults(), pushes=tuple(pushes), truth_path=truth_path)
+        recorder = Recorder(sample)
+        with TwinProcess(spec) as twin:
+            link = A1UdpBackend(robot=(spec.host, twin.ports[0]), local_port=0, dt=rates.dt)
+            try:
+                wait_for_state(link)
+                wall = time.perf_counter()
+                loop.run(link, stack, rates, settle + duration, recorder, progress=progress)
+                log.wall_s = time.perf_counter() - wall
+            finally:
+                link.close()
+            log.link = {"period_ms": link.period_stats(), "overruns": link.overruns, "latched": link.latched,
+                        "latch_reason": link.latch_reason, "bad_crc": link.bad_crc, "bad_length": link.bad_length,
+                        "repeated_ticks": link.repeated_ticks}
+            log.link["twin"] = twin.close()
+        truth = read_truth(truth_path)
+    log.columns = recorder.arrays()
+    log.columns.update(_truth_at(truth, np.array(ticks), 1))
+    log.mpc_failures = stack.mpc.failures
+    return log
+
+
+def _truth_at(truth: dict, ticks: np.ndarray, robot: int) -> dict:
+    """The twin's truth of `robot` (1-based) at the given state ticks [µs], as the in-process
+    sample records it: base position, base-frame velocity, yaw rate, world velocity."""
+    order = np.searchsorted(truth["tick"], ticks)
+    if np.any(order >= len(truth["tick"])) or np.any(truth["tick"][order] != ticks):
+        raise RuntimeError("the twin's log lacks states the controller used")
+    r = f"r{robot}_"
+    pick = {name: truth[r + name][order] for name in ("x", "y", "z", "qw", "qx", "qy", "qz", "vx", "vy", "vz",
+                                                       "wx", "wy", "wz")}
+    v_world = np.column_stack([pick["vx"], pick["vy"], pick["vz"]])
+    w, x, y, z = pick["qw"], pick["qx"], pick["qy"], pick["qz"]
+    # base-frame velocity: R^T v with R from the unit quaternion (w, x, y, z)
+    R = np.stack([np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+                  np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+                  np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], -2)
+    return {"base": np.column_stack([pick["x"], pick["y"], pick["z"]]),
+            "velocity": np.einsum("tji,tj->ti", R, v_world), "yaw_rate": pick["wz"], "v_world": v_world}
 
 
 def summary(log: WalkLog, settle: float = 0.5) -> dict:
@@ -118,7 +217,20 @@ def summary(log: WalkLog, settle: float = 0.5) -> dict:
         "real_time_factor": duration / log.wall_s,
         "estimator": log.estimator,
         "estimator_error": estimator_errors(a["base"], a["est_base"], a["v_world"], a["est_v_world"]),
+        "backend": log.backend,
+        **({"deadlines": deadlines(log.link, a["wbc_us"]), "link": log.link} if log.link else {}),
     }
+
+
+def deadlines(link: dict, control_us: np.ndarray) -> dict:
+    """A real-time run's timing: the sender's control period [ms], the 1 kHz grid points it
+    missed and the loop iterations that spanned more than one tick, the controller's latency."""
+    period = link["period_ms"]
+    return {"control_period_ms": {k: period.get(k) for k in ("median_ms", "p99_ms", "max_ms")},
+            "missed_deadlines": int(period.get("missed_ticks", 0) + link["overruns"]),
+            "controller_latency_us": {"median": float(np.median(control_us)),
+                                      "p99": float(np.percentile(control_us, 99)),
+                                      "max": float(np.max(control_us))}}
 
 
 def estimator_errors(base, est_base, v_world, est_v_world) -> dict:

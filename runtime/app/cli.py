@@ -191,13 +191,21 @@ def cmd_walk(args) -> int:
     if args.viewer and not os.environ.get("DISPLAY"):
         raise SafecoopError("--viewer needs a display and DISPLAY is not set; "
                             "use --video for an offscreen MP4 instead")
-    if args.video:
+    if args.video and args.backend != "twin":
         from . import video
 
         video.prepare_offscreen()  # before MuJoCo is imported
     from .. import walk
     from . import plots
 
+    walk.check_backend(args.backend, robot, args.estimator, video=args.video or args.viewer)
+    faults = None
+    if args.faults is not None:
+        if args.backend != "twin":
+            raise InputError("--faults", None, f"{args.faults!r} needs --backend twin")
+        from ..backends.twin import TwinFaults
+
+        faults = TwinFaults.parse(args.faults)
     out = _prepare_out(Path(args.out), args.force)
     open_viewer = None
     if args.viewer:
@@ -207,7 +215,8 @@ def cmd_walk(args) -> int:
     fps = 25.0
     log = walk.run(walk.Command(args.vx, args.vy, args.wz), args.duration, pushes=pushes,
                    progress=_progress_bar("walk"), record_every=int(1000 / fps) if args.video else 0,
-                   open_viewer=open_viewer, estimator=args.estimator, robot=robot)
+                   open_viewer=open_viewer, estimator=args.estimator, robot=robot, backend=args.backend,
+                   faults=faults)
     summary = walk.summary(log)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     walk.write_csv(out / "walk.csv", log)
@@ -220,6 +229,13 @@ def cmd_walk(args) -> int:
           f"estimator ({summary['estimator']}): velocity RMS {max(est['velocity_rms_m_per_s']):.3f} m/s, "
           f"drift {est['horizontal_drift_m']:.3f} m, height max {100 * est['height_max_m']:.2f} cm; "
           f"real-time factor {summary['real_time_factor']:.2f}")
+    if "deadlines" in summary:
+        d, link = summary["deadlines"], summary["link"]
+        period = d["control_period_ms"]
+        print(f"twin: control period median {period['median_ms']:.3f} ms, p99 {period['p99_ms']:.3f} ms, max "
+              f"{period['max_ms']:.3f} ms; {d['missed_deadlines']} missed deadlines; controller "
+              f"{d['controller_latency_us']['median']:.0f} µs median; latched: "
+              f"{link['latch_reason'] if link['latched'] else 'no'}")
     if args.video:
         from . import video
 
@@ -362,6 +378,11 @@ def parser() -> argparse.ArgumentParser:
     w.add_argument("--out", required=True)
     w.add_argument("--viewer", action="store_true", help="open MuJoCo's viewer (needs a display)")
     w.add_argument("--video", action="store_true", help="render walk.mp4 offscreen (MUJOCO_GL=osmesa)")
+    w.add_argument("--backend", choices=["mujoco", "twin"], default="mujoco",
+                   help="mujoco: the physics in this process (default); twin: the UDP twin (MuJoCo in "
+                        "its own process behind the A1's wire protocol, in real time; a1 only)")
+    w.add_argument("--faults", default=None, metavar="NAME=VALUE,...",
+                   help="twin only: loss=P, latency=S, reorder=P, duplicate=P, nan_at=T, silence_at=T, seed=N")
     _robot_options(w, video=False)
     w.add_argument("--force", action="store_true")
     w.set_defaults(fn=cmd_walk)

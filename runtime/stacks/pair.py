@@ -46,6 +46,7 @@ from ..estimation import LegKalmanFilter, fuse_rod_length
 from ..gait import Gait
 from ..library import RobotTerms, load_robot_library, load_srb_library
 from ..locomotion import Legs, com_acceleration, horizon_reference
+from ..loop import Every
 from ..mpc import MpcWeights, SrbMpc
 from ..planner import LEASH, LeashedReference, Planner, project_on_rod
 from ..srb import SrbParams
@@ -67,6 +68,7 @@ class PairStack:
         self.params = [SrbParams.from_library(lib, mount=tuple(b)) for lib, b in zip(full_order, self.mount)]
         self.planner, self.estimators = planner, estimators
         self.every_planner, self.every_mpc = rates.every("planner"), rates.every("mpc")
+        self._planner_due, self._mpc_due = Every(self.every_planner), Every(self.every_mpc)
         self.planner_period = rates.period("planner")
         self.mpc = SrbMpc(srb, self.params, 2, dt=rates.period("mpc"),
                           weights=MpcWeights(position=POSITION_WEIGHTS, multiplier=ROD_MULTIPLIER_WEIGHT))
@@ -123,7 +125,7 @@ class PairStack:
         com_vel = [Ti.J_c @ s.v for Ti, s in zip(T, self.states)]
         for i in range(2):  # from the base (exact), not the COM (it moves with the legs)
             self.mounts[i] = self.states[i].q[0:3] + T[i].R @ self._rod_mount[i]
-        if k % self.every_planner == 0:
+        if self._planner_due(k):
             self._plan(k)
         u = self.u
         v_des = [np.array([u[0], u[1], 0.0]), np.array([u[2], u[3], 0.0])]
@@ -134,7 +136,7 @@ class PairStack:
             self.observers[i].update(measurements[i].accelerometer, T[i].R, self._applied[i])
             self.legs[i].update(t, feet_now[i], com[i], com_vel[i], v_des[i], yaw, com[i] - ref[i],
                                 self.observers[i].lean())
-        if k % self.every_mpc == 0:
+        if self._mpc_due(k):
             N, dt = self.mpc.N, self.mpc.dt
             horizon = [legs.horizon(t, dt, N, f) for legs, f in zip(self.legs, feet_now)]
             for i in range(2):

@@ -21,6 +21,7 @@ from .. import disturbance
 from ..gait import Gait
 from ..library import RobotTerms, load_robot_library, load_srb_library
 from ..locomotion import Legs, com_acceleration, horizon_reference
+from ..loop import Every
 from ..mpc import SrbMpc
 from ..srb import SrbParams, rot_z
 from ..wbc import WbcTargets, WholeBodyController
@@ -40,6 +41,7 @@ class SingleRobotStack:
         self.robot = robots.load(robot)
         self.params = SrbParams.from_library(full_order)  # one robot: no rod, the mount unused
         self.every_mpc = rates.every("mpc")
+        self._mpc_due = Every(self.every_mpc)
         self.mpc = SrbMpc(srb, self.params, 1, dt=rates.period("mpc"))
         self.terms = RobotTerms(full_order)
         self.wbc = WholeBodyController(self.terms, robot=self.robot)
@@ -76,7 +78,7 @@ class SingleRobotStack:
         applied = self._f_des if self.last is None or self.last.forces is None else self.last.forces
         self.observer.update(m.accelerometer, R, applied)
         self.legs.update(t, feet_now, com, com_vel, v_ref, yaw, com - ref["p"], self.observer.lean())
-        if k % self.every_mpc == 0:
+        if self._mpc_due(k):
             feet, contacts = self.legs.horizon(t, self.mpc.dt, self.mpc.N, feet_now)
             horizon_reference(self._x_des, 0, ref["p"], v_ref, R, self.mpc.dt, ref["yaw"], cmd.wz)
             x0 = np.concatenate([com, com_vel, np.zeros(3), v[3:6]])

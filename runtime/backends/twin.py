@@ -1,0 +1,421 @@
+"""A UDP twin of A1s: MuJoCo in its own process, one UDP endpoint per robot speaking the SDK's
+wire format (610-byte LowCmd in, 771-byte LowState out, `a1_wire`) at 1 kHz of wall clock.
+
+The controller talks to it exactly as to a real A1 (`A1UdpBackend`, one per robot), so what
+is tested through it is the hardware path: the wire format, the link's validation and latch,
+the sender's period, the estimator on what an A1 measures and nothing more.
+
+Each 1 ms grid point of wall clock the twin
+  1. drains every endpoint: each valid LowCmd becomes that robot's command (the newest wins,
+     kept until the next, as the A1's motor drivers keep theirs) and its sender the address
+     states go to; invalid packets are counted (`bad_commands`);
+  2. applies, per joint, τ = τ_ff + K_p (q_cmd − q) + K_d (q̇_cmd − q̇) — the K_p term only where
+     q_cmd is not PosStopF, the K_d term only where q̇_cmd is not VelStopF (the SDK's meaning) —
+     clipped to the URDF's effort limits, and any scheduled push;
+  3. steps the physics by 1 ms (`MujocoBackend`: the same scene, contacts and sensors as the
+     in-process runs), and
+  4. sends each robot a LowState of what an A1 measures: joint q, q̇ (encoder noise), the IMU's
+     quaternion (with orientation noise), gyro and accelerometer (white noise and a constant
+     bias), τ_est (the applied torque), the foot contact forces as int16 counts (1 count = 1 N:
+     `footForce` is raw counts on a real A1 too) and `tick` = the twin's time [µs]. No base
+     position or velocity: a robot does not measure them.
+
+Until every robot has sent its first command the physics does not advance (the robots stand as
+on a stand): the controller's start-up does not count as time on the ground. The truth (base
+pose and velocity, and the rod's mounts in a scene with a rod) is logged every step with its
+`tick`, so a controller's log joins it exactly through the tick of the state it used, and is
+written as CSV when the twin stops.
+
+Faults on demand (`TwinFaults`, `--faults loss=0.02,latency=0.002,nan_at=5`), on the states
+the twin sends: loss (each dropped with probability p), latency (each sent that much later),
+reorder (held back and sent after the next, probability p), duplicate (sent twice, p), nan_at
+(from that twin time on every state carries q[0] = NaN with a valid CRC), silence_at (from that
+twin time on nothing is sent).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import pickle
+import select
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+
+from safecoop.models.errors import InputError
+
+from . import mujoco_scene
+from .a1_udp import _SDK_FOOT_TO_MODEL, LOWLEVEL, MOTOR_MODE_SERVO, POS_STOP_F, SDK_TO_MODEL, VEL_STOP_F
+from .a1_wire import LowCmdCodec, LowStateCodec, WireError
+from .mujoco_backend import MujocoBackend, SensorNoise
+
+PERIOD = 0.001  # [s] the twin's physics step and state rate
+READY_TIMEOUT = 60.0  # [s] for the twin process to import, build its scene and listen
+
+
+@dataclass(frozen=True)
+class TwinFaults:
+    loss: float = 0.0  # probability a state is dropped
+    latency: float = 0.0  # [s] every state goes out this much later
+    reorder: float = 0.0  # probability a state is held back and sent after the next one
+    duplicate: float = 0.0  # probability a state goes out twice
+    nan_at: float | None = None  # [s] twin time from which every state has q[0] = NaN
+    silence_at: float | None = None  # [s] twin time from which no state goes out
+    seed: int = 0
+
+    @classmethod
+    def parse(cls, text: str | None, where: str = "--faults") -> "TwinFaults":
+        """`loss=P,latency=S,reorder=P,duplicate=P,nan_at=T,silence_at=T,seed=N` (any subset)."""
+        if not text:
+            return cls()
+        known = {f.name for f in fields(cls)}
+        values: dict = {}
+        for item in text.split(","):
+            name, _, value = item.partition("=")
+            name = name.strip()
+            if name not in known or not value:
+                raise InputError(where, None, f"{item!r} is not allowed: NAME=VALUE with NAME one of "
+                                              f"{', '.join(sorted(known))}")
+            try:
+                number = int(value) if name == "seed" else float(value)
+            except ValueError:
+                raise InputError(where, name, f"{value!r} is not allowed: a number") from None
+            if name in ("loss", "reorder", "duplicate") and not 0.0 <= number <= 1.0:
+                raise InputError(where, name, f"{value} is not allowed: a probability in [0, 1]")
+            if name in ("latency", "nan_at", "silence_at") and not (math.isfinite(number) and number >= 0):
+                raise InputError(where, name, f"{value} is not allowed: seconds ≥ 0")
+            values[name] = number
+        return cls(**values)
+
+
+@dataclass(frozen=True)
+class TwinSpec:
+    scene: mujoco_scene.SceneSpec
+    states: tuple  # the robots' initial `RobotState`s
+    ports: tuple | None = None  # UDP port per robot; None: free ports, reported when ready
+    host: str = "127.0.0.1"
+    noise: SensorNoise = field(default_factory=SensorNoise)
+    faults: TwinFaults = field(default_factory=TwinFaults)
+    pushes: tuple = ()  # loop.Push, at twin time
+    truth_path: str | None = None  # CSV written when the twin stops
+
+
+def truth_header(n_robots: int, rod: bool) -> list[str]:
+    cols = ["t", "tick"]
+    for r in range(1, n_robots + 1):
+        cols += [f"r{r}_{name}" for name in ("x", "y", "z", "qw", "qx", "qy", "qz", "vx", "vy", "vz",
+                                             "wx", "wy", "wz")]
+    if rod:
+        cols += [f"m{r}_{c}" for r in range(1, n_robots + 1) for c in "xyz"]
+    return cols
+
+
+class _StatePacker:
+    """One robot's LowState packets, preallocated: the constant fields once, per tick only what
+    an A1 measures (`a1_udp.pack_low_state` is the one-off form of the same)."""
+
+    def __init__(self):
+        self.codec = LowStateCodec()
+        record = self.codec.record
+        record["levelFlag"] = LOWLEVEL
+        motors = record["motorState"]
+        motors["mode"][:12], motors["temperature"][:12] = MOTOR_MODE_SERVO, 30
+        self._record, self._motors, self._imu = record, motors, record["imu"]
+
+    def pack(self, quat_wxyz, gyro, acc, q, dq, tau, foot_force, tick: int) -> bytes:
+        imu, motors = self._imu, self._motors
+        imu["quaternion"], imu["gyroscope"], imu["accelerometer"] = quat_wxyz, gyro, acc
+        q_sdk, dq_sdk = q[SDK_TO_MODEL], dq[SDK_TO_MODEL]
+        motors["q"][:12], motors["dq"][:12], motors["q_raw"][:12], motors["dq_raw"][:12] = q_sdk, dq_sdk, q_sdk, dq_sdk
+        motors["tauEst"][:12] = tau[SDK_TO_MODEL]
+        self._record["footForce"] = np.clip(np.rint(foot_force[_SDK_FOOT_TO_MODEL]), -32768, 32767)
+        self._record["tick"] = tick
+        return self.codec.encode().tobytes()
+
+
+class _Twin:
+    """The twin's loop (in its own process: `serve`)."""
+
+    def __init__(self, spec: TwinSpec):
+        self.spec = spec
+        self.backend = MujocoBackend.from_scene(spec.scene, spec.noise)
+        self.backend.set_state(list(spec.states))
+        self.n = self.backend.n_robots
+        self.socks = []
+        for r in range(self.n):
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            sock.bind((spec.host, spec.ports[r] if spec.ports else 0))
+            sock.setblocking(False)
+            self.socks.append(sock)
+        self.ports = tuple(s.getsockname()[1] for s in self.socks)
+        self._cmd_codec = LowCmdCodec()
+        self._packers = [_StatePacker() for _ in range(self.n)]
+        b = self.backend
+        self._qpos_rows = [np.arange(b._root_q[r], b._root_q[r] + 7) for r in range(self.n)]
+        self._qvel_rows = [np.arange(b._root_v[r], b._root_v[r] + 6) for r in range(self.n)]
+        self.clients: list = [None] * self.n
+        # per robot, model order: τ_ff, K_p, q_cmd, K_d, q̇_cmd, and which gains act
+        self._cmd = np.zeros((self.n, 5, 12))
+        self._use_kp = np.zeros((self.n, 12), dtype=bool)
+        self._use_kd = np.zeros((self.n, 12), dtype=bool)
+        self.commanded = [False] * self.n
+        self.bad_commands = 0
+        self.rng = np.random.default_rng(spec.faults.seed)
+        self._pending: list = []  # (due perf time, robot, bytes): delayed states
+        self._held: list = [None] * self.n  # a state held back for reordering
+        self.rod = spec.scene.rod_length is not None and self.n == 2
+        self._mounts = np.array([spec.scene.rod_mount(r) for r in range(2)]) if self.rod else None
+        self.truth: list = []
+        self.steps = 0
+        self.sent = self.dropped = 0
+        self.fault_at: float | None = None  # perf_counter time the first NaN or silent tick went out
+        self._limits = self.backend._tau_max
+
+    def _drain(self) -> None:
+        for r, sock in enumerate(self.socks):
+            while True:
+                try:
+                    packet, sender = sock.recvfrom(2048)
+                except (BlockingIOError, InterruptedError):
+                    break
+                except OSError:
+                    break
+                try:
+                    record = self._cmd_codec.decode(packet)
+                except WireError:
+                    self.bad_commands += 1
+                    continue
+                motors = record["motorCmd"]
+                for i, name in enumerate(("tau", "Kp", "q", "Kd", "dq")):
+                    self._cmd[r, i, SDK_TO_MODEL] = motors[name][:12]
+                self._use_kp[r] = self._cmd[r, 2] < 0.5 * POS_STOP_F
+                self._use_kd[r] = self._cmd[r, 4] < 0.5 * VEL_STOP_F
+                self.clients[r] = sender
+                self.commanded[r] = True
+
+    def _torques(self) -> list:
+        """The motors' law on the true joint state (clipped by `MujocoBackend.write`)."""
+        out, qpos, qvel = [], self.backend.data.qpos, self.backend.data.qvel
+        for r in range(self.n):
+            tau_ff, kp, q_cmd, kd, dq_cmd = self._cmd[r]
+            q, dq = qpos[self.backend._joint_q[r]], qvel[self.backend._joint_v[r]]
+            out.append(tau_ff + np.where(self._use_kp[r], kp * (q_cmd - q), 0.0)
+                       + np.where(self._use_kd[r], kd * (dq_cmd - dq), 0.0))
+        return out
+
+    def _send(self, r: int, packet: bytes, now: float) -> None:
+        f = self.spec.faults
+        if f.loss and self.rng.random() < f.loss:
+            self.dropped += 1
+            return
+        copies = 2 if f.duplicate and self.rng.random() < f.duplicate else 1
+        if f.reorder and self._held[r] is None and self.rng.random() < f.reorder:
+            self._held[r] = packet  # goes out after the next one
+            return
+        batch = [packet] * copies
+        if self._held[r] is not None:
+            batch.append(self._held[r])
+            self._held[r] = None
+        for p in batch:
+            if f.latency > 0:
+                self._pending.append((now + f.latency, r, p))
+            else:
+                self._sendto(r, p)
+
+    def _sendto(self, r: int, packet: bytes) -> None:
+        if self.clients[r] is None:
+            return
+        try:
+            self.socks[r].sendto(packet, self.clients[r])
+            self.sent += 1
+        except OSError:
+            pass
+
+    def _flush_pending(self, now: float) -> None:
+        if not self._pending:
+            return
+        due = [p for p in self._pending if p[0] <= now]
+        if due:
+            self._pending = [p for p in self._pending if p[0] > now]
+            for _, r, packet in due:
+                self._sendto(r, packet)
+
+    def tick(self, now: float) -> None:
+        self._drain()
+        self._flush_pending(now)
+        if not all(self.commanded):
+            return  # on the stand until every controller is there
+        t = self.steps * PERIOD
+        self.backend.write(self._torques())
+        for r in range(self.n) if self.spec.pushes else ():
+            force = np.sum([p.force for p in self.spec.pushes if p.robot == r and p.active(t)]
+                           or [(0.0, 0.0, 0.0)], axis=0)
+            self.backend.apply_wrench(r, force)
+        tau = [self.backend.data.ctrl[ids].copy() for ids in self.backend._ctrl]  # as applied
+        self.backend.step()
+        self.steps += 1
+        t = self.steps * PERIOD
+        tick = (self.steps * 1000) % 2**32
+        qpos, qvel = self.backend.data.qpos, self.backend.data.qvel
+        row = [np.array([t, tick])]
+        for r in range(self.n):  # base position, quaternion (w, x, y, z), world v, body ω: MuJoCo's own
+            row += [qpos[self._qpos_rows[r]], qvel[self._qvel_rows[r]]]
+        if self.rod:
+            row += [self.backend.trunk_point(r, self._mounts[r]) for r in range(self.n)]
+        self.truth.append(np.concatenate(row))
+        f = self.spec.faults
+        silent = f.silence_at is not None and t >= f.silence_at
+        nan = f.nan_at is not None and t >= f.nan_at
+        if (silent or nan) and self.fault_at is None:
+            self.fault_at = now
+        if silent:
+            return
+        for r, m in enumerate(self.backend.read()):
+            x, y, z, w = m.quaternion_xyzw
+            q = m.joint_q
+            if nan:
+                q[0] = np.nan  # m is this tick's own
+            packet = self._packers[r].pack(np.array([w, x, y, z]), m.gyro, m.accelerometer, q, m.joint_v,
+                                           tau[r], m.foot_force, tick)
+            self._send(r, packet, now)
+
+    def write_truth(self) -> None:
+        if self.spec.truth_path is None:
+            return
+        header = truth_header(self.n, self.rod)
+        table = np.array(self.truth) if self.truth else np.zeros((0, len(header)))
+        np.savetxt(self.spec.truth_path, table, delimiter=",", fmt="%.9g", header=",".join(header),
+                   comments="")
+
+    def close(self) -> None:
+        for s in self.socks:
+            s.close()
+
+
+def serve(spec: TwinSpec, ready=None, stop=None, duration: float | None = None) -> dict:
+    """Run the twin at 1 kHz of wall clock until `stop` (an Event) is set or `duration` [s] of
+    twin time have passed; `ready(ports)` is called once it listens. Writes the truth CSV and
+    returns counters."""
+    twin = _Twin(spec)
+    if ready is not None:
+        ready(twin.ports)
+    start, k, late = time.perf_counter(), 0, 0
+    try:
+        while not (stop is not None and stop.is_set()):
+            if duration is not None and twin.steps * PERIOD >= duration:
+                break
+            k += 1
+            delay = start + k * PERIOD - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            elif delay < -PERIOD:  # a late grid point: go on from now, never a burst
+                late += 1
+                start, k = time.perf_counter(), 0
+            twin.tick(time.perf_counter())
+    finally:
+        twin.write_truth()
+        twin.close()
+    return {"steps": twin.steps, "sent": twin.sent, "dropped": twin.dropped,
+            "bad_commands": twin.bad_commands, "late_restarts": late, "fault_at": twin.fault_at}
+
+
+class TwinProcess:
+    """`serve` in its own interpreter (`python -m safecoop.runtime.backends.twin`: MuJoCo and the
+    controller do not share a GIL, and nothing depends on the caller's main module). The spec
+    goes in pickled on stdin; `start()` returns once the twin listens (its ports in `ports`);
+    `close()` closes stdin, which stops it, and returns its counters; the truth CSV is then at
+    `spec.truth_path`."""
+
+    def __init__(self, spec: TwinSpec):
+        self.spec = spec
+        self._proc: subprocess.Popen | None = None
+        self.ports: tuple = ()
+        self.summary: dict = {}
+
+    def start(self) -> "TwinProcess":
+        self._proc = subprocess.Popen([sys.executable, "-m", __name__], stdin=subprocess.PIPE,
+                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        self._proc.stdin.write(pickle.dumps(self.spec))
+        self._proc.stdin.flush()
+        msg = self._message(READY_TIMEOUT)
+        self.ports = tuple(msg["ports"])
+        return self
+
+    def _message(self, timeout: float) -> dict:
+        ready, _, _ = select.select([self._proc.stdout], [], [], timeout)
+        line = self._proc.stdout.readline() if ready else b""
+        if not line:
+            self._proc.kill()
+            err = self._proc.stderr.read().decode(errors="replace").strip().splitlines()
+            raise RuntimeError(f"the twin stopped without answering: {err[-1] if err else 'no output'}")
+        msg = json.loads(line)
+        if "error" in msg:
+            raise RuntimeError(f"the twin failed: {msg['error']}")
+        return msg
+
+    def close(self) -> dict:
+        if self._proc is None or self._proc.poll() is not None and not self._proc.stdout.readable():
+            return self.summary
+        self._proc.stdin.close()
+        self.summary = self._message(10.0).get("done", {})
+        self._proc.wait(timeout=5.0)
+        self._proc.stdout.close()
+        self._proc.stderr.close()
+        return self.summary
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        if self._proc is not None and self._proc.poll() is None:
+            self.close()
+
+
+def _main() -> None:
+    """The twin's process: spec from stdin; ports, then the counters, as JSON lines on stdout."""
+    spec = pickle.load(sys.stdin.buffer)
+    stop = threading.Event()
+
+    def watch_stdin():
+        sys.stdin.buffer.read()  # returns at EOF: the parent closed it
+        stop.set()
+
+    threading.Thread(target=watch_stdin, daemon=True).start()
+
+    def ready(ports):
+        print(json.dumps({"ports": list(ports)}), flush=True)
+
+    try:
+        summary = serve(spec, ready, stop)
+    except Exception as exc:  # noqa: BLE001 — one line to the parent
+        print(json.dumps({"error": f"{type(exc).__name__}: {exc}"}), flush=True)
+        sys.exit(1)
+    print(json.dumps({"done": summary}), flush=True)
+
+
+def wait_for_state(link, timeout: float = 2.0) -> None:
+    """Return once `link` (an `A1UdpBackend`) holds a valid state: the twin answered."""
+    give_up = time.perf_counter() + timeout
+    while link.last is None:
+        if time.perf_counter() > give_up:
+            raise RuntimeError(f"no LowState from {link.robot[0]}:{link.robot[1]} within {timeout:.0f} s")
+        time.sleep(0.001)
+
+
+def read_truth(path: str | Path) -> dict:
+    """The truth CSV → {column: array}."""
+    path = Path(path)
+    header = path.read_text().split("\n", 1)[0].split(",")
+    table = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+    return {name: table[:, i] for i, name in enumerate(header)}
+
+
+if __name__ == "__main__":
+    _main()

@@ -1,0 +1,108 @@
+"""The UDP twin (`runtime/backends/twin.py`): MuJoCo in its own process behind the A1's wire
+protocol, driven through `A1UdpBackend` exactly as a robot; its faults; walk --backend twin."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from safecoop.models.errors import InputError
+from safecoop.runtime.backends import mujoco_scene
+from safecoop.runtime.backends.a1_udp import LATCH_BOUND, A1UdpBackend
+from safecoop.runtime.backends.mujoco_backend import standing_state
+from safecoop.runtime.backends.twin import TwinFaults, TwinProcess, TwinSpec, read_truth, wait_for_state
+
+STAND = standing_state().q[7:19]
+
+
+def _stand(tmp_path, ticks: int, faults=TwinFaults()):
+    """A standing PD through the twin for `ticks` ticks; returns (link, twin summary, truth, states)."""
+    spec = TwinSpec(scene=mujoco_scene.SceneSpec(bases=((0.0, 0.0, 0.27),)), states=(standing_state(),),
+                    faults=faults, truth_path=str(tmp_path / "truth.csv"))
+    states = []
+    with TwinProcess(spec) as twin:
+        link = A1UdpBackend(robot=(spec.host, twin.ports[0]), local_port=0)
+        try:
+            wait_for_state(link)
+            for _ in range(ticks):
+                m = link.read()[0]
+                states.append(m)
+                link.write([80.0 * (STAND - m.joint_q) - 2.0 * m.joint_v])
+                link.step()
+        finally:
+            link.close()
+        summary = twin.close()
+    return link, summary, read_truth(spec.truth_path), states
+
+
+def test_fault_specs_parse_and_bad_ones_are_one_line_errors():
+    f = TwinFaults.parse("loss=0.02,latency=0.002,nan_at=5,seed=3")
+    assert (f.loss, f.latency, f.nan_at, f.seed, f.reorder) == (0.02, 0.002, 5.0, 3, 0.0)
+    assert TwinFaults.parse(None) == TwinFaults()
+    for bad, match in (("loss=1.5", "probability"), ("latency=-1", "seconds"), ("nan_at=x", "a number"),
+                       ("boom=1", "NAME=VALUE"), ("loss", "NAME=VALUE")):
+        with pytest.raises(InputError, match=match):
+            TwinFaults.parse(bad)
+
+
+def test_the_twin_is_an_a1_on_the_wire_and_logs_its_truth(tmp_path):
+    link, summary, truth, states = _stand(tmp_path, 400)
+    assert not link.latched, link.latch_reason
+    assert link.bad_crc == link.bad_length == 0 and summary["bad_commands"] == 0
+    assert summary["steps"] >= 400 and len(truth["tick"]) == summary["steps"]
+    assert np.all(np.diff(truth["tick"]) == 1000)  # one state per 1 ms step, its time in µs
+    ticks = np.array([s.tick for s in states])
+    # never backwards; the two 1 ms clocks are not phase-locked, so a tick can see the same state
+    # twice or skip one
+    assert np.all(np.diff(ticks) >= 0) and np.all(ticks % 1000 == 0) and np.mean(np.diff(ticks) > 0) > 0.6
+    # what the robot measured is the twin's truth at that tick: the IMU's attitude (2 mrad noise)
+    k = np.searchsorted(truth["tick"], ticks[-1])
+    q_true = np.array([truth[f"r1_q{c}"][k] for c in "wxyz"])
+    x, y, z, w = states[-1].quaternion_xyzw
+    assert abs(abs(np.dot(q_true, [w, x, y, z])) - 1.0) < 1e-4
+    assert states[-1].foot_force is None and states[-1].foot_force_raw.min() > 10  # counts, standing
+    assert 0.24 < truth["r1_z"][-1] < 0.28  # the PD held it up
+
+
+def test_nan_from_the_twin_latches_the_link_at_the_first_bad_state(tmp_path):
+    link, summary, _, _ = _stand(tmp_path, 300, TwinFaults(nan_at=0.15))
+    assert link.latched and "non-finite q[FL_hip]" in link.latch_reason
+    assert link.last.tick == 149_000  # the newest state it kept is the last good one
+    assert link.t0 + link.latched_at - summary["fault_at"] < LATCH_BOUND
+    assert link.sent_damping > 0
+
+
+def test_silence_from_the_twin_latches_the_link_by_age(tmp_path):
+    link, summary, _, _ = _stand(tmp_path, 300, TwinFaults(silence_at=0.15))
+    assert link.latched and "no valid LowState" in link.latch_reason
+    assert link.t0 + link.latched_at - summary["fault_at"] < LATCH_BOUND
+
+
+def test_walk_against_the_twin_joins_its_truth_and_reports_deadlines():
+    from safecoop.runtime import walk
+
+    log = walk.run(walk.Command(0.2, 0.0, 0.0), 1.0, backend="twin")
+    s = walk.summary(log)
+    a = log.arrays()
+    assert s["backend"] == "twin" and not s["fell"] and not s["link"]["latched"]
+    assert len(a["base"]) == len(a["t"]) and np.all(np.isfinite(a["velocity"]))
+    assert np.abs(a["base"][:, :2] - a["est_base"][:, :2]).max() < 0.05  # the join is the right tick
+    d = s["deadlines"]
+    assert 0.9 < d["control_period_ms"]["median_ms"] < 1.1 and d["missed_deadlines"] >= 0
+    assert s["link"]["twin"]["bad_commands"] == 0
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--backend", "twin", "--robot", "go1"], "--robot: 'go1' is not allowed with --backend twin"),
+    (["--backend", "twin", "--estimator", "truth"], "--estimator: 'truth' is not allowed with --backend twin"),
+    (["--faults", "loss=0.1"], "needs --backend twin"),
+    (["--backend", "twin", "--faults", "loss=2"], "loss: 2 is not allowed"),
+    (["--backend", "twin", "--video"], "not allowed with --video"),
+])
+def test_walk_backend_errors_are_one_line(tmp_path, args, message):
+    out = tmp_path / "out"
+    r = subprocess.run([sys.executable, "-m", "safecoop.runtime.app.cli", "walk", *args, "--out", str(out)],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and message in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert not out.exists()
