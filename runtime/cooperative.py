@@ -2,14 +2,18 @@
 
 The one loop (`runtime.loop`) at 1 kHz with `stacks.pair.PairStack` (estimators → planner →
 pair MPC → two WBCs; its docstring has the references and the planner feed) against
-`MujocoBackend`. Rates come from the scenario (`loop.Rates.for_scenario`). The log is sampled at
-200 Hz and holds the simulator's truth — true rod mounts, trunks, velocities — beside what the
-controllers estimated and planned; every safety number of the summary is computed from the
-truth.
+`MujocoBackend` (`backend="mujoco"`), or against the UDP twin (`backend="twin"`: MuJoCo in its
+own process behind two A1 endpoints, `backends/twin.py`, driven through `A1PairBackend` in real
+time, as two real A1s would be). Rates come from the scenario (`loop.Rates.for_scenario`). The
+log is sampled at 200 Hz and holds the simulator's truth — true rod mounts, trunks, velocities —
+beside what the controllers estimated and planned (with the twin: joined from its log through
+the tick of robot 1's state at each sample); every safety number of the summary is computed
+from the truth.
 """
 
 from __future__ import annotations
 
+import socket
 import time
 from dataclasses import dataclass, field
 
@@ -47,6 +51,8 @@ class CooperativeLog:
     model: object = None
     qpos: list = field(default_factory=list)  # MuJoCo qpos every `record_every` ticks (video)
     control_us: np.ndarray | None = None  # the controller's time on every tick [µs]
+    backend: str = "mujoco"
+    link: dict = field(default_factory=dict)  # twin: the senders' periods, the links' and twin's counters
 
     def arrays(self) -> dict:
         return self.columns
@@ -55,21 +61,33 @@ class CooperativeLog:
 def run(scenario: Scenario, duration: float = 60.0, gait: Gait = Gait(), progress=None,
         estimator: str = "kf", pushes: tuple = (), open_loop: bool = False,
         noise: SensorNoise = SensorNoise(), record_every: int = 0,
-        planner: Planner | None = None, on_tick=None, robots: tuple | None = None) -> CooperativeLog:
+        planner: Planner | None = None, on_tick=None, robots: tuple | None = None,
+        backend: str = "mujoco", faults=None) -> CooperativeLog:
     """`robots` (names of `models/robots/`, default the scenario's agents' `robot`) say who
     carries the rod. `on_tick(backend, stack)`, if given, is called before the first tick and
-    after every tick (benchmarks time the loop with it)."""
+    after every tick (benchmarks time the loop with it). `backend`: "mujoco" or "twin"
+    (`faults`: the twin's `TwinFaults`; A1s, the Kalman filter, no video)."""
+    from . import walk
+
     rates = Rates.for_scenario(scenario)
     robots = tuple(robots or scenario.robots)
+    for name in robots:
+        walk.check_backend(backend, name, estimator, video=bool(record_every))
     team = [robot_models.load(name) for name in robots]
     rod_mounts = np.array(robot_models.rod_mounts(team))
     s = scenario.starts
     starts = [(s[0], s[1]), (s[2], s[3])]
     bases = [(*p, r.start_height) for p, r in zip(starts, team)]
-    backend = MujocoBackend.from_scene(mujoco_scene.SceneSpec(
+    scene = mujoco_scene.SceneSpec(
         bases=tuple(bases), rod_length=scenario.rod_length,
         obstacles=tuple((*o.center, o.radius) for o in scenario.obstacles), robots=robots,
-        rod_mounts=tuple(map(tuple, rod_mounts))), noise)
+        rod_mounts=tuple(map(tuple, rod_mounts)))
+    if backend == "twin":
+        if on_tick is not None:
+            raise ValueError("on_tick needs the in-process backend")
+        return _run_twin(scenario, duration, gait, progress, noise, faults, pushes, open_loop, planner, robots,
+                         rates, scene, starts, bases, team)
+    backend = MujocoBackend.from_scene(scene, noise)
     backend.set_state([standing_state(p, robot=r) for p, r in zip(starts, team)])
     ests = [estimators.make(estimator, backend, i, rates.dt, bases[i], robots[i]) for i in range(2)]
     planner = planner or Planner(scenario)
@@ -86,21 +104,12 @@ def run(scenario: Scenario, duration: float = 60.0, gait: Gait = Gait(), progres
         rotations = [st.rotation for st in truth]
         mount_vel = np.array([R @ (st.v[0:3] + cross3(st.v[3:6], b))
                               for R, st, b in zip(rotations, truth, rod_mounts)])
-        phi = mounts[:, :2].ravel()
         if record_every and k % (record_every) == 0:
             log.qpos.append(backend.data.qpos.copy())
-        return {"t": t, "mounts": mounts, "est_mounts": stack.mounts.copy(), "planned": stack.phi.copy(), "measured_phi": stack.measured_phi.copy(),
-                "u": stack.u.copy(), "mount_velocity": mount_vel,
-                "base": np.array([st.q[0:3] for st in truth]), "est_base": np.array([e.q[0:3] for e in stack.states]),
+        return {"mounts": mounts, "mount_velocity": mount_vel, "base": np.array([st.q[0:3] for st in truth]),
                 "v_world": np.array([R @ st.v[0:3] for R, st in zip(rotations, truth)]),
-                "est_v_world": np.array([e.world_velocity for e in stack.states]),
-                "h_points": clearance.paper_points_h(phi, obstacles, log.eta)[0],
-                "h_rod": clearance.whole_rod_h(phi, obstacles)[0],
-                "rod_error": backend.rod_residual(),
-                "contact": np.concatenate([legs.contact for legs in stack.legs]),
-                "planner_status": planner.status, "mpc_ok": stack.mpc_ok,
-                "wbc_status": list(stack.wbc_status), "control_us": stack.control_us,
-                "tau_max": max(float(np.abs(tq).max()) for tq in stack.torques)}
+                **_clearances(mounts, obstacles, log.eta), "rod_error": backend.rod_residual(),
+                **_controller_sample(stack, planner, t)}
 
     recorder = Recorder(sample)
     wall = time.perf_counter()
@@ -123,6 +132,116 @@ def run(scenario: Scenario, duration: float = 60.0, gait: Gait = Gait(), progres
     log.mpc_failures = stack.mpc.failures
     log.wbc_failures = tuple(w.failures for w in stack.wbc)
     return log
+
+
+def _clearances(mounts: np.ndarray, obstacles: np.ndarray, eta: int) -> dict:
+    phi = mounts[:, :2].ravel()
+    return {"h_points": clearance.paper_points_h(phi, obstacles, eta)[0],
+            "h_rod": clearance.whole_rod_h(phi, obstacles)[0]}
+
+
+def _controller_sample(stack: PairStack, planner: Planner, t: float) -> dict:
+    """What the controllers estimated, planned and did at t."""
+    return {"t": t, "est_mounts": stack.mounts.copy(), "planned": stack.phi.copy(),
+            "measured_phi": stack.measured_phi.copy(), "u": stack.u.copy(),
+            "est_base": np.array([e.q[0:3] for e in stack.states]),
+            "est_v_world": np.array([e.world_velocity for e in stack.states]),
+            "contact": np.concatenate([legs.contact for legs in stack.legs]),
+            "planner_status": planner.status, "mpc_ok": stack.mpc_ok,
+            "wbc_status": list(stack.wbc_status), "control_us": stack.control_us,
+            "tau_max": max(float(np.abs(tq).max()) for tq in stack.torques)}
+
+
+def _free_udp_ports(n: int) -> list[int]:
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
+    for s in socks:
+        s.bind(("127.0.0.1", 0))
+    ports = [s.getsockname()[1] for s in socks]
+    for s in socks:
+        s.close()
+    return ports
+
+
+def _run_twin(scenario, duration, gait, progress, noise, faults, pushes, open_loop, planner, robots, rates,
+              scene, starts, bases, team) -> CooperativeLog:
+    """The pair against the UDP twin, in real time; the truth joined from the twin's log."""
+    import tempfile
+
+    from .backends.a1_pair import A1PairBackend, RobotAddress
+    from .backends.twin import TwinFaults, TwinProcess, TwinSpec, read_truth, wait_for_state
+
+    ests = [estimators.make("kf", None, i, rates.dt, bases[i], robots[i]) for i in range(2)]
+    planner = planner or Planner(scenario)
+    stack = PairStack(planner, ests, rates, gait, open_loop=open_loop, robots=robots)
+    log = CooperativeLog(planner_stats=planner.stats, eta=planner.library.eta, estimator="kf",
+                         open_loop=open_loop, dt=rates.dt, robots=robots,
+                         fall_heights=tuple(r.fall_height for r in team), backend="twin")
+    ticks, control_us = [], []
+
+    def sample(k, t, y):
+        ticks.append(y[0].tick)
+        return _controller_sample(stack, planner, t)
+
+    def after_tick(k):
+        control_us.append(stack.control_us)
+        return False
+
+    with tempfile.TemporaryDirectory() as tmp:
+        spec = TwinSpec(scene=scene, states=tuple(standing_state(p, robot=r) for p, r in zip(starts, team)),
+                        noise=noise, faults=faults or TwinFaults(), pushes=tuple(pushes),
+                        truth_path=f"{tmp}/truth.csv")
+        recorder = Recorder(sample)
+        with TwinProcess(spec) as twin:
+            local = _free_udp_ports(2)
+            link = A1PairBackend([RobotAddress(i + 1, spec.host, twin.ports[i], local[i]) for i in range(2)],
+                                 dt=rates.dt, local_host=spec.host)
+            try:
+                for robot in link.robots:
+                    wait_for_state(robot)
+                wall = time.perf_counter()
+                loop.run(link, stack, rates, duration, recorder, progress=progress, stop=after_tick)
+                log.wall_s = time.perf_counter() - wall
+            finally:
+                link.close()
+            log.link = {"period_ms": [r.period_stats() for r in link.robots],
+                        "overruns": max(r.overruns for r in link.robots), "latched": link.latched,
+                        "safety": link.safety}
+            log.link["twin"] = twin.close()
+            fault_at, safety = log.link["twin"].get("fault_at"), dict(log.link["safety"])
+            every_latched = safety["latched"] and safety["latched_at"] is not None  # backend time [s]
+            safety["latched_after_twin_fault_ms"] = (
+                (link.t0 + safety["latched_at"] - fault_at) * 1e3 if every_latched and fault_at is not None else None)
+            log.link["safety"] = safety
+        truth = read_truth(spec.truth_path)
+    log.ticks = len(control_us)
+    log.control_us = np.array(control_us)
+    log.columns = recorder.arrays()
+    log.columns.update(_pair_truth_at(truth, np.array(ticks), np.array(robot_models.rod_mounts(team)),
+                                      scenario.obstacle_array(), log.eta))
+    log.mpc_failures = stack.mpc.failures
+    log.wbc_failures = tuple(w.failures for w in stack.wbc)
+    return log
+
+
+def _pair_truth_at(truth: dict, ticks: np.ndarray, rod_mounts: np.ndarray, obstacles, eta: int) -> dict:
+    """The twin's truth at the given state ticks [µs], as the in-process sample records it."""
+    from .backends.twin import truth_at_ticks
+
+    rows = truth_at_ticks(truth, ticks)
+    out = {"mounts": [], "mount_velocity": [], "base": [], "v_world": []}
+    for r in (1, 2):
+        base, R, v_world, w_body = rows.pose(r)
+        b = rod_mounts[r - 1]
+        out["mounts"].append(np.column_stack([rows[f"m{r}_{c}"] for c in "xyz"]))
+        out["mount_velocity"].append(v_world + np.einsum("tij,tj->ti", R, np.cross(w_body, b)))
+        out["base"].append(base)
+        out["v_world"].append(v_world)
+    out = {k: np.stack(v, axis=1) for k, v in out.items()}
+    h = [_clearances(m, obstacles, eta) for m in out["mounts"]]
+    out["h_points"] = np.array([x["h_points"] for x in h])
+    out["h_rod"] = np.array([x["h_rod"] for x in h])
+    out["rod_error"] = rows["rod_residual"]
+    return out
 
 
 def summary(log: CooperativeLog, scenario: Scenario) -> dict:
@@ -172,8 +291,21 @@ def summary(log: CooperativeLog, scenario: Scenario) -> dict:
         "deadlocks_detected": stats.deadlocks_detected,
         "control_tick_us": {"median": float(np.median(log.control_us)),  # every tick
                             "p99": float(np.percentile(log.control_us, 99))},
-        "real_time_factor": log.ticks * log.dt / log.wall_s,
+        "real_time_factor": float(a["t"][-1] + log.dt * loop.Rates.for_scenario(scenario).every("record"))
+        / log.wall_s if log.backend == "twin" else log.ticks * log.dt / log.wall_s,
+        "backend": log.backend,
+        **({"deadlines": _deadlines(log), "safety": log.link["safety"], "link": log.link} if log.link else {}),
     }
+
+
+def _deadlines(log: CooperativeLog) -> dict:
+    """A real-time run's timing, the worse of the two robots' senders."""
+    periods = log.link["period_ms"]
+    return {"control_period_ms": {k: max(p.get(k, 0.0) for p in periods) for k in ("median_ms", "p99_ms", "max_ms")},
+            "missed_deadlines": int(max(p.get("missed_ticks", 0) for p in periods) + log.link["overruns"]),
+            "controller_latency_us": {"median": float(np.median(log.control_us)),
+                                      "p99": float(np.percentile(log.control_us, 99)),
+                                      "max": float(np.max(log.control_us))}}
 
 
 def write_csv(path, log: CooperativeLog, scenario: Scenario) -> None:

@@ -160,8 +160,15 @@ def _run_twin(command, duration, pushes, gait, settle, progress, noise, faults, 
                 link.close()
             log.link = {"period_ms": link.period_stats(), "overruns": link.overruns, "latched": link.latched,
                         "latch_reason": link.latch_reason, "bad_crc": link.bad_crc, "bad_length": link.bad_length,
-                        "repeated_ticks": link.repeated_ticks}
+                        "repeated_ticks": link.repeated_ticks,
+                        "safety": {"latched": link.latched, "reason": link.latch_reason,
+                                   "latched_at_s": link.latched_at,
+                                   "latched_after_ms": None if not link.latched or link.fault_at is None
+                                   else (link.latched_at - link.fault_at) * 1e3}}
             log.link["twin"] = twin.close()
+            fault_at = log.link["twin"].get("fault_at")  # the twin's own clock: when the fault went out
+            log.link["safety"]["latched_after_twin_fault_ms"] = (
+                (link.t0 + link.latched_at - fault_at) * 1e3 if link.latched and fault_at is not None else None)
         truth = read_truth(truth_path)
     log.columns = recorder.arrays()
     log.columns.update(_truth_at(truth, np.array(ticks), 1))
@@ -172,20 +179,11 @@ def _run_twin(command, duration, pushes, gait, settle, progress, noise, faults, 
 def _truth_at(truth: dict, ticks: np.ndarray, robot: int) -> dict:
     """The twin's truth of `robot` (1-based) at the given state ticks [µs], as the in-process
     sample records it: base position, base-frame velocity, yaw rate, world velocity."""
-    order = np.searchsorted(truth["tick"], ticks)
-    if np.any(order >= len(truth["tick"])) or np.any(truth["tick"][order] != ticks):
-        raise RuntimeError("the twin's log lacks states the controller used")
-    r = f"r{robot}_"
-    pick = {name: truth[r + name][order] for name in ("x", "y", "z", "qw", "qx", "qy", "qz", "vx", "vy", "vz",
-                                                       "wx", "wy", "wz")}
-    v_world = np.column_stack([pick["vx"], pick["vy"], pick["vz"]])
-    w, x, y, z = pick["qw"], pick["qx"], pick["qy"], pick["qz"]
-    # base-frame velocity: R^T v with R from the unit quaternion (w, x, y, z)
-    R = np.stack([np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-                  np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-                  np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], -2)
-    return {"base": np.column_stack([pick["x"], pick["y"], pick["z"]]),
-            "velocity": np.einsum("tji,tj->ti", R, v_world), "yaw_rate": pick["wz"], "v_world": v_world}
+    from .backends.twin import truth_at_ticks
+
+    base, R, v_world, w_body = truth_at_ticks(truth, ticks).pose(robot)
+    return {"base": base, "velocity": np.einsum("tji,tj->ti", R, v_world), "yaw_rate": w_body[:, 2],
+            "v_world": v_world}
 
 
 def summary(log: WalkLog, settle: float = 0.5) -> dict:
@@ -218,7 +216,8 @@ def summary(log: WalkLog, settle: float = 0.5) -> dict:
         "estimator": log.estimator,
         "estimator_error": estimator_errors(a["base"], a["est_base"], a["v_world"], a["est_v_world"]),
         "backend": log.backend,
-        **({"deadlines": deadlines(log.link, a["wbc_us"]), "link": log.link} if log.link else {}),
+        **({"deadlines": deadlines(log.link, a["wbc_us"]), "safety": log.link["safety"], "link": log.link}
+           if log.link else {}),
     }
 
 

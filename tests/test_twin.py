@@ -50,7 +50,7 @@ def test_the_twin_is_an_a1_on_the_wire_and_logs_its_truth(tmp_path):
     link, summary, truth, states = _stand(tmp_path, 400)
     assert not link.latched, link.latch_reason
     assert link.bad_crc == link.bad_length == 0 and summary["bad_commands"] == 0
-    assert summary["steps"] >= 400 and len(truth["tick"]) == summary["steps"]
+    assert summary["steps"] >= 400 and len(truth["tick"]) == summary["ticks"] >= summary["steps"]
     assert np.all(np.diff(truth["tick"]) == 1000)  # one state per 1 ms step, its time in µs
     ticks = np.array([s.tick for s in states])
     # never backwards; the two 1 ms clocks are not phase-locked, so a tick can see the same state
@@ -68,7 +68,7 @@ def test_the_twin_is_an_a1_on_the_wire_and_logs_its_truth(tmp_path):
 def test_nan_from_the_twin_latches_the_link_at_the_first_bad_state(tmp_path):
     link, summary, _, _ = _stand(tmp_path, 300, TwinFaults(nan_at=0.15))
     assert link.latched and "non-finite q[FL_hip]" in link.latch_reason
-    assert link.last.tick == 149_000  # the newest state it kept is the last good one
+    assert link.last.tick == summary["fault_tick"] - 1000  # the newest state it kept: the last good one
     assert link.t0 + link.latched_at - summary["fault_at"] < LATCH_BOUND
     assert link.sent_damping > 0
 
@@ -106,3 +106,19 @@ def test_walk_backend_errors_are_one_line(tmp_path, args, message):
                        capture_output=True, text=True)
     assert r.returncode == 2 and message in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
     assert not out.exists()
+
+
+def test_a_fault_in_the_twin_latches_the_walk_and_it_exits_3(tmp_path):
+    """`walk --backend twin --faults nan_at=T`: latched within 20 ms of the twin sending the first
+    NaN (measured on both processes' monotonic clock), exit code 3, summary.json says why."""
+    import json
+
+    out = tmp_path / "out"
+    r = subprocess.run([sys.executable, "-m", "safecoop.runtime.app.cli", "walk", "--backend", "twin",
+                        "--duration", "1", "--faults", "nan_at=0.8", "--out", str(out)],
+                       capture_output=True, text=True)
+    assert r.returncode == 3, r.stderr
+    assert "the link latched: non-finite q[FL_hip]" in r.stderr
+    safety = json.loads((out / "summary.json").read_text())["safety"]
+    assert safety["latched"] and "non-finite" in safety["reason"]
+    assert 0 <= safety["latched_after_twin_fault_ms"] < LATCH_BOUND * 1e3

@@ -128,17 +128,24 @@ def cmd_plan(args) -> int:
     if layers not in (["planner"], ["planner", "mpc"], ["planner", "mpc", "wbc"]):
         raise InputError("--layers", None,
                          f"{args.layers!r} is not allowed: planner, planner,mpc or planner,mpc,wbc")
-    for flag, given in (("--push", args.push), ("--video", args.video), ("--robots", args.robots)):
+    for flag, given in (("--push", args.push), ("--video", args.video), ("--robots", args.robots),
+                        ("--backend", args.backend != "mujoco"), ("--faults", args.faults)):
         if given and "wbc" not in layers:
             raise InputError(flag, None, "needs the robots: use --layers planner,mpc,wbc")
     pushes = _pushes(args)
-    if args.video:
+    faults = _faults(args)
+    if args.video and args.backend != "twin":
         from . import video
 
         video.prepare_offscreen()  # before MuJoCo is imported
     from . import outputs
 
     s = _load_scenario(args)
+    if "wbc" in layers:
+        from .. import walk
+
+        for robot in s.robots:
+            walk.check_backend(args.backend, robot, args.estimator, video=args.video)
     out = _prepare_out(Path(args.out), args.force)
     if layers == ["planner"]:
         summary = outputs.plan(s, out, duration=args.duration, noise_db=args.noise_db, seed=args.seed)
@@ -153,11 +160,34 @@ def cmd_plan(args) -> int:
         summary = {"scenario": s.name, "layers": "planner,mpc,wbc",
                    "mujoco": outputs.plan_mujoco(s, out, args.duration, progress=_progress_bar("MuJoCo pair"),
                                                  estimator=args.estimator, pushes=pushes,
-                                                 open_loop=args.open_loop_planner, video=args.video)}
+                                                 open_loop=args.open_loop_planner, video=args.video,
+                                                 backend=args.backend, faults=faults)}
         print(f"{s.name} mujoco: {outputs.one_line_mujoco(summary['mujoco'])}")
         written = ["summary.json", *summary["mujoco"]["files"]]
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(f"wrote {out}/{', '.join(written)}")
+    return _latched_exit(summary.get("mujoco", summary))
+
+
+LATCHED_EXIT = 3  # a real-time run whose link latched (the robots were damped)
+
+
+def _faults(args):
+    """--faults (the twin's), checked; None without it."""
+    if args.faults is None:
+        return None
+    if args.backend != "twin":
+        raise InputError("--faults", None, f"{args.faults!r} needs --backend twin")
+    from ..backends.twin import TwinFaults
+
+    return TwinFaults.parse(args.faults)
+
+
+def _latched_exit(summary: dict) -> int:
+    safety = summary.get("safety")
+    if safety and safety["latched"]:
+        print(f"safecoop: the link latched: {safety['reason']} (the robots were damped)", file=sys.stderr)
+        return LATCHED_EXIT
     return 0
 
 
@@ -199,13 +229,7 @@ def cmd_walk(args) -> int:
     from . import plots
 
     walk.check_backend(args.backend, robot, args.estimator, video=args.video or args.viewer)
-    faults = None
-    if args.faults is not None:
-        if args.backend != "twin":
-            raise InputError("--faults", None, f"{args.faults!r} needs --backend twin")
-        from ..backends.twin import TwinFaults
-
-        faults = TwinFaults.parse(args.faults)
+    faults = _faults(args)
     out = _prepare_out(Path(args.out), args.force)
     open_viewer = None
     if args.viewer:
@@ -242,7 +266,7 @@ def cmd_walk(args) -> int:
         path = video.write_video(log.model, log.qpos, out / "walk.mp4", fps)
         written.append(path.name)
     print(f"wrote {out}/{', '.join(written)}")
-    return 0
+    return _latched_exit(summary)
 
 
 def _progress_bar(label: str):
@@ -310,6 +334,15 @@ def _robot_options(p, video: bool = True) -> None:
         p.add_argument("--video", action="store_true", help="render pair.mp4 and snapshots.png offscreen")
 
 
+def _backend_options(p) -> None:
+    p.add_argument("--backend", choices=["mujoco", "twin"], default="mujoco",
+                   help="mujoco: the physics in this process (default); twin: the UDP twin (MuJoCo in "
+                        "its own process behind the A1's wire protocol, in real time; A1s only). A run "
+                        f"whose link latches exits with {LATCHED_EXIT}")
+    p.add_argument("--faults", default=None, metavar="NAME=VALUE,...",
+                   help="twin only: loss=P, latency=S, reorder=P, duplicate=P, nan_at=T, silence_at=T, seed=N")
+
+
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="safecoop", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -341,6 +374,7 @@ def parser() -> argparse.ArgumentParser:
     pl.add_argument("--robots", default=None, metavar="R1,R2",
                     help="who carries the rod in MuJoCo, agent 1 first (default: the scenario's "
                          f"agents' robot, else a1; known: {', '.join(robot_models.available())})")
+    _backend_options(pl)
     pl.add_argument("--open-loop-planner", action="store_true",
                     help="the planner integrates its own plan instead of reading the robots (MuJoCo runs)")
     pl.add_argument("--force", action="store_true", help="write into a non-empty foreign --out")
@@ -378,11 +412,7 @@ def parser() -> argparse.ArgumentParser:
     w.add_argument("--out", required=True)
     w.add_argument("--viewer", action="store_true", help="open MuJoCo's viewer (needs a display)")
     w.add_argument("--video", action="store_true", help="render walk.mp4 offscreen (MUJOCO_GL=osmesa)")
-    w.add_argument("--backend", choices=["mujoco", "twin"], default="mujoco",
-                   help="mujoco: the physics in this process (default); twin: the UDP twin (MuJoCo in "
-                        "its own process behind the A1's wire protocol, in real time; a1 only)")
-    w.add_argument("--faults", default=None, metavar="NAME=VALUE,...",
-                   help="twin only: loss=P, latency=S, reorder=P, duplicate=P, nan_at=T, silence_at=T, seed=N")
+    _backend_options(w)
     _robot_options(w, video=False)
     w.add_argument("--force", action="store_true")
     w.set_defaults(fn=cmd_walk)

@@ -77,14 +77,15 @@ VIDEO_FPS = 25.0  # [frames/s]
 
 
 def plan_mujoco(s: scenarios.Scenario, out: Path, duration: float, progress=None, estimator: str = "kf",
-                pushes: tuple = (), open_loop: bool = False, video: bool = False, prefix: str = "") -> dict:
+                pushes: tuple = (), open_loop: bool = False, video: bool = False, prefix: str = "",
+                backend: str = "mujoco", faults=None) -> dict:
     """Two robots (the scenario's; A1s by default) on the rod in MuJoCo under all three layers,
     one run: mujoco.csv, Fig. 10/11/12, and with `video` pair.mp4 and snapshots.png; returns the summary's `mujoco` section."""
     from .. import cooperative
 
     every = int(round(1000 / VIDEO_FPS)) if video else 0
     log = cooperative.run(s, duration, progress=progress, estimator=estimator, pushes=pushes,
-                          open_loop=open_loop, record_every=every)
+                          open_loop=open_loop, record_every=every, backend=backend, faults=faults)
     cooperative.write_csv(out / f"{prefix}mujoco.csv", log, s)
     written = [f"{prefix}mujoco.csv", *plots.save_mujoco_figures(out, log, s, prefix)]
     if video:

@@ -296,6 +296,11 @@ class A1PairBackend(Backend):
             robot.step()
 
     @property
+    def ticks(self) -> int:
+        """Sender ticks every robot has completed: the pace of a real-time loop (`loop.run`)."""
+        return min(robot.ticks for robot in self.robots)
+
+    @property
     def time(self) -> float:
         return time.perf_counter() - self.t0
 

@@ -20,8 +20,10 @@ Each 1 ms grid point of wall clock the twin
      `footForce` is raw counts on a real A1 too) and `tick` = the twin's time [µs]. No base
      position or velocity: a robot does not measure them.
 
-Until every robot has sent its first command the physics does not advance (the robots stand as
-on a stand): the controller's start-up does not count as time on the ground. The truth (base
+Until every robot has been sent a torque or position command (damping alone does not count) the
+physics does not advance, and the robots stand as on a stand: the link's start-up damping and
+the controller's first, slow tick do not count as time on the ground. States go out meanwhile,
+so the controller can start. The truth (base
 pose and velocity, and the rod's mounts in a scene with a rod) is logged every step with its
 `tick`, so a controller's log joins it exactly through the tick of the state it used, and is
 written as CSV when the twin stops.
@@ -30,7 +32,7 @@ Faults on demand (`TwinFaults`, `--faults loss=0.02,latency=0.002,nan_at=5`), on
 the twin sends: loss (each dropped with probability p), latency (each sent that much later),
 reorder (held back and sent after the next, probability p), duplicate (sent twice, p), nan_at
 (from that twin time on every state carries q[0] = NaN with a valid CRC), silence_at (from that
-twin time on nothing is sent).
+twin time on nothing is sent). Twin time is the physics' time; `tick` runs from the start.
 """
 
 from __future__ import annotations
@@ -113,7 +115,7 @@ def truth_header(n_robots: int, rod: bool) -> list[str]:
         cols += [f"r{r}_{name}" for name in ("x", "y", "z", "qw", "qx", "qy", "qz", "vx", "vy", "vz",
                                              "wx", "wy", "wz")]
     if rod:
-        cols += [f"m{r}_{c}" for r in range(1, n_robots + 1) for c in "xyz"]
+        cols += [f"m{r}_{c}" for r in range(1, n_robots + 1) for c in "xyz"] + ["rod_residual"]
     return cols
 
 
@@ -173,9 +175,11 @@ class _Twin:
         self.rod = spec.scene.rod_length is not None and self.n == 2
         self._mounts = np.array([spec.scene.rod_mount(r) for r in range(2)]) if self.rod else None
         self.truth: list = []
-        self.steps = 0
+        self.steps = 0  # physics steps
+        self.ticks = 0  # 1 ms grid points served (the states' clock)
         self.sent = self.dropped = 0
         self.fault_at: float | None = None  # perf_counter time the first NaN or silent tick went out
+        self.fault_tick: int | None = None  # and its tick [µs]
         self._limits = self.backend._tau_max
 
     def _drain(self) -> None:
@@ -198,7 +202,8 @@ class _Twin:
                 self._use_kp[r] = self._cmd[r, 2] < 0.5 * POS_STOP_F
                 self._use_kd[r] = self._cmd[r, 4] < 0.5 * VEL_STOP_F
                 self.clients[r] = sender
-                self.commanded[r] = True
+                # on the stand until the controller commands torque (damping alone does not count)
+                self.commanded[r] |= bool(np.any(self._cmd[r, 0] != 0.0) or np.any(self._cmd[r, 1] != 0.0))
 
     def _torques(self) -> list:
         """The motors' law on the true joint state (clipped by `MujocoBackend.write`)."""
@@ -248,33 +253,37 @@ class _Twin:
                 self._sendto(r, packet)
 
     def tick(self, now: float) -> None:
+        """One 1 ms grid point: commands in, a physics step (once every robot is commanded),
+        the truth logged and every robot's state out, both stamped with this tick."""
         self._drain()
         self._flush_pending(now)
-        if not all(self.commanded):
-            return  # on the stand until every controller is there
         t = self.steps * PERIOD
-        self.backend.write(self._torques())
-        for r in range(self.n) if self.spec.pushes else ():
-            force = np.sum([p.force for p in self.spec.pushes if p.robot == r and p.active(t)]
-                           or [(0.0, 0.0, 0.0)], axis=0)
-            self.backend.apply_wrench(r, force)
-        tau = [self.backend.data.ctrl[ids].copy() for ids in self.backend._ctrl]  # as applied
-        self.backend.step()
-        self.steps += 1
-        t = self.steps * PERIOD
-        tick = (self.steps * 1000) % 2**32
+        tau = [np.zeros(12) for _ in range(self.n)]
+        if all(self.commanded):  # else on the stand: time runs, the physics does not
+            self.backend.write(self._torques())
+            for r in range(self.n) if self.spec.pushes else ():
+                force = np.sum([p.force for p in self.spec.pushes if p.robot == r and p.active(t)]
+                               or [(0.0, 0.0, 0.0)], axis=0)
+                self.backend.apply_wrench(r, force)
+            tau = [self.backend.data.ctrl[ids].copy() for ids in self.backend._ctrl]  # as applied
+            self.backend.step()
+            self.steps += 1
+            t = self.steps * PERIOD
+        self.ticks += 1
+        tick = (self.ticks * 1000) % 2**32
         qpos, qvel = self.backend.data.qpos, self.backend.data.qvel
         row = [np.array([t, tick])]
         for r in range(self.n):  # base position, quaternion (w, x, y, z), world v, body ω: MuJoCo's own
             row += [qpos[self._qpos_rows[r]], qvel[self._qvel_rows[r]]]
         if self.rod:
             row += [self.backend.trunk_point(r, self._mounts[r]) for r in range(self.n)]
+            row.append([self.backend.rod_residual()])
         self.truth.append(np.concatenate(row))
         f = self.spec.faults
         silent = f.silence_at is not None and t >= f.silence_at
         nan = f.nan_at is not None and t >= f.nan_at
         if (silent or nan) and self.fault_at is None:
-            self.fault_at = now
+            self.fault_at, self.fault_tick = now, tick
         if silent:
             return
         for r, m in enumerate(self.backend.read()):
@@ -309,7 +318,7 @@ def serve(spec: TwinSpec, ready=None, stop=None, duration: float | None = None) 
     start, k, late = time.perf_counter(), 0, 0
     try:
         while not (stop is not None and stop.is_set()):
-            if duration is not None and twin.steps * PERIOD >= duration:
+            if duration is not None and twin.ticks * PERIOD >= duration:
                 break
             k += 1
             delay = start + k * PERIOD - time.perf_counter()
@@ -322,8 +331,9 @@ def serve(spec: TwinSpec, ready=None, stop=None, duration: float | None = None) 
     finally:
         twin.write_truth()
         twin.close()
-    return {"steps": twin.steps, "sent": twin.sent, "dropped": twin.dropped,
-            "bad_commands": twin.bad_commands, "late_restarts": late, "fault_at": twin.fault_at}
+    return {"steps": twin.steps, "ticks": twin.ticks, "sent": twin.sent, "dropped": twin.dropped,
+            "bad_commands": twin.bad_commands, "late_restarts": late, "fault_at": twin.fault_at,
+            "fault_tick": twin.fault_tick}
 
 
 class TwinProcess:
@@ -407,6 +417,28 @@ def wait_for_state(link, timeout: float = 2.0) -> None:
         if time.perf_counter() > give_up:
             raise RuntimeError(f"no LowState from {link.robot[0]}:{link.robot[1]} within {timeout:.0f} s")
         time.sleep(0.001)
+
+
+class TruthRows(dict):
+    """The truth's columns at chosen ticks; `pose(r)` gives robot r's (1-based) base position,
+    rotation (world ← trunk), world velocity and body angular velocity."""
+
+    def pose(self, r: int):
+        p = f"r{r}_"
+        w, x, y, z = (self[p + c] for c in ("qw", "qx", "qy", "qz"))
+        R = np.stack([np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+                      np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+                      np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], -2)
+        cols = lambda *names: np.column_stack([self[p + n] for n in names])  # noqa: E731
+        return cols("x", "y", "z"), R, cols("vx", "vy", "vz"), cols("wx", "wy", "wz")
+
+
+def truth_at_ticks(truth: dict, ticks: np.ndarray) -> TruthRows:
+    """The truth's rows at the given state ticks [µs] (each must be in the log)."""
+    order = np.searchsorted(truth["tick"], ticks)
+    if np.any(order >= len(truth["tick"])) or np.any(truth["tick"][order] != ticks):
+        raise RuntimeError("the twin's log lacks states the controller used")
+    return TruthRows({name: column[order] for name, column in truth.items()})
 
 
 def read_truth(path: str | Path) -> dict:
