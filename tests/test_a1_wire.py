@@ -473,3 +473,48 @@ def test_codecs_reuse_their_buffers():
     record, wire = codec.record, codec.wire
     assert codec.decode(packet) is record and codec.encode() is wire
     assert codec.decode(bytearray(packet)) is record and codec.decode(memoryview(packet)) is record
+
+
+# --- the link's fast paths (a1_udp): the same bytes and values as the codecs ----------------
+
+@pytest.mark.parametrize("row", _vectors("lowstate_v3.3.1.jsonl", "lowstate_edge_v3.3.1.jsonl"))
+def test_the_link_reads_every_state_as_the_codec_decodes_it(row):
+    from safecoop.runtime.backends import a1_udp as u
+
+    wire = _wire(row)
+    if not row["crc_accepted"]:
+        with pytest.raises(w.WireCrcError):
+            u.read_low_state(wire)
+        return
+    fast, ref = u.read_low_state(wire), u.unpack_low_state(wire)
+    for field in ("quaternion_wxyz", "gyroscope", "accelerometer", "q", "dq", "tau_est", "foot_force"):
+        np.testing.assert_array_equal(getattr(fast, field), getattr(ref, field), err_msg=field)
+    assert (fast.tick, fast.level_flag) == (ref.tick, ref.level_flag)
+    with pytest.raises(w.WireLengthError):
+        u.read_low_state(wire[:-1])
+
+
+def test_the_link_encodes_commands_as_the_clamped_codec():
+    """Random torques (beyond the wire's range too) and damping gains: byte for byte."""
+    from safecoop.runtime.backends import a1_udp as u
+
+    rng = np.random.default_rng(5)
+    fast = u._TorqueCommand()
+    for k in range(300):
+        tau = rng.normal(0, 40.0 if k % 3 else 200.0, 12)
+        kd = None if k % 2 else np.where(rng.random(12) < 0.3, 0.0, rng.uniform(0, 3000, 12))
+        codec = w.LowCmdCodec()
+        motors = codec.record["motorCmd"]
+        codec.record["levelFlag"] = u.LOWLEVEL
+        motors["mode"][:12] = u.MOTOR_MODE_SERVO
+        motors["q"], motors["dq"] = u.POS_STOP_F, u.VEL_STOP_F
+        motors["tau"][:12] = tau[u.SDK_TO_MODEL]
+        if kd is not None:
+            motors["Kd"][:12] = kd[u.SDK_TO_MODEL]
+            motors["dq"][:12] = np.where(kd[u.SDK_TO_MODEL] == 0, u.VEL_STOP_F, 0.0)
+        assert fast.packet(tau, kd) == codec.encode_clamped().tobytes(), k
+    for bad in (np.full(12, np.nan), np.r_[np.inf, np.zeros(11)]):
+        with pytest.raises(ValueError, match="must be finite"):
+            fast.packet(bad)
+    with pytest.raises(ValueError, match="gains ≥ 0"):
+        fast.packet(np.zeros(12), np.full(12, -1.0))

@@ -82,6 +82,7 @@ import errno
 import math
 import os
 import socket
+import struct
 import sys
 import threading
 import time
@@ -92,7 +93,8 @@ import numpy as np
 from safecoop.models import robot as robot_models
 from safecoop.models.errors import SafecoopError
 
-from .a1_wire import LowCmdCodec, LowStateCodec, WireCrcError, WireLengthError
+from .a1_wire import (IMU, KD_MAX, LOW_CMD_WIRE, LOW_STATE_WIRE, MOTOR_CMD_WIRE, MOTOR_STATE_WIRE, STATE_SIZE,
+                      TAU_MAX, LowCmdCodec, LowStateCodec, WireCrcError, WireLengthError, check, crc32)
 from .base import Backend, Measurement, RobotState
 
 LOWLEVEL = 0xFF
@@ -134,32 +136,96 @@ class CommandError(SafecoopError, ValueError):
 
 
 class _TorqueCommand:
-    """A LowCmd in pure torque mode (optional damping Kd), preallocated: only τ, Kd and dq change."""
+    """A LowCmd in pure torque mode (optional damping Kd), preallocated: the packet's constant
+    bytes once (the codec's, from its clamped encoder), per command only the motors' τ, K_d and
+    q̇ fields (strided views into the packet) and the CRC. The same bytes as
+    `LowCmdCodec.encode_clamped` (tests/test_a1_udp.py), at a fraction of its cost: the sender
+    encodes each new command holding the GIL."""
 
     def __init__(self):
-        self.codec = LowCmdCodec()
-        cmd = self.codec.record
+        codec = LowCmdCodec()
+        cmd = codec.record
         motors = cmd["motorCmd"]
         cmd["levelFlag"] = LOWLEVEL
         motors["mode"][:12] = MOTOR_MODE_SERVO  # slots 12–19 are unused: mode 0
         motors["q"] = POS_STOP_F
         motors["dq"] = VEL_STOP_F
-        self._tau, self._kd, self._dq = motors["tau"], motors["Kd"], motors["dq"]
+        self._buf = bytearray(codec.encode_clamped().tobytes())
+        base, stride = LOW_CMD_WIRE.fields["motorCmd"][1], MOTOR_CMD_WIRE.itemsize
 
-    def packet(self, tau_model: np.ndarray, kd_model: np.ndarray | None = None) -> np.ndarray:
-        """The 610-byte packet (the codec's buffer, valid until the next call)."""
-        self._tau[:12] = np.asarray(tau_model, dtype=float)[SDK_TO_MODEL]
-        if kd_model is None:
-            self._kd[:12], self._dq[:12] = 0.0, VEL_STOP_F
+        def view(field, dtype):
+            return np.ndarray((20,), dtype, buffer=self._buf, offset=base + MOTOR_CMD_WIRE.fields[field][1],
+                              strides=(stride,))
+
+        self._tau, self._kd, self._dq = view("tau", "<i2"), view("Kd", "<i2"), view("dq", "<f4")
+        self._crc_at = LOW_CMD_WIRE.fields["crc"][1]
+
+    @staticmethod
+    def _int16(x, scale: float, limit: float) -> np.ndarray:
+        """The SDK's conversion of an in-range value: through float32, ×scale, truncated."""
+        x = np.clip(np.asarray(x, dtype=float), -limit, limit).astype(np.float32)
+        return (x.astype(np.float64) * scale).astype(np.int16)
+
+    def packet(self, tau_model: np.ndarray, kd_model: np.ndarray | None = None) -> bytes:
+        """The 610-byte packet for finite torques [N m] (clamped to what int16 holds, as
+        `encode_clamped` does) and gains (model order)."""
+        tau = np.asarray(tau_model, dtype=float)[SDK_TO_MODEL]
+        kd = None if kd_model is None else np.asarray(kd_model, dtype=float)[SDK_TO_MODEL]
+        if not (np.isfinite(tau).all() and (kd is None or (np.isfinite(kd).all() and kd.min() >= 0))):
+            raise ValueError(f"LowCmd refused: torques {tau_model!r} and gains {kd_model!r} must be finite, "
+                             "the gains ≥ 0")
+        self._tau[:12] = self._int16(tau, 256.0, TAU_MAX)
+        if kd is None:
+            self._kd[:12], self._dq[:12] = 0, VEL_STOP_F
         else:
-            kd = np.asarray(kd_model, dtype=float)[SDK_TO_MODEL]
-            self._kd[:12], self._dq[:12] = kd, np.where(kd == 0, VEL_STOP_F, 0.0)  # damp towards dq = 0
-        return self.codec.encode_clamped()
+            self._kd[:12], self._dq[:12] = self._int16(kd, 16.0, KD_MAX), np.where(kd == 0, VEL_STOP_F, 0.0)
+        self._buf[self._crc_at:self._crc_at + 4] = crc32(self._buf).to_bytes(4, "little")
+        return bytes(self._buf)
+
+
+def _state_reader() -> tuple[struct.Struct, dict]:
+    """One `struct` format picking what the controller reads out of a 771-byte LowState (the
+    wire layout of `a1_wire`), and where each field starts in the unpacked tuple."""
+    fields, motor_at, stride = LOW_STATE_WIRE.fields, LOW_STATE_WIRE.fields["motorState"][1], MOTOR_STATE_WIRE.itemsize
+    parts, pos, start, n = ["<"], 0, {}, 0
+
+    def at(name, offset, code, size, count):
+        nonlocal pos, n
+        parts.append(f"{offset - pos}x{code}")
+        start[name], pos, n = n, offset + size, n + count
+
+    at("level", fields["levelFlag"][1], "B", 1, 1)
+    at("imu", fields["imu"][1] + IMU.fields["quaternion"][1], "10f", 40, 10)  # quaternion, gyroscope, accelerometer
+    for k in range(12):
+        at(f"q{k}", motor_at + stride * k + MOTOR_STATE_WIRE.fields["q"][1], "2f", 8, 2)  # q, dq
+        at(f"tau{k}", motor_at + stride * k + MOTOR_STATE_WIRE.fields["tauEst"][1], "h", 2, 1)
+    at("foot", fields["footForce"][1], "4h", 8, 4)
+    at("tick", fields["tick"][1], "I", 4, 1)
+    return struct.Struct("".join(parts)), start
+
+
+_STATE_STRUCT, _AT = _state_reader()
+_MODEL_SLOT = np.argsort(SDK_TO_MODEL)  # model joint j is SDK motor slot _MODEL_SLOT[j]
+_Q = np.array([_AT[f"q{k}"] for k in _MODEL_SLOT])
+_TAU = np.array([_AT[f"tau{k}"] for k in _MODEL_SLOT])
+_FOOT = _AT["foot"] + np.argsort(_SDK_FOOT_TO_MODEL)
+
+
+def read_low_state(packet) -> LowState:
+    """A 771-byte LowState packet → LowState (model order) in one `struct` unpack: the fields
+    the controller and the link use, equal to decoding with `LowStateCodec` (tests). Raises
+    WireLengthError or WireCrcError as the codec does."""
+    check(packet, STATE_SIZE, "LowState")
+    t = _STATE_STRUCT.unpack_from(packet)
+    v = np.array(t, dtype=float)
+    imu = _AT["imu"]
+    return LowState(v[imu:imu + 4], v[imu + 4:imu + 7], v[imu + 7:imu + 10], v[_Q], v[_Q + 1], v[_TAU] / 256.0,
+                    v[_FOOT], t[_AT["tick"]], t[_AT["level"]])
 
 
 def pack_low_cmd(tau_model: np.ndarray, kd_model: np.ndarray | None = None) -> bytes:
     """A LowCmd packet with torques [N m] (model order) in pure torque mode (optional damping Kd)."""
-    return _TorqueCommand().packet(tau_model, kd_model).tobytes()
+    return _TorqueCommand().packet(tau_model, kd_model)
 
 
 @dataclass
@@ -304,8 +370,8 @@ class A1UdpBackend(Backend):
         self.on_latch = on_latch  # called with this backend, under its lock, the moment it latches
         self.sock = _open_socket(local_host, local_port, self.robot)
         self._cond = threading.Condition()  # guards everything below that both threads touch
-        self._state_codec, self._command = LowStateCodec(), _TorqueCommand()
-        self._damping = self._command.packet(np.zeros(12), np.full(12, damping_kd)).tobytes()
+        self._command = _TorqueCommand()
+        self._damping = self._command.packet(np.zeros(12), np.full(12, damping_kd))
         self._buffer = bytearray(2048)
         self.t0 = time.perf_counter()
         # the newest fresh state; before the first one, the start is the moment it is late from
@@ -383,7 +449,7 @@ class A1UdpBackend(Backend):
         if self.latched or cmd is None or self.last is None or now - cmd[2] > self.command_timeout:
             return self._damping, False
         if self._encoded[0] != cmd[0]:
-            self._encoded = (cmd[0], self._command.packet(cmd[1]).tobytes())
+            self._encoded = (cmd[0], self._command.packet(cmd[1]))
         return self._encoded[1], True
 
     def _send(self, packet: bytes, now: float, command: bool, deadline: float) -> None:
@@ -418,7 +484,7 @@ class A1UdpBackend(Backend):
 
     def _accept(self, packet, now: float) -> None:
         try:
-            record = self._state_codec.decode(packet)
+            state = read_low_state(packet)
         except WireLengthError:
             self.bad_length += 1
             self._bad_since += 1
@@ -427,7 +493,6 @@ class A1UdpBackend(Backend):
             self.bad_crc += 1
             self._bad_since += 1
             return
-        state = _low_state(record)
         if state.level_flag != LOWLEVEL:
             return self._latch(f"LowState levelFlag 0x{state.level_flag:02x}, not LOWLEVEL 0xff: the robot is "
                                "not in low-level mode", now)
