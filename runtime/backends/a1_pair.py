@@ -43,7 +43,7 @@ from typing import Sequence
 
 from safecoop.models.errors import InputError
 
-from .a1_udp import A1UdpBackend, CommandError, LinkError, checked_torques
+from .a1_udp import A1UdpBackend, CommandError, LinkError, Sender, checked_torques
 from .base import Backend
 
 WHERE = "--robot"
@@ -174,19 +174,23 @@ class A1PairBackend(Backend):
         self._wake, self._stop = threading.Event(), threading.Event()
         self.robots: list[A1UdpBackend] = []
         self.numbers = [a.robot for a in addresses]
+        # one sender thread for every robot: one Python thread, not n, takes the GIL each tick
+        self._sender = Sender(dt, link_options.pop("realtime", True), name="a1-pair-sender")
         try:
             for k, a in enumerate(addresses):
                 try:
                     host = interface_address(a.interface) if a.interface else local_host
                     on_latch = lambda backend, number=a.robot: self._on_latch(backend, number)  # noqa: E731
                     self.robots.append(A1UdpBackend(a.remote, a.local_port, dt, estimators[k] if estimators else None,
-                                                    local_host=host, on_latch=on_latch, **link_options))
+                                                    local_host=host, on_latch=on_latch, sender=self._sender,
+                                                    **link_options))
                 except LinkError as exc:
                     raise LinkError(f"robot {a.robot} ({a}): {exc}") from None
         except BaseException:
             for robot in self.robots:  # nothing half open
                 robot.close()
             raise
+        self._sender.start()
         self._monitor = threading.Thread(target=self._watch, daemon=True, name="a1-pair-monitor")
         self._monitor.start()
 
@@ -305,11 +309,13 @@ class A1PairBackend(Backend):
         return time.perf_counter() - self.t0
 
     def close(self) -> None:
-        """Stop the monitor and every link (each sends damping last) and release every socket."""
+        """Stop the monitor and the sender (each robot's last packet is damping) and release
+        every socket."""
         self._stop.set()
         self._wake.set()
         if self._monitor.is_alive():
             self._monitor.join(timeout=1.0)
+        self._sender.stop()
         for robot in self.robots:
             robot.close()
 

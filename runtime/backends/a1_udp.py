@@ -345,6 +345,54 @@ def checked_torques(tau) -> tuple[np.ndarray | None, str | None]:
     return values, None
 
 
+class Sender:
+    """The period's owner: one thread on an absolute 1 kHz grid that ticks one or more links
+    (module doc, "Sender"). A link makes its own unless given one; `A1PairBackend` gives both
+    robots one, so a single Python thread, not two, takes the GIL each millisecond (measured:
+    two senders slowed the pair's controller from 224 to 476 µs per tick, one to 283). Add every
+    link, then `start()`; `stop()` ends the grid and sends each open link's damping last."""
+
+    def __init__(self, dt: float, realtime: bool = True, name: str = "a1-sender"):
+        self.dt, self.links, self.realtime = dt, [], False
+        self._stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, args=(realtime,), daemon=True, name=name)
+
+    def add(self, link: "A1UdpBackend") -> None:
+        if self.thread.is_alive():
+            raise RuntimeError("add every link before the sender starts")
+        self.links.append(link)
+
+    def start(self) -> None:
+        self.thread.start()
+
+    def _run(self, realtime: bool) -> None:
+        self.realtime = realtime and _try_realtime()
+        start, k = time.perf_counter(), 0
+        for link in self.links:
+            link.grid_start = start - link.t0
+        while not self._stop.is_set():
+            # the next grid point at least MIN_SPACING periods after the last send: a late tick goes
+            # out late, once; the grid points it overran are skipped (counted), never sent as a burst
+            due = max(k + 1, math.ceil((time.perf_counter() + MIN_SPACING * self.dt - start) / self.dt))
+            for link in self.links:
+                link.missed_ticks += due - k - 1
+            k = due
+            delay = start + k * self.dt - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            for link in self.links:
+                if not link._stop.is_set():
+                    link._tick(start + k * self.dt)
+        for link in self.links:
+            if not link._stop.is_set():
+                link._final_damping()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self.thread.is_alive():
+            self.thread.join(timeout=1.0)
+
+
 class A1UdpBackend(Backend):
     """One A1 over the low-level UDP protocol, behind the backend interface (policy: module doc).
 
@@ -361,7 +409,7 @@ class A1UdpBackend(Backend):
                  estimator=None, timeout: float = STATE_TIMEOUT, *, local_host: str = "0.0.0.0",
                  command_timeout: float = COMMAND_TIMEOUT, power_budget: float = POWER_BUDGET,
                  power_window: float = POWER_WINDOW, damping_kd: float = DAMPING_KD, realtime: bool = True,
-                 on_latch=None):
+                 on_latch=None, sender: Sender | None = None):
         if not dt > 0:
             raise ValueError(f"dt must be > 0 s, got {dt!r}")
         self.robot = (str(robot[0]), int(robot[1]))
@@ -401,30 +449,25 @@ class A1UdpBackend(Backend):
         self.last_command_sent_at: float | None = None  # [s] backend time a controller command last went out
         self._sent_times = np.zeros(_PERIOD_LOG)  # perf time of each packet (a ring)
         self._sent_late = np.zeros(_PERIOD_LOG)  # how late after its grid point it went out [s]
-        self.realtime = False
         self.grid_start: float | None = None  # [s] backend time of the sender's grid point 0
         if sys.getswitchinterval() > SWITCH_INTERVAL:
             sys.setswitchinterval(SWITCH_INTERVAL)
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, args=(realtime,), daemon=True,
-                                        name=f"a1-sender-{self.local_port}")
-        self._thread.start()
+        self._stop = threading.Event()  # set at close()
+        # `sender`: a shared one, started by its owner; else this link's own
+        self._own_sender = sender is None
+        self._sender = sender or Sender(dt, realtime, name=f"a1-sender-{self.local_port}")
+        self._sender.add(self)
+        self._thread = self._sender.thread
+        if self._own_sender:
+            self._sender.start()
 
-    # -- sender thread ---------------------------------------------------------------------------
-    def _run(self, realtime: bool) -> None:
-        self.realtime = realtime and _try_realtime()
-        start, k = time.perf_counter(), 0
-        self.grid_start = start - self.t0
-        while not self._stop.is_set():
-            # the next grid point at least MIN_SPACING periods after the last send: a late tick goes
-            # out late, once; the grid points it overran are skipped (counted), never sent as a burst
-            due = max(k + 1, math.ceil((time.perf_counter() + MIN_SPACING * self.dt - start) / self.dt))
-            self.missed_ticks += due - k - 1
-            k = due
-            delay = start + k * self.dt - time.perf_counter()
-            if delay > 0:
-                time.sleep(delay)
-            self._tick(start + k * self.dt)
+    @property
+    def realtime(self) -> bool:
+        """Whether the sender thread runs under SCHED_FIFO."""
+        return self._sender.realtime
+
+    # -- sender thread (`Sender`) -----------------------------------------------------------------
+    def _final_damping(self) -> None:
         with self._cond:
             now = time.perf_counter()
             self._send(self._damping, now, False, now)
@@ -692,13 +735,16 @@ class A1UdpBackend(Backend):
                 "late_p99_ms": float(np.percentile(late, 99)), "missed_ticks": self.missed_ticks}
 
     def close(self) -> None:
-        """Stop the sender (its last packet is damping) and release the socket."""
+        """Stop sending (the last packet is damping) and release the socket."""
         if self._stop.is_set():
             return
+        if self._own_sender:
+            self._sender.stop()  # its last packet: damping
+        elif self._sender.thread.is_alive():
+            self._final_damping()
         self._stop.set()
         with self._cond:
             self._cond.notify_all()
-        self._thread.join(timeout=1.0)
         self.sock.close()
 
     def __enter__(self):
