@@ -154,6 +154,12 @@ class LegKalmanFilter:
     h_c, the robot being the one `terms` belong to). `generated` (default): each
     update is one call into the robot's generated library (`safecoop_<robot>_kf_update`, the
     same model in C, on the same arrays); False: the numpy reference below.
+
+    A measurement that carries the robot's clock (`tick` [µs], an `A1Measurement`) is
+    integrated over the time since the last one, not over `dt` (generated path): a real-time
+    loop that overran a tick skips it (`loop.run`), and integrating 1 ms for 2 ms of motion
+    made the twin walk's estimate drift ≈ 7 % of the distance walked. The same state read twice
+    (no time passed) is not integrated again.
     """
 
     def __init__(self, terms: RobotTerms, dt: float, position0, noise: KfNoise = KfNoise(),
@@ -229,6 +235,7 @@ class LegKalmanFilter:
         self._attitude_ready = False
         if self._generated is not None:
             self._generated.io.placed = self._generated.io.attitude_ready = 0
+            self._generated._tick = None
 
     @property
     def position(self) -> np.ndarray:
@@ -275,8 +282,8 @@ class LegKalmanFilter:
         """One tick: predict with the accelerometer, correct with the legs. `contact` (4,) is the
         gait's stance flag per leg (1 stance, 0 swing; values in between scale the trust)."""
         if self._generated is not None:
-            self._generated(measurement, contact)
-            self.ticks += 1
+            if self._generated(measurement, contact):
+                self.ticks += 1
             return self.state(measurement)
         m, n, dt = measurement, self.noise, self.dt
         contact = np.asarray(contact, dtype=float)
@@ -394,6 +401,9 @@ class LegKalmanFilter:
         return RobotState(q, v)
 
 
+MAX_INTERVAL = 0.02  # [s] a longer gap between two states is integrated as one nominal dt (a stall)
+
+
 class _KfIO(ctypes.Structure):
     """`safecoop_<robot>_kf_io` of the generated robot header (field order and types as there)."""
 
@@ -436,6 +446,7 @@ class _GeneratedUpdate:
         fuse.argtypes = [ctypes.c_void_p] * 8 + [ctypes.c_double, ctypes.c_double]
         self._fuse = fuse
         self._arrays = (kf.x.ctypes.data, kf.P.ctypes.data, kf.R.ctypes.data)
+        self._dt, self._tick = kf.dt, None  # the nominal period; the robot's clock at the last update
 
     def fuse_rod(self, other: "_GeneratedUpdate", mount_a, mount_b, length: float, sigma: float) -> float:
         """`fuse_rod_length` in C, on both filters' arrays."""
@@ -443,12 +454,22 @@ class _GeneratedUpdate:
         xb, Pb, Rb = other._arrays
         return self._fuse(xa, Pa, Ra, mount_a.ctypes.data, xb, Pb, Rb, mount_b.ctypes.data, length, sigma)
 
-    def __call__(self, m: Measurement, contact) -> None:
+    def __call__(self, m: Measurement, contact) -> bool:
+        """One update; False (nothing done) for a state already integrated (same robot tick)."""
+        tick = getattr(m, "tick", None)
+        if tick is not None:
+            if self._tick is not None:
+                elapsed = ((tick - self._tick) % 2**32) * 1e-6  # the robot's µs clock wraps
+                if elapsed == 0.0:
+                    return False
+                self.io.dt = elapsed if elapsed <= MAX_INTERVAL else self._dt
+            self._tick = tick
         np.concatenate((m.joint_q, m.joint_v, m.gyro, m.accelerometer, m.quaternion_xyzw, contact),
                        out=self._inputs)
         status = self._fn(self._io)
         if status != 0:
             raise np.linalg.LinAlgError(f"generated Kalman update failed with status {status}")
+        return True
 
 
 ROD_LENGTH_SIGMA = 0.002  # [m]: the rod's stretch (0.1 mm) and both legs' kinematics (2 mm)

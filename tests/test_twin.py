@@ -87,7 +87,8 @@ def test_walk_against_the_twin_joins_its_truth_and_reports_deadlines():
     a = log.arrays()
     assert s["backend"] == "twin" and not s["fell"] and not s["link"]["latched"]
     assert len(a["base"]) == len(a["t"]) and np.all(np.isfinite(a["velocity"]))
-    assert np.abs(a["base"][:, :2] - a["est_base"][:, :2]).max() < 0.05  # the join is the right tick
+    # the estimate follows the truth it is joined to (the filter integrates the robot's clock)
+    assert np.abs(a["base"][:, :2] - a["est_base"][:, :2]).max() < 0.02
     d = s["deadlines"]
     assert 0.9 < d["control_period_ms"]["median_ms"] < 1.1 and d["missed_deadlines"] >= 0
     assert s["link"]["twin"]["bad_commands"] == 0
@@ -122,3 +123,33 @@ def test_a_fault_in_the_twin_latches_the_walk_and_it_exits_3(tmp_path):
     safety = json.loads((out / "summary.json").read_text())["safety"]
     assert safety["latched"] and "non-finite" in safety["reason"]
     assert 0 <= safety["latched_after_twin_fault_ms"] < LATCH_BOUND * 1e3
+
+
+def test_the_truth_is_joined_by_tick_or_not_at_all():
+    from safecoop.runtime.backends.twin import truth_at_ticks
+
+    truth = {"tick": np.array([1000.0, 2000.0, 3000.0]), "r1_x": np.array([0.1, 0.2, 0.3])}
+    np.testing.assert_array_equal(truth_at_ticks(truth, np.array([3000, 1000]))["r1_x"], [0.3, 0.1])
+    with pytest.raises(RuntimeError, match="lacks states"):
+        truth_at_ticks(truth, np.array([2500]))
+    with pytest.raises(RuntimeError, match="lacks states"):
+        truth_at_ticks(truth, np.array([4000]))
+
+
+def test_the_filter_integrates_the_robot_s_clock():
+    """A state read twice is not integrated twice; a tick that skipped 2 ms integrates 2 ms."""
+    from safecoop.runtime.backends.a1_udp import A1Measurement
+    from safecoop.runtime.estimation import LegKalmanFilter
+    from safecoop.runtime.library import RobotTerms, load_robot_library
+
+    kf = LegKalmanFilter(RobotTerms(load_robot_library("a1")), 0.001, np.array([0.0, 0.0, 0.27]))
+    m = A1Measurement(joint_q=STAND.copy(), joint_v=np.zeros(12), quaternion_xyzw=np.array([0, 0, 0, 1.0]),
+                      gyro=np.zeros(3), accelerometer=np.array([0.5, 0.0, 9.81]), tick=1000)
+    kf.update(m, np.ones(4))
+    x = kf.x.copy()
+    kf.update(m, np.ones(4))  # the same state again
+    np.testing.assert_array_equal(kf.x, x)
+    assert kf.ticks == 1
+    m.tick = 3000
+    kf.update(m, np.ones(4))
+    assert kf._generated.io.dt == pytest.approx(0.002) and kf.ticks == 2

@@ -54,7 +54,8 @@ import numpy as np
 from safecoop.models.errors import InputError
 
 from . import mujoco_scene
-from .a1_udp import _SDK_FOOT_TO_MODEL, LOWLEVEL, MOTOR_MODE_SERVO, POS_STOP_F, SDK_TO_MODEL, VEL_STOP_F
+from .a1_udp import (_SDK_FOOT_TO_MODEL, LOWLEVEL, MOTOR_MODE_SERVO, POS_STOP_F, SDK_TO_MODEL, VEL_STOP_F,
+                     _try_realtime)
 from .a1_wire import LowCmdCodec, LowStateCodec, WireError
 from .mujoco_backend import MujocoBackend, SensorNoise
 
@@ -313,6 +314,9 @@ def serve(spec: TwinSpec, ready=None, stop=None, duration: float | None = None) 
     twin time have passed; `ready(ports)` is called once it listens. Writes the truth CSV and
     returns counters."""
     twin = _Twin(spec)
+    # SCHED_FIFO where allowed: a robot's board does not pause for the controller's load (on 2
+    # cores a normal-priority twin was seen to stall for 16 ms under a test run)
+    realtime = _try_realtime()
     if ready is not None:
         ready(twin.ports)
     start, k, late = time.perf_counter(), 0, 0
@@ -331,7 +335,7 @@ def serve(spec: TwinSpec, ready=None, stop=None, duration: float | None = None) 
     finally:
         twin.write_truth()
         twin.close()
-    return {"steps": twin.steps, "ticks": twin.ticks, "sent": twin.sent, "dropped": twin.dropped,
+    return {"realtime": realtime, "steps": twin.steps, "ticks": twin.ticks, "sent": twin.sent, "dropped": twin.dropped,
             "bad_commands": twin.bad_commands, "late_restarts": late, "fault_at": twin.fault_at,
             "fault_tick": twin.fault_tick}
 
