@@ -13,7 +13,6 @@ from the truth.
 
 from __future__ import annotations
 
-import socket
 import time
 from dataclasses import dataclass, field
 
@@ -26,6 +25,7 @@ from safecoop.models.world import ROBOT_GOAL_TOLERANCE
 from . import clearance, loop
 from .backends import mujoco_scene
 from .backends.mujoco_backend import MujocoBackend, SensorNoise, standing_state
+from .backends.twin import check_backend
 from .gait import Gait
 from .loop import Rates, Recorder
 from .planner import Planner
@@ -67,12 +67,10 @@ def run(scenario: Scenario, duration: float = 60.0, gait: Gait = Gait(), progres
     carries the rod. `on_tick(backend, stack)`, if given, is called before the first tick and
     after every tick (benchmarks time the loop with it). `backend`: "mujoco" or "twin"
     (`faults`: the twin's `TwinFaults`; A1s, the Kalman filter, no video)."""
-    from . import walk
-
     rates = Rates.for_scenario(scenario)
     robots = tuple(robots or scenario.robots)
     for name in robots:
-        walk.check_backend(backend, name, estimator, video=bool(record_every))
+        check_backend(backend, name, estimator, video=bool(record_every))
     team = [robot_models.load(name) for name in robots]
     rod_mounts = np.array(robot_models.rod_mounts(team))
     s = scenario.starts
@@ -152,23 +150,13 @@ def _controller_sample(stack: PairStack, planner: Planner, t: float) -> dict:
             "tau_max": max(float(np.abs(tq).max()) for tq in stack.torques)}
 
 
-def _free_udp_ports(n: int) -> list[int]:
-    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
-    for s in socks:
-        s.bind(("127.0.0.1", 0))
-    ports = [s.getsockname()[1] for s in socks]
-    for s in socks:
-        s.close()
-    return ports
-
-
 def _run_twin(scenario, duration, gait, progress, noise, faults, pushes, open_loop, planner, robots, rates,
               scene, starts, bases, team) -> CooperativeLog:
     """The pair against the UDP twin, in real time; the truth joined from the twin's log."""
     import tempfile
 
     from .backends.a1_pair import A1PairBackend, RobotAddress
-    from .backends.twin import TwinFaults, TwinProcess, TwinSpec, read_truth, wait_for_state
+    from .backends.twin import TwinFaults, TwinProcess, TwinSpec, free_udp_ports, read_truth, wait_for_state
 
     ests = [estimators.make("kf", None, i, rates.dt, bases[i], robots[i]) for i in range(2)]
     planner = planner or Planner(scenario)
@@ -192,7 +180,7 @@ def _run_twin(scenario, duration, gait, progress, noise, faults, pushes, open_lo
                         truth_path=f"{tmp}/truth.csv")
         recorder = Recorder(sample)
         with TwinProcess(spec) as twin:
-            local = _free_udp_ports(2)
+            local = free_udp_ports(2)
             link = A1PairBackend([RobotAddress(i + 1, spec.host, twin.ports[i], local[i]) for i in range(2)],
                                  dt=rates.dt, local_host=spec.host)
             try:

@@ -20,10 +20,9 @@ import numpy as np
 from safecoop.models import robot as robot_models
 
 from . import loop
-from safecoop.models.errors import InputError
-
 from .backends import mujoco_scene
 from .backends.mujoco_backend import MujocoBackend, SensorNoise, standing_state
+from .backends.twin import check_backend
 from .gait import Gait
 from .loop import Push, Rates, Recorder
 from .stacks import estimators
@@ -46,27 +45,6 @@ class WalkLog:
 
     def arrays(self) -> dict:
         return self.columns
-
-
-BACKENDS = ("mujoco", "twin")
-
-
-def check_backend(backend: str, robot: str, estimator: str, video: bool = False) -> None:
-    """What the twin allows: the A1 (its wire protocol), the Kalman filter (the truth is in the
-    twin's process), no video or viewer (so is the physics). One-line InputError otherwise."""
-    if backend not in BACKENDS:
-        raise InputError("--backend", None, f"{backend!r} is not allowed: one of {', '.join(BACKENDS)}")
-    if backend != "twin":
-        return
-    if robot != "a1":
-        raise InputError("--robot", None, f"{robot!r} is not allowed with --backend twin: the twin "
-                                          "speaks the A1's protocol (a1)")
-    if estimator != "kf":
-        raise InputError("--estimator", None, f"{estimator!r} is not allowed with --backend twin: "
-                                              "the truth is in the twin's process (kf)")
-    if video:
-        raise InputError("--backend", None, "twin is not allowed with --video or --viewer: the "
-                                            "physics runs in the twin's process")
 
 
 def run(command: Command = Command(), duration: float = 10.0, pushes: tuple = (),

@@ -142,10 +142,10 @@ def cmd_plan(args) -> int:
 
     s = _load_scenario(args)
     if "wbc" in layers:
-        from .. import walk
+        from ..backends.twin import check_backend
 
         for robot in s.robots:
-            walk.check_backend(args.backend, robot, args.estimator, video=args.video)
+            check_backend(args.backend, robot, args.estimator, video=args.video)
     out = _prepare_out(Path(args.out), args.force)
     if layers == ["planner"]:
         summary = outputs.plan(s, out, duration=args.duration, noise_db=args.noise_db, seed=args.seed)
@@ -226,9 +226,10 @@ def cmd_walk(args) -> int:
 
         video.prepare_offscreen()  # before MuJoCo is imported
     from .. import walk
+    from ..backends.twin import check_backend
     from . import plots
 
-    walk.check_backend(args.backend, robot, args.estimator, video=args.video or args.viewer)
+    check_backend(args.backend, robot, args.estimator, video=args.video or args.viewer)
     faults = _faults(args)
     out = _prepare_out(Path(args.out), args.force)
     open_viewer = None

@@ -63,6 +63,38 @@ PERIOD = 0.001  # [s] the twin's physics step and state rate
 READY_TIMEOUT = 60.0  # [s] for the twin process to import, build its scene and listen
 
 
+BACKENDS = ("mujoco", "twin")
+
+
+def check_backend(backend: str, robot: str, estimator: str, video: bool = False) -> None:
+    """What the twin allows: the A1 (its wire protocol), the Kalman filter (the truth is in the
+    twin's process), no video or viewer (so is the physics). One-line InputError otherwise."""
+    if backend not in BACKENDS:
+        raise InputError("--backend", None, f"{backend!r} is not allowed: one of {', '.join(BACKENDS)}")
+    if backend != "twin":
+        return
+    if robot != "a1":
+        raise InputError("--robot", None, f"{robot!r} is not allowed with --backend twin: the twin "
+                                          "speaks the A1's protocol (a1)")
+    if estimator != "kf":
+        raise InputError("--estimator", None, f"{estimator!r} is not allowed with --backend twin: "
+                                              "the truth is in the twin's process (kf)")
+    if video:
+        raise InputError("--backend", None, "twin is not allowed with --video or --viewer: the "
+                                            "physics runs in the twin's process")
+
+
+def free_udp_ports(n: int, host: str = "127.0.0.1") -> list[int]:
+    """n local UDP ports free now (for the links' local ends)."""
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
+    for s in socks:
+        s.bind((host, 0))
+    ports = [s.getsockname()[1] for s in socks]
+    for s in socks:
+        s.close()
+    return ports
+
+
 @dataclass(frozen=True)
 class TwinFaults:
     loss: float = 0.0  # probability a state is dropped
