@@ -156,3 +156,55 @@ def test_the_filter_integrates_the_robot_s_clock():
     m.tick = 3000
     kf.update(m, np.ones(4))
     assert kf._generated.io.dt == pytest.approx(0.002) and kf.ticks == 2
+
+
+def test_safecoop_twin_serves_on_its_ports_until_its_duration(tmp_path):
+    from safecoop.runtime.backends.twin import free_udp_ports
+
+    port, truth = free_udp_ports(1)[0], tmp_path / "truth.csv"
+    proc = subprocess.Popen([sys.executable, "-m", "safecoop.runtime.app.cli", "twin", "--port", str(port),
+                             "--truth", str(truth), "--duration", "1.5"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert f"robot 1 (A1) at 127.0.0.1:{port}" in proc.stdout.readline()
+        link = A1UdpBackend(robot=("127.0.0.1", port), local_port=0)
+        try:
+            wait_for_state(link)
+            for _ in range(200):
+                m = link.read()[0]
+                link.write([80.0 * (STAND - m.joint_q) - 2.0 * m.joint_v])
+                link.step()
+            assert not link.latched, link.latch_reason
+            held_until = link.last.tick
+        finally:
+            link.close()
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    assert "physics steps" in out and "0 bad commands" in out
+    rows = read_truth(truth)
+    assert len(rows["tick"]) >= 1000
+    z = rows["r1_z"][np.searchsorted(rows["tick"], held_until)]
+    assert 0.24 < z < 0.28  # the PD held it up while it ran (then the link's damping let it sink)
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--robots", "3"], "--robots: 3 is not allowed: 1, or 2"),
+    (["--port", "70000"], "--port: 70000 is not allowed"),
+    (["--faults", "loss=9"], "loss: 9 is not allowed"),
+])
+def test_safecoop_twin_errors_are_one_line(args, message):
+    r = subprocess.run([sys.executable, "-m", "safecoop.runtime.app.cli", "twin", *args],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and message in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_safecoop_twin_keeps_an_existing_truth_file(tmp_path):
+    truth = tmp_path / "truth.csv"
+    truth.write_text("mine\n")
+    r = subprocess.run([sys.executable, "-m", "safecoop.runtime.app.cli", "twin", "--truth", str(truth)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "not overwritten without --force" in r.stderr
+    assert truth.read_text() == "mine\n"

@@ -319,6 +319,51 @@ def cmd_bench(args) -> int:
     return 0
 
 
+def cmd_twin(args) -> int:
+    """Serve the UDP twin on fixed ports until Ctrl-C (or --duration): for a controller in another
+    process or on another machine, as it would talk to A1s."""
+    import signal
+    import threading
+
+    from ..backends import mujoco_scene
+    from ..backends.mujoco_backend import standing_state
+    from ..backends.twin import TwinSpec, serve
+
+    if args.robots not in (1, 2):
+        raise InputError("--robots", None, f"{args.robots} is not allowed: 1, or 2 (on a 1 m rod)")
+    if not 1 <= args.port <= 65535 - args.robots + 1:
+        raise InputError("--port", None, f"{args.port} is not allowed: 1..{65535 - args.robots + 1}")
+    faults = None
+    if args.faults is not None:
+        from ..backends.twin import TwinFaults
+
+        faults = TwinFaults.parse(args.faults)
+    if args.truth is not None and Path(args.truth).exists() and not args.force:
+        raise InputError("--truth", None, f"{args.truth} exists: not overwritten without --force")
+    starts = [(0.0, -float(i)) for i in range(args.robots)]
+    scene = mujoco_scene.SceneSpec(bases=tuple((*xy, 0.27) for xy in starts),
+                                   rod_length=1.0 if args.robots == 2 else None)
+    spec = TwinSpec(scene=scene, states=tuple(standing_state(xy) for xy in starts),
+                    ports=tuple(args.port + i for i in range(args.robots)), host=args.host,
+                    **({"faults": faults} if faults else {}), truth_path=args.truth)
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+
+    def ready(ports):
+        for i, port in enumerate(ports):
+            print(f"twin: robot {i + 1} (A1) at {args.host}:{port}", flush=True)
+        print("twin: serving at 1 kHz; Ctrl-C stops", flush=True)
+
+    try:
+        summary = serve(spec, ready, stop, duration=args.duration)
+    except OSError as exc:
+        raise SafecoopError(f"the twin cannot listen on {args.host}:{args.port}…: {exc.strerror or exc}") from None
+    print(f"twin: {summary['steps']} physics steps, {summary['sent']} states sent, "
+          f"{summary['bad_commands']} bad commands" + (f"; truth in {args.truth}" if args.truth else ""))
+    return 0
+
+
 def cmd_scenarios(args) -> int:
     for name in scenarios.available():
         s = scenarios.load(name)
@@ -417,6 +462,18 @@ def parser() -> argparse.ArgumentParser:
     _robot_options(w, video=False)
     w.add_argument("--force", action="store_true")
     w.set_defaults(fn=cmd_walk)
+
+    tw = sub.add_parser("twin", help="serve the UDP twin (MuJoCo behind the A1's wire protocol) on fixed ports")
+    tw.add_argument("--robots", type=int, default=1, help="1, or 2 on a 1 m rod (default 1)")
+    tw.add_argument("--port", type=int, default=8007, help="robot 1's UDP port; robot i at PORT + i - 1")
+    tw.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
+    tw.add_argument("--faults", default=None, metavar="NAME=VALUE,...",
+                    help="loss=P, latency=S, reorder=P, duplicate=P, nan_at=T, silence_at=T, seed=N")
+    tw.add_argument("--truth", default=None, help="write the truth CSV here when it stops")
+    tw.add_argument("--duration", type=_positive("--duration"), default=None,
+                    help="stop after this many seconds (default: at Ctrl-C)")
+    tw.add_argument("--force", action="store_true", help="overwrite --truth")
+    tw.set_defaults(fn=cmd_twin)
 
     sc = sub.add_parser("scenarios", help="list the bundled scenarios")
     sc.set_defaults(fn=cmd_scenarios)
