@@ -25,7 +25,7 @@ from safecoop.models.world import ROBOT_GOAL_TOLERANCE
 from . import clearance, loop
 from .backends import mujoco_scene
 from .backends.mujoco_backend import MujocoBackend, SensorNoise, standing_state
-from .backends.twin import check_backend
+from .backends.twin import check_backend, deadlines
 from .gait import Gait
 from .loop import Rates, Recorder
 from .planner import Planner
@@ -172,7 +172,7 @@ def _run_twin(scenario, duration, gait, progress, noise, faults, pushes, open_lo
 
     def after_tick(k):
         control_us.append(stack.control_us)
-        return False
+        return link.latched  # the links send damping whatever is written: the run ends there
 
     with tempfile.TemporaryDirectory() as tmp:
         spec = TwinSpec(scene=scene, states=tuple(standing_state(p, robot=r) for p, r in zip(starts, team)),
@@ -282,18 +282,9 @@ def summary(log: CooperativeLog, scenario: Scenario) -> dict:
         "real_time_factor": float(a["t"][-1] + log.dt * loop.Rates.for_scenario(scenario).every("record"))
         / log.wall_s if log.backend == "twin" else log.ticks * log.dt / log.wall_s,
         "backend": log.backend,
-        **({"deadlines": _deadlines(log), "safety": log.link["safety"], "link": log.link} if log.link else {}),
+        **({"deadlines": deadlines(log.link["period_ms"], log.link["overruns"], log.control_us),
+            "safety": log.link["safety"], "link": log.link} if log.link else {}),
     }
-
-
-def _deadlines(log: CooperativeLog) -> dict:
-    """A real-time run's timing, the worse of the two robots' senders."""
-    periods = log.link["period_ms"]
-    return {"control_period_ms": {k: max(p.get(k, 0.0) for p in periods) for k in ("median_ms", "p99_ms", "max_ms")},
-            "missed_deadlines": int(max(p.get("missed_ticks", 0) for p in periods) + log.link["overruns"]),
-            "controller_latency_us": {"median": float(np.median(log.control_us)),
-                                      "p99": float(np.percentile(log.control_us, 99)),
-                                      "max": float(np.max(log.control_us))}}
 
 
 def write_csv(path, log: CooperativeLog, scenario: Scenario) -> None:

@@ -235,7 +235,7 @@ class LegKalmanFilter:
         self._attitude_ready = False
         if self._generated is not None:
             self._generated.io.placed = self._generated.io.attitude_ready = 0
-            self._generated._tick = None
+            self._generated._tick, self._generated.io.dt = None, self.dt
 
     @property
     def position(self) -> np.ndarray:

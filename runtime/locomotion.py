@@ -122,7 +122,7 @@ class Legs:
 
     def swing_targets(self, t: float):
         """(4, 3) position, velocity, acceleration targets of the swing and late feet (zeros
-        for feet carrying load). Generated: the arrays are reused by the next call."""
+        for feet carrying load)."""
         if self._generated is not None:
             return self._generated.swing_targets(t)
         pos, vel, acc = np.zeros((4, 3)), np.zeros((4, 3)), np.zeros((4, 3))
@@ -208,7 +208,7 @@ class _GeneratedLegs:
 
     def swing_targets(self, t):
         self._swing(self._ref, t, *self._target_ptrs)
-        return self._targets[0], self._targets[1], self._targets[2]
+        return self._targets[0].copy(), self._targets[1].copy(), self._targets[2].copy()  # callers keep them
 
 
 def horizon_reference(x_des: np.ndarray, agent: int, anchor, v, R_now: np.ndarray, dt: float,

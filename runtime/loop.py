@@ -13,8 +13,8 @@ the benchmarks, a hardware backend — is this loop at the backend's base rate 1
 layer that ticks every n base ticks holds its output for exactly n·dt — the period the
 planner's sampled-data rows and its stall window are derived for.
 
-A real-time backend (one with `ticks`: its sender's 1 kHz grid, e.g. `A1UdpBackend`) sets the
-pace: after each iteration k becomes the tick the robot is at, so t, the gait and the layers
+A real-time backend (one with `clock_ticks`: the grid points of its sender's 1 kHz clock, sent
+or missed, e.g. `A1UdpBackend`) sets the pace: after each iteration k becomes the tick the robot is at, so t, the gait and the layers
 follow the robot's time, and the ticks an iteration overran are skipped (the backend counts
 them) instead of stretching the controller's clock. A layer is due once per block of its n
 ticks (`Every`), so a skipped tick never loses an MPC or planner tick.
@@ -147,8 +147,8 @@ def run(backend, controller, rates: Rates, duration: float, recorder: Recorder |
     if abs(backend.dt - rates.dt) > 1e-12:
         raise ValueError(f"backend steps {backend.dt} s but the rates say {rates.dt} s")
     n = int(round(duration / rates.dt))
-    realtime = hasattr(backend, "ticks")
-    start = backend.ticks if realtime else 0
+    realtime = hasattr(backend, "clock_ticks")
+    start = backend.clock_ticks if realtime else 0
     record = Every(rates.every("record")) if rates.record_hz else None
     active = [False] * len(pushes)
     report = max(1, n // 200)
@@ -172,7 +172,7 @@ def run(backend, controller, rates: Rates, duration: float, recorder: Recorder |
             progress(k, n)
         if stop is not None and stop(k):
             return iterations
-        k = backend.ticks - start if realtime else k + 1
+        k = backend.clock_ticks - start if realtime else k + 1
     if progress is not None:
         progress(n, n)
     return iterations

@@ -103,12 +103,14 @@ class GeneratedMpcTick:
 
     def __call__(self, x_des: np.ndarray):
         """Solve with the state, rotations, feet and contacts already in the MPC's buffers;
-        returns (status, z): z is this call's buffer (valid until the call after next)."""
+        returns (status, z): z is valid until the next solved call."""
         self._x_des[:] = x_des
-        self._which ^= 1
-        z = self._z[self._which]
+        z = self._z[self._which ^ 1]  # never the buffer of the last solution (the fallback's)
         self.io.z = z.ctypes.data
-        return self.STATUS[self._fn(self._io)], z
+        status = self.STATUS[self._fn(self._io)]
+        if status == "solved":
+            self._which ^= 1
+        return status, z
 
 
 @dataclass

@@ -22,7 +22,7 @@ from safecoop.models import robot as robot_models
 from . import loop
 from .backends import mujoco_scene
 from .backends.mujoco_backend import MujocoBackend, SensorNoise, standing_state
-from .backends.twin import check_backend
+from .backends.twin import check_backend, deadlines
 from .gait import Gait
 from .loop import Push, Rates, Recorder
 from .stacks import estimators
@@ -132,7 +132,9 @@ def _run_twin(command, duration, pushes, gait, settle, progress, noise, faults, 
             try:
                 wait_for_state(link)
                 wall = time.perf_counter()
-                loop.run(link, stack, rates, settle + duration, recorder, progress=progress)
+                # a latched link sends damping whatever is written: the run ends there
+                loop.run(link, stack, rates, settle + duration, recorder, progress=progress,
+                         stop=lambda k: link.latched)
                 log.wall_s = time.perf_counter() - wall
             finally:
                 link.close()
@@ -165,9 +167,13 @@ def _truth_at(truth: dict, ticks: np.ndarray, robot: int) -> dict:
 
 
 def summary(log: WalkLog, settle: float = 0.5) -> dict:
-    """Velocity tracking over the commanded period, height, torques, QP statistics."""
+    """Velocity tracking over the commanded period, height, torques, QP statistics. A run that
+    ended (latched) before the command began is judged over what ran (`commanded` False)."""
     a = log.arrays()
     k = a["t"] >= settle
+    commanded = bool(k.any())
+    if not commanded:
+        k = np.ones_like(k)
     vel, cmd = a["velocity"][k], a["command"][k]
     status = a["wbc_status"]
     duration = float(a["t"][-1] - a["t"][0] + (a["t"][1] - a["t"][0]))
@@ -175,7 +181,8 @@ def summary(log: WalkLog, settle: float = 0.5) -> dict:
     return {
         "robot": log.robot,
         "command": {"vx": float(cmd[0, 0]), "vy": float(cmd[0, 1]), "wz": float(cmd[0, 2])},
-        "duration_s": float(a["t"][k][-1] - settle),
+        "duration_s": float(a["t"][k][-1] - settle) if commanded else 0.0,
+        "commanded": commanded,
         "velocity_rms_error_m_per_s": {"vx": float(np.sqrt(np.mean((vel[:, 0] - cmd[:, 0]) ** 2))),
                                        "vy": float(np.sqrt(np.mean((vel[:, 1] - cmd[:, 1]) ** 2)))},
         "yaw_rate_rms_error_rad_per_s": float(np.sqrt(np.mean((a["yaw_rate"][k] - cmd[:, 2]) ** 2))),
@@ -194,20 +201,9 @@ def summary(log: WalkLog, settle: float = 0.5) -> dict:
         "estimator": log.estimator,
         "estimator_error": estimator_errors(a["base"], a["est_base"], a["v_world"], a["est_v_world"]),
         "backend": log.backend,
-        **({"deadlines": deadlines(log.link, a["wbc_us"]), "safety": log.link["safety"], "link": log.link}
-           if log.link else {}),
+        **({"deadlines": deadlines([log.link["period_ms"]], log.link["overruns"], a["wbc_us"]),
+            "safety": log.link["safety"], "link": log.link} if log.link else {}),
     }
-
-
-def deadlines(link: dict, control_us: np.ndarray) -> dict:
-    """A real-time run's timing: the sender's control period [ms], the 1 kHz grid points it
-    missed and the loop iterations that spanned more than one tick, the controller's latency."""
-    period = link["period_ms"]
-    return {"control_period_ms": {k: period.get(k) for k in ("median_ms", "p99_ms", "max_ms")},
-            "missed_deadlines": int(period.get("missed_ticks", 0) + link["overruns"]),
-            "controller_latency_us": {"median": float(np.median(control_us)),
-                                      "p99": float(np.percentile(control_us, 99)),
-                                      "max": float(np.max(control_us))}}
 
 
 def estimator_errors(base, est_base, v_world, est_v_world) -> dict:

@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from safecoop.models.errors import InputError
+from safecoop.models.errors import InputError, SafecoopError
 from safecoop.runtime.backends import mujoco_scene
 from safecoop.runtime.backends.a1_udp import LATCH_BOUND, A1UdpBackend
 from safecoop.runtime.backends.mujoco_backend import standing_state
@@ -79,6 +79,44 @@ def test_silence_from_the_twin_latches_the_link_by_age(tmp_path):
     assert link.t0 + link.latched_at - summary["fault_at"] < LATCH_BOUND
 
 
+def test_loss_and_latency_are_carried_duplicates_dropped_and_reordering_latches(tmp_path):
+    """2 % loss and 2 ms latency: the link stays up (fresh within 15 ms); a duplicate is a
+    repeated tick, dropped and counted; a reordered state is a tick going backwards, which the
+    link treats as a reboot: it latches (a1_udp's rule)."""
+    link, summary, _, states = _stand(tmp_path, 600, TwinFaults(loss=0.02, latency=0.002, seed=1))
+    assert not link.latched, link.latch_reason
+    assert summary["dropped"] > 0 and link.received < summary["sent"] + 5
+    link, _, _, _ = _stand(tmp_path, 300, TwinFaults(duplicate=0.2, seed=1))
+    assert not link.latched and link.repeated_ticks > 10
+    link, _, _, _ = _stand(tmp_path, 300, TwinFaults(reorder=0.2, seed=1))
+    assert link.latched and "went backwards" in link.latch_reason
+
+
+def test_the_twin_refuses_commands_no_motor_takes(tmp_path):
+    """A foreign controller's non-finite or negative-gain LowCmd is counted, not applied."""
+    from safecoop.runtime.backends import a1_wire as w
+    from safecoop.runtime.backends.a1_udp import SDK_TO_MODEL
+
+    spec = TwinSpec(scene=mujoco_scene.SceneSpec(bases=((0.0, 0.0, 0.27),)), states=(standing_state(),))
+    with TwinProcess(spec) as twin:
+        import socket
+
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        codec = w.LowCmdCodec()
+        codec.record["motorCmd"]["q"][SDK_TO_MODEL[0]] = -np.inf
+        codec.record["motorCmd"]["Kp"][SDK_TO_MODEL[0]] = 10.0
+        sock.sendto(codec.encode().tobytes(), (spec.host, twin.ports[0]))  # the raw SDK path: no check
+        codec.record["motorCmd"]["q"][:] = 0.0
+        codec.record["motorCmd"]["Kd"][:] = -1.0
+        sock.sendto(codec.encode().tobytes(), (spec.host, twin.ports[0]))
+        sock.close()
+        import time
+
+        time.sleep(0.05)
+        summary = twin.close()
+    assert summary["bad_commands"] == 2 and summary["steps"] == 0  # still on the stand
+
+
 def test_walk_against_the_twin_joins_its_truth_and_reports_deadlines():
     from safecoop.runtime import walk
 
@@ -93,7 +131,8 @@ def test_walk_against_the_twin_joins_its_truth_and_reports_deadlines():
     # the estimate follows the truth it is joined to (the filter integrates the robot's clock)
     assert np.abs(a["base"][:, :2] - a["est_base"][:, :2]).max() < 0.02
     d = s["deadlines"]
-    assert 0.9 < d["control_period_ms"]["median_ms"] < 1.1 and d["missed_deadlines"] >= 0
+    assert 0.9 < d["control_period_ms"]["median_ms"] < 1.1
+    assert d["missed_deadlines"] == s["link"]["period_ms"]["missed_ticks"] + s["link"]["overruns"]
     assert s["link"]["twin"]["bad_commands"] == 0
 
 
@@ -113,13 +152,13 @@ def test_walk_backend_errors_are_one_line(tmp_path, args, message):
 
 
 def test_a_fault_in_the_twin_latches_the_walk_and_it_exits_3(tmp_path):
-    """`walk --backend twin --faults nan_at=T`: latched within 20 ms of the twin sending the first
+    """`walk --backend twin --faults nan_at=0.3`: latched within 20 ms of the twin sending the first
     NaN (measured on both processes' monotonic clock), exit code 3, summary.json says why."""
     import json
 
     out = tmp_path / "out"
     r = subprocess.run([sys.executable, "-m", "safecoop.runtime.app.cli", "walk", "--backend", "twin",
-                        "--duration", "1", "--faults", "nan_at=0.8", "--out", str(out)],
+                        "--duration", "1", "--faults", "nan_at=0.3", "--out", str(out)],
                        capture_output=True, text=True)
     assert r.returncode == 3, r.stderr
     assert "the link latched: non-finite q[FL_hip]" in r.stderr
@@ -133,9 +172,9 @@ def test_the_truth_is_joined_by_tick_or_not_at_all():
 
     truth = {"tick": np.array([1000.0, 2000.0, 3000.0]), "r1_x": np.array([0.1, 0.2, 0.3])}
     np.testing.assert_array_equal(truth_at_ticks(truth, np.array([3000, 1000]))["r1_x"], [0.3, 0.1])
-    with pytest.raises(RuntimeError, match="lacks states"):
+    with pytest.raises(SafecoopError, match="lacks states"):
         truth_at_ticks(truth, np.array([2500]))
-    with pytest.raises(RuntimeError, match="lacks states"):
+    with pytest.raises(SafecoopError, match="lacks states"):
         truth_at_ticks(truth, np.array([4000]))
 
 

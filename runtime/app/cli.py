@@ -256,9 +256,9 @@ def cmd_walk(args) -> int:
           f"real-time factor {summary['real_time_factor']:.2f}")
     if "deadlines" in summary:
         d, link = summary["deadlines"], summary["link"]
-        period = d["control_period_ms"]
-        print(f"twin: control period median {period['median_ms']:.3f} ms, p99 {period['p99_ms']:.3f} ms, max "
-              f"{period['max_ms']:.3f} ms; {d['missed_deadlines']} missed deadlines; controller "
+        period = {k: "n/a" if v is None else f"{v:.3f} ms" for k, v in d["control_period_ms"].items()}
+        print(f"twin: control period median {period['median_ms']}, p99 {period['p99_ms']}, max "
+              f"{period['max_ms']}; {d['missed_deadlines']} missed deadlines; controller "
               f"{d['controller_latency_us']['median']:.0f} µs median; latched: "
               f"{link['latch_reason'] if link['latched'] else 'no'}")
     if args.video:
@@ -340,6 +340,8 @@ def cmd_twin(args) -> int:
         faults = TwinFaults.parse(args.faults)
     if args.truth is not None and Path(args.truth).exists() and not args.force:
         raise InputError("--truth", None, f"{args.truth} exists: not overwritten without --force")
+    if args.truth is not None and not Path(args.truth).resolve().parent.is_dir():
+        raise InputError("--truth", None, f"{args.truth}: its directory does not exist")
     starts = [(0.0, -float(i)) for i in range(args.robots)]
     scene = mujoco_scene.SceneSpec(bases=tuple((*xy, 0.27) for xy in starts),
                                    rod_length=1.0 if args.robots == 2 else None)

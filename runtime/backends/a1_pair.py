@@ -300,9 +300,9 @@ class A1PairBackend(Backend):
             robot.step()
 
     @property
-    def ticks(self) -> int:
-        """Sender ticks every robot has completed: the pace of a real-time loop (`loop.run`)."""
-        return min(robot.ticks for robot in self.robots)
+    def clock_ticks(self) -> int:
+        """Grid points every robot's link has passed: the pace of a real-time loop (`loop.run`)."""
+        return min(robot.clock_ticks for robot in self.robots)
 
     @property
     def time(self) -> float:

@@ -631,6 +631,12 @@ class A1UdpBackend(Backend):
         """Sender ticks completed (one packet each); `ticks + missed_ticks` grid points have passed."""
         return self._ticks
 
+    @property
+    def clock_ticks(self) -> int:
+        """Grid points passed (sent or missed): the robot's time in ticks, the pace of a real-time
+        loop (`loop.run`)."""
+        return self._ticks + self.missed_ticks
+
     def read(self) -> list:
         with self._cond:
             self._poll()

@@ -8,7 +8,8 @@ the sender's period, the estimator on what an A1 measures and nothing more.
 Each 1 ms grid point of wall clock the twin
   1. drains every endpoint: each valid LowCmd becomes that robot's command (the newest wins,
      kept until the next, as the A1's motor drivers keep theirs) and its sender the address
-     states go to; invalid packets are counted (`bad_commands`);
+     states go to; invalid packets (length, CRC, a non-finite value or a negative gain) are
+     counted (`bad_commands`) and change nothing;
   2. applies, per joint, τ = τ_ff + K_p (q_cmd − q) + K_d (q̇_cmd − q̇) — the K_p term only where
      q_cmd is not PosStopF, the K_d term only where q̇_cmd is not VelStopF (the SDK's meaning) —
      clipped to the URDF's effort limits, and any scheduled push;
@@ -51,7 +52,7 @@ from pathlib import Path
 
 import numpy as np
 
-from safecoop.models.errors import InputError
+from safecoop.models.errors import InputError, SafecoopError
 
 from . import mujoco_scene
 from .a1_udp import (_SDK_FOOT_TO_MODEL, LOWLEVEL, MOTOR_MODE_SERVO, POS_STOP_F, SDK_TO_MODEL, VEL_STOP_F,
@@ -82,6 +83,19 @@ def check_backend(backend: str, robot: str, estimator: str, video: bool = False)
     if video:
         raise InputError("--backend", None, "twin is not allowed with --video or --viewer: the "
                                             "physics runs in the twin's process")
+
+
+def deadlines(periods: list[dict], overruns: int, control_us) -> dict:
+    """A real-time run's timing: the control period [ms] of the worst link's sender (`period_stats`
+    of each), the grid points missed plus the loop iterations that spanned more than one tick,
+    and the controller's latency [µs] per iteration."""
+    control_us = np.asarray(control_us, dtype=float)
+    return {"control_period_ms": {k: max((p[k] for p in periods if k in p), default=None)
+                                  for k in ("median_ms", "p99_ms", "max_ms")},
+            "missed_deadlines": int(max(p.get("missed_ticks", 0) for p in periods) + overruns),
+            "controller_latency_us": {"median": float(np.median(control_us)),
+                                      "p99": float(np.percentile(control_us, 99)),
+                                      "max": float(np.max(control_us))}}
 
 
 def free_udp_ports(n: int, host: str = "127.0.0.1") -> list[int]:
@@ -230,8 +244,13 @@ class _Twin:
                     self.bad_commands += 1
                     continue
                 motors = record["motorCmd"]
+                cmd = np.empty((5, 12))
                 for i, name in enumerate(("tau", "Kp", "q", "Kd", "dq")):
-                    self._cmd[r, i, SDK_TO_MODEL] = motors[name][:12]
+                    cmd[i, SDK_TO_MODEL] = motors[name][:12]
+                if not (np.isfinite(cmd).all() and cmd[[1, 3]].min() >= 0):  # no motor takes it
+                    self.bad_commands += 1
+                    continue
+                self._cmd[r] = cmd
                 self._use_kp[r] = self._cmd[r, 2] < 0.5 * POS_STOP_F
                 self._use_kd[r] = self._cmd[r, 4] < 0.5 * VEL_STOP_F
                 self.clients[r] = sender
@@ -400,10 +419,10 @@ class TwinProcess:
         if not line:
             self._proc.kill()
             err = self._proc.stderr.read().decode(errors="replace").strip().splitlines()
-            raise RuntimeError(f"the twin stopped without answering: {err[-1] if err else 'no output'}")
+            raise SafecoopError(f"the twin stopped without answering: {err[-1] if err else 'no output'}")
         msg = json.loads(line)
         if "error" in msg:
-            raise RuntimeError(f"the twin failed: {msg['error']}")
+            raise SafecoopError(f"the twin failed: {msg['error']}")
         return msg
 
     def close(self) -> dict:
@@ -451,7 +470,7 @@ def wait_for_state(link, timeout: float = 2.0) -> None:
     give_up = time.perf_counter() + timeout
     while link.last is None:
         if time.perf_counter() > give_up:
-            raise RuntimeError(f"no LowState from {link.robot[0]}:{link.robot[1]} within {timeout:.0f} s")
+            raise SafecoopError(f"no LowState from {link.robot[0]}:{link.robot[1]} within {timeout:.0f} s")
         time.sleep(0.001)
 
 
@@ -473,7 +492,7 @@ def truth_at_ticks(truth: dict, ticks: np.ndarray) -> TruthRows:
     """The truth's rows at the given state ticks [µs] (each must be in the log)."""
     order = np.searchsorted(truth["tick"], ticks)
     if np.any(order >= len(truth["tick"])) or np.any(truth["tick"][order] != ticks):
-        raise RuntimeError("the twin's log lacks states the controller used")
+        raise SafecoopError("the twin's log lacks states the controller used")
     return TruthRows({name: column[order] for name, column in truth.items()})
 
 
