@@ -62,11 +62,12 @@ def run(scenario: Scenario, duration: float = 60.0, gait: Gait = Gait(), progres
         estimator: str = "kf", pushes: tuple = (), open_loop: bool = False,
         noise: SensorNoise = SensorNoise(), record_every: int = 0,
         planner: Planner | None = None, on_tick=None, robots: tuple | None = None,
-        backend: str = "mujoco", faults=None) -> CooperativeLog:
+        backend: str = "mujoco", faults=None, link_options=None) -> CooperativeLog:
     """`robots` (names of `models/robots/`, default the scenario's agents' `robot`) say who
     carries the rod. `on_tick(backend, stack)`, if given, is called before the first tick and
     after every tick (benchmarks time the loop with it). `backend`: "mujoco" or "twin"
-    (`faults`: the twin's `TwinFaults`; A1s, the Kalman filter, no video)."""
+    (`faults`: the twin's `TwinFaults`, `link_options` each `A1UdpBackend`'s limits; A1s, the
+    Kalman filter, no video)."""
     rates = Rates.for_scenario(scenario)
     robots = tuple(robots or scenario.robots)
     for name in robots:
@@ -84,7 +85,7 @@ def run(scenario: Scenario, duration: float = 60.0, gait: Gait = Gait(), progres
         if on_tick is not None:
             raise ValueError("on_tick needs the in-process backend")
         return _run_twin(scenario, duration, gait, progress, noise, faults, pushes, open_loop, planner, robots,
-                         rates, scene, starts, bases, team)
+                         rates, scene, starts, bases, team, link_options or {})
     backend = MujocoBackend.from_scene(scene, noise)
     backend.set_state([standing_state(p, robot=r) for p, r in zip(starts, team)])
     ests = [estimators.make(estimator, backend, i, rates.dt, bases[i], robots[i]) for i in range(2)]
@@ -151,7 +152,7 @@ def _controller_sample(stack: PairStack, planner: Planner, t: float) -> dict:
 
 
 def _run_twin(scenario, duration, gait, progress, noise, faults, pushes, open_loop, planner, robots, rates,
-              scene, starts, bases, team) -> CooperativeLog:
+              scene, starts, bases, team, link_options) -> CooperativeLog:
     """The pair against the UDP twin, in real time; the truth joined from the twin's log."""
     import tempfile
 
@@ -182,7 +183,7 @@ def _run_twin(scenario, duration, gait, progress, noise, faults, pushes, open_lo
         with TwinProcess(spec) as twin:
             local = free_udp_ports(2)
             link = A1PairBackend([RobotAddress(i + 1, spec.host, twin.ports[i], local[i]) for i in range(2)],
-                                 dt=rates.dt, local_host=spec.host)
+                                 dt=rates.dt, local_host=spec.host, **link_options)
             try:
                 for robot in link.robots:
                     wait_for_state(robot)

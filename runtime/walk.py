@@ -50,18 +50,20 @@ class WalkLog:
 def run(command: Command = Command(), duration: float = 10.0, pushes: tuple = (),
         gait: Gait = Gait(), settle: float = 0.5, progress=None, record_every: int = 0,
         open_viewer=None, estimator: str = "kf", noise: SensorNoise = SensorNoise(),
-        robot: str = "a1", backend: str = "mujoco", faults=None) -> WalkLog:
+        robot: str = "a1", backend: str = "mujoco", faults=None, link_options=None) -> WalkLog:
     """Settle for `settle` s trotting in place, then follow `command` for `duration` s.
     `record_every` > 0 stores MuJoCo's qpos every that many ticks; `open_viewer(model, data)`,
     if given, returns a passive MuJoCo viewer that is synced every 20 ms. `backend`: "mujoco"
-    or "twin" (`faults`: the twin's `TwinFaults`)."""
+    or "twin" (`faults`: the twin's `TwinFaults`; `link_options`: `A1UdpBackend`'s limits,
+    e.g. {"timeout": 0.05})."""
     check_backend(backend, robot, estimator, video=bool(record_every or open_viewer))
     rates = Rates(loop.BASE_RATE_HZ, mpc_hz=loop.MPC_RATE_HZ, record_hz=loop.BASE_RATE_HZ)
     model = robot_models.load(robot)
     base = (0.0, 0.0, model.start_height)
     scene = mujoco_scene.SceneSpec(bases=(base,), robots=(robot,))
     if backend == "twin":
-        return _run_twin(command, duration, pushes, gait, settle, progress, noise, faults, rates, scene, base)
+        return _run_twin(command, duration, pushes, gait, settle, progress, noise, faults, rates, scene, base,
+                         link_options or {})
     plant = MujocoBackend.from_scene(scene, noise)
     plant.set_state([standing_state(robot=model)])
     est = estimators.make(estimator, plant, 0, rates.dt, base, robot)
@@ -105,7 +107,8 @@ def _controller_sample(stack, t) -> dict:
             "wbc_status": stack.last.status, "wbc_us": stack.control_us}
 
 
-def _run_twin(command, duration, pushes, gait, settle, progress, noise, faults, rates, scene, base) -> WalkLog:
+def _run_twin(command, duration, pushes, gait, settle, progress, noise, faults, rates, scene, base,
+              link_options) -> WalkLog:
     """The walk against the UDP twin, in real time; the truth joined from the twin's log."""
     import tempfile
 
@@ -128,7 +131,7 @@ def _run_twin(command, duration, pushes, gait, settle, progress, noise, faults, 
                         faults=faults or TwinFaults(), pushes=tuple(pushes), truth_path=truth_path)
         recorder = Recorder(sample)
         with TwinProcess(spec) as twin:
-            link = A1UdpBackend(robot=(spec.host, twin.ports[0]), local_port=0, dt=rates.dt)
+            link = A1UdpBackend(robot=(spec.host, twin.ports[0]), local_port=0, dt=rates.dt, **link_options)
             try:
                 wait_for_state(link)
                 wall = time.perf_counter()

@@ -14,15 +14,19 @@ from safecoop.runtime.backends.mujoco_backend import standing_state
 from safecoop.runtime.backends.twin import TwinFaults, TwinProcess, TwinSpec, read_truth, wait_for_state
 
 STAND = standing_state().q[7:19]
+# Tests about the protocol and the faults give the link 250 ms, not 15 ms, of state timeout: this
+# machine is a shared VM whose processes stall for 15+ ms now and then, and the timing tests
+# (silence) keep the real one.
+PATIENT = {"timeout": 0.25}
 
 
-def _stand(tmp_path, ticks: int, faults=TwinFaults()):
+def _stand(tmp_path, ticks: int, faults=TwinFaults(), link_options=PATIENT):
     """A standing PD through the twin for `ticks` ticks; returns (link, twin summary, truth, states)."""
     spec = TwinSpec(scene=mujoco_scene.SceneSpec(bases=((0.0, 0.0, 0.27),)), states=(standing_state(),),
                     faults=faults, truth_path=str(tmp_path / "truth.csv"))
     states = []
     with TwinProcess(spec) as twin:
-        link = A1UdpBackend(robot=(spec.host, twin.ports[0]), local_port=0)
+        link = A1UdpBackend(robot=(spec.host, twin.ports[0]), local_port=0, **link_options)
         try:
             wait_for_state(link)
             for _ in range(ticks):
@@ -74,7 +78,7 @@ def test_nan_from_the_twin_latches_the_link_at_the_first_bad_state(tmp_path):
 
 
 def test_silence_from_the_twin_latches_the_link_by_age(tmp_path):
-    link, summary, _, _ = _stand(tmp_path, 300, TwinFaults(silence_at=0.15))
+    link, summary, _, _ = _stand(tmp_path, 300, TwinFaults(silence_at=0.15), link_options={})
     assert link.latched and "no valid LowState" in link.latch_reason
     assert link.t0 + link.latched_at - summary["fault_at"] < LATCH_BOUND
 
@@ -123,7 +127,7 @@ def test_walk_against_the_twin_joins_its_truth_and_reports_deadlines():
     # trotting in place: the real-time run's timing on this shared machine varies by 2× between
     # runs, and a 10 s walk through the twin has latched on a stamping calf (README); this test
     # is about the path (the wire, the join, the report), not the gait's margins
-    log = walk.run(walk.Command(0.0, 0.0, 0.0), 1.0, backend="twin")
+    log = walk.run(walk.Command(0.0, 0.0, 0.0), 1.0, backend="twin", link_options=PATIENT)
     s = walk.summary(log)
     a = log.arrays()
     assert s["backend"] == "twin" and not s["fell"] and not s["link"]["latched"]
@@ -151,20 +155,28 @@ def test_walk_backend_errors_are_one_line(tmp_path, args, message):
     assert not out.exists()
 
 
-def test_a_fault_in_the_twin_latches_the_walk_and_it_exits_3(tmp_path):
-    """`walk --backend twin --faults nan_at=0.3`: latched within 20 ms of the twin sending the first
-    NaN (measured on both processes' monotonic clock), exit code 3, summary.json says why."""
+def test_a_fault_in_the_twin_latches_the_walk_at_once_and_says_why():
+    """`--faults nan_at=T`: latched within 20 ms of the twin sending the first NaN (measured on
+    both processes' monotonic clock); the run ends there and `safety` says why."""
+    from safecoop.runtime import walk
+
+    log = walk.run(walk.Command(), 1.0, backend="twin", faults=TwinFaults(nan_at=0.3), link_options=PATIENT)
+    safety = walk.summary(log)["safety"]
+    assert safety["latched"] and "non-finite q[FL_hip]" in safety["reason"]
+    assert 0 <= safety["latched_after_twin_fault_ms"] < LATCH_BOUND * 1e3
+    assert log.arrays()["t"][-1] < 0.35  # ended at the latch
+
+
+def test_a_latched_walk_exits_3_with_one_line(tmp_path):
     import json
 
     out = tmp_path / "out"
     r = subprocess.run([sys.executable, "-m", "safecoop.runtime.app.cli", "walk", "--backend", "twin",
-                        "--duration", "1", "--faults", "nan_at=0.3", "--out", str(out)],
+                        "--duration", "1", "--faults", "silence_at=0.3", "--out", str(out)],
                        capture_output=True, text=True)
     assert r.returncode == 3, r.stderr
-    assert "the link latched: non-finite q[FL_hip]" in r.stderr
-    safety = json.loads((out / "summary.json").read_text())["safety"]
-    assert safety["latched"] and "non-finite" in safety["reason"]
-    assert 0 <= safety["latched_after_twin_fault_ms"] < LATCH_BOUND * 1e3
+    assert "safecoop: the link latched: no valid LowState" in r.stderr
+    assert json.loads((out / "summary.json").read_text())["safety"]["latched"]
 
 
 def test_the_truth_is_joined_by_tick_or_not_at_all():
