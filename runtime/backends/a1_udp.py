@@ -270,23 +270,33 @@ def unpack_low_state(packet: bytes, codec: LowStateCodec | None = None) -> LowSt
     return _low_state((codec or LowStateCodec()).decode(packet))
 
 
-def pack_low_state(state: LowState, codec: LowStateCodec | None = None) -> bytes:
-    """For `MockA1` and tests: the robot's side of the protocol (tauEst is int16 /256 on the wire)."""
-    codec = codec or LowStateCodec()
-    record = codec.record
-    record[...] = np.zeros((), record.dtype)
-    record["levelFlag"] = state.level_flag
-    imu = record["imu"]
-    imu["quaternion"], imu["gyroscope"], imu["accelerometer"] = \
-        state.quaternion_wxyz, state.gyroscope, state.accelerometer
-    motors = record["motorState"]
-    motors["mode"][:12], motors["temperature"][:12] = MOTOR_MODE_SERVO, 30
-    q, dq = np.asarray(state.q)[SDK_TO_MODEL], np.asarray(state.dq)[SDK_TO_MODEL]
-    motors["q"][:12], motors["dq"][:12], motors["q_raw"][:12], motors["dq_raw"][:12] = q, dq, q, dq
-    motors["tauEst"][:12] = np.asarray(state.tau_est)[SDK_TO_MODEL]
-    record["footForce"] = np.clip(np.rint(np.asarray(state.foot_force)[_SDK_FOOT_TO_MODEL]), -32768, 32767)
-    record["tick"] = state.tick
-    return codec.encode().tobytes()
+class StatePacker:
+    """The robot's side of the protocol (`MockA1`, the twin, tests): LowState packets from a
+    preallocated codec, the constant fields set once (tauEst is int16 /256 on the wire)."""
+
+    def __init__(self):
+        self.codec = LowStateCodec()
+        record = self.codec.record
+        motors = record["motorState"]
+        motors["mode"][:12], motors["temperature"][:12] = MOTOR_MODE_SERVO, 30
+        self._record, self._motors, self._imu = record, motors, record["imu"]
+
+    def pack(self, state: LowState) -> bytes:
+        record, imu, motors = self._record, self._imu, self._motors
+        record["levelFlag"] = state.level_flag
+        imu["quaternion"], imu["gyroscope"], imu["accelerometer"] = \
+            state.quaternion_wxyz, state.gyroscope, state.accelerometer
+        q, dq = np.asarray(state.q)[SDK_TO_MODEL], np.asarray(state.dq)[SDK_TO_MODEL]
+        motors["q"][:12], motors["dq"][:12], motors["q_raw"][:12], motors["dq_raw"][:12] = q, dq, q, dq
+        motors["tauEst"][:12] = np.asarray(state.tau_est)[SDK_TO_MODEL]
+        record["footForce"] = np.clip(np.rint(np.asarray(state.foot_force)[_SDK_FOOT_TO_MODEL]), -32768, 32767)
+        record["tick"] = state.tick
+        return self.codec.encode().tobytes()
+
+
+def pack_low_state(state: LowState) -> bytes:
+    """One LowState packet (a one-off `StatePacker`)."""
+    return StatePacker().pack(state)
 
 
 def _non_finite(s: LowState) -> str | None:
@@ -796,7 +806,7 @@ class MockA1:
         self._lock = threading.Lock()
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
-        self._cmd_codec, self._state_codec = LowCmdCodec(), LowStateCodec()
+        self._cmd_codec, self._packer = LowCmdCodec(), StatePacker()
 
     @property
     def address(self):
@@ -869,7 +879,7 @@ class MockA1:
             values = np.array(getattr(state, field), dtype=float)
             values[0] = np.nan
             setattr(state, field, values)
-        reply = pack_low_state(state, self._state_codec)
+        reply = self._packer.pack(state)
         if fault == "bad_crc":
             reply = reply[:-1] + bytes([reply[-1] ^ 0x01])
         elif fault == "short":

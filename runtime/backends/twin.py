@@ -55,9 +55,8 @@ import numpy as np
 from safecoop.models.errors import InputError, SafecoopError
 
 from . import mujoco_scene
-from .a1_udp import (_SDK_FOOT_TO_MODEL, LOWLEVEL, MOTOR_MODE_SERVO, POS_STOP_F, SDK_TO_MODEL, VEL_STOP_F,
-                     _try_realtime)
-from .a1_wire import LowCmdCodec, LowStateCodec, WireError
+from .a1_udp import POS_STOP_F, SDK_TO_MODEL, VEL_STOP_F, LowState, StatePacker, _try_realtime
+from .a1_wire import LowCmdCodec, WireError
 from .mujoco_backend import MujocoBackend, SensorNoise
 
 PERIOD = 0.001  # [s] the twin's physics step and state rate
@@ -166,29 +165,6 @@ def truth_header(n_robots: int, rod: bool) -> list[str]:
     return cols
 
 
-class _StatePacker:
-    """One robot's LowState packets, preallocated: the constant fields once, per tick only what
-    an A1 measures (`a1_udp.pack_low_state` is the one-off form of the same)."""
-
-    def __init__(self):
-        self.codec = LowStateCodec()
-        record = self.codec.record
-        record["levelFlag"] = LOWLEVEL
-        motors = record["motorState"]
-        motors["mode"][:12], motors["temperature"][:12] = MOTOR_MODE_SERVO, 30
-        self._record, self._motors, self._imu = record, motors, record["imu"]
-
-    def pack(self, quat_wxyz, gyro, acc, q, dq, tau, foot_force, tick: int) -> bytes:
-        imu, motors = self._imu, self._motors
-        imu["quaternion"], imu["gyroscope"], imu["accelerometer"] = quat_wxyz, gyro, acc
-        q_sdk, dq_sdk = q[SDK_TO_MODEL], dq[SDK_TO_MODEL]
-        motors["q"][:12], motors["dq"][:12], motors["q_raw"][:12], motors["dq_raw"][:12] = q_sdk, dq_sdk, q_sdk, dq_sdk
-        motors["tauEst"][:12] = tau[SDK_TO_MODEL]
-        self._record["footForce"] = np.clip(np.rint(foot_force[_SDK_FOOT_TO_MODEL]), -32768, 32767)
-        self._record["tick"] = tick
-        return self.codec.encode().tobytes()
-
-
 class _Twin:
     """The twin's loop (in its own process: `serve`)."""
 
@@ -205,7 +181,7 @@ class _Twin:
             self.socks.append(sock)
         self.ports = tuple(s.getsockname()[1] for s in self.socks)
         self._cmd_codec = LowCmdCodec()
-        self._packers = [_StatePacker() for _ in range(self.n)]
+        self._packers = [StatePacker() for _ in range(self.n)]
         b = self.backend
         self._qpos_rows = [np.arange(b._root_q[r], b._root_q[r] + 7) for r in range(self.n)]
         self._qvel_rows = [np.arange(b._root_v[r], b._root_v[r] + 6) for r in range(self.n)]
@@ -343,8 +319,8 @@ class _Twin:
             q = m.joint_q
             if nan:
                 q[0] = np.nan  # m is this tick's own
-            packet = self._packers[r].pack(np.array([w, x, y, z]), m.gyro, m.accelerometer, q, m.joint_v,
-                                           tau[r], m.foot_force, tick)
+            packet = self._packers[r].pack(LowState(np.array([w, x, y, z]), m.gyro, m.accelerometer, q,
+                                                    m.joint_v, tau[r], m.foot_force, tick))
             self._send(r, packet, now)
 
     def write_truth(self) -> None:
