@@ -157,7 +157,8 @@ def _run_twin(scenario, duration, gait, progress, noise, faults, pushes, open_lo
     import tempfile
 
     from .backends.a1_pair import A1PairBackend, RobotAddress
-    from .backends.twin import TwinFaults, TwinProcess, TwinSpec, free_udp_ports, read_truth, wait_for_state
+    from .backends.twin import (TwinFaults, TwinProcess, TwinSpec, free_udp_ports, read_truth, wait_for_state,
+                                with_twin_fault)
 
     ests = [estimators.make("kf", None, i, rates.dt, bases[i], robots[i]) for i in range(2)]
     planner = planner or Planner(scenario)
@@ -193,14 +194,9 @@ def _run_twin(scenario, duration, gait, progress, noise, faults, pushes, open_lo
             finally:
                 link.close()
             log.link = {"period_ms": [r.period_stats() for r in link.robots],
-                        "overruns": max(r.overruns for r in link.robots), "latched": link.latched,
-                        "safety": link.safety}
+                        "overruns": max(r.overruns for r in link.robots), "latched": link.latched}
             log.link["twin"] = twin.close()
-            fault_at, safety = log.link["twin"].get("fault_at"), dict(log.link["safety"])
-            every_latched = safety["latched"] and safety["latched_at"] is not None  # backend time [s]
-            safety["latched_after_twin_fault_ms"] = (
-                (link.t0 + safety["latched_at"] - fault_at) * 1e3 if every_latched and fault_at is not None else None)
-            log.link["safety"] = safety
+            log.link["safety"] = with_twin_fault(link.safety, link.t0, log.link["twin"])
         truth = read_truth(spec.truth_path)
     log.ticks = len(control_us)
     log.control_us = np.array(control_us)

@@ -113,7 +113,7 @@ def _run_twin(command, duration, pushes, gait, settle, progress, noise, faults, 
     import tempfile
 
     from .backends.a1_udp import A1UdpBackend
-    from .backends.twin import TwinFaults, TwinProcess, TwinSpec, read_truth, wait_for_state
+    from .backends.twin import TwinFaults, TwinProcess, TwinSpec, read_truth, wait_for_state, with_twin_fault
 
     est = estimators.make("kf", None, 0, rates.dt, base, "a1")
     stack = SingleRobotStack(est, rates, gait, command=lambda t: command if t >= settle else Command(),
@@ -143,15 +143,9 @@ def _run_twin(command, duration, pushes, gait, settle, progress, noise, faults, 
                 link.close()
             log.link = {"period_ms": link.period_stats(), "overruns": link.overruns, "latched": link.latched,
                         "latch_reason": link.latch_reason, "bad_crc": link.bad_crc, "bad_length": link.bad_length,
-                        "repeated_ticks": link.repeated_ticks,
-                        "safety": {"latched": link.latched, "reason": link.latch_reason,
-                                   "latched_at_s": link.latched_at,
-                                   "latched_after_ms": None if not link.latched or link.fault_at is None
-                                   else (link.latched_at - link.fault_at) * 1e3}}
+                        "repeated_ticks": link.repeated_ticks}
             log.link["twin"] = twin.close()
-            fault_at = log.link["twin"].get("fault_at")  # the twin's own clock: when the fault went out
-            log.link["safety"]["latched_after_twin_fault_ms"] = (
-                (link.t0 + link.latched_at - fault_at) * 1e3 if link.latched and fault_at is not None else None)
+            log.link["safety"] = with_twin_fault(link.safety, link.t0, log.link["twin"])
         truth = read_truth(truth_path)
     log.columns = recorder.arrays()
     log.columns.update(_truth_at(truth, np.array(ticks), 1))

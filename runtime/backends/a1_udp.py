@@ -626,6 +626,15 @@ class A1UdpBackend(Backend):
         with self._cond:
             self._latch(reason, time.perf_counter(), fault_at)
 
+    @property
+    def safety(self) -> dict:
+        """`latched`, `reason`, `fault_at`, `latched_at` (backend time [s]) and `latched_after_ms`
+        = latched_at − fault_at, as `A1PairBackend.safety` reports them."""
+        with self._cond:
+            latched, reason, fault_at, latched_at = self.latched, self.latch_reason, self.fault_at, self.latched_at
+        return {"latched": latched, "reason": reason, "fault_at": fault_at, "latched_at": latched_at,
+                "latched_after_ms": (latched_at - fault_at) * 1e3 if latched and fault_at is not None else None}
+
     # -- Backend ---------------------------------------------------------------------------------
     @property
     def local_port(self) -> int:

@@ -97,6 +97,15 @@ def deadlines(periods: list[dict], overruns: int, control_us) -> dict:
                                       "max": float(np.max(control_us))}}
 
 
+def with_twin_fault(safety: dict, link_t0: float, twin_summary: dict) -> dict:
+    """A link's `safety` (backend times) with `latched_after_twin_fault_ms`: from the moment the
+    twin sent its fault (its own clock; both processes share the monotonic one) to the latch."""
+    fault_at = twin_summary.get("fault_at")
+    latched_at = safety["latched_at"] if safety["latched"] else None
+    return {**safety, "latched_after_twin_fault_ms": None if latched_at is None or fault_at is None
+            else (link_t0 + latched_at - fault_at) * 1e3}
+
+
 def free_udp_ports(n: int, host: str = "127.0.0.1") -> list[int]:
     """n local UDP ports free now (for the links' local ends)."""
     socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
