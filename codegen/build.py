@@ -7,6 +7,7 @@ from, so a loader can tell a stale library without loading it.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -80,3 +81,24 @@ def built_hash(library: Path) -> str | None:
     if not (library.exists() and stamp.exists()):
         return None
     return stamp.read_text().strip()
+
+
+def build_source(source: Path, name: str, build_dir: Path = BUILD_DIR) -> Path:
+    """Compile one hand-written C source of the runtime (e.g. the A1 link) into `lib<name>.so`,
+    unless the library there was built from the same text with the same flags (its stamp)."""
+    flags = [*CFLAGS, "-pthread"]
+    digest = hashlib.sha256(source.read_bytes() + " ".join(flags).encode()).hexdigest()
+    target = library_path(build_dir, name)
+    if built_hash(target) == digest:
+        return target
+    build_dir.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=build_dir, suffix=target.suffix)
+    os.close(fd)
+    cmd = [compiler(), *flags, str(source), "-o", tmp, "-lm"]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    if proc.returncode != 0:
+        os.unlink(tmp)
+        raise BuildError(f"compiling {source} failed ({' '.join(cmd)}):\n{proc.stderr.strip()}")
+    os.replace(tmp, target)
+    _stamp(target).write_text(digest + "\n")
+    return target

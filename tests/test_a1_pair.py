@@ -188,11 +188,12 @@ def test_reset_needs_every_robot_fresh_and_otherwise_leaves_both_latched():
         mocks[1].inject("silent")
         assert _wait(lambda: all(r.latched for r in pair.robots))
         robot1 = pair.robots[0]
-        assert _wait(lambda: robot1._fresh_at - robot1.t0 > robot1.latched_at)  # robot 1 alone could reset
+        assert _wait(lambda: robot1.fresh_at > robot1.latched_at)  # robot 1 alone could reset
         with pytest.raises(u.LinkError, match="robot 2: reset refused: no valid, advancing LowState") as error:
             pair.reset_safety()
         assert "\n" not in str(error.value)
-        assert robot1.latched and "pair reset refused: robot 2" in robot1.latch_reason
+        # nothing changed: robot 1 keeps the latch robot 2 gave it (check and reset are one step)
+        assert robot1.latched and robot1.latch_reason.startswith("robot 2 latched: no valid LowState")
         assert pair.safety["robot"] == 2 and "no valid LowState" in pair.safety["reason"]  # the first cause kept
         pair.write([np.full(12, 7.0), np.full(12, 7.0)])  # ignored: still latched
         n = robot1.sent

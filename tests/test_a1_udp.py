@@ -320,6 +320,19 @@ def test_a_joint_out_of_range_or_too_fast_latches(limit, reason):
         assert reason in backend.latch_reason and backend.latched_at - backend.fault_at == 0.0
 
 
+def test_a_joint_at_its_stop_is_not_a_fault():
+    """A calf pressed 2 mrad past its −0.916 rad stop (MuJoCo's soft limits, an encoder at the
+    stop) keeps running; 0.05 rad past it is a broken reading and latches."""
+    with _link() as (robot, backend):
+        robot.q[2] = u.JOINT_UPPER[2] + 0.002
+        n = backend.received
+        assert _wait(lambda: backend.received >= n + 30) and not backend.latched
+        robot.q[2] = u.JOINT_UPPER[2] + u.JOINT_RANGE_MARGIN + 0.01
+        assert _wait(lambda: backend.latched)
+        assert "joint FL_calf at -0.856 rad, outside its range [-2.7, -0.916] rad by more than 0.05 rad" \
+            == backend.latch_reason
+
+
 @pytest.mark.parametrize("fault, count, counter", [("bad_crc", 3, "bad_crc"), ("short", 3, "bad_length"),
                                                    ("freeze", 3, "repeated_ticks"), ("power", 2, None)])
 def test_a_short_burst_is_counted_not_latched(fault, count, counter):
@@ -355,7 +368,7 @@ def test_reset_needs_a_fresh_valid_in_limit_state_and_never_resends_the_old_comm
         assert "\n" not in str(error.value) and backend.latched
         robot.q[2] = -3.0  # the robot answers again, outside its range
         robot.inject(None)
-        assert _wait(lambda: backend._fresh_at - backend.t0 > backend.latched_at)
+        assert _wait(lambda: backend.fresh_at > backend.latched_at)
         with pytest.raises(u.LinkError, match="FL_calf at -3.000 rad, outside"):
             backend.reset_safety()
         assert "received since the last valid one: nothing" in backend.latch_reason  # the first cause is kept
@@ -398,7 +411,7 @@ def test_reset_is_refused_on_a_frozen_robot_and_on_a_state_older_than_fresh():
     with _link() as (robot, backend):
         robot.inject("nan:gyroscope", 1)
         assert _wait(lambda: backend.latched)
-        assert _wait(lambda: backend._fresh_at - backend.t0 > backend.latched_at)  # good states after the latch …
+        assert _wait(lambda: backend.fresh_at > backend.latched_at)  # good states after the latch …
         robot.inject("silent")
         assert _wait(lambda: backend.state_age_s > 2 * backend.timeout)  # … then silence
         with pytest.raises(u.LinkError, match=r"ms old, fresh means ≤ 15 ms"):
@@ -419,7 +432,7 @@ def test_reset_is_refused_while_the_power_is_over_budget():
     with _link() as (robot, backend):
         robot.inject("power")
         assert _wait(lambda: backend.latched)
-        assert _wait(lambda: backend._fresh_at - backend.t0 > backend.latched_at)
+        assert _wait(lambda: backend.fresh_at > backend.latched_at)
         with pytest.raises(u.LinkError, match="reset refused: power 2400 W above the 1000 W budget"):
             backend.reset_safety()
         robot.inject(None)
@@ -506,11 +519,9 @@ def test_damping_continues_when_the_controller_raises():
 def test_sender_keeps_a_fixed_period_without_drift():
     with _link() as (_, backend):
         time.sleep(0.2)
-        with backend._cond:  # stall the sender 5 ms, as a preemption or a long GIL hold would
-            time.sleep(0.005)
+        backend._sender.hold(0.005)  # stall the sender 5 ms, as a preemption would
         time.sleep(0.2)
-        with backend._cond:
-            sent = np.sort(backend._sent_times[:backend.sent])
+        sent = backend.sent_times()
         stats = backend.period_stats()
         assert stats["missed_ticks"] >= 3  # the stall's grid points were skipped …
         assert np.diff(sent).min() >= u.MIN_SPACING * backend.dt  # … not sent as a burst

@@ -518,3 +518,48 @@ def test_the_link_encodes_commands_as_the_clamped_codec():
             fast.packet(bad)
     with pytest.raises(ValueError, match="gains ≥ 0"):
         fast.packet(np.zeros(12), np.full(12, -1.0))
+
+
+# --- the compiled link (a1_link.c): the same bytes and values again ---------------------------
+
+def _c_link():
+    import ctypes
+
+    from safecoop.runtime.backends import a1_udp as u
+
+    return u, u.link_library(), u._layout(), ctypes
+
+
+@pytest.mark.parametrize("row", _vectors("lowstate_v3.3.1.jsonl", "lowstate_edge_v3.3.1.jsonl"))
+def test_the_compiled_link_decodes_every_state_as_the_codec(row):
+    u, lib, layout, ctypes = _c_link()
+    wire = _wire(row)
+    buffer = (ctypes.c_uint8 * len(wire)).from_buffer_copy(wire)
+    state = u._State()
+    code = lib.sc_decode_state(ctypes.byref(layout), buffer, len(wire), ctypes.byref(state))
+    assert lib.sc_crc32(buffer, len(wire)) == w.crc32(wire)
+    if not row["crc_accepted"]:
+        assert code == 2  # CRC mismatch
+        return
+    assert code == 0
+    decoded, ref = u._low_state_of(state), u.unpack_low_state(wire)
+    for field in ("quaternion_wxyz", "gyroscope", "accelerometer", "q", "dq", "tau_est", "foot_force"):
+        np.testing.assert_array_equal(getattr(decoded, field), getattr(ref, field), err_msg=field)
+    assert (decoded.tick, decoded.level_flag) == (ref.tick, ref.level_flag)
+    assert lib.sc_decode_state(ctypes.byref(layout), buffer, len(wire) - 1, ctypes.byref(state)) == 1  # length
+
+
+def test_the_compiled_link_encodes_commands_as_the_python_link():
+    """Random torques (beyond the wire's range too) and damping gains: byte for byte."""
+    u, lib, layout, ctypes = _c_link()
+    rng = np.random.default_rng(6)
+    reference = u._TorqueCommand()
+    template = (ctypes.c_uint8 * w.CMD_SIZE).from_buffer_copy(reference.packet(np.zeros(12), np.full(12, 3.0)))
+    out = (ctypes.c_uint8 * w.CMD_SIZE)()
+    doubles = ctypes.POINTER(ctypes.c_double)
+    for k in range(300):
+        tau = rng.normal(0, 40.0 if k % 3 else 200.0, 12)
+        kd = None if k % 2 else np.where(rng.random(12) < 0.3, 0.0, rng.uniform(0, 3000, 12))
+        lib.sc_encode_command(ctypes.byref(layout), template, tau.ctypes.data_as(doubles),
+                              None if kd is None else kd.ctypes.data_as(doubles), out)
+        assert bytes(out) == reference.packet(tau, kd), k

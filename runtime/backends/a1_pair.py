@@ -18,10 +18,9 @@ Each robot keeps all of A1UdpBackend's link safety (its own connect()ed socket, 
 
 Safety rule: the robots carry one rod, so one robot going limp while the other pushes would
 drive the rod into it. A latch on any robot, whatever its cause, latches every other robot, so
-all of them send damping only (Kd, zero torque). The latching robot wakes a monitor thread
-(`A1UdpBackend.on_latch`) at the moment it latches (it cannot latch the others itself: it holds
-its own lock, and taking another robot's lock there could deadlock); the monitor latches the rest, and
-`write()` does the same before writing, so the others damp from their next tick. `safety`
+all of them send damping only (Kd, zero torque). The robots share one sender (`Sender` with
+`shared_latch`: one C thread, one lock), so the others latch in the same call, before the
+sender's next packet to any of them. `safety`
 says which robot latched first, why, when its fault began and when every robot was latched.
 `reset_safety()` leaves the latch only if every robot passes A1UdpBackend's reset rule (a fresh,
 valid, in-limit state since its latch); otherwise every robot stays latched.
@@ -29,13 +28,11 @@ valid, in-limit state since its latch); otherwise every robot stays latched.
 
 from __future__ import annotations
 
-import contextlib
 import fcntl
 import ipaddress
 import re
 import socket
 import struct
-import threading
 import time
 from dataclasses import dataclass
 from typing import Sequence
@@ -51,7 +48,6 @@ SPELLING = "N=IP:PORT@LOCALPORT[%IFACE], e.g. 1=192.168.123.10:8007@8080"
 _SPEC = re.compile(r"(?P<robot>[^=]*)=(?P<ip>[^:@%]*):(?P<port>[^@%]*)@(?P<local>[^%]*)(?:%(?P<iface>.*))?")
 _IFACE = re.compile(r"[A-Za-z0-9_.:-]{1,15}")  # Linux: IFNAMSIZ − 1 characters
 _SIOCGIFADDR = 0x8915  # Linux ioctl: an interface's IPv4 address
-MONITOR_PERIOD = 0.005  # [s] the monitor's backstop poll; it is woken at the latch itself
 
 
 @dataclass(frozen=True)
@@ -169,61 +165,24 @@ class A1PairBackend(Backend):
             raise ValueError(f"estimators: one per robot ({len(addresses)}), got {len(estimators)}")
         self.addresses, self.n_robots, self.dt = addresses, len(addresses), dt
         self.t0 = time.perf_counter()
-        self._lock = threading.Lock()  # guards _first; a leaf: never held while taking a robot's lock
-        self._first: dict | None = None  # the first robot to latch, as it latched
-        self._wake, self._stop = threading.Event(), threading.Event()
         self.robots: list[A1UdpBackend] = []
         self.numbers = [a.robot for a in addresses]
-        # one sender thread for every robot: one Python thread, not n, takes the GIL each tick
-        self._sender = Sender(dt, link_options.pop("realtime", True), name="a1-pair-sender")
+        # one sender thread for every robot, latching them together in the tick one latches
+        self._sender = Sender(dt, link_options.pop("realtime", True), shared_latch=True)
         try:
             for k, a in enumerate(addresses):
                 try:
                     host = interface_address(a.interface) if a.interface else local_host
-                    on_latch = lambda backend, number=a.robot: self._on_latch(backend, number)  # noqa: E731
                     self.robots.append(A1UdpBackend(a.remote, a.local_port, dt, estimators[k] if estimators else None,
-                                                    local_host=host, on_latch=on_latch, sender=self._sender,
+                                                    local_host=host, number=a.robot, sender=self._sender,
                                                     **link_options))
                 except LinkError as exc:
                     raise LinkError(f"robot {a.robot} ({a}): {exc}") from None
+            self._sender.start()
         except BaseException:
             for robot in self.robots:  # nothing half open
                 robot.close()
             raise
-        self._sender.start()
-        self._monitor = threading.Thread(target=self._watch, daemon=True, name="a1-pair-monitor")
-        self._monitor.start()
-
-    # -- the shared latch --------------------------------------------------------------------------
-    def _on_latch(self, robot: A1UdpBackend, number: int) -> None:
-        """Called by a robot, under its own lock, the moment it latches."""
-        with self._lock:
-            if not any(other.latched for other in self.robots if other is not robot):
-                self._first = {"robot": number, "reason": robot.latch_reason,
-                               "fault_at": robot.t0 + robot.fault_at, "latched_at": robot.t0 + robot.latched_at}
-        self._wake.set()
-
-    def _propagate(self) -> None:
-        """Latch every robot that is not yet latched, if any robot is."""
-        with self._lock:
-            first = self._first
-        if first is None or all(r.latched for r in self.robots) or not any(r.latched for r in self.robots):
-            return
-        for robot in self.robots:
-            if not robot.latched:
-                # the origin's fault time, so this robot's latched_at − fault_at is the latency from it
-                robot.latch(f"robot {first['robot']} latched: {first['reason']}", fault_at=first["fault_at"])
-
-    def _watch(self) -> None:
-        while not self._stop.is_set():
-            self._wake.wait(MONITOR_PERIOD)
-            self._wake.clear()
-            try:
-                self._propagate()
-            except Exception as exc:  # noqa: BLE001 — a bug here must not leave one robot pushing
-                for robot in self.robots:
-                    with contextlib.suppress(Exception):
-                        robot.latch(f"pair monitor error: {type(exc).__name__}: {exc}")
 
     @property
     def latched(self) -> bool:
@@ -234,40 +193,31 @@ class A1PairBackend(Backend):
         """`latched`; the first robot to latch (`robot`, 1-based), its `reason` and `fault_at`;
         `latched_at` when every robot was latched (None until then) and `latched_after_ms` =
         latched_at − fault_at; `robots`: each one's latch. Times: this backend's [s]."""
-        with contextlib.ExitStack() as locks:
-            for robot in self.robots:
-                locks.enter_context(robot._cond)
-            with self._lock:
-                first = self._first
-            per_robot = [{"robot": number, "latched": r.latched, "reason": r.latch_reason,
-                          "latched_at": None if r.latched_at is None else r.t0 + r.latched_at - self.t0}
-                         for number, r in zip(self.numbers, self.robots)]
+        first = self._sender.first_latched()
+        per_robot = []
+        for number, r in zip(self.numbers, self.robots):
+            s = r.safety
+            per_robot.append({"robot": number, "latched": s["latched"], "reason": s["reason"],
+                              "latched_at": None if s["latched_at"] is None else r.t0 + s["latched_at"] - self.t0,
+                              "fault_at": None if s["fault_at"] is None else r.t0 + s["fault_at"] - self.t0})
         if first is None or not any(r["latched"] for r in per_robot):
             return {"latched": False, "robot": None, "reason": None, "fault_at": None, "latched_at": None,
-                    "latched_after_ms": None, "robots": per_robot}
-        fault_at = first["fault_at"] - self.t0
+                    "latched_after_ms": None, "robots": [{k: v for k, v in r.items() if k != "fault_at"}
+                                                         for r in per_robot]}
+        origin = per_robot[first]
         every = all(r["latched"] for r in per_robot)
         latched_at = max(r["latched_at"] for r in per_robot) if every else None
-        return {"latched": True, "robot": first["robot"], "reason": first["reason"], "fault_at": fault_at,
+        return {"latched": True, "robot": origin["robot"], "reason": origin["reason"], "fault_at": origin["fault_at"],
                 "latched_at": latched_at,
-                "latched_after_ms": None if latched_at is None else (latched_at - fault_at) * 1e3,
-                "robots": per_robot}
+                "latched_after_ms": None if latched_at is None else (latched_at - origin["fault_at"]) * 1e3,
+                "robots": [{k: v for k, v in r.items() if k != "fault_at"} for r in per_robot]}
 
     def reset_safety(self) -> None:
         """Leave the latch only if every robot passes its reset rule; else LinkError naming the
-        robot, and every robot stays latched."""
-        with contextlib.ExitStack() as locks:
-            for robot in self.robots:  # the senders wait: no packet goes out while half reset
-                locks.enter_context(robot._cond)
-            for k, (number, robot) in enumerate(zip(self.numbers, self.robots)):
-                try:
-                    robot.reset_safety()
-                except LinkError as exc:
-                    for done in self.robots[:k]:
-                        done.latch(f"pair reset refused: robot {number}: {exc}")
-                    raise LinkError(f"robot {number}: {exc}") from None
-            with self._lock:
-                self._first = None
+        robot, and every robot stays latched (the check and the reset are one step in the sender's lock)."""
+        refused, why = self._sender.reset()
+        if refused is not None:
+            raise LinkError(f"robot {self.numbers[refused]}: {why}")
 
     # -- Backend -----------------------------------------------------------------------------------
     def read(self) -> list:
@@ -285,14 +235,14 @@ class A1PairBackend(Backend):
         if count != n:
             raise CommandError(f"torques must be a list of {n} (12,) arrays, one per robot, got {count} entries")
         # checked for every robot before writing to any, so they never run commands of two ticks
+        checked = []
         for k, tau in enumerate(torques):
-            _, problem = checked_torques(tau)
+            values, problem = checked_torques(tau)
             if problem:
                 raise CommandError(f"torques[{k}] (robot {k + 1}) {problem} (nothing sent to any robot)")
-        if self.latched:
-            self._propagate()  # do not wait for the monitor
-        for robot, tau in zip(self.robots, torques):
-            robot.write([tau])
+            checked.append(values)
+        for robot, tau in zip(self.robots, checked):
+            robot.write_checked(tau)
 
     def step(self) -> None:
         """Return once every robot's sender has put this step's command on the wire."""
@@ -309,12 +259,7 @@ class A1PairBackend(Backend):
         return time.perf_counter() - self.t0
 
     def close(self) -> None:
-        """Stop the monitor and the sender (each robot's last packet is damping) and release
-        every socket."""
-        self._stop.set()
-        self._wake.set()
-        if self._monitor.is_alive():
-            self._monitor.join(timeout=1.0)
+        """Stop the sender (each robot's last packet is damping) and release every socket."""
         self._sender.stop()
         for robot in self.robots:
             robot.close()

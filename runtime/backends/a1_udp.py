@@ -78,18 +78,22 @@ against the SDK's recorded packets and the link against `MockA1` (a loopback pee
 
 from __future__ import annotations
 
+import ctypes
 import errno
+import functools
 import math
 import os
 import socket
 import struct
-import sys
 import threading
 import time
+import weakref
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
+from safecoop.codegen import build as c_build
 from safecoop.models import robot as robot_models
 from safecoop.models.errors import SafecoopError
 
@@ -113,6 +117,7 @@ JOINT_NAMES = tuple(f"{leg}_{joint}" for leg in robot_models.LEGS for joint in (
 JOINT_LOWER = np.tile([-0.802, -1.05, -2.7], 4)  # [rad], a1_const.h (≈ the URDF's)
 JOINT_UPPER = np.tile([0.802, 4.19, -0.916], 4)
 VELOCITY_LIMIT = 21.0  # [rad/s], URDF
+JOINT_RANGE_MARGIN = 0.05  # [rad] a reading this far past the range is a sensor fault, not a joint at its stop
 DAMPING_KD = 3.0  # [N m s/rad] in the damping command
 
 STATE_TIMEOUT = 0.015  # [s] no fresh state for this long → latch
@@ -120,9 +125,8 @@ LATCH_BOUND = 0.020  # [s] from a fault's onset to the latch, what the tests hol
 COMMAND_TIMEOUT = 0.005  # [s] a command older than this is replaced by damping
 POWER_BUDGET = 1000.0  # [W] Σ|τ_est·q̇|
 POWER_WINDOW = 0.010  # [s] over budget on every packet for this long → latch
-SWITCH_INTERVAL = 0.0005  # [s] the GIL switch interval the sender needs (Python's default: 5 ms)
-REALTIME_PRIORITY = 10  # SCHED_FIFO priority of the sender thread, when allowed
 MIN_SPACING = 0.25  # [periods] the least time between two packets: a later grid point is skipped
+REALTIME_PRIORITY = 10  # SCHED_FIFO priority of the sender thread, when allowed
 STEP_TIMEOUT = 0.1  # [s] step() gives up when the sender has not ticked for this long
 _PERIOD_LOG = 16384  # send times kept for `period_stats` (16 s at 1 kHz)
 
@@ -333,6 +337,95 @@ def _open_socket(local_host: str, local_port: int, robot: tuple[str, int]) -> so
     return sock
 
 
+# -- the compiled link (a1_link.c) ------------------------------------------------------------------
+
+_LINK_SOURCE = Path(__file__).with_name("a1_link.c")
+_STATE_VALUES = 50  # doubles of sc_state before its tick: quaternion 4, gyro 3, acc 3, q, dq, τ 12 each, feet 4
+
+
+class _Layout(ctypes.Structure):
+    _fields_ = ([(name, ctypes.c_int32) for name in (
+        "cmd_size", "state_size", "cmd_motor_at", "cmd_motor_stride", "cmd_tau", "cmd_kd", "cmd_dq",
+        "st_level", "st_imu", "st_motor_at", "st_motor_stride", "st_q", "st_dq", "st_tau", "st_foot", "st_tick")]
+        + [("joint_slot", ctypes.c_int32 * 12), ("foot_slot", ctypes.c_int32 * 4),
+           ("tau_max", ctypes.c_double), ("kd_max", ctypes.c_double), ("vel_stop", ctypes.c_double)])
+
+
+class _Config(ctypes.Structure):
+    _fields_ = [("layout", _Layout), ("t0", ctypes.c_double), ("timeout", ctypes.c_double),
+                ("command_timeout", ctypes.c_double), ("power_budget", ctypes.c_double),
+                ("power_window", ctypes.c_double), ("joint_lower", ctypes.c_double * 12),
+                ("joint_upper", ctypes.c_double * 12), ("range_lower", ctypes.c_double * 12),
+                ("range_upper", ctypes.c_double * 12), ("velocity_limit", ctypes.c_double),
+                ("number", ctypes.c_int32), ("robot", ctypes.c_char * 64), ("joint_names", (ctypes.c_char * 16) * 12)]
+
+
+class _State(ctypes.Structure):
+    _fields_ = [("values", ctypes.c_double * _STATE_VALUES), ("tick", ctypes.c_uint32), ("level", ctypes.c_int32)]
+
+
+_COUNTERS = ("received", "bad_length", "bad_crc", "repeated_ticks", "refused", "sent", "sent_commands",
+             "sent_damping", "send_errors", "missed_ticks", "ignored_writes", "ticks", "resets", "overruns",
+             "latched_at_packet", "step_tick")
+_TIMES = ("latched_at", "fault_at", "fresh_at", "last_write_at", "last_command_sent_at", "grid_start", "power_w")
+
+
+class _Status(ctypes.Structure):
+    _fields_ = ([(name, ctypes.c_int64) for name in _COUNTERS]
+                + [(name, ctypes.c_int32) for name in ("latched", "has_state", "closed", "sender_alive")]
+                + [(name, ctypes.c_double) for name in _TIMES] + [("reason", ctypes.c_char * 320)])
+
+
+def _layout() -> _Layout:
+    """The wire layout `a1_wire` describes, as the C link reads it."""
+    cmd, state = LOW_CMD_WIRE.fields, LOW_STATE_WIRE.fields
+    motor_cmd, motor_state = MOTOR_CMD_WIRE.fields, MOTOR_STATE_WIRE.fields
+    return _Layout(
+        LOW_CMD_WIRE.itemsize, LOW_STATE_WIRE.itemsize, cmd["motorCmd"][1], MOTOR_CMD_WIRE.itemsize,
+        motor_cmd["tau"][1], motor_cmd["Kd"][1], motor_cmd["dq"][1], state["levelFlag"][1], state["imu"][1],
+        state["motorState"][1], MOTOR_STATE_WIRE.itemsize, motor_state["q"][1], motor_state["dq"][1],
+        motor_state["tauEst"][1], state["footForce"][1], state["tick"][1],
+        (ctypes.c_int32 * 12)(*_MODEL_SLOT), (ctypes.c_int32 * 4)(*np.argsort(_SDK_FOOT_TO_MODEL)),
+        TAU_MAX, KD_MAX, VEL_STOP_F)
+
+
+@functools.cache
+def link_library() -> ctypes.CDLL:
+    """The compiled link, built from a1_link.c on first use (LinkError if it cannot be)."""
+    try:
+        path = c_build.build_source(_LINK_SOURCE, "safecoop_a1_link")
+    except c_build.BuildError as exc:
+        raise LinkError(str(exc)) from None
+    lib = ctypes.CDLL(str(path))
+    p, d, i32, u8 = ctypes.c_void_p, ctypes.c_double, ctypes.c_int32, ctypes.POINTER(ctypes.c_uint8)
+    dp = ctypes.POINTER(ctypes.c_double)
+    for name, res, args in (
+            ("sc_crc32", ctypes.c_uint32, [u8, i32]),
+            ("sc_encode_command", None, [ctypes.POINTER(_Layout), u8, dp, dp, u8]),
+            ("sc_decode_state", i32, [ctypes.POINTER(_Layout), u8, i32, ctypes.POINTER(_State)]),
+            ("sc_group_new", p, [d, d, i32, i32]), ("sc_group_start", i32, [p]), ("sc_group_stop", None, [p]),
+            ("sc_group_free", None, [p]), ("sc_group_realtime", i32, [p]), ("sc_group_first", i32, [p]),
+            ("sc_group_hold", None, [p, d]), ("sc_group_reset", i32, [p, ctypes.c_char_p, i32]),
+            ("sc_link_new", p, [p, i32, ctypes.POINTER(_Config), u8]),
+            ("sc_link_read", i32, [p, ctypes.POINTER(_State), dp]), ("sc_link_write", i32, [p, dp]),
+            ("sc_link_step", i32, [p, d]), ("sc_link_latch", None, [p, ctypes.c_char_p, d]),
+            ("sc_link_status", None, [p, ctypes.POINTER(_Status)]),
+            ("sc_link_sent_log", i32, [p, dp, dp, i32]), ("sc_link_close", None, [p])):
+        f = getattr(lib, name)
+        f.restype, f.argtypes = res, args
+    return lib
+
+
+def _bytes_pointer(buffer):
+    return ctypes.cast(buffer, ctypes.POINTER(ctypes.c_uint8))
+
+
+def _low_state_of(state: _State) -> LowState:
+    v = np.array(state.values)
+    return LowState(v[0:4], v[4:7], v[7:10], v[10:22], v[22:34], v[34:46], v[46:50], int(state.tick),
+                    int(state.level))
+
+
 def _try_realtime() -> bool:
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(REALTIME_PRIORITY))  # this thread only
@@ -356,51 +449,73 @@ def checked_torques(tau) -> tuple[np.ndarray | None, str | None]:
 
 
 class Sender:
-    """The period's owner: one thread on an absolute 1 kHz grid that ticks one or more links
-    (module doc, "Sender"). A link makes its own unless given one; `A1PairBackend` gives both
-    robots one, so a single Python thread, not two, takes the GIL each millisecond (measured:
-    two senders slowed the pair's controller from 224 to 476 µs per tick, one to 283). Add every
-    link, then `start()`; `stop()` ends the grid and sends each open link's damping last."""
+    """The period's owner: one C thread (a1_link.c) on an absolute 1 kHz grid that ticks one or
+    more links (module doc, "Sender"). A link makes its own unless given one; `A1PairBackend`
+    gives its robots one with `shared_latch`, so a latch on any robot latches every robot in the
+    same tick. Add every link, then `start()`; `stop()` ends the grid and sends each open link's
+    damping last. The C group lives as long as this object (links keep a reference)."""
 
-    def __init__(self, dt: float, realtime: bool = True, name: str = "a1-sender"):
-        self.dt, self.links, self.realtime = dt, [], False
-        self._stop = threading.Event()
-        self.thread = threading.Thread(target=self._run, args=(realtime,), daemon=True, name=name)
+    def __init__(self, dt: float, realtime: bool = True, shared_latch: bool = False):
+        self.dt, self.links, self._lib = dt, [], link_library()
+        self._group = self._lib.sc_group_new(dt, MIN_SPACING, int(realtime), int(shared_latch))
+        if not self._group:
+            raise MemoryError("the A1 link's sender group could not be allocated")
+        self._free = weakref.finalize(self, self._lib.sc_group_free, self._group)
+        self.started = False
 
-    def add(self, link: "A1UdpBackend") -> None:
-        if self.thread.is_alive():
+    def add(self, link: "A1UdpBackend", config: _Config, fd: int, damping: bytes) -> int:
+        """Register a link before `start()`; returns its C handle."""
+        if self.started:
             raise RuntimeError("add every link before the sender starts")
+        packet = (ctypes.c_uint8 * len(damping)).from_buffer_copy(damping)
+        handle = self._lib.sc_link_new(self._group, fd, ctypes.byref(config), packet)
+        if not handle:
+            raise LinkError(f"the A1 link could not be set up (at most 8 robots per sender, little-endian host)")
         self.links.append(link)
+        return handle
 
     def start(self) -> None:
-        self.thread.start()
-
-    def _run(self, realtime: bool) -> None:
-        self.realtime = realtime and _try_realtime()
-        start, k = time.perf_counter(), 0
-        for link in self.links:
-            link.grid_start = start - link.t0
-        while not self._stop.is_set():
-            # the next grid point at least MIN_SPACING periods after the last send: a late tick goes
-            # out late, once; the grid points it overran are skipped (counted), never sent as a burst
-            due = max(k + 1, math.ceil((time.perf_counter() + MIN_SPACING * self.dt - start) / self.dt))
-            for link in self.links:
-                link.missed_ticks += due - k - 1
-            k = due
-            delay = start + k * self.dt - time.perf_counter()
-            if delay > 0:
-                time.sleep(delay)
-            for link in self.links:
-                if not link._stop.is_set():
-                    link._tick(start + k * self.dt)
-        for link in self.links:
-            if not link._stop.is_set():
-                link._final_damping()
+        err = self._lib.sc_group_start(self._group)
+        if err:
+            raise LinkError(f"the A1 sender thread could not start: {os.strerror(err)}")
+        self.started = True
 
     def stop(self) -> None:
-        self._stop.set()
-        if self.thread.is_alive():
-            self.thread.join(timeout=1.0)
+        self._lib.sc_group_stop(self._group)
+
+    @property
+    def realtime(self) -> bool:
+        """Whether the sender thread runs under SCHED_FIFO."""
+        return bool(self._lib.sc_group_realtime(self._group))
+
+    def first_latched(self) -> int | None:
+        """The index (0-based, in `links`) of the first link to latch since the start or the last
+        reset, or None."""
+        first = self._lib.sc_group_first(self._group)
+        return None if first < 0 else first
+
+    def reset(self) -> tuple[int | None, str]:
+        """Leave every link's latch if each latched one may (module doc, "Latch"): (None, "") or
+        (the index of a link that refused, why) with nothing changed."""
+        message = ctypes.create_string_buffer(512)
+        refused = self._lib.sc_group_reset(self._group, message, len(message))
+        return (None, "") if refused == 0 else (refused - 1, message.value.decode())
+
+    def hold(self, seconds: float) -> None:
+        """Stall the sender for `seconds` (tests: what a preemption does)."""
+        self._lib.sc_group_hold(self._group, seconds)
+
+
+def _status_property(name: str, kind: str):
+    def get(self):
+        value = getattr(self._status(), name)
+        if kind == "time":
+            return None if math.isnan(value) else value
+        if kind == "index":
+            return None if value < 0 else value
+        return value
+
+    return property(get)
 
 
 class A1UdpBackend(Backend):
@@ -411,6 +526,7 @@ class A1UdpBackend(Backend):
     base linear velocity in the base frame [m/s]), it returns a `RobotState` instead. Either way it
     is the newest valid state, never one that failed validation. Times are backend time [s]
     (`time`: perf_counter since construction; `t0` is its origin). Use `close()` or `with`.
+    The 1 kHz work runs in C (a1_link.c); counters and the latch are read from it.
     """
 
     n_robots = 1
@@ -419,55 +535,35 @@ class A1UdpBackend(Backend):
                  estimator=None, timeout: float = STATE_TIMEOUT, *, local_host: str = "0.0.0.0",
                  command_timeout: float = COMMAND_TIMEOUT, power_budget: float = POWER_BUDGET,
                  power_window: float = POWER_WINDOW, damping_kd: float = DAMPING_KD, realtime: bool = True,
-                 on_latch=None, sender: Sender | None = None):
+                 joint_margin: float = JOINT_RANGE_MARGIN, number: int = 1, sender: Sender | None = None):
         if not dt > 0:
             raise ValueError(f"dt must be > 0 s, got {dt!r}")
+        if not joint_margin >= 0:
+            raise ValueError(f"joint_margin must be ≥ 0 rad, got {joint_margin!r}")
         self.robot = (str(robot[0]), int(robot[1]))
         self.dt, self.estimator, self.timeout, self.command_timeout = dt, estimator, timeout, command_timeout
-        self.power_budget, self.power_window = power_budget, power_window
-        self.on_latch = on_latch  # called with this backend, under its lock, the moment it latches
+        self.power_budget, self.power_window, self.number = power_budget, power_window, number
+        damping = _TorqueCommand().packet(np.zeros(12), np.full(12, damping_kd))  # also every command's template
+        self._lib = link_library()
         self.sock = _open_socket(local_host, local_port, self.robot)
-        self._cond = threading.Condition()  # guards everything below that both threads touch
-        self._command = _TorqueCommand()
-        self._damping = self._command.packet(np.zeros(12), np.full(12, damping_kd))
-        self._buffer = bytearray(2048)
         self.t0 = time.perf_counter()
-        # the newest fresh state; before the first one, the start is the moment it is late from
-        self.last: LowState | None = None
-        self._fresh_at = self.t0
-        self._robot_tick: int | None = None  # the robot's newest tick [µs]
-        self._bad_since = self._repeats_since = 0  # since the newest fresh state
-        self._power_since: float | None = None
-        self.power_w = 0.0  # [W] Σ|τ_est·q̇| of the newest fresh state
-        # latch
-        self.latched, self.latch_reason = False, None
-        self.latched_at: float | None = None  # [s] backend time
-        self.latched_at_packet: int | None = None  # `sent` at the latch: packets from this index on are damping
-        self.fault_at: float | None = None  # [s] backend time of the fault's onset
-        self.resets = 0
-        self._cmd: tuple[int, np.ndarray, float] | None = None  # (serial, τ (12,) clamped, perf time written)
-        self._serial = 0
-        self._encoded: tuple[int, bytes] = (0, b"")  # (serial of the command, its packet)
-        self._ticks_at_write: int | None = None
-        self.step_tick: int | None = None  # the sender tick the last step() returned on
-        # counters
-        self.received = self.bad_length = self.bad_crc = self.repeated_ticks = self.refused = 0
-        self.sent = self.sent_commands = self.sent_damping = self.send_errors = self.missed_ticks = self.overruns = 0
-        self.ignored_writes = 0
-        self._ticks = 0  # ticks completed (one packet each)
-        self.last_write_at: float | None = None  # [s] backend time
-        self.last_command_sent_at: float | None = None  # [s] backend time a controller command last went out
-        self._sent_times = np.zeros(_PERIOD_LOG)  # perf time of each packet (a ring)
-        self._sent_late = np.zeros(_PERIOD_LOG)  # how late after its grid point it went out [s]
-        self.grid_start: float | None = None  # [s] backend time of the sender's grid point 0
-        if sys.getswitchinterval() > SWITCH_INTERVAL:
-            sys.setswitchinterval(SWITCH_INTERVAL)
-        self._stop = threading.Event()  # set at close()
-        # `sender`: a shared one, started by its owner; else this link's own
+        config = _Config(layout=_layout(), t0=self.t0, timeout=timeout, command_timeout=command_timeout,
+                         power_budget=power_budget, power_window=power_window, velocity_limit=VELOCITY_LIMIT,
+                         number=number, robot=f"{self.robot[0]}:{self.robot[1]}".encode()[:63])
+        config.joint_lower[:], config.joint_upper[:] = JOINT_LOWER - joint_margin, JOINT_UPPER + joint_margin
+        config.range_lower[:], config.range_upper[:] = JOINT_LOWER, JOINT_UPPER
+        for j, name in enumerate(JOINT_NAMES):
+            config.joint_names[j].value = name.encode()
         self._own_sender = sender is None
-        self._sender = sender or Sender(dt, realtime, name=f"a1-sender-{self.local_port}")
-        self._sender.add(self)
-        self._thread = self._sender.thread
+        self._sender = sender or Sender(dt, realtime)
+        try:
+            self._link = self._sender.add(self, config, self.sock.fileno(), damping)
+        except BaseException:
+            self.sock.close()
+            raise
+        self._state, self._age, self._stat = _State(), ctypes.c_double(), _Status()
+        self._log = (np.empty(_PERIOD_LOG), np.empty(_PERIOD_LOG))
+        self._closed = False
         if self._own_sender:
             self._sender.start()
 
@@ -476,164 +572,46 @@ class A1UdpBackend(Backend):
         """Whether the sender thread runs under SCHED_FIFO."""
         return self._sender.realtime
 
-    # -- sender thread (`Sender`) -----------------------------------------------------------------
-    def _final_damping(self) -> None:
-        with self._cond:
-            now = time.perf_counter()
-            self._send(self._damping, now, False, now)
+    def _status(self) -> _Status:
+        self._lib.sc_link_status(self._link, ctypes.byref(self._stat))
+        return self._stat
 
-    def _tick(self, deadline: float) -> None:
-        with self._cond:
-            now = time.perf_counter()
-            try:
-                self._poll()
-                now = time.perf_counter()
-                self._check_age(now)
-                packet, command = self._choose(now)
-            except Exception as exc:  # noqa: BLE001 — the sender must outlive any bug: latch, damp
-                self._latch(f"sender error: {type(exc).__name__}: {exc}", now)
-                packet, command = self._damping, False
-            self._send(packet, now, command, deadline)
-            self._ticks += 1
-            self._cond.notify_all()
+    # counters (module doc) and times [s] of backend time, None before they happen
+    received, bad_length, bad_crc, repeated_ticks, refused, sent, sent_commands, sent_damping, send_errors, \
+        missed_ticks, ignored_writes, resets, overruns = (
+            _status_property(name, "count") for name in _COUNTERS[:11] + _COUNTERS[12:14])
+    ticks = _status_property("ticks", "count")  # sender ticks done (one packet each)
+    latched_at_packet = _status_property("latched_at_packet", "index")  # `sent` at the latch: later packets damp
+    step_tick = _status_property("step_tick", "index")  # the sender tick the last step() returned on
+    latched_at, fault_at, last_write_at, last_command_sent_at, grid_start = (
+        _status_property(name, "time") for name in ("latched_at", "fault_at", "last_write_at",
+                                                    "last_command_sent_at", "grid_start"))
+    fresh_at = _status_property("fresh_at", "time")  # when the newest fresh state arrived
+    power_w = _status_property("power_w", "count")  # [W] Σ|τ_est·q̇| of the newest fresh state
 
-    def _choose(self, now: float) -> tuple[bytes, bool]:
-        cmd = self._cmd
-        if self.latched or cmd is None or self.last is None or now - cmd[2] > self.command_timeout:
-            return self._damping, False
-        if self._encoded[0] != cmd[0]:
-            self._encoded = (cmd[0], self._command.packet(cmd[1]))
-        return self._encoded[1], True
+    @property
+    def latched(self) -> bool:
+        return bool(self._status().latched)
 
-    def _send(self, packet: bytes, now: float, command: bool, deadline: float) -> None:
-        try:
-            self.sock.send(packet)
-        except OSError:  # ICMP refused, no route, no buffer: counted; the state's age will tell
-            self.send_errors += 1
-            return
-        self._sent_times[self.sent % _PERIOD_LOG] = now
-        self._sent_late[self.sent % _PERIOD_LOG] = now - deadline
-        self.sent += 1
-        if command:
-            self.sent_commands += 1
-            self.last_command_sent_at = now - self.t0
-        else:
-            self.sent_damping += 1
-
-    # -- receiving and validation (under the lock: the sender each tick, read() too) -------------
-    def _poll(self) -> None:
-        """Drain the socket; each packet is stamped when it is read."""
-        while True:
-            try:
-                n = self.sock.recv_into(self._buffer)
-            except BlockingIOError:
-                return
-            except ConnectionRefusedError:  # an ICMP port-unreachable for an earlier send
-                self.refused += 1
-                continue
-            except OSError:  # closed
-                return
-            self._accept(memoryview(self._buffer)[:n], time.perf_counter())
-
-    def _accept(self, packet, now: float) -> None:
-        try:
-            state = read_low_state(packet)
-        except WireLengthError:
-            self.bad_length += 1
-            self._bad_since += 1
-            return
-        except WireCrcError:
-            self.bad_crc += 1
-            self._bad_since += 1
-            return
-        if state.level_flag != LOWLEVEL:
-            return self._latch(f"LowState levelFlag 0x{state.level_flag:02x}, not LOWLEVEL 0xff: the robot is "
-                               "not in low-level mode", now)
-        bad = _non_finite(state)
-        if bad:
-            return self._latch(f"non-finite {bad} in a LowState (valid CRC)", now)
-        if self._robot_tick is not None:
-            advance = (state.tick - self._robot_tick) % 2**32
-            if advance == 0:
-                self.repeated_ticks += 1
-                self._repeats_since += 1
-                return
-            if advance >= 2**31:
-                # follow the robot's clock from here (a reboot): a reset then needs it to advance
-                previous, self._robot_tick = self._robot_tick, state.tick
-                return self._latch(f"LowState tick went backwards: {previous} → {state.tick} µs", now)
-        self._robot_tick = state.tick
-        self.last, self._fresh_at = state, now
-        self._bad_since = self._repeats_since = 0
-        self.received += 1
-        self.power_w = float(np.abs(state.tau_est * state.dq).sum())
-        problem = self._out_of_limits(state)
-        if problem:
-            return self._latch(problem, now)
-        if self.power_w > self.power_budget:
-            if self._power_since is None:
-                self._power_since = now
-            if now - self._power_since >= self.power_window:
-                self._latch(f"power Σ|τ·q̇| = {self.power_w:.0f} W above the {self.power_budget:.0f} W budget "
-                            f"for {(now - self._power_since) * 1e3:.1f} ms", now, fault_at=self._power_since)
-        else:
-            self._power_since = None
-
-    @staticmethod
-    def _out_of_limits(s: LowState) -> str | None:
-        outside = (s.q < JOINT_LOWER) | (s.q > JOINT_UPPER)
-        if outside.any():
-            j = int(np.argmax(outside))
-            return f"joint {JOINT_NAMES[j]} at {s.q[j]:.3f} rad, outside [{JOINT_LOWER[j]}, {JOINT_UPPER[j]}] rad"
-        fast = np.abs(s.dq) > VELOCITY_LIMIT
-        if fast.any():
-            j = int(np.argmax(fast))
-            return f"joint {JOINT_NAMES[j]} rate {s.dq[j]:.1f} rad/s above {VELOCITY_LIMIT} rad/s"
-        return None
-
-    def _check_age(self, now: float) -> None:
-        age = now - self._fresh_at
-        if self.latched or age <= self.timeout:
-            return
-        details = []
-        if self._bad_since:
-            details.append(f"{self._bad_since} with a wrong length or CRC")
-        if self._repeats_since:
-            details.append(f"{self._repeats_since} repeating tick {self._robot_tick} µs")
-        received = ", ".join(details) or "nothing"
-        if self.last is None:
-            reason = (f"no valid LowState from {self.robot[0]}:{self.robot[1]} within {self.timeout * 1e3:.0f} ms "
-                      f"of the start (received: {received})")
-        elif self._repeats_since and not self._bad_since:
-            reason = (f"LowState tick frozen at {self._robot_tick} µs for {age * 1e3:.1f} ms "
-                      f"({self._repeats_since} repeats)")
-        else:
-            reason = f"no valid LowState for {age * 1e3:.1f} ms (received since the last valid one: {received})"
-        self._latch(reason, now, fault_at=self._fresh_at)
-
-    def _latch(self, reason: str, now: float, fault_at: float | None = None) -> None:
-        if self.latched:
-            return
-        self.latched, self.latch_reason, self._cmd = True, reason, None
-        self.latched_at, self.latched_at_packet = now - self.t0, self.sent
-        self.fault_at = (now if fault_at is None else fault_at) - self.t0
-        if self.on_latch is not None:
-            self.on_latch(self)
+    @property
+    def latch_reason(self) -> str | None:
+        status = self._status()
+        return status.reason.decode() if status.latched else None
 
     def latch(self, reason: str, fault_at: float | None = None) -> None:
-        """Latch from outside (e.g. another robot on the same rod latched): damping from the next
-        tick. `fault_at`: the fault's onset, perf_counter [s] (default now)."""
-        with self._cond:
-            self._latch(reason, time.perf_counter(), fault_at)
+        """Latch from outside (a controller's fault): damping from the next tick, and on every
+        robot of a shared sender. `fault_at`: the fault's onset, perf_counter [s] (default now)."""
+        self._lib.sc_link_latch(self._link, reason.encode()[:300], math.nan if fault_at is None else fault_at)
 
     @property
     def safety(self) -> dict:
         """`latched`, `reason`, `fault_at`, `latched_at` (backend time [s]) and `latched_after_ms`
         = latched_at − fault_at, as `A1PairBackend.safety` reports them."""
-        with self._cond:
-            latched, reason, fault_at, latched_at = self.latched, self.latch_reason, self.fault_at, self.latched_at
-        return {"latched": latched, "reason": reason, "fault_at": fault_at, "latched_at": latched_at,
-                "latched_after_ms": (latched_at - fault_at) * 1e3 if latched and fault_at is not None else None}
+        s = self._status()
+        if not s.latched:
+            return {"latched": False, "reason": None, "fault_at": None, "latched_at": None, "latched_after_ms": None}
+        return {"latched": True, "reason": s.reason.decode(), "fault_at": s.fault_at, "latched_at": s.latched_at,
+                "latched_after_ms": (s.latched_at - s.fault_at) * 1e3}
 
     # -- Backend ---------------------------------------------------------------------------------
     @property
@@ -643,30 +621,31 @@ class A1UdpBackend(Backend):
     @property
     def state_age_s(self) -> float:
         """Time since the newest fresh (valid, advancing) state arrived [s]; inf before the first."""
-        return time.perf_counter() - self._fresh_at if self.last is not None else float("inf")
-
-    @property
-    def ticks(self) -> int:
-        """Sender ticks completed (one packet each); `ticks + missed_ticks` grid points have passed."""
-        return self._ticks
+        fresh = self.fresh_at
+        return float("inf") if fresh is None else self.time - fresh
 
     @property
     def clock_ticks(self) -> int:
         """Grid points passed (sent or missed): the robot's time in ticks, the pace of a real-time
         loop (`loop.run`)."""
-        return self._ticks + self.missed_ticks
+        s = self._status()
+        return s.ticks + s.missed_ticks
+
+    @property
+    def last(self) -> LowState | None:
+        """The newest fresh state (the socket drained first), or None before the first."""
+        none = self._lib.sc_link_read(self._link, ctypes.byref(self._state), ctypes.byref(self._age))
+        return None if none else _low_state_of(self._state)
 
     def read(self) -> list:
-        with self._cond:
-            self._poll()
-            s, age = self.last, time.perf_counter() - self._fresh_at
-        if s is None:
+        if self._lib.sc_link_read(self._link, ctypes.byref(self._state), ctypes.byref(self._age)):
             raise SafecoopError(f"no LowState received from {self.robot[0]}:{self.robot[1]} yet")
+        s, age = _low_state_of(self._state), self._age.value
         w, x, y, z = s.quaternion_wxyz
         if self.estimator is None:
-            return [A1Measurement(joint_q=s.q.copy(), joint_v=s.dq.copy(), quaternion_xyzw=np.array([x, y, z, w]),
-                                  gyro=s.gyroscope.copy(), accelerometer=s.accelerometer.copy(),
-                                  foot_force_raw=s.foot_force.copy(), age_s=age, tick=s.tick)]
+            return [A1Measurement(joint_q=s.q, joint_v=s.dq, quaternion_xyzw=np.array([x, y, z, w]),
+                                  gyro=s.gyroscope, accelerometer=s.accelerometer, foot_force_raw=s.foot_force,
+                                  age_s=age, tick=s.tick)]
         position, velocity = self.estimator(s)
         q = np.concatenate([position, [x, y, z, w], s.q])
         v = np.concatenate([velocity, s.gyroscope, s.dq])
@@ -687,89 +666,66 @@ class A1UdpBackend(Backend):
         tau, problem = checked_torques(torques[0])
         if problem:
             raise CommandError(f"torques[0] {problem} (nothing sent)")
+        self.write_checked(tau)
+
+    def write_checked(self, tau: np.ndarray) -> None:
+        """`write` of torques `checked_torques` accepted (a fresh float (12,) array, clamped here)."""
         np.clip(tau, -A1_TORQUE_LIMITS, A1_TORQUE_LIMITS, out=tau)
-        with self._cond:
-            if self.latched:
-                self.ignored_writes += 1
-                return
-            now = time.perf_counter()
-            self._serial += 1
-            self._cmd = (self._serial, tau, now)
-            self.last_write_at = now - self.t0
-            self._ticks_at_write = self._ticks
+        self._lib.sc_link_write(self._link, tau.ctypes.data_as(ctypes.POINTER(ctypes.c_double)))
 
     def step(self) -> None:
         """Return once the command written since the last step() is on the wire (no sleep: the
         sender's grid is the period)."""
-        with self._cond:
-            written = self._ticks_at_write
-            target = (self._ticks if written is None else written) + 1
-            give_up = time.perf_counter() + STEP_TIMEOUT
-            while self._ticks < target:
-                if self._stop.is_set():
-                    raise LinkError(f"the A1 link to {self.robot[0]}:{self.robot[1]} is closed")
-                remaining = give_up - time.perf_counter()
-                if remaining <= 0 or not self._thread.is_alive():
-                    raise LinkError(f"the A1 sender thread has not ticked for {STEP_TIMEOUT * 1e3:.0f} ms")
-                self._cond.wait(remaining)
-            if self.step_tick is not None:  # an iteration should span one tick
-                self.overruns += max(0, self._ticks - self.step_tick - 1)
-            self._ticks_at_write, self.step_tick = None, self._ticks
+        result = self._lib.sc_link_step(self._link, STEP_TIMEOUT)
+        if result == 1:
+            raise LinkError(f"the A1 link to {self.robot[0]}:{self.robot[1]} is closed")
+        if result == 2:
+            raise LinkError(f"the A1 sender thread has not ticked for {STEP_TIMEOUT * 1e3:.0f} ms")
 
     def reset_safety(self) -> None:
         """Leave the latch, only on a fresh, valid, in-limit state that arrived after it; otherwise
-        LinkError. Damping goes out until the controller writes a new command."""
-        with self._cond:
-            self._poll()
-            now = time.perf_counter()
-            if not self.latched:
-                return
-            s, why = self.last, f"latched: {self.latch_reason}"
-            if s is None or self._fresh_at - self.t0 <= self.latched_at:
-                raise LinkError(f"reset refused: no valid, advancing LowState since the latch ({why})")
-            age = now - self._fresh_at
-            if age > self.timeout:
-                raise LinkError(f"reset refused: the newest valid LowState is {age * 1e3:.1f} ms old, "
-                                f"fresh means ≤ {self.timeout * 1e3:.0f} ms ({why})")
-            problem = self._out_of_limits(s)
-            if problem is None and self.power_w > self.power_budget:
-                problem = f"power {self.power_w:.0f} W above the {self.power_budget:.0f} W budget"
-            if problem:
-                raise LinkError(f"reset refused: {problem} ({why})")
-            self.latched, self.latch_reason, self.latched_at, self.fault_at = False, None, None, None
-            self.latched_at_packet = None
-            self._ticks_at_write, self._power_since = None, None  # the command went at the latch
-            self.resets += 1
+        LinkError. Damping goes out until the controller writes a new command. On a shared sender
+        every robot is reset, or none."""
+        refused, why = self._sender.reset()
+        if refused is not None:
+            raise LinkError(why)
 
     @property
     def time(self) -> float:
         return time.perf_counter() - self.t0
 
+    def _sent_log(self) -> tuple[np.ndarray, np.ndarray]:
+        """(perf_counter time [s], lateness after its grid point [s]) of the last ≤ 16384 packets, in order."""
+        times, late = self._log
+        n = self._lib.sc_link_sent_log(self._link, times.ctypes.data_as(ctypes.POINTER(ctypes.c_double)),
+                                       late.ctypes.data_as(ctypes.POINTER(ctypes.c_double)), _PERIOD_LOG)
+        order = np.argsort(times[:n])
+        return times[:n][order], late[:n][order]
+
+    def sent_times(self) -> np.ndarray:
+        """perf_counter times [s] of the last ≤ 16384 packets, in order."""
+        return self._sent_log()[0]
+
     def period_stats(self) -> dict:
         """The sender over its last ≤ 16384 packets [ms]: the period (median, p99, max), how late
         after its grid point a packet went out (median, p99), and the grid points it missed."""
-        with self._cond:
-            n = min(self.sent, _PERIOD_LOG)
-            order = np.argsort(self._sent_times[:n])
-            times, late = self._sent_times[:n][order], self._sent_late[:n][order] * 1e3
-        periods = np.diff(times) * 1e3
+        times, late = self._sent_log()
+        periods, late, missed = np.diff(times) * 1e3, late * 1e3, self.missed_ticks
         if periods.size == 0:
-            return {"packets": int(n), "missed_ticks": self.missed_ticks}
-        return {"packets": int(n), "median_ms": float(np.median(periods)), "p99_ms": float(np.percentile(periods, 99)),
-                "max_ms": float(periods.max()), "late_median_ms": float(np.median(late)),
-                "late_p99_ms": float(np.percentile(late, 99)), "missed_ticks": self.missed_ticks}
+            return {"packets": int(times.size), "missed_ticks": missed}
+        return {"packets": int(times.size), "median_ms": float(np.median(periods)),
+                "p99_ms": float(np.percentile(periods, 99)), "max_ms": float(periods.max()),
+                "late_median_ms": float(np.median(late)), "late_p99_ms": float(np.percentile(late, 99)),
+                "missed_ticks": missed}
 
     def close(self) -> None:
         """Stop sending (the last packet is damping) and release the socket."""
-        if self._stop.is_set():
+        if self._closed:
             return
+        self._closed = True
         if self._own_sender:
             self._sender.stop()  # its last packet: damping
-        elif self._sender.thread.is_alive():
-            self._final_damping()
-        self._stop.set()
-        with self._cond:
-            self._cond.notify_all()
+        self._lib.sc_link_close(self._link)  # damping now if a shared sender still runs
         self.sock.close()
 
     def __enter__(self):
@@ -777,6 +733,7 @@ class A1UdpBackend(Backend):
 
     def __exit__(self, *exc) -> None:
         self.close()
+
 
 
 class MockA1:

@@ -1,0 +1,664 @@
+/* The A1 link's 1 kHz part, in C: the sender thread, state validation and packet encoding.
+ *
+ * Why C. In Python the sender thread took the interpreter's lock every millisecond to drain,
+ * validate and encode (~100 µs a robot), and the controller thread waited for it: the pair's
+ * controller ran 2-3x slower beside its own link. Here one POSIX thread per sender group (one
+ * robot, or every robot of a pair) does all of it without the interpreter; Python calls in only
+ * to read the newest state, write a command, wait for a tick and read counters, each one short
+ * critical section under the group's mutex.
+ *
+ * The policy is `a1_udp`'s module doc, unchanged: the same checks in the same order, the same
+ * latch rules and reasons, the same grid. The wire layout (offsets, motor slots) comes in from
+ * Python's `a1_wire` (sc_layout), so there is one description of the packet. Times are
+ * CLOCK_MONOTONIC seconds, which is Python's time.perf_counter() on Linux; the times stored
+ * for Python (latched_at, fault_at, ...) are backend time, t - t0. Host byte order must be little
+ * endian (checked at sc_link_new).
+ */
+#define _GNU_SOURCE
+#include <errno.h>
+#include <math.h>
+#include <pthread.h>
+#include <sched.h>
+#include <stdint.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <sys/socket.h>
+#include <sys/types.h>
+#include <time.h>
+
+#define SC_JOINTS 12
+#define SC_FEET 4
+#define SC_MAX_LINKS 8
+#define SC_PACKET_MAX 2048
+#define SC_CMD_MAX 1024
+#define SC_REASON 320
+#define SC_PERIOD_LOG 16384 /* send times kept for period statistics (16 s at 1 kHz) */
+#define SC_REALTIME_PRIORITY 10
+#define SC_LOWLEVEL 0xFF
+
+typedef struct {
+    int32_t cmd_size, state_size;
+    int32_t cmd_motor_at, cmd_motor_stride, cmd_tau, cmd_kd, cmd_dq; /* field offsets within a motor */
+    int32_t st_level, st_imu, st_motor_at, st_motor_stride, st_q, st_dq, st_tau, st_foot, st_tick;
+    int32_t joint_slot[SC_JOINTS]; /* model joint j is SDK motor slot joint_slot[j] */
+    int32_t foot_slot[SC_FEET];    /* model foot i is SDK foot foot_slot[i] */
+    double tau_max, kd_max;        /* what an int16 holds: 32767/256 N m, 32767/16 N m s/rad */
+    double vel_stop;               /* VelStopF: dq of a motor without damping */
+} sc_layout;
+
+typedef struct {
+    sc_layout layout;
+    double t0; /* [s] perf_counter origin of backend time */
+    double timeout, command_timeout, power_budget, power_window; /* [s], [s], [W], [s] */
+    double joint_lower[SC_JOINTS], joint_upper[SC_JOINTS]; /* [rad] latch outside these */
+    double range_lower[SC_JOINTS], range_upper[SC_JOINTS]; /* [rad] the nominal range, for messages */
+    double velocity_limit;                                  /* [rad/s] */
+    int32_t number;                                         /* robot number, 1-based */
+    char robot[64];                                         /* "ip:port", for messages */
+    char joint_names[SC_JOINTS][16];
+} sc_config;
+
+typedef struct {
+    double quaternion[4], gyroscope[3], accelerometer[3];
+    double q[SC_JOINTS], dq[SC_JOINTS], tau_est[SC_JOINTS], foot_force[SC_FEET];
+    uint32_t tick;
+    int32_t level;
+} sc_state;
+
+typedef struct {
+    int64_t received, bad_length, bad_crc, repeated_ticks, refused;
+    int64_t sent, sent_commands, sent_damping, send_errors, missed_ticks, ignored_writes;
+    int64_t ticks, resets, overruns, latched_at_packet, step_tick;
+    int32_t latched, has_state, closed, sender_alive;
+    double latched_at, fault_at, fresh_at, last_write_at, last_command_sent_at, grid_start, power_w; /* NaN: none */
+    char reason[SC_REASON];
+} sc_status;
+
+struct sc_group;
+
+typedef struct sc_link {
+    struct sc_group *g;
+    int fd, index;
+    sc_config cfg;
+    uint8_t command[SC_CMD_MAX], damping[SC_CMD_MAX]; /* the command packet (template + fields), damping */
+    uint8_t buffer[SC_PACKET_MAX];
+    sc_status st;
+    sc_state last;
+    uint32_t robot_tick;
+    int has_tick;
+    int64_t bad_since, repeats_since; /* since the newest fresh state */
+    double fresh_at_abs;              /* [s] perf time of the newest fresh state (or the start) */
+    double power_since;               /* [s] perf time power went over budget; NaN: under */
+    double tau[SC_JOINTS];            /* the controller's latest command [N m], model order */
+    int has_cmd;
+    int64_t serial, encoded_serial, ticks_at_write;
+    double cmd_at;                    /* [s] perf time it was written */
+    double *sent_times, *sent_late;   /* rings of SC_PERIOD_LOG */
+} sc_link;
+
+typedef struct sc_group {
+    pthread_mutex_t mu;
+    pthread_cond_t ticked;
+    pthread_t thread;
+    int running, stop, want_realtime, realtime, shared_latch, first;
+    double dt, min_spacing; /* [s], [periods] the least time between two packets */
+    int n;
+    sc_link *links[SC_MAX_LINKS];
+} sc_group;
+
+static double now_s(void) {
+    struct timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
+}
+
+static struct timespec to_timespec(double t) {
+    struct timespec ts;
+    double s = floor(t);
+    ts.tv_sec = (time_t)s;
+    ts.tv_nsec = (long)((t - s) * 1e9);
+    if (ts.tv_nsec >= 1000000000L) { ts.tv_sec += 1; ts.tv_nsec -= 1000000000L; }
+    return ts;
+}
+
+/* ---- the wire ------------------------------------------------------------------------------ */
+
+static uint32_t crc_table[256];
+static pthread_once_t crc_once = PTHREAD_ONCE_INIT;
+
+static void crc_init(void) {
+    for (uint32_t b = 0; b < 256; ++b) {
+        uint32_t c = b << 24;
+        for (int k = 0; k < 8; ++k) c = (c & 0x80000000u) ? (c << 1) ^ 0x04C11DB7u : c << 1;
+        crc_table[b] = c;
+    }
+}
+
+/* The SDK's crc32_core over the first len/4 - 1 little-endian words, each word MSB first. */
+uint32_t sc_crc32(const uint8_t *p, int32_t len) {
+    pthread_once(&crc_once, crc_init);
+    uint32_t crc = 0xFFFFFFFFu;
+    for (int32_t w = 0; w < len / 4 - 1; ++w)
+        for (int b = 3; b >= 0; --b) crc = (crc << 8) ^ crc_table[((crc >> 24) ^ p[4 * w + b]) & 0xFFu];
+    return crc;
+}
+
+static float get_f32(const uint8_t *p) { float v; memcpy(&v, p, 4); return v; }
+static int16_t get_i16(const uint8_t *p) { int16_t v; memcpy(&v, p, 2); return v; }
+static uint32_t get_u32(const uint8_t *p) { uint32_t v; memcpy(&v, p, 4); return v; }
+static void put_i16(uint8_t *p, int16_t v) { memcpy(p, &v, 2); }
+static void put_f32(uint8_t *p, float v) { memcpy(p, &v, 4); }
+static void put_u32(uint8_t *p, uint32_t v) { memcpy(p, &v, 4); }
+
+/* The SDK's conversion of an in-range value: clamped, through float32, x scale, truncated. */
+static int16_t to_int16(double x, double scale, double limit) {
+    double c = x < -limit ? -limit : (x > limit ? limit : x);
+    return (int16_t)(int32_t)((double)(float)c * scale);
+}
+
+/* A torque command into `out` (the template's bytes, then the 12 motors' tau, Kd, dq and the
+ * CRC): the bytes of `a1_udp._TorqueCommand.packet`. kd NULL: pure torque (Kd 0, dq VelStopF). */
+void sc_encode_command(const sc_layout *L, const uint8_t *template_, const double *tau, const double *kd,
+                       uint8_t *out) {
+    memcpy(out, template_, (size_t)L->cmd_size);
+    for (int j = 0; j < SC_JOINTS; ++j) {
+        uint8_t *m = out + L->cmd_motor_at + L->cmd_motor_stride * L->joint_slot[j];
+        put_i16(m + L->cmd_tau, to_int16(tau[j], 256.0, L->tau_max));
+        double gain = kd ? kd[j] : 0.0;
+        put_i16(m + L->cmd_kd, to_int16(gain, 16.0, L->kd_max));
+        put_f32(m + L->cmd_dq, gain == 0.0 ? (float)L->vel_stop : 0.0f);
+    }
+    put_u32(out + L->cmd_size - 4, sc_crc32(out, L->cmd_size));
+}
+
+/* 0: decoded into *s; 1: wrong length; 2: CRC mismatch (s untouched). */
+int32_t sc_decode_state(const sc_layout *L, const uint8_t *p, int32_t len, sc_state *s) {
+    if (len != L->state_size) return 1;
+    if (get_u32(p + len - 4) != sc_crc32(p, len)) return 2;
+    const uint8_t *imu = p + L->st_imu;
+    for (int k = 0; k < 4; ++k) s->quaternion[k] = get_f32(imu + 4 * k);
+    for (int k = 0; k < 3; ++k) {
+        s->gyroscope[k] = get_f32(imu + 16 + 4 * k);
+        s->accelerometer[k] = get_f32(imu + 28 + 4 * k);
+    }
+    for (int j = 0; j < SC_JOINTS; ++j) {
+        const uint8_t *m = p + L->st_motor_at + L->st_motor_stride * L->joint_slot[j];
+        s->q[j] = get_f32(m + L->st_q);
+        s->dq[j] = get_f32(m + L->st_dq);
+        s->tau_est[j] = get_i16(m + L->st_tau) / 256.0;
+    }
+    for (int i = 0; i < SC_FEET; ++i) s->foot_force[i] = get_i16(p + L->st_foot + 2 * L->foot_slot[i]);
+    s->tick = get_u32(p + L->st_tick);
+    s->level = p[L->st_level];
+    return 0;
+}
+
+/* ---- validation and the latch (callers hold the group's mutex) ----------------------------- */
+
+static void latch(sc_link *l, const char *reason, double now, double fault_at, int propagate) {
+    if (l->st.latched) return;
+    sc_group *g = l->g;
+    double t0 = l->cfg.t0;
+    l->st.latched = 1;
+    snprintf(l->st.reason, SC_REASON, "%s", reason);
+    l->has_cmd = 0; /* the command is dropped at the latch: a reset never re-sends it */
+    l->st.latched_at = now - t0;
+    l->st.latched_at_packet = l->st.sent;
+    l->st.fault_at = (isnan(fault_at) ? now : fault_at) - t0;
+    if (g->first < 0) g->first = l->index;
+    if (propagate && g->shared_latch) {
+        /* one rod: a robot going limp while another pushes drives the rod into it */
+        char why[SC_REASON];
+        snprintf(why, SC_REASON, "robot %d latched: %.*s", (int)l->cfg.number, SC_REASON - 40, l->st.reason);
+        for (int k = 0; k < g->n; ++k)
+            if (g->links[k] != l) latch(g->links[k], why, now, t0 + l->st.fault_at, 0);
+    }
+}
+
+static int non_finite(const sc_link *l, const sc_state *s, char *out, int cap) {
+    static const char *xyz = "xyz", *wxyz = "wxyz";
+    const struct { const char *name; const double *v; int n; const char *labels; } f[] = {
+        {"q", s->q, SC_JOINTS, NULL}, {"dq", s->dq, SC_JOINTS, NULL}, {"quaternion", s->quaternion, 4, wxyz},
+        {"gyroscope", s->gyroscope, 3, xyz}, {"accelerometer", s->accelerometer, 3, xyz}};
+    for (size_t k = 0; k < sizeof f / sizeof f[0]; ++k)
+        for (int i = 0; i < f[k].n; ++i)
+            if (!isfinite(f[k].v[i])) {
+                if (f[k].labels)
+                    snprintf(out, (size_t)cap, "%s[%c] = %g", f[k].name, f[k].labels[i], f[k].v[i]);
+                else
+                    snprintf(out, (size_t)cap, "%s[%s] = %g", f[k].name, l->cfg.joint_names[i], f[k].v[i]);
+                return 1;
+            }
+    return 0;
+}
+
+static int out_of_limits(const sc_link *l, const sc_state *s, char *out, int cap) {
+    const sc_config *c = &l->cfg;
+    for (int j = 0; j < SC_JOINTS; ++j)
+        if (s->q[j] < c->joint_lower[j] || s->q[j] > c->joint_upper[j]) {
+            snprintf(out, (size_t)cap, "joint %s at %.3f rad, outside its range [%g, %g] rad by more than %g rad",
+                     c->joint_names[j], s->q[j], c->range_lower[j], c->range_upper[j],
+                     c->range_lower[j] - c->joint_lower[j]);
+            return 1;
+        }
+    for (int j = 0; j < SC_JOINTS; ++j)
+        if (fabs(s->dq[j]) > c->velocity_limit) {
+            snprintf(out, (size_t)cap, "joint %s rate %.1f rad/s above %.1f rad/s", c->joint_names[j], s->dq[j],
+                     c->velocity_limit);
+            return 1;
+        }
+    return 0;
+}
+
+static void accept_packet(sc_link *l, const uint8_t *p, int32_t n, double now) {
+    sc_state s;
+    char why[SC_REASON], what[SC_REASON - 64];
+    int code = sc_decode_state(&l->cfg.layout, p, n, &s);
+    if (code) {
+        if (code == 1) l->st.bad_length++; else l->st.bad_crc++;
+        l->bad_since++;
+        return;
+    }
+    if (s.level != SC_LOWLEVEL) {
+        snprintf(why, SC_REASON, "LowState levelFlag 0x%02x, not LOWLEVEL 0xff: the robot is not in low-level mode",
+                 (unsigned)s.level);
+        latch(l, why, now, NAN, 1);
+        return;
+    }
+    if (non_finite(l, &s, what, (int)sizeof what)) {
+        snprintf(why, SC_REASON, "non-finite %s in a LowState (valid CRC)", what);
+        latch(l, why, now, NAN, 1);
+        return;
+    }
+    if (l->has_tick) {
+        uint32_t advance = s.tick - l->robot_tick; /* mod 2^32: the wrap after 71.6 min is forward */
+        if (advance == 0) {
+            l->st.repeated_ticks++;
+            l->repeats_since++;
+            return;
+        }
+        if (advance >= 0x80000000u) { /* a reboot: follow the robot's clock from here */
+            snprintf(why, SC_REASON, "LowState tick went backwards: %u → %u µs", l->robot_tick, s.tick);
+            l->robot_tick = s.tick;
+            latch(l, why, now, NAN, 1);
+            return;
+        }
+    }
+    l->robot_tick = s.tick;
+    l->has_tick = 1;
+    l->last = s;
+    l->st.has_state = 1;
+    l->fresh_at_abs = now;
+    l->bad_since = l->repeats_since = 0;
+    l->st.received++;
+    double power = 0.0;
+    for (int j = 0; j < SC_JOINTS; ++j) power += fabs(s.tau_est[j] * s.dq[j]);
+    l->st.power_w = power;
+    if (out_of_limits(l, &s, why, SC_REASON)) {
+        latch(l, why, now, NAN, 1);
+        return;
+    }
+    if (power > l->cfg.power_budget) {
+        if (isnan(l->power_since)) l->power_since = now;
+        if (now - l->power_since >= l->cfg.power_window) {
+            snprintf(why, SC_REASON, "power Σ|τ·q̇| = %.0f W above the %.0f W budget for %.1f ms", power,
+                     l->cfg.power_budget, (now - l->power_since) * 1e3);
+            latch(l, why, now, l->power_since, 1);
+        }
+    } else {
+        l->power_since = NAN;
+    }
+}
+
+static void poll_link(sc_link *l) {
+    for (;;) {
+        ssize_t n = recv(l->fd, l->buffer, sizeof l->buffer, MSG_DONTWAIT);
+        if (n < 0) {
+            if (errno == ECONNREFUSED) { l->st.refused++; continue; } /* ICMP for an earlier send */
+            return; /* EAGAIN: drained; anything else: closed */
+        }
+        accept_packet(l, l->buffer, (int32_t)n, now_s());
+    }
+}
+
+static void check_age(sc_link *l, double now) {
+    double age = now - l->fresh_at_abs;
+    if (l->st.latched || age <= l->cfg.timeout) return;
+    char received[128] = "", why[SC_REASON];
+    if (l->bad_since)
+        snprintf(received, sizeof received, "%lld with a wrong length or CRC", (long long)l->bad_since);
+    if (l->repeats_since) {
+        size_t at = strlen(received);
+        snprintf(received + at, sizeof received - at, "%s%lld repeating tick %u µs", at ? ", " : "",
+                 (long long)l->repeats_since, l->robot_tick);
+    }
+    if (!received[0]) snprintf(received, sizeof received, "nothing");
+    if (!l->st.has_state)
+        snprintf(why, SC_REASON, "no valid LowState from %s within %.0f ms of the start (received: %s)", l->cfg.robot,
+                 l->cfg.timeout * 1e3, received);
+    else if (l->repeats_since && !l->bad_since)
+        snprintf(why, SC_REASON, "LowState tick frozen at %u µs for %.1f ms (%lld repeats)", l->robot_tick, age * 1e3,
+                 (long long)l->repeats_since);
+    else
+        snprintf(why, SC_REASON, "no valid LowState for %.1f ms (received since the last valid one: %s)", age * 1e3,
+                 received);
+    latch(l, why, now, l->fresh_at_abs, 1);
+}
+
+static void send_packet(sc_link *l, const uint8_t *packet, double now, int command, double deadline) {
+    if (send(l->fd, packet, (size_t)l->cfg.layout.cmd_size, MSG_DONTWAIT) < 0) {
+        l->st.send_errors++; /* refused, no route, no buffer: the state's age will tell */
+        return;
+    }
+    int64_t k = l->st.sent % SC_PERIOD_LOG;
+    l->sent_times[k] = now;
+    l->sent_late[k] = now - deadline;
+    l->st.sent++;
+    if (command) {
+        l->st.sent_commands++;
+        l->st.last_command_sent_at = now - l->cfg.t0;
+    } else {
+        l->st.sent_damping++;
+    }
+}
+
+/* One sender tick: drain and validate, check the timeouts, send the fresh command or damping. */
+static void tick_link(sc_link *l, double deadline) {
+    poll_link(l);
+    double now = now_s();
+    check_age(l, now);
+    int command = !l->st.latched && l->has_cmd && l->st.has_state && now - l->cmd_at <= l->cfg.command_timeout;
+    if (command && l->encoded_serial != l->serial) {
+        sc_encode_command(&l->cfg.layout, l->damping, l->tau, NULL, l->command);
+        l->encoded_serial = l->serial;
+    }
+    send_packet(l, command ? l->command : l->damping, now, command, deadline);
+    l->st.ticks++;
+}
+
+static void *run(void *arg) {
+    sc_group *g = arg;
+    if (g->want_realtime) {
+        struct sched_param param = {.sched_priority = SC_REALTIME_PRIORITY};
+        g->realtime = pthread_setschedparam(pthread_self(), SCHED_FIFO, &param) == 0;
+    }
+    pthread_mutex_lock(&g->mu);
+    double start = now_s();
+    int64_t k = 0;
+    for (int i = 0; i < g->n; ++i) g->links[i]->st.grid_start = start - g->links[i]->cfg.t0;
+    while (!g->stop) {
+        /* the next grid point at least min_spacing periods after the last send: a late tick goes
+         * out late, once; the grid points it overran are skipped (counted), never sent as a burst */
+        int64_t due = (int64_t)ceil((now_s() + g->min_spacing * g->dt - start) / g->dt);
+        if (due < k + 1) due = k + 1;
+        for (int i = 0; i < g->n; ++i) g->links[i]->st.missed_ticks += due - k - 1;
+        k = due;
+        double deadline = start + (double)k * g->dt;
+        struct timespec ts = to_timespec(deadline);
+        pthread_mutex_unlock(&g->mu);
+        while (clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &ts, NULL) == EINTR) {}
+        pthread_mutex_lock(&g->mu);
+        if (g->stop) break;
+        for (int i = 0; i < g->n; ++i)
+            if (!g->links[i]->st.closed) tick_link(g->links[i], deadline);
+        pthread_cond_broadcast(&g->ticked);
+    }
+    for (int i = 0; i < g->n; ++i) /* the last packet of every open link: damping */
+        if (!g->links[i]->st.closed) {
+            double now = now_s();
+            send_packet(g->links[i], g->links[i]->damping, now, 0, now);
+        }
+    g->running = 0;
+    pthread_cond_broadcast(&g->ticked);
+    pthread_mutex_unlock(&g->mu);
+    return NULL;
+}
+
+/* ---- the API Python calls (a1_udp.py) ------------------------------------------------------- */
+
+sc_group *sc_group_new(double dt, double min_spacing, int32_t realtime, int32_t shared_latch) {
+    sc_group *g = calloc(1, sizeof *g);
+    if (!g) return NULL;
+    pthread_condattr_t attr;
+    pthread_condattr_init(&attr);
+    pthread_condattr_setclock(&attr, CLOCK_MONOTONIC);
+    pthread_mutex_init(&g->mu, NULL);
+    pthread_cond_init(&g->ticked, &attr);
+    pthread_condattr_destroy(&attr);
+    g->dt = dt;
+    g->min_spacing = min_spacing;
+    g->want_realtime = realtime;
+    g->shared_latch = shared_latch;
+    g->first = -1;
+    return g;
+}
+
+/* 0 or an errno. */
+int32_t sc_group_start(sc_group *g) {
+    pthread_mutex_lock(&g->mu);
+    g->running = 1;
+    int err = pthread_create(&g->thread, NULL, run, g);
+    if (err) g->running = 0;
+    pthread_mutex_unlock(&g->mu);
+    return err;
+}
+
+/* Ends the grid (its last packets are damping) and joins the thread. */
+void sc_group_stop(sc_group *g) {
+    pthread_mutex_lock(&g->mu);
+    int running = g->running;
+    g->stop = 1;
+    pthread_mutex_unlock(&g->mu);
+    if (running) pthread_join(g->thread, NULL);
+}
+
+void sc_group_free(sc_group *g) {
+    if (!g) return;
+    sc_group_stop(g);
+    for (int i = 0; i < g->n; ++i) {
+        free(g->links[i]->sent_times);
+        free(g->links[i]->sent_late);
+        free(g->links[i]);
+    }
+    pthread_cond_destroy(&g->ticked);
+    pthread_mutex_destroy(&g->mu);
+    free(g);
+}
+
+int32_t sc_group_realtime(sc_group *g) { return g->realtime; }
+
+/* The index of the first link to latch since the start or the last reset, or -1. */
+int32_t sc_group_first(sc_group *g) {
+    pthread_mutex_lock(&g->mu);
+    int32_t first = g->first;
+    pthread_mutex_unlock(&g->mu);
+    return first;
+}
+
+/* Hold the sender (tests: a stall as a preemption would cause). */
+void sc_group_hold(sc_group *g, double seconds) {
+    pthread_mutex_lock(&g->mu);
+    struct timespec ts = to_timespec(seconds);
+    nanosleep(&ts, NULL);
+    pthread_mutex_unlock(&g->mu);
+}
+
+static int reset_refused(sc_link *l, double now, char *msg, int cap) {
+    poll_link(l);
+    if (!l->st.latched) return 0;
+    double age = now - l->fresh_at_abs;
+    char problem[SC_REASON];
+    if (!l->st.has_state || l->fresh_at_abs - l->cfg.t0 <= l->st.latched_at)
+        snprintf(problem, sizeof problem, "no valid, advancing LowState since the latch");
+    else if (age > l->cfg.timeout)
+        snprintf(problem, sizeof problem, "the newest valid LowState is %.1f ms old, fresh means ≤ %.0f ms",
+                 age * 1e3, l->cfg.timeout * 1e3);
+    else if (out_of_limits(l, &l->last, problem, (int)sizeof problem)) {
+    } else if (l->st.power_w > l->cfg.power_budget)
+        snprintf(problem, sizeof problem, "power %.0f W above the %.0f W budget", l->st.power_w, l->cfg.power_budget);
+    else
+        return 0;
+    snprintf(msg, (size_t)cap, "reset refused: %s (latched: %.*s)", problem, SC_REASON - 80, l->st.reason);
+    return 1;
+}
+
+/* Leave every link's latch, only if every latched link has a fresh, valid, in-limit state since
+ * its latch. 0: done; k > 0: link k - 1 refused (msg says why) and nothing changed. */
+int32_t sc_group_reset(sc_group *g, char *msg, int32_t cap) {
+    pthread_mutex_lock(&g->mu);
+    double now = now_s();
+    for (int i = 0; i < g->n; ++i)
+        if (reset_refused(g->links[i], now, msg, cap)) {
+            pthread_mutex_unlock(&g->mu);
+            return i + 1;
+        }
+    for (int i = 0; i < g->n; ++i) {
+        sc_link *l = g->links[i];
+        if (!l->st.latched) continue;
+        l->st.latched = 0;
+        l->st.reason[0] = 0;
+        l->st.latched_at = l->st.fault_at = NAN;
+        l->st.latched_at_packet = -1;
+        l->ticks_at_write = -1; /* the command went at the latch */
+        l->power_since = NAN;
+        l->st.resets++;
+    }
+    g->first = -1;
+    pthread_mutex_unlock(&g->mu);
+    return 0;
+}
+
+/* A link on the connect()ed socket `fd` (Python owns it); damping_packet is the template of
+ * every command too. NULL if the group runs already, is full, or the host is big endian. */
+sc_link *sc_link_new(sc_group *g, int32_t fd, const sc_config *cfg, const uint8_t *damping_packet) {
+    const uint16_t one = 1;
+    if (*(const uint8_t *)&one != 1 || cfg->layout.cmd_size > SC_CMD_MAX) return NULL;
+    pthread_mutex_lock(&g->mu);
+    sc_link *l = NULL;
+    if (!g->running && g->n < SC_MAX_LINKS && (l = calloc(1, sizeof *l))) {
+        l->sent_times = calloc(SC_PERIOD_LOG, sizeof(double));
+        l->sent_late = calloc(SC_PERIOD_LOG, sizeof(double));
+        if (!l->sent_times || !l->sent_late) {
+            free(l->sent_times);
+            free(l->sent_late);
+            free(l);
+            l = NULL;
+        }
+    }
+    if (l) {
+        l->g = g;
+        l->fd = fd;
+        l->cfg = *cfg;
+        l->index = g->n;
+        memcpy(l->damping, damping_packet, (size_t)cfg->layout.cmd_size);
+        l->fresh_at_abs = cfg->t0; /* before the first state, the start is the moment it is late from */
+        l->power_since = NAN;
+        l->ticks_at_write = l->st.step_tick = l->st.latched_at_packet = -1;
+        l->st.latched_at = l->st.fault_at = l->st.last_write_at = l->st.last_command_sent_at = NAN;
+        l->st.grid_start = NAN;
+        g->links[g->n++] = l;
+    }
+    pthread_mutex_unlock(&g->mu);
+    return l;
+}
+
+/* The newest fresh state and its age [s]; 1 if there is none yet. Drains the socket first. */
+int32_t sc_link_read(sc_link *l, sc_state *out, double *age) {
+    pthread_mutex_lock(&l->g->mu);
+    if (!l->st.closed) poll_link(l);
+    int32_t none = !l->st.has_state;
+    *out = l->last;
+    *age = now_s() - l->fresh_at_abs;
+    pthread_mutex_unlock(&l->g->mu);
+    return none;
+}
+
+/* Store a checked, clamped command (model order, [N m]), sent from the next tick while fresh.
+ * 1: ignored, the link is latched. */
+int32_t sc_link_write(sc_link *l, const double *tau) {
+    pthread_mutex_lock(&l->g->mu);
+    int32_t ignored = l->st.latched;
+    if (ignored) {
+        l->st.ignored_writes++;
+    } else {
+        double now = now_s();
+        memcpy(l->tau, tau, sizeof l->tau);
+        l->serial++;
+        l->has_cmd = 1;
+        l->cmd_at = now;
+        l->st.last_write_at = now - l->cfg.t0;
+        l->ticks_at_write = l->st.ticks;
+    }
+    pthread_mutex_unlock(&l->g->mu);
+    return ignored;
+}
+
+/* Wait until the command written since the last step is on the wire. 0: done; 1: the link is
+ * closed; 2: the sender has stopped or not ticked within `timeout` [s]. */
+int32_t sc_link_step(sc_link *l, double timeout) {
+    sc_group *g = l->g;
+    pthread_mutex_lock(&g->mu);
+    int64_t target = (l->ticks_at_write < 0 ? l->st.ticks : l->ticks_at_write) + 1;
+    struct timespec give_up = to_timespec(now_s() + timeout);
+    int32_t result = 0;
+    while (l->st.ticks < target) {
+        if (l->st.closed) { result = 1; break; }
+        if (!g->running || pthread_cond_timedwait(&g->ticked, &g->mu, &give_up) == ETIMEDOUT) {
+            result = l->st.ticks < target ? 2 : 0;
+            break;
+        }
+    }
+    if (result == 0) {
+        if (l->st.step_tick >= 0) { /* an iteration should span one tick */
+            int64_t over = l->st.ticks - l->st.step_tick - 1;
+            l->st.overruns += over > 0 ? over : 0;
+        }
+        l->ticks_at_write = -1;
+        l->st.step_tick = l->st.ticks;
+    }
+    pthread_mutex_unlock(&g->mu);
+    return result;
+}
+
+/* Latch from outside (e.g. a controller's fault): damping from the next tick; fault_at NaN: now. */
+void sc_link_latch(sc_link *l, const char *reason, double fault_at) {
+    pthread_mutex_lock(&l->g->mu);
+    latch(l, reason, now_s(), fault_at, 1);
+    pthread_mutex_unlock(&l->g->mu);
+}
+
+/* Counters and the latch, one consistent copy. */
+void sc_link_status(sc_link *l, sc_status *out) {
+    pthread_mutex_lock(&l->g->mu);
+    *out = l->st;
+    out->fresh_at = l->st.has_state ? l->fresh_at_abs - l->cfg.t0 : NAN;
+    out->sender_alive = l->g->running;
+    pthread_mutex_unlock(&l->g->mu);
+}
+
+/* Copies the newest min(sent, SC_PERIOD_LOG, cap) send times [s perf] and lateness [s]; their count. */
+int32_t sc_link_sent_log(sc_link *l, double *times, double *late, int32_t cap) {
+    pthread_mutex_lock(&l->g->mu);
+    int64_t n = l->st.sent < SC_PERIOD_LOG ? l->st.sent : SC_PERIOD_LOG;
+    if (n > cap) n = cap;
+    memcpy(times, l->sent_times, (size_t)n * sizeof(double));
+    memcpy(late, l->sent_late, (size_t)n * sizeof(double));
+    pthread_mutex_unlock(&l->g->mu);
+    return (int32_t)n;
+}
+
+/* No more packets for this link: damping now if its sender still runs, then closed (Python
+ * closes the socket after this returns). */
+void sc_link_close(sc_link *l) {
+    pthread_mutex_lock(&l->g->mu);
+    if (!l->st.closed) {
+        if (l->g->running) {
+            double now = now_s();
+            send_packet(l, l->damping, now, 0, now);
+        }
+        l->st.closed = 1;
+    }
+    pthread_cond_broadcast(&l->g->ticked);
+    pthread_mutex_unlock(&l->g->mu);
+}
