@@ -162,6 +162,7 @@ def _run_twin(scenario, duration, gait, progress, noise, faults, pushes, open_lo
 
     ests = [estimators.make("kf", None, i, rates.dt, bases[i], robots[i]) for i in range(2)]
     planner = planner or Planner(scenario)
+    planner.plan_paths_in_background()  # real time: a path search must not stall the tick
     stack = PairStack(planner, ests, rates, gait, open_loop=open_loop, robots=robots)
     log = CooperativeLog(planner_stats=planner.stats, eta=planner.library.eta, estimator="kf",
                          open_loop=open_loop, dt=rates.dt, robots=robots,
@@ -193,6 +194,7 @@ def _run_twin(scenario, duration, gait, progress, noise, faults, pushes, open_lo
                 log.wall_s = time.perf_counter() - wall
             finally:
                 link.close()
+                planner.close()
             log.link = {"period_ms": [r.period_stats() for r in link.robots],
                         "overruns": max(r.overruns for r in link.robots), "latched": link.latched}
             log.link["twin"] = twin.close()

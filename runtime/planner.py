@@ -29,12 +29,19 @@ relaxation fails too is zero velocity commanded. All three outcomes are counted.
 
 Deadlocks: when enabled, a stall detector (`deadlock.StallDetector`) watches progress
 against the nominal; on a stall the nominal switches to following an SE(2) waypoint path
-of the rod (`rod_path.plan`) to the goal, and the CBFs keep guarding every step.
+of the rod (`rod_path.plan`) to the goal, and the CBFs keep guarding every step. The search
+takes 30–350 ms: in simulation it runs inside the tick (time waits for it); against real time
+(`plan_paths_in_background`) it runs in a worker process, so the control loop never waits
+for it (a thread would hold the interpreter's lock from the 1 kHz loop), and the planner keeps
+its current nominal, still CBF-filtered, until the path arrives.
 """
 
 from __future__ import annotations
 
+import multiprocessing
+import os
 import time
+from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -130,6 +137,11 @@ def _centre_heading(phi: np.ndarray) -> tuple[np.ndarray, float]:
     return 0.5 * (phi[0:2] + phi[2:4]), float(np.arctan2(d[1], d[0]))
 
 
+def _timed_plan(*args) -> tuple:
+    t0 = time.perf_counter()
+    return rod_path.plan(*args), time.perf_counter() - t0
+
+
 class Planner:
     """Stateful CBF-QP planner for one scenario; `step(phi)` returns the safe velocity."""
 
@@ -172,6 +184,24 @@ class Planner:
         self._stall_origin: np.ndarray | None = None
         self._detector = (StallDetector(cfg.dt, cfg.deadlock_window_s, cfg.deadlock_progress)
                           if cfg.deadlock_resolution else None)
+        self._workers: ProcessPoolExecutor | None = None  # plan_paths_in_background
+        self._pending: Future | None = None  # a path being searched for
+
+    def plan_paths_in_background(self) -> None:
+        """Search rod paths in a worker process from now on, started here, once. It is forked
+        (nothing to import again, and a script without a `__main__` guard works), so call this
+        before the run starts other threads (link, twin reader). `close()` ends it."""
+        if self._detector is None or self._workers is not None:
+            return
+        # niced: its CPU is taken from the loop's slack, not from the loop (or the twin beside it)
+        self._workers = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("fork"),
+                                            initializer=os.nice, initargs=(19,))
+        self._workers.submit(int).result()  # the worker is up
+
+    def close(self) -> None:
+        if self._workers is not None:
+            self._workers.shutdown(wait=False, cancel_futures=True)
+            self._workers = None
 
     # -- nominal ---------------------------------------------------------------------------
     def nominal(self, phi: np.ndarray) -> np.ndarray:
@@ -247,6 +277,7 @@ class Planner:
                 self.status = "zero"
                 self.stats.zero_velocity += 1
         if self._detector is not None:
+            self._collect_path()
             self._watch_deadlock(phi, kd)
 
     @property
@@ -273,16 +304,37 @@ class Planner:
                 self.stats.events.append((self.stats.ticks, "deadlock resolved"))
         if not self._detector.update(phi, kd) or self.goal_error(phi) <= GOAL_TOLERANCE:
             return
+        if self._pending is not None:
+            self._detector.reset()
+            return  # a search is under way
         if self._stall_origin is None:  # a new episode; a stall while escaping is a replan
             self.stats.deadlocks_detected += 1
             self._stall_origin = 0.5 * (phi[0:2] + phi[2:4])
         else:
             self.stats.path_replans += 1
-        t0 = time.perf_counter()
-        path = rod_path.plan(phi, self.goal, self.scenario.obstacle_array(),
-                             self.scenario.rod_length, self.config.path_clearance)
-        took = time.perf_counter() - t0
+        args = (phi.copy(), self.goal, self.scenario.obstacle_array(), self.scenario.rod_length,
+                self.config.path_clearance)
         self._detector.reset()
+        if self._workers is not None:
+            self._pending = self._workers.submit(_timed_plan, *args)
+            self.stats.events.append((self.stats.ticks, "stall: searching an SE(2) path in the background"))
+            return
+        self._use_path(*_timed_plan(*args))
+
+    def _collect_path(self) -> None:
+        """Take a background search's path once it is done (called every tick)."""
+        if self._pending is not None and self._pending.done():
+            future, self._pending = self._pending, None
+            if self._stall_origin is None:  # the stall resolved itself meanwhile: a stale path
+                self.stats.events.append((self.stats.ticks, "stall resolved before its path arrived: path dropped"))
+                return
+            try:
+                self._use_path(*future.result())
+            except Exception as exc:  # noqa: BLE001 — the worker died: no path, the CBFs still guard
+                self.stats.path_plans_failed += 1
+                self.stats.events.append((self.stats.ticks, f"stall: the path search failed ({exc})"))
+
+    def _use_path(self, path, took: float) -> None:
         if path is None:
             self.stats.path_plans_failed += 1
             self.stats.events.append((self.stats.ticks, f"stall: no SE(2) path found ({took:.2f} s)"))

@@ -563,3 +563,49 @@ def test_the_compiled_link_encodes_commands_as_the_python_link():
         lib.sc_encode_command(ctypes.byref(layout), template, tau.ctypes.data_as(doubles),
                               None if kd is None else kd.ctypes.data_as(doubles), out)
         assert bytes(out) == reference.packet(tau, kd), k
+
+
+def test_the_robot_side_packs_states_as_the_codec_encodes_them():
+    """StatePacker (C) against LowStateCodec on random states, wrapping torques and foot counts
+    beyond int16 included: byte for byte."""
+    from safecoop.runtime.backends import a1_udp as u
+
+    rng = np.random.default_rng(7)
+    packer = u.StatePacker()
+    for k in range(200):
+        state = u.LowState(rng.normal(size=4), rng.normal(size=3), rng.normal(0, 9, 3), rng.normal(0, 2, 12),
+                           rng.normal(0, 10, 12), rng.normal(0, 30 if k % 2 else 300, 12),
+                           rng.normal(0, 200 if k % 3 else 50000, 4), int(rng.integers(0, 2**32)),
+                           int(rng.integers(0, 256)))
+        codec = w.LowStateCodec()
+        record, motors = codec.record, codec.record["motorState"]
+        motors["mode"][:12], motors["temperature"][:12] = u.MOTOR_MODE_SERVO, 30
+        record["levelFlag"] = state.level_flag
+        record["imu"]["quaternion"], record["imu"]["gyroscope"] = state.quaternion_wxyz, state.gyroscope
+        record["imu"]["accelerometer"] = state.accelerometer
+        for name, values in (("q", state.q), ("dq", state.dq), ("q_raw", state.q), ("dq_raw", state.dq),
+                             ("tauEst", state.tau_est)):
+            motors[name][:12] = values[u.SDK_TO_MODEL]
+        foot = np.empty(4)
+        foot[u._SDK_FOOT_TO_MODEL] = state.foot_force
+        record["footForce"] = np.clip(np.rint(foot), -32768, 32767)
+        record["tick"] = state.tick
+        assert packer.pack(state) == codec.encode().tobytes(), k
+
+
+@pytest.mark.parametrize("row", _vectors("lowcmd_v3.3.1.jsonl", "lowcmd_edge_v3.3.1.jsonl"))
+def test_the_robot_side_reads_every_command_as_the_codec_decodes_it(row):
+    from safecoop.runtime.backends import a1_udp as u
+
+    wire, reader = _wire(row), u.CommandReader()
+    motors = w.LowCmdCodec().decode(wire)["motorCmd"]
+    expected = np.empty((5, 12))
+    for i, name in enumerate(("tau", "Kp", "q", "Kd", "dq")):
+        expected[i, u.SDK_TO_MODEL] = motors[name][:12]
+    np.testing.assert_array_equal(reader.read(wire), expected)
+    with pytest.raises(w.WireLengthError):
+        reader.read(wire[:-1])
+    corrupted = bytearray(wire)
+    corrupted[20] ^= 0x01  # inside the CRC's words
+    with pytest.raises(w.WireCrcError):
+        reader.read(bytes(corrupted))

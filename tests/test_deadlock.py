@@ -53,3 +53,34 @@ def test_resolution_gets_the_pair_past_the_big_obstacle_sooner(paper_scenarios):
     assert resolved["path_plans_failed"] == 0
     assert resolved["reached_goal"]
     assert resolved["time_to_goal_s"] < 0.5 * plain["time_to_goal_s"]
+
+
+def test_a_background_search_finds_the_inline_path_without_stalling_the_tick(paper_scenarios):
+    """Against real time the SE(2) search runs in a worker process (`plan_paths_in_background`):
+    a pair held in front of paper-4's obstacles stalls, every planner tick stays short while
+    the worker searches, and the path it then follows is the one the inline search finds."""
+    import time
+
+    from safecoop.runtime.planner import Planner
+
+    s = paper_scenarios["paper-4"]
+    phi = np.array([0.8, 0.2, 0.6, -0.78])  # in front of the first obstacle pair
+    phi[2:] = phi[:2] - np.array([np.cos(1.37), np.sin(1.37)])  # exact 1 m rod
+    expected = rod_path.plan(phi, s.goals, s.obstacle_array(), s.rod_length, s.planner.path_clearance)
+    planner = Planner(s)
+    planner.plan_paths_in_background()
+    ticks, give_up = [], time.perf_counter() + 30.0
+    try:
+        while planner._path is None:  # held still: the stall detector fires after its window
+            assert time.perf_counter() < give_up, planner.stats.events
+            t0 = time.perf_counter()
+            planner.step(phi)
+            ticks.append(time.perf_counter() - t0)
+            time.sleep(0.001)
+    finally:
+        planner.close()
+    events = [what for _, what in planner.stats.events]
+    assert events[0] == "stall: searching an SE(2) path in the background", events
+    assert events[1].startswith(f"stall: following a {len(expected)}-waypoint SE(2) path"), events
+    np.testing.assert_array_equal(planner._path.path, expected)
+    assert max(ticks) < 0.02  # no tick held the 30–350 ms search

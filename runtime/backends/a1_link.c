@@ -39,8 +39,9 @@
 
 typedef struct {
     int32_t cmd_size, state_size;
-    int32_t cmd_motor_at, cmd_motor_stride, cmd_tau, cmd_kd, cmd_dq; /* field offsets within a motor */
-    int32_t st_level, st_imu, st_motor_at, st_motor_stride, st_q, st_dq, st_tau, st_foot, st_tick;
+    int32_t cmd_motor_at, cmd_motor_stride, cmd_q, cmd_dq, cmd_tau, cmd_kp, cmd_kd; /* offsets within a motor */
+    int32_t st_level, st_imu, st_gyro, st_acc; /* gyro, acc: offsets within the IMU */
+    int32_t st_motor_at, st_motor_stride, st_q, st_dq, st_tau, st_q_raw, st_dq_raw, st_foot, st_tick;
     int32_t joint_slot[SC_JOINTS]; /* model joint j is SDK motor slot joint_slot[j] */
     int32_t foot_slot[SC_FEET];    /* model foot i is SDK foot foot_slot[i] */
     double tau_max, kd_max;        /* what an int16 holds: 32767/256 N m, 32767/16 N m s/rad */
@@ -179,8 +180,8 @@ int32_t sc_decode_state(const sc_layout *L, const uint8_t *p, int32_t len, sc_st
     const uint8_t *imu = p + L->st_imu;
     for (int k = 0; k < 4; ++k) s->quaternion[k] = get_f32(imu + 4 * k);
     for (int k = 0; k < 3; ++k) {
-        s->gyroscope[k] = get_f32(imu + 16 + 4 * k);
-        s->accelerometer[k] = get_f32(imu + 28 + 4 * k);
+        s->gyroscope[k] = get_f32(imu + L->st_gyro + 4 * k);
+        s->accelerometer[k] = get_f32(imu + L->st_acc + 4 * k);
     }
     for (int j = 0; j < SC_JOINTS; ++j) {
         const uint8_t *m = p + L->st_motor_at + L->st_motor_stride * L->joint_slot[j];
@@ -191,6 +192,56 @@ int32_t sc_decode_state(const sc_layout *L, const uint8_t *p, int32_t len, sc_st
     for (int i = 0; i < SC_FEET; ++i) s->foot_force[i] = get_i16(p + L->st_foot + 2 * L->foot_slot[i]);
     s->tick = get_u32(p + L->st_tick);
     s->level = p[L->st_level];
+    return 0;
+}
+
+/* The robot's side (the twin): the SDK's float -> int16, wrapping as it does (a1_wire.sdk_int16). */
+static int16_t sdk_int16(double x, double scale) {
+    double y = x * scale;
+    return fabs(y) < 2147483648.0 ? (int16_t)(int32_t)y : 0; /* NaN, inf, outside int32: 0x80000000 -> 0 */
+}
+
+/* A LowState packet for *s into `out`: the template's bytes (a1_udp.StatePacker's constant
+ * fields), then the IMU, the 12 motors' q, dq (and q_raw, dq_raw), tauEst, the foot forces
+ * (rounded, clamped to int16), the tick, the level and the CRC: StatePacker.pack's bytes. */
+void sc_pack_state(const sc_layout *L, const uint8_t *template_, const sc_state *s, uint8_t *out) {
+    memcpy(out, template_, (size_t)L->state_size);
+    uint8_t *imu = out + L->st_imu;
+    for (int k = 0; k < 4; ++k) put_f32(imu + 4 * k, (float)s->quaternion[k]);
+    for (int k = 0; k < 3; ++k) {
+        put_f32(imu + L->st_gyro + 4 * k, (float)s->gyroscope[k]);
+        put_f32(imu + L->st_acc + 4 * k, (float)s->accelerometer[k]);
+    }
+    for (int j = 0; j < SC_JOINTS; ++j) {
+        uint8_t *m = out + L->st_motor_at + L->st_motor_stride * L->joint_slot[j];
+        put_f32(m + L->st_q, (float)s->q[j]);
+        put_f32(m + L->st_dq, (float)s->dq[j]);
+        put_f32(m + L->st_q_raw, (float)s->q[j]);
+        put_f32(m + L->st_dq_raw, (float)s->dq[j]);
+        put_i16(m + L->st_tau, sdk_int16((double)(float)s->tau_est[j], 256.0));
+    }
+    for (int i = 0; i < SC_FEET; ++i) {
+        double f = rint(s->foot_force[i]);
+        put_i16(out + L->st_foot + 2 * L->foot_slot[i], (int16_t)(f < -32768.0 ? -32768.0 : (f > 32767.0 ? 32767.0 : f)));
+    }
+    put_u32(out + L->st_tick, s->tick);
+    out[L->st_level] = (uint8_t)s->level;
+    put_u32(out + L->state_size - 4, sc_crc32(out, L->state_size));
+}
+
+/* A LowCmd packet -> (tau, Kp, q, Kd, dq) x 12 motors, model order, into out[5][12] (the struct's
+ * values: tau/256, Kp/32, Kd/16). 0: done; 1: wrong length; 2: CRC mismatch (out untouched). */
+int32_t sc_unpack_command(const sc_layout *L, const uint8_t *p, int32_t len, double *out) {
+    if (len != L->cmd_size) return 1;
+    if (get_u32(p + len - 4) != sc_crc32(p, len)) return 2;
+    for (int j = 0; j < SC_JOINTS; ++j) {
+        const uint8_t *m = p + L->cmd_motor_at + L->cmd_motor_stride * L->joint_slot[j];
+        out[j] = get_i16(m + L->cmd_tau) / 256.0;
+        out[SC_JOINTS + j] = get_i16(m + L->cmd_kp) / 32.0;
+        out[2 * SC_JOINTS + j] = get_f32(m + L->cmd_q);
+        out[3 * SC_JOINTS + j] = get_i16(m + L->cmd_kd) / 16.0;
+        out[4 * SC_JOINTS + j] = get_f32(m + L->cmd_dq);
+    }
     return 0;
 }
 
@@ -374,7 +425,7 @@ static void tick_link(sc_link *l, double deadline) {
         l->encoded_serial = l->serial;
     }
     send_packet(l, command ? l->command : l->damping, now, command, deadline);
-    l->st.ticks++;
+    __atomic_store_n(&l->st.ticks, l->st.ticks + 1, __ATOMIC_RELEASE); /* sc_link_step may spin on it */
 }
 
 static void *run(void *arg) {
@@ -409,7 +460,7 @@ static void *run(void *arg) {
             double now = now_s();
             send_packet(g->links[i], g->links[i]->damping, now, 0, now);
         }
-    g->running = 0;
+    __atomic_store_n(&g->running, 0, __ATOMIC_RELEASE);
     pthread_cond_broadcast(&g->ticked);
     pthread_mutex_unlock(&g->mu);
     return NULL;
@@ -588,23 +639,33 @@ int32_t sc_link_write(sc_link *l, const double *tau) {
         l->has_cmd = 1;
         l->cmd_at = now;
         l->st.last_write_at = now - l->cfg.t0;
-        l->ticks_at_write = l->st.ticks;
     }
+    l->ticks_at_write = l->st.ticks; /* an ignored write paces step() as well: one tick per iteration */
     pthread_mutex_unlock(&l->g->mu);
     return ignored;
 }
 
 /* Wait until the command written since the last step is on the wire. 0: done; 1: the link is
- * closed; 2: the sender has stopped or not ticked within `timeout` [s]. */
-int32_t sc_link_step(sc_link *l, double timeout) {
+ * closed; 2: the sender has stopped or not ticked within `timeout` [s]. `spin`: busy-wait (the
+ * mutex released) instead of sleeping on the condition: a thread that sleeps lets its CPU halt,
+ * and on a virtual machine the next tick's work then runs on cold caches, measured 4-5x slower. */
+int32_t sc_link_step(sc_link *l, double timeout, int32_t spin) {
     sc_group *g = l->g;
     pthread_mutex_lock(&g->mu);
     int64_t target = (l->ticks_at_write < 0 ? l->st.ticks : l->ticks_at_write) + 1;
-    struct timespec give_up = to_timespec(now_s() + timeout);
+    double give_up_at = now_s() + timeout;
+    struct timespec give_up = to_timespec(give_up_at);
     int32_t result = 0;
     while (l->st.ticks < target) {
         if (l->st.closed) { result = 1; break; }
-        if (!g->running || pthread_cond_timedwait(&g->ticked, &g->mu, &give_up) == ETIMEDOUT) {
+        if (!g->running) { result = 2; break; }
+        if (spin) {
+            pthread_mutex_unlock(&g->mu);
+            while (__atomic_load_n(&l->st.ticks, __ATOMIC_ACQUIRE) < target && __atomic_load_n(&g->running, __ATOMIC_ACQUIRE)
+                   && !__atomic_load_n(&l->st.closed, __ATOMIC_ACQUIRE) && now_s() < give_up_at) {}
+            pthread_mutex_lock(&g->mu);
+            if (l->st.ticks < target && now_s() >= give_up_at) { result = 2; break; }
+        } else if (pthread_cond_timedwait(&g->ticked, &g->mu, &give_up) == ETIMEDOUT) {
             result = l->st.ticks < target ? 2 : 0;
             break;
         }
@@ -657,7 +718,7 @@ void sc_link_close(sc_link *l) {
             double now = now_s();
             send_packet(l, l->damping, now, 0, now);
         }
-        l->st.closed = 1;
+        __atomic_store_n(&l->st.closed, 1, __ATOMIC_RELEASE);
     }
     pthread_cond_broadcast(&l->g->ticked);
     pthread_mutex_unlock(&l->g->mu);

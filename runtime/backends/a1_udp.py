@@ -11,10 +11,14 @@ so the kernel drops datagrams from any other address or port. Defaults are the S
 local port 8080 → 192.168.123.10:8007; two robots in one process are two backends on two local
 ports. A local port already in use is a one-line `LinkError` naming it.
 
-Sender: the period's owner. A thread wakes on an absolute grid (dt = 1 ms, `time.perf_counter`),
-so the period does not drift with the work done; a tick that ran late goes out late, once, and
-grid points less than dt/4 after it are skipped (`missed_ticks`): never a burst. Each tick it
-drains and validates every state that arrived, checks the timeouts, and sends one LowCmd:
+Sender: the period's owner, in C (`a1_link.c`, built on first use): one POSIX thread per
+sender group (one robot, or every robot of a pair) that never takes the interpreter's lock.
+In Python the same thread cost the controller: it held the GIL ≈ 100 µs a robot each
+millisecond and the pair's controller ran 2–3× slower beside it. The thread wakes on an
+absolute grid (dt = 1 ms, CLOCK_MONOTONIC = `time.perf_counter`), so the period does not drift
+with the work done; a tick that ran late goes out late, once, and grid points less than dt/4
+after it are skipped (`missed_ticks`): never a burst. Each tick it drains and validates every
+state that arrived, checks the timeouts, and sends one LowCmd:
   - the controller's latest command while it is fresh (written ≤ `command_timeout` = 5 ms ago);
   - otherwise damping: τ = 0, Kp = 0, Kd = `damping_kd` = 3 N·m·s/rad towards q̇ = 0. So damping
     goes out before the first valid state, whenever the controller has stopped or raised (the
@@ -22,11 +26,12 @@ drains and validates every state that arrived, checks the timeouts, and sends on
     always while latched, and as the last packet at `close()`.
 `step()` does not sleep: it returns as soon as the sender has put the command written since the
 last `step()` on the wire (the first tick after that `write`), so read → compute → write → step
-runs phase-locked to the sender's grid. A loop iteration that spans more than one tick is
-counted in `overruns` (the previous command, while fresh, went out meanwhile). The sender asks
-for SCHED_FIFO (`realtime=True`; needs CAP_SYS_NICE, else it runs as it is: `self.realtime`
-says which) and lowers the interpreter's GIL switch interval to 0.5 ms, process-wide: at the
-default 5 ms a busy controller thread can hold a tick back by up to 5 ms.
+runs phase-locked to the sender's grid. It busy-waits (`spin`, the default) without the GIL:
+a thread that sleeps lets its CPU halt, and on a virtual machine the next tick's work then
+runs on cold caches, measured 4–5× slower (a 1.4 µs C read took 8 µs). A loop iteration that
+spans more than one tick is counted in `overruns` (the previous command, while fresh, went out
+meanwhile). The sender asks for SCHED_FIFO (`realtime=True`; needs CAP_SYS_NICE, else it runs
+as it is: `self.realtime` says which).
 
 State validation, every packet in arrival order. "Fresh" = valid, tick advanced, received
 ≤ `timeout` = 15 ms ago; `state_age_s` (and `A1Measurement.age_s`) is the time since the newest
@@ -42,7 +47,10 @@ fresh state arrived.
       that reboots goes backwards)                         latch at once
     tick unchanged             dropped and counted (`repeated_ticks`): a frozen robot replaying
                                its last packet does not keep the link alive; latches by age
-    joint outside its range, |q̇| > 21 rad/s                latch at once
+    joint outside its range by more than `joint_margin` = 0.05 rad, |q̇| > 21 rad/s
+                               latch at once. The margin: a joint pressed into its stop reads a
+                               little past it (MuJoCo's soft limits: 2 mrad); a broken encoder
+                               or a calibration error reads far past it
     power Σ|τ_est,i · q̇_i| over the 12 joints > `power_budget` = 1000 W on every packet for
       `power_window` = 10 ms   latch. 1000 W is the SDK's PowerProtect at its highest setting
                                (safety.h: factor 1–10 is 10–100 %, and 100 W trips "with 4 hands
@@ -275,27 +283,51 @@ def unpack_low_state(packet: bytes, codec: LowStateCodec | None = None) -> LowSt
 
 
 class StatePacker:
-    """The robot's side of the protocol (`MockA1`, the twin, tests): LowState packets from a
-    preallocated codec, the constant fields set once (tauEst is int16 /256 on the wire)."""
+    """The robot's side of the protocol (`MockA1`, the twin, tests): LowState packets packed in C
+    (a1_link.c) onto a template holding the constant fields (mode servo, 30 °C), the bytes
+    `LowStateCodec` encodes from the same state (tests: tauEst is int16 ×256 and wraps as the
+    SDK's does, foot forces are rounded and clamped to int16)."""
 
     def __init__(self):
-        self.codec = LowStateCodec()
-        record = self.codec.record
-        motors = record["motorState"]
+        self._lib, self._layout = link_library(), _layout()
+        codec = LowStateCodec()
+        motors = codec.record["motorState"]
         motors["mode"][:12], motors["temperature"][:12] = MOTOR_MODE_SERVO, 30
-        self._record, self._motors, self._imu = record, motors, record["imu"]
+        self._template = (ctypes.c_uint8 * STATE_SIZE).from_buffer_copy(codec.encode().tobytes())
+        self._out = (ctypes.c_uint8 * STATE_SIZE)()
+        self._state = _State()
+        self._values = np.frombuffer(self._state, dtype=float, count=_STATE_VALUES)  # a view
 
     def pack(self, state: LowState) -> bytes:
-        record, imu, motors = self._record, self._imu, self._motors
-        record["levelFlag"] = state.level_flag
-        imu["quaternion"], imu["gyroscope"], imu["accelerometer"] = \
-            state.quaternion_wxyz, state.gyroscope, state.accelerometer
-        q, dq = np.asarray(state.q)[SDK_TO_MODEL], np.asarray(state.dq)[SDK_TO_MODEL]
-        motors["q"][:12], motors["dq"][:12], motors["q_raw"][:12], motors["dq_raw"][:12] = q, dq, q, dq
-        motors["tauEst"][:12] = np.asarray(state.tau_est)[SDK_TO_MODEL]
-        record["footForce"] = np.clip(np.rint(np.asarray(state.foot_force)[_SDK_FOOT_TO_MODEL]), -32768, 32767)
-        record["tick"] = state.tick
-        return self.codec.encode().tobytes()
+        v = self._values
+        v[0:4], v[4:7], v[7:10] = state.quaternion_wxyz, state.gyroscope, state.accelerometer
+        v[10:22], v[22:34], v[34:46], v[46:50] = state.q, state.dq, state.tau_est, state.foot_force
+        self._state.tick, self._state.level = state.tick % 2**32, state.level_flag
+        self._lib.sc_pack_state(ctypes.byref(self._layout), self._template, ctypes.byref(self._state), self._out)
+        return bytes(self._out)
+
+
+class CommandReader:
+    """The robot's side: a LowCmd packet → its motors' (τ [N m], K_p, q [rad], K_d, q̇ [rad/s]) as a
+    (5, 12) array in model order, decoded in C (a1_link.c; equal to `LowCmdCodec.decode`, tests).
+    WireLengthError / WireCrcError as the codec raises them."""
+
+    def __init__(self):
+        self._lib, self._layout = link_library(), _layout()
+        self._buffer = (ctypes.c_uint8 * 2048)()
+        self._out = np.zeros((5, 12))
+
+    def read(self, packet: bytes) -> np.ndarray:
+        n = len(packet)
+        if n <= len(self._buffer):
+            ctypes.memmove(self._buffer, packet, n)
+        code = self._lib.sc_unpack_command(ctypes.byref(self._layout), self._buffer, n,
+                                           self._out.ctypes.data_as(ctypes.POINTER(ctypes.c_double)))
+        if code == 1:
+            raise WireLengthError(f"LowCmd packet must be {LOW_CMD_WIRE.itemsize} bytes, got {n}")
+        if code == 2:
+            raise WireCrcError("LowCmd CRC mismatch")
+        return self._out.copy()
 
 
 def pack_low_state(state: LowState) -> bytes:
@@ -345,8 +377,9 @@ _STATE_VALUES = 50  # doubles of sc_state before its tick: quaternion 4, gyro 3,
 
 class _Layout(ctypes.Structure):
     _fields_ = ([(name, ctypes.c_int32) for name in (
-        "cmd_size", "state_size", "cmd_motor_at", "cmd_motor_stride", "cmd_tau", "cmd_kd", "cmd_dq",
-        "st_level", "st_imu", "st_motor_at", "st_motor_stride", "st_q", "st_dq", "st_tau", "st_foot", "st_tick")]
+        "cmd_size", "state_size", "cmd_motor_at", "cmd_motor_stride", "cmd_q", "cmd_dq", "cmd_tau", "cmd_kp", "cmd_kd",
+        "st_level", "st_imu", "st_gyro", "st_acc", "st_motor_at", "st_motor_stride", "st_q", "st_dq", "st_tau",
+        "st_q_raw", "st_dq_raw", "st_foot", "st_tick")]
         + [("joint_slot", ctypes.c_int32 * 12), ("foot_slot", ctypes.c_int32 * 4),
            ("tau_max", ctypes.c_double), ("kd_max", ctypes.c_double), ("vel_stop", ctypes.c_double)])
 
@@ -382,9 +415,10 @@ def _layout() -> _Layout:
     motor_cmd, motor_state = MOTOR_CMD_WIRE.fields, MOTOR_STATE_WIRE.fields
     return _Layout(
         LOW_CMD_WIRE.itemsize, LOW_STATE_WIRE.itemsize, cmd["motorCmd"][1], MOTOR_CMD_WIRE.itemsize,
-        motor_cmd["tau"][1], motor_cmd["Kd"][1], motor_cmd["dq"][1], state["levelFlag"][1], state["imu"][1],
-        state["motorState"][1], MOTOR_STATE_WIRE.itemsize, motor_state["q"][1], motor_state["dq"][1],
-        motor_state["tauEst"][1], state["footForce"][1], state["tick"][1],
+        *(motor_cmd[name][1] for name in ("q", "dq", "tau", "Kp", "Kd")), state["levelFlag"][1], state["imu"][1],
+        IMU.fields["gyroscope"][1], IMU.fields["accelerometer"][1], state["motorState"][1], MOTOR_STATE_WIRE.itemsize,
+        *(motor_state[name][1] for name in ("q", "dq", "tauEst", "q_raw", "dq_raw")), state["footForce"][1],
+        state["tick"][1],
         (ctypes.c_int32 * 12)(*_MODEL_SLOT), (ctypes.c_int32 * 4)(*np.argsort(_SDK_FOOT_TO_MODEL)),
         TAU_MAX, KD_MAX, VEL_STOP_F)
 
@@ -403,12 +437,14 @@ def link_library() -> ctypes.CDLL:
             ("sc_crc32", ctypes.c_uint32, [u8, i32]),
             ("sc_encode_command", None, [ctypes.POINTER(_Layout), u8, dp, dp, u8]),
             ("sc_decode_state", i32, [ctypes.POINTER(_Layout), u8, i32, ctypes.POINTER(_State)]),
+            ("sc_pack_state", None, [ctypes.POINTER(_Layout), u8, ctypes.POINTER(_State), u8]),
+            ("sc_unpack_command", i32, [ctypes.POINTER(_Layout), u8, i32, dp]),
             ("sc_group_new", p, [d, d, i32, i32]), ("sc_group_start", i32, [p]), ("sc_group_stop", None, [p]),
             ("sc_group_free", None, [p]), ("sc_group_realtime", i32, [p]), ("sc_group_first", i32, [p]),
             ("sc_group_hold", None, [p, d]), ("sc_group_reset", i32, [p, ctypes.c_char_p, i32]),
             ("sc_link_new", p, [p, i32, ctypes.POINTER(_Config), u8]),
             ("sc_link_read", i32, [p, ctypes.POINTER(_State), dp]), ("sc_link_write", i32, [p, dp]),
-            ("sc_link_step", i32, [p, d]), ("sc_link_latch", None, [p, ctypes.c_char_p, d]),
+            ("sc_link_step", i32, [p, d, i32]), ("sc_link_latch", None, [p, ctypes.c_char_p, d]),
             ("sc_link_status", None, [p, ctypes.POINTER(_Status)]),
             ("sc_link_sent_log", i32, [p, dp, dp, i32]), ("sc_link_close", None, [p])):
         f = getattr(lib, name)
@@ -424,14 +460,6 @@ def _low_state_of(state: _State) -> LowState:
     v = np.array(state.values)
     return LowState(v[0:4], v[4:7], v[7:10], v[10:22], v[22:34], v[34:46], v[46:50], int(state.tick),
                     int(state.level))
-
-
-def _try_realtime() -> bool:
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(REALTIME_PRIORITY))  # this thread only
-        return True
-    except (AttributeError, OSError):
-        return False
 
 
 def checked_torques(tau) -> tuple[np.ndarray | None, str | None]:
@@ -535,14 +563,15 @@ class A1UdpBackend(Backend):
                  estimator=None, timeout: float = STATE_TIMEOUT, *, local_host: str = "0.0.0.0",
                  command_timeout: float = COMMAND_TIMEOUT, power_budget: float = POWER_BUDGET,
                  power_window: float = POWER_WINDOW, damping_kd: float = DAMPING_KD, realtime: bool = True,
-                 joint_margin: float = JOINT_RANGE_MARGIN, number: int = 1, sender: Sender | None = None):
+                 joint_margin: float = JOINT_RANGE_MARGIN, spin: bool = True, number: int = 1,
+                 sender: Sender | None = None):
         if not dt > 0:
             raise ValueError(f"dt must be > 0 s, got {dt!r}")
         if not joint_margin >= 0:
             raise ValueError(f"joint_margin must be ≥ 0 rad, got {joint_margin!r}")
         self.robot = (str(robot[0]), int(robot[1]))
         self.dt, self.estimator, self.timeout, self.command_timeout = dt, estimator, timeout, command_timeout
-        self.power_budget, self.power_window, self.number = power_budget, power_window, number
+        self.power_budget, self.power_window, self.number, self.spin = power_budget, power_window, number, spin
         damping = _TorqueCommand().packet(np.zeros(12), np.full(12, damping_kd))  # also every command's template
         self._lib = link_library()
         self.sock = _open_socket(local_host, local_port, self.robot)
@@ -676,7 +705,7 @@ class A1UdpBackend(Backend):
     def step(self) -> None:
         """Return once the command written since the last step() is on the wire (no sleep: the
         sender's grid is the period)."""
-        result = self._lib.sc_link_step(self._link, STEP_TIMEOUT)
+        result = self._lib.sc_link_step(self._link, STEP_TIMEOUT, int(self.spin))
         if result == 1:
             raise LinkError(f"the A1 link to {self.robot[0]}:{self.robot[1]} is closed")
         if result == 2:

@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import pickle
 import select
 import socket
@@ -55,8 +56,8 @@ import numpy as np
 from safecoop.models.errors import InputError, SafecoopError
 
 from . import mujoco_scene
-from .a1_udp import POS_STOP_F, SDK_TO_MODEL, VEL_STOP_F, LowState, StatePacker, _try_realtime
-from .a1_wire import LowCmdCodec, WireError
+from .a1_udp import POS_STOP_F, VEL_STOP_F, CommandReader, LowState, StatePacker
+from .a1_wire import WireError
 from .mujoco_backend import MujocoBackend, SensorNoise
 
 PERIOD = 0.001  # [s] the twin's physics step and state rate
@@ -189,7 +190,7 @@ class _Twin:
             sock.setblocking(False)
             self.socks.append(sock)
         self.ports = tuple(s.getsockname()[1] for s in self.socks)
-        self._cmd_codec = LowCmdCodec()
+        self._commands = CommandReader()
         self._packers = [StatePacker() for _ in range(self.n)]
         b = self.backend
         self._qpos_rows = [np.arange(b._root_q[r], b._root_q[r] + 7) for r in range(self.n)]
@@ -224,14 +225,10 @@ class _Twin:
                 except OSError:
                     break
                 try:
-                    record = self._cmd_codec.decode(packet)
+                    cmd = self._commands.read(packet)  # τ, K_p, q, K_d, q̇; model order
                 except WireError:
                     self.bad_commands += 1
                     continue
-                motors = record["motorCmd"]
-                cmd = np.empty((5, 12))
-                for i, name in enumerate(("tau", "Kp", "q", "Kd", "dq")):
-                    cmd[i, SDK_TO_MODEL] = motors[name][:12]
                 if not (np.isfinite(cmd).all() and cmd[[1, 3]].min() >= 0):  # no motor takes it
                     self.bad_commands += 1
                     continue
@@ -345,34 +342,62 @@ class _Twin:
             s.close()
 
 
+def _spread(x: np.ndarray) -> dict:
+    if x.size == 0:
+        return {}
+    return {"median": float(np.median(x)), "p99": float(np.percentile(x, 99)), "max": float(x.max())}
+
+
+TWIN_NICE = -10  # the twin's CFS niceness, where allowed: it is the robot, the rest of the machine waits
+
+
+def _prioritize() -> bool:
+    """Raise the twin's CPU share where allowed; True if it was. Not SCHED_FIFO: a FIFO thread
+    that busy-waits is throttled by the kernel for 50 ms of every second (sched_rt_runtime_us),
+    far past the link's 15 ms, and one that sleeps runs cold (`serve`)."""
+    try:
+        os.nice(TWIN_NICE - os.nice(0))
+        return True
+    except OSError:
+        return False
+
+
 def serve(spec: TwinSpec, ready=None, stop=None, duration: float | None = None) -> dict:
     """Run the twin at 1 kHz of wall clock until `stop` (an Event) is set or `duration` [s] of
     twin time have passed; `ready(ports)` is called once it listens. Writes the truth CSV and
-    returns counters."""
+    returns counters, and the tick's duration (median, p99, max [ms]).
+
+    Between ticks it busy-waits, at a raised priority (`_prioritize`): a process that sleeps
+    lets its CPU halt, and on a virtual machine the next tick then runs on cold caches. Measured
+    on this 2-core VM with the pair walking: sleeping (SCHED_FIFO) the tick took 0.62–0.67 ms
+    median, 1.6 ms p99, with 35–68 late grid points in 10 s; busy-waiting 0.31–0.40 ms, 0.8–1.4 ms."""
     twin = _Twin(spec)
-    # SCHED_FIFO where allowed: a robot's board does not pause for the controller's load (on 2
-    # cores a normal-priority twin was seen to stall for 16 ms under a test run)
-    realtime = _try_realtime()
+    prioritized = _prioritize()
     if ready is not None:
         ready(twin.ports)
     start, k, late = time.perf_counter(), 0, 0
+    work, n_work = np.zeros(60_000), 0  # each tick's duration [s], the last minute
     try:
         while not (stop is not None and stop.is_set()):
             if duration is not None and twin.ticks * PERIOD >= duration:
                 break
             k += 1
-            delay = start + k * PERIOD - time.perf_counter()
-            if delay > 0:
-                time.sleep(delay)
-            elif delay < -PERIOD:  # a late grid point: go on from now, never a burst
+            due = start + k * PERIOD
+            if time.perf_counter() > due + PERIOD:  # a late grid point: go on from now, never a burst
                 late += 1
                 start, k = time.perf_counter(), 0
-            twin.tick(time.perf_counter())
+            while time.perf_counter() < due:
+                pass
+            began = time.perf_counter()
+            twin.tick(began)
+            work[n_work % len(work)] = time.perf_counter() - began
+            n_work += 1
     finally:
         twin.write_truth()
         twin.close()
-    return {"realtime": realtime, "steps": twin.steps, "ticks": twin.ticks, "sent": twin.sent, "dropped": twin.dropped,
-            "bad_commands": twin.bad_commands, "late_restarts": late, "fault_at": twin.fault_at,
+    return {"prioritized": prioritized, "steps": twin.steps, "ticks": twin.ticks, "sent": twin.sent,
+            "dropped": twin.dropped, "bad_commands": twin.bad_commands, "late_restarts": late,
+            "tick_ms": _spread(work[:min(n_work, len(work))] * 1e3), "fault_at": twin.fault_at,
             "fault_tick": twin.fault_tick}
 
 
