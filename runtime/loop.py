@@ -22,6 +22,9 @@ ticks (`Every`), so a skipped tick never loses an MPC or planner tick.
 
 from __future__ import annotations
 
+import contextlib
+import gc
+
 import math
 from dataclasses import dataclass
 
@@ -140,6 +143,23 @@ class Recorder:
         return {name: np.asarray(values) for name, values in self.columns.items()}
 
 
+@contextlib.contextmanager
+def _collector_paused(pause: bool):
+    """No garbage collection while real robots run: one full pass stalled a process 11.5 ms (a
+    tick is 1 ms, a command goes stale after 5). The loop makes no reference cycles."""
+    if not pause:
+        yield
+        return
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    try:
+        yield
+    finally:
+        gc.enable()
+        gc.unfreeze()
+
+
 def run(backend, controller, rates: Rates, duration: float, recorder: Recorder | None = None,
         pushes: tuple = (), progress=None, stop=None) -> int:
     """Run `duration` seconds; returns the number of iterations run. `progress(k, n)` now and
@@ -153,26 +173,27 @@ def run(backend, controller, rates: Rates, duration: float, recorder: Recorder |
     active = [False] * len(pushes)
     report = max(1, n // 200)
     k, iterations = 0, 0
-    while k < n:
-        t = k * rates.dt
-        y = backend.read()
-        backend.write(controller.step(k, t, y))
-        now = [p.active(t) for p in pushes]
-        if now != active:  # only touch the backend when a push starts or ends
-            for robot in {p.robot for p, a, b in zip(pushes, now, active) if a != b}:
-                force = np.sum([p.force for p, a in zip(pushes, now) if a and p.robot == robot]
-                               or [(0.0, 0.0, 0.0)], axis=0)
-                backend.apply_wrench(robot, force)
-            active = now
-        if recorder is not None and record is not None and record(k):
-            recorder(k, t, y)
-        backend.step()
-        iterations += 1
-        if progress is not None and k % report == 0:
-            progress(k, n)
-        if stop is not None and stop(k):
-            return iterations
-        k = backend.clock_ticks - start if realtime else k + 1
+    with _collector_paused(realtime):
+        while k < n:
+            t = k * rates.dt
+            y = backend.read()
+            backend.write(controller.step(k, t, y))
+            now = [p.active(t) for p in pushes]
+            if now != active:  # only touch the backend when a push starts or ends
+                for robot in {p.robot for p, a, b in zip(pushes, now, active) if a != b}:
+                    force = np.sum([p.force for p, a in zip(pushes, now) if a and p.robot == robot]
+                                   or [(0.0, 0.0, 0.0)], axis=0)
+                    backend.apply_wrench(robot, force)
+                active = now
+            if recorder is not None and record is not None and record(k):
+                recorder(k, t, y)
+            backend.step()
+            iterations += 1
+            if progress is not None and k % report == 0:
+                progress(k, n)
+            if stop is not None and stop(k):
+                return iterations
+            k = backend.clock_ticks - start if realtime else k + 1
     if progress is not None:
         progress(n, n)
     return iterations

@@ -38,6 +38,7 @@ twin time on nothing is sent). Twin time is the physics' time; `tick` runs from 
 
 from __future__ import annotations
 
+import gc
 import json
 import math
 import os
@@ -373,6 +374,11 @@ def serve(spec: TwinSpec, ready=None, stop=None, duration: float | None = None) 
     median, 1.6 ms p99, with 35–68 late grid points in 10 s; busy-waiting 0.31–0.40 ms, 0.8–1.4 ms."""
     twin = _Twin(spec)
     prioritized = _prioritize()
+    # no garbage collector while serving: one full pass over what the twin holds took 11.5 ms
+    # (a tick is 1 ms; the link latches after 15). The loop makes no reference cycles.
+    gc.collect()
+    gc.freeze()
+    gc.disable()
     if ready is not None:
         ready(twin.ports)
     start, k, late = time.perf_counter(), 0, 0
