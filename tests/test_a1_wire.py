@@ -477,23 +477,6 @@ def test_codecs_reuse_their_buffers():
 
 # --- the link's fast paths (a1_udp): the same bytes and values as the codecs ----------------
 
-@pytest.mark.parametrize("row", _vectors("lowstate_v3.3.1.jsonl", "lowstate_edge_v3.3.1.jsonl"))
-def test_the_link_reads_every_state_as_the_codec_decodes_it(row):
-    from safecoop.runtime.backends import a1_udp as u
-
-    wire = _wire(row)
-    if not row["crc_accepted"]:
-        with pytest.raises(w.WireCrcError):
-            u.read_low_state(wire)
-        return
-    fast, ref = u.read_low_state(wire), u.unpack_low_state(wire)
-    for field in ("quaternion_wxyz", "gyroscope", "accelerometer", "q", "dq", "tau_est", "foot_force"):
-        np.testing.assert_array_equal(getattr(fast, field), getattr(ref, field), err_msg=field)
-    assert (fast.tick, fast.level_flag) == (ref.tick, ref.level_flag)
-    with pytest.raises(w.WireLengthError):
-        u.read_low_state(wire[:-1])
-
-
 def test_the_link_encodes_commands_as_the_clamped_codec():
     """Random torques (beyond the wire's range too) and damping gains: byte for byte."""
     from safecoop.runtime.backends import a1_udp as u

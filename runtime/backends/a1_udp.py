@@ -92,7 +92,6 @@ import functools
 import math
 import os
 import socket
-import struct
 import threading
 import time
 import weakref
@@ -106,7 +105,7 @@ from safecoop.models import robot as robot_models
 from safecoop.models.errors import SafecoopError
 
 from .a1_wire import (IMU, KD_MAX, LOW_CMD_WIRE, LOW_STATE_WIRE, MOTOR_CMD_WIRE, MOTOR_STATE_WIRE, STATE_SIZE,
-                      TAU_MAX, LowCmdCodec, LowStateCodec, WireCrcError, WireLengthError, check, crc32)
+                      TAU_MAX, LowCmdCodec, LowStateCodec, WireCrcError, WireLengthError, crc32)
 from .base import Backend, Measurement, RobotState
 
 LOWLEVEL = 0xFF
@@ -150,9 +149,9 @@ class CommandError(SafecoopError, ValueError):
 class _TorqueCommand:
     """A LowCmd in pure torque mode (optional damping Kd), preallocated: the packet's constant
     bytes once (the codec's, from its clamped encoder), per command only the motors' τ, K_d and
-    q̇ fields (strided views into the packet) and the CRC. The same bytes as
-    `LowCmdCodec.encode_clamped` (tests/test_a1_udp.py), at a fraction of its cost: the sender
-    encodes each new command holding the GIL."""
+    q̇ fields (strided views into the packet) and the CRC. It builds the link's damping packet,
+    which is also the template the C link (a1_link.c) encodes every command onto, and it is the
+    reference that encoder is checked against byte for byte (tests/test_a1_wire.py)."""
 
     def __init__(self):
         codec = LowCmdCodec()
@@ -195,44 +194,7 @@ class _TorqueCommand:
         return bytes(self._buf)
 
 
-def _state_reader() -> tuple[struct.Struct, dict]:
-    """One `struct` format picking what the controller reads out of a 771-byte LowState (the
-    wire layout of `a1_wire`), and where each field starts in the unpacked tuple."""
-    fields, motor_at, stride = LOW_STATE_WIRE.fields, LOW_STATE_WIRE.fields["motorState"][1], MOTOR_STATE_WIRE.itemsize
-    parts, pos, start, n = ["<"], 0, {}, 0
-
-    def at(name, offset, code, size, count):
-        nonlocal pos, n
-        parts.append(f"{offset - pos}x{code}")
-        start[name], pos, n = n, offset + size, n + count
-
-    at("level", fields["levelFlag"][1], "B", 1, 1)
-    at("imu", fields["imu"][1] + IMU.fields["quaternion"][1], "10f", 40, 10)  # quaternion, gyroscope, accelerometer
-    for k in range(12):
-        at(f"q{k}", motor_at + stride * k + MOTOR_STATE_WIRE.fields["q"][1], "2f", 8, 2)  # q, dq
-        at(f"tau{k}", motor_at + stride * k + MOTOR_STATE_WIRE.fields["tauEst"][1], "h", 2, 1)
-    at("foot", fields["footForce"][1], "4h", 8, 4)
-    at("tick", fields["tick"][1], "I", 4, 1)
-    return struct.Struct("".join(parts)), start
-
-
-_STATE_STRUCT, _AT = _state_reader()
 _MODEL_SLOT = np.argsort(SDK_TO_MODEL)  # model joint j is SDK motor slot _MODEL_SLOT[j]
-_Q = np.array([_AT[f"q{k}"] for k in _MODEL_SLOT])
-_TAU = np.array([_AT[f"tau{k}"] for k in _MODEL_SLOT])
-_FOOT = _AT["foot"] + np.argsort(_SDK_FOOT_TO_MODEL)
-
-
-def read_low_state(packet) -> LowState:
-    """A 771-byte LowState packet → LowState (model order) in one `struct` unpack: the fields
-    the controller and the link use, equal to decoding with `LowStateCodec` (tests). Raises
-    WireLengthError or WireCrcError as the codec does."""
-    check(packet, STATE_SIZE, "LowState")
-    t = _STATE_STRUCT.unpack_from(packet)
-    v = np.array(t, dtype=float)
-    imu = _AT["imu"]
-    return LowState(v[imu:imu + 4], v[imu + 4:imu + 7], v[imu + 7:imu + 10], v[_Q], v[_Q + 1], v[_TAU] / 256.0,
-                    v[_FOOT], t[_AT["tick"]], t[_AT["level"]])
 
 
 def pack_low_cmd(tau_model: np.ndarray, kd_model: np.ndarray | None = None) -> bytes:
@@ -498,7 +460,7 @@ class Sender:
         packet = (ctypes.c_uint8 * len(damping)).from_buffer_copy(damping)
         handle = self._lib.sc_link_new(self._group, fd, ctypes.byref(config), packet)
         if not handle:
-            raise LinkError(f"the A1 link could not be set up (at most 8 robots per sender, little-endian host)")
+            raise LinkError("the A1 link could not be set up (at most 8 robots per sender, little-endian host)")
         self.links.append(link)
         return handle
 
