@@ -164,7 +164,9 @@ def test_a_fault_in_the_twin_latches_the_walk_at_once_and_says_why():
     safety = walk.summary(log)["safety"]
     assert safety["latched"] and "non-finite q[FL_hip]" in safety["reason"]
     assert 0 <= safety["latched_after_twin_fault_ms"] < LATCH_BOUND * 1e3
-    assert log.arrays()["t"][-1] < 0.35  # ended at the latch
+    # ended at the latch: the loop's clock counts the twin's ticks, the stand's included
+    twin = log.link["twin"]
+    assert log.arrays()["t"][-1] < 0.3 + (twin["ticks"] - twin["steps"]) * 1e-3 + 0.05
 
 
 def test_a_latched_walk_exits_3_with_one_line(tmp_path):
