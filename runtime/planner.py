@@ -39,7 +39,6 @@ its current nominal, still CBF-filtered, until the path arrives.
 from __future__ import annotations
 
 import multiprocessing
-import os
 import time
 from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass, field
@@ -193,9 +192,9 @@ class Planner:
         before the run starts other threads (link, twin reader). `close()` ends it."""
         if self._detector is None or self._workers is not None:
             return
-        # niced: its CPU is taken from the loop's slack, not from the loop (or the twin beside it)
-        self._workers = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("fork"),
-                                            initializer=os.nice, initargs=(19,))
+        # not niced: beside a busy-waiting loop and twin, a 0.25 s search took > 36 s at nice 19
+        # and 1.4 s at nice 5 (the stall went on meanwhile), 0.48 s at nice 0
+        self._workers = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("fork"))
         self._workers.submit(int).result()  # the worker is up
 
     def close(self) -> None:

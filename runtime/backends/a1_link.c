@@ -94,6 +94,7 @@ typedef struct sc_link {
     double tau[SC_JOINTS];            /* the controller's latest command [N m], model order */
     int has_cmd;
     int64_t serial, encoded_serial, ticks_at_write;
+    int sent_since_tick; /* the controller's write sent its command since the last sender tick */
     double cmd_at;                    /* [s] perf time it was written */
     double *sent_times, *sent_late;   /* rings of SC_PERIOD_LOG */
 } sc_link;
@@ -424,7 +425,9 @@ static void tick_link(sc_link *l, double deadline) {
         sc_encode_command(&l->cfg.layout, l->damping, l->tau, NULL, l->command);
         l->encoded_serial = l->serial;
     }
-    send_packet(l, command ? l->command : l->damping, now, command, deadline);
+    if (!(command && l->sent_since_tick)) /* else this period's command went out at its write */
+        send_packet(l, command ? l->command : l->damping, now, command, deadline);
+    l->sent_since_tick = 0;
     __atomic_store_n(&l->st.ticks, l->st.ticks + 1, __ATOMIC_RELEASE); /* sc_link_step may spin on it */
 }
 
@@ -639,6 +642,12 @@ int32_t sc_link_write(sc_link *l, const double *tau) {
         l->has_cmd = 1;
         l->cmd_at = now;
         l->st.last_write_at = now - l->cfg.t0;
+        if (l->st.has_state && !l->st.closed) { /* out at once: a state's command waits for no grid point */
+            sc_encode_command(&l->cfg.layout, l->damping, l->tau, NULL, l->command);
+            l->encoded_serial = l->serial;
+            send_packet(l, l->command, now, 1, now);
+            l->sent_since_tick = 1;
+        }
     }
     l->ticks_at_write = l->st.ticks; /* an ignored write paces step() as well: one tick per iteration */
     pthread_mutex_unlock(&l->g->mu);
