@@ -196,6 +196,7 @@ def _run_twin(scenario, duration, gait, progress, noise, faults, pushes, open_lo
                 link.close()
                 planner.close()
             log.link = {"period_ms": [r.period_stats() for r in link.robots],
+                        "loop_period_ms": link.robots[-1].loop_period_stats(),
                         "overruns": max(r.overruns for r in link.robots), "latched": link.latched}
             log.link["twin"] = twin.close()
             log.link["safety"] = with_twin_fault(link.safety, link.t0, log.link["twin"])
@@ -281,7 +282,8 @@ def summary(log: CooperativeLog, scenario: Scenario) -> dict:
         "real_time_factor": float(a["t"][-1] + log.dt * loop.Rates.for_scenario(scenario).every("record"))
         / log.wall_s if log.backend == "twin" else log.ticks * log.dt / log.wall_s,
         "backend": log.backend,
-        **({"deadlines": deadlines(log.link["period_ms"], log.link["overruns"], log.control_us),
+        **({"deadlines": deadlines(log.link["loop_period_ms"], log.link["period_ms"], log.link["overruns"],
+                                   log.control_us),
             "safety": log.link["safety"], "link": log.link} if log.link else {}),
     }
 

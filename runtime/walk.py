@@ -141,7 +141,8 @@ def _run_twin(command, duration, pushes, gait, settle, progress, noise, faults, 
                 log.wall_s = time.perf_counter() - wall
             finally:
                 link.close()
-            log.link = {"period_ms": link.period_stats(), "overruns": link.overruns, "latched": link.latched,
+            log.link = {"period_ms": link.period_stats(), "loop_period_ms": link.loop_period_stats(),
+                        "overruns": link.overruns, "latched": link.latched,
                         "latch_reason": link.latch_reason, "bad_crc": link.bad_crc, "bad_length": link.bad_length,
                         "repeated_ticks": link.repeated_ticks}
             log.link["twin"] = twin.close()
@@ -198,7 +199,7 @@ def summary(log: WalkLog, settle: float = 0.5) -> dict:
         "estimator": log.estimator,
         "estimator_error": estimator_errors(a["base"], a["est_base"], a["v_world"], a["est_v_world"]),
         "backend": log.backend,
-        **({"deadlines": deadlines([log.link["period_ms"]], log.link["overruns"], a["wbc_us"]),
+        **({"deadlines": deadlines(log.link["loop_period_ms"], [log.link["period_ms"]], log.link["overruns"], a["wbc_us"]),
             "safety": log.link["safety"], "link": log.link} if log.link else {}),
     }
 

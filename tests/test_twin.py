@@ -135,7 +135,8 @@ def test_walk_against_the_twin_joins_its_truth_and_reports_deadlines():
     # the estimate follows the truth it is joined to (the filter integrates the robot's clock)
     assert np.abs(a["base"][:, :2] - a["est_base"][:, :2]).max() < 0.02
     d = s["deadlines"]
-    assert 0.9 < d["control_period_ms"]["median_ms"] < 1.1
+    assert 0.9 < d["control_period_ms"]["median_ms"] < 1.1  # the loop's iterations
+    assert 0.9 < d["packet_interval_ms"]["median_ms"] < 1.1  # the wire
     assert d["missed_deadlines"] == s["link"]["period_ms"]["missed_ticks"] + s["link"]["overruns"]
     assert s["link"]["twin"]["bad_commands"] == 0
 

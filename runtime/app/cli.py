@@ -257,8 +257,10 @@ def cmd_walk(args) -> int:
     if "deadlines" in summary:
         d, link = summary["deadlines"], summary["link"]
         period = {k: "n/a" if v is None else f"{v:.3f} ms" for k, v in d["control_period_ms"].items()}
+        packets = d["packet_interval_ms"]
         print(f"twin: control period median {period['median_ms']}, p99 {period['p99_ms']}, max "
-              f"{period['max_ms']}; {d['missed_deadlines']} missed deadlines; controller "
+              f"{period['max_ms']} (packets p99 {packets['p99_ms'] or float('nan'):.3f} ms); "
+              f"{d['missed_deadlines']} missed deadlines; controller "
               f"{d['controller_latency_us']['median']:.0f} µs median; latched: "
               f"{link['latch_reason'] if link['latched'] else 'no'}")
     if args.video:

@@ -97,6 +97,8 @@ typedef struct sc_link {
     int sent_since_tick; /* the controller's write sent its command since the last sender tick */
     double cmd_at;                    /* [s] perf time it was written */
     double *sent_times, *sent_late;   /* rings of SC_PERIOD_LOG */
+    double *step_times;               /* ring: when each step() returned, the loop's iterations */
+    int64_t steps;
 } sc_link;
 
 typedef struct sc_group {
@@ -513,6 +515,7 @@ void sc_group_free(sc_group *g) {
     for (int i = 0; i < g->n; ++i) {
         free(g->links[i]->sent_times);
         free(g->links[i]->sent_late);
+        free(g->links[i]->step_times);
         free(g->links[i]);
     }
     pthread_cond_destroy(&g->ticked);
@@ -593,9 +596,11 @@ sc_link *sc_link_new(sc_group *g, int32_t fd, const sc_config *cfg, const uint8_
     if (!g->running && g->n < SC_MAX_LINKS && (l = calloc(1, sizeof *l))) {
         l->sent_times = calloc(SC_PERIOD_LOG, sizeof(double));
         l->sent_late = calloc(SC_PERIOD_LOG, sizeof(double));
-        if (!l->sent_times || !l->sent_late) {
+        l->step_times = calloc(SC_PERIOD_LOG, sizeof(double));
+        if (!l->sent_times || !l->sent_late || !l->step_times) {
             free(l->sent_times);
             free(l->sent_late);
+            free(l->step_times);
             free(l);
             l = NULL;
         }
@@ -686,6 +691,7 @@ int32_t sc_link_step(sc_link *l, double timeout, int32_t spin) {
         }
         l->ticks_at_write = -1;
         l->st.step_tick = l->st.ticks;
+        l->step_times[l->steps++ % SC_PERIOD_LOG] = now_s();
     }
     pthread_mutex_unlock(&g->mu);
     return result;
@@ -714,6 +720,16 @@ int32_t sc_link_sent_log(sc_link *l, double *times, double *late, int32_t cap) {
     if (n > cap) n = cap;
     memcpy(times, l->sent_times, (size_t)n * sizeof(double));
     memcpy(late, l->sent_late, (size_t)n * sizeof(double));
+    pthread_mutex_unlock(&l->g->mu);
+    return (int32_t)n;
+}
+
+/* Copies the newest min(steps, SC_PERIOD_LOG, cap) times [s perf] step() returned; their count. */
+int32_t sc_link_step_log(sc_link *l, double *times, int32_t cap) {
+    pthread_mutex_lock(&l->g->mu);
+    int64_t n = l->steps < SC_PERIOD_LOG ? l->steps : SC_PERIOD_LOG;
+    if (n > cap) n = cap;
+    memcpy(times, l->step_times, (size_t)n * sizeof(double));
     pthread_mutex_unlock(&l->g->mu);
     return (int32_t)n;
 }

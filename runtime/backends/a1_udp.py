@@ -408,7 +408,8 @@ def link_library() -> ctypes.CDLL:
             ("sc_link_read", i32, [p, ctypes.POINTER(_State), dp]), ("sc_link_write", i32, [p, dp]),
             ("sc_link_step", i32, [p, d, i32]), ("sc_link_latch", None, [p, ctypes.c_char_p, d]),
             ("sc_link_status", None, [p, ctypes.POINTER(_Status)]),
-            ("sc_link_sent_log", i32, [p, dp, dp, i32]), ("sc_link_close", None, [p])):
+            ("sc_link_sent_log", i32, [p, dp, dp, i32]), ("sc_link_step_log", i32, [p, dp, i32]),
+            ("sc_link_close", None, [p])):
         f = getattr(lib, name)
         f.restype, f.argtypes = res, args
     return lib
@@ -692,6 +693,18 @@ class A1UdpBackend(Backend):
                                        late.ctypes.data_as(ctypes.POINTER(ctypes.c_double)), _PERIOD_LOG)
         order = np.argsort(times[:n])
         return times[:n][order], late[:n][order]
+
+    def loop_period_stats(self) -> dict:
+        """The control loop's period [ms] over its last ≤ 16384 iterations: the intervals between
+        step() returns (median, p99, max). Each iteration starts there, so this is the period the
+        controller runs at; `period_stats` is the packets'."""
+        times = self._log[0]
+        n = self._lib.sc_link_step_log(self._link, times.ctypes.data_as(ctypes.POINTER(ctypes.c_double)), _PERIOD_LOG)
+        periods = np.diff(np.sort(times[:n])) * 1e3
+        if periods.size == 0:
+            return {"iterations": int(n)}
+        return {"iterations": int(n), "median_ms": float(np.median(periods)),
+                "p99_ms": float(np.percentile(periods, 99)), "max_ms": float(periods.max())}
 
     def sent_times(self) -> np.ndarray:
         """perf_counter times [s] of the last ≤ 16384 packets, in order."""

@@ -86,14 +86,16 @@ def check_backend(backend: str, robot: str, estimator: str, video: bool = False)
                                             "physics runs in the twin's process")
 
 
-def deadlines(periods: list[dict], overruns: int, control_us) -> dict:
-    """A real-time run's timing: the control period [ms] of the worst link's sender (`period_stats`
-    of each), the grid points missed plus the loop iterations that spanned more than one tick,
-    and the controller's latency [µs] per iteration."""
+def deadlines(loop_period: dict, packet_periods: list[dict], overruns: int, control_us) -> dict:
+    """A real-time run's timing: the control loop's period [ms] (`loop_period_stats`), the
+    intervals between packets on the wire of the worst link (`period_stats` of each), the grid
+    points missed plus the loop iterations that spanned more than one tick, and the
+    controller's latency [µs] per iteration."""
     control_us = np.asarray(control_us, dtype=float)
-    return {"control_period_ms": {k: max((p[k] for p in periods if k in p), default=None)
-                                  for k in ("median_ms", "p99_ms", "max_ms")},
-            "missed_deadlines": int(max(p.get("missed_ticks", 0) for p in periods) + overruns),
+    spread = ("median_ms", "p99_ms", "max_ms")
+    return {"control_period_ms": {k: loop_period.get(k) for k in spread},
+            "packet_interval_ms": {k: max((p[k] for p in packet_periods if k in p), default=None) for k in spread},
+            "missed_deadlines": int(max(p.get("missed_ticks", 0) for p in packet_periods) + overruns),
             "controller_latency_us": {"median": float(np.median(control_us)),
                                       "p99": float(np.percentile(control_us, 99)),
                                       "max": float(np.max(control_us))}}
