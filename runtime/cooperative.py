@@ -53,6 +53,7 @@ class CooperativeLog:
     control_us: np.ndarray | None = None  # the controller's time on every tick [µs]
     backend: str = "mujoco"
     link: dict = field(default_factory=dict)  # twin: the senders' periods, the links' and twin's counters
+    controller_error: str | None = None  # what the controller raised in a real-time run (it latched)
 
     def arrays(self) -> dict:
         return self.columns
@@ -159,6 +160,7 @@ def _run_twin(scenario, duration, gait, progress, noise, faults, pushes, open_lo
     from .backends.a1_pair import A1PairBackend, RobotAddress
     from .backends.twin import (TwinFaults, TwinProcess, TwinSpec, free_udp_ports, read_truth, wait_for_state,
                                 with_twin_fault)
+    from .fault_policy import run_guarded, watched
 
     ests = [estimators.make("kf", None, i, rates.dt, bases[i], robots[i]) for i in range(2)]
     planner = planner or Planner(scenario)
@@ -175,7 +177,7 @@ def _run_twin(scenario, duration, gait, progress, noise, faults, pushes, open_lo
 
     def after_tick(k):
         control_us.append(stack.control_us)
-        return link.latched  # the links send damping whatever is written: the run ends there
+        return policy(k)  # latched: the links send damping whatever is written, the run ends there
 
     with tempfile.TemporaryDirectory() as tmp:
         spec = TwinSpec(scene=scene, states=tuple(standing_state(p, robot=r) for p, r in zip(starts, team)),
@@ -190,7 +192,9 @@ def _run_twin(scenario, duration, gait, progress, noise, faults, pushes, open_lo
                 for robot in link.robots:
                     wait_for_state(robot)
                 wall = time.perf_counter()
-                loop.run(link, stack, rates, duration, recorder, progress=progress, stop=after_tick)
+                policy = watched(link, stack)
+                log.controller_error = run_guarded(link, lambda: loop.run(
+                    link, stack, rates, duration, recorder, progress=progress, stop=after_tick))
                 log.wall_s = time.perf_counter() - wall
             finally:
                 link.close()

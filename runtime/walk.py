@@ -42,6 +42,7 @@ class WalkLog:
     robot: str = "a1"
     backend: str = "mujoco"
     link: dict = field(default_factory=dict)  # twin: the sender's period, the link's and twin's counters
+    controller_error: str | None = None  # what the controller raised in a real-time run (it latched)
 
     def arrays(self) -> dict:
         return self.columns
@@ -114,6 +115,7 @@ def _run_twin(command, duration, pushes, gait, settle, progress, noise, faults, 
 
     from .backends.a1_udp import A1UdpBackend
     from .backends.twin import TwinFaults, TwinProcess, TwinSpec, read_truth, wait_for_state, with_twin_fault
+    from .fault_policy import run_guarded, watched
 
     est = estimators.make("kf", None, 0, rates.dt, base, "a1")
     stack = SingleRobotStack(est, rates, gait, command=lambda t: command if t >= settle else Command(),
@@ -136,8 +138,8 @@ def _run_twin(command, duration, pushes, gait, settle, progress, noise, faults, 
                 wait_for_state(link)
                 wall = time.perf_counter()
                 # a latched link sends damping whatever is written: the run ends there
-                loop.run(link, stack, rates, settle + duration, recorder, progress=progress,
-                         stop=lambda k: link.latched)
+                log.controller_error = run_guarded(link, lambda: loop.run(
+                    link, stack, rates, settle + duration, recorder, progress=progress, stop=watched(link, stack)))
                 log.wall_s = time.perf_counter() - wall
             finally:
                 link.close()

@@ -188,6 +188,10 @@ class A1PairBackend(Backend):
     def latched(self) -> bool:
         return any(r.latched for r in self.robots)
 
+    def latch(self, reason: str) -> None:
+        """Latch every robot from outside (the controller's fault policy): damping from the next tick."""
+        self.robots[0].latch(reason)  # the shared sender latches the others in the same call
+
     @property
     def safety(self) -> dict:
         """`latched`; the first robot to latch (`robot`, 1-based), its `reason` and `fault_at`;

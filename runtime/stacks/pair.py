@@ -99,6 +99,10 @@ class PairStack:
         self._identity, self._zero = np.eye(3), np.zeros(3)
         self.control_us = 0.0
 
+    def health(self) -> tuple:
+        """(estimates, WBC statuses, MPC ok) of the last tick, for `fault_policy`."""
+        return self.states, self.wbc_status, self.mpc_ok
+
     def com_reference(self, phi: np.ndarray) -> np.ndarray:
         ref = np.array([[phi[0], phi[1], 0.0], [phi[2], phi[3], 0.0]]) - self.mount
         ref[:, 2] = self.com_height

@@ -57,7 +57,12 @@ class SingleRobotStack:
         self._x_des = np.zeros((self.mpc.N, 12))
         self.state = None  # the estimate of the last tick
         self.last = None  # the last WBC result
+        self.mpc_ok = True  # the last MPC solve's
         self.control_us = 0.0
+
+    def health(self) -> tuple:
+        """(estimates, WBC statuses, MPC ok) of the last tick, for `fault_policy`."""
+        return [self.state], [self.last.status], self.mpc_ok
 
     def step(self, k: int, t: float, measurements) -> list:
         t0 = time.perf_counter_ns()
@@ -82,7 +87,8 @@ class SingleRobotStack:
             feet, contacts = self.legs.horizon(t, self.mpc.dt, self.mpc.N, feet_now)
             horizon_reference(self._x_des, 0, ref["p"], v_ref, R, self.mpc.dt, ref["yaw"], cmd.wz)
             x0 = np.concatenate([com, com_vel, np.zeros(3), v[3:6]])
-            self._f_des = self.mpc.solve(x0, R.ravel(order="F"), feet, contacts, self._x_des).f
+            sol = self.mpc.solve(x0, R.ravel(order="F"), feet, contacts, self._x_des)
+            self._f_des, self.mpc_ok = sol.f, sol.ok
         ref["p"] = ref["p"] + self.dt * v_ref  # the reference moves at the base rate
         ref["yaw"] += self.dt * cmd.wz
         pos, vel, acc = self.legs.swing_targets(t)
