@@ -545,3 +545,28 @@ def test_step_waits_for_the_senders_tick_instead_of_sleeping_dt():
         # … which it rarely does, even on a loaded machine: sleeping dt after the send would make
         # every iteration span two
         assert backend.overruns - overruns < n // 2
+
+
+def test_the_remotes_estop_latches_and_holds_the_latch_while_pressed():
+    """L2 + B on the wireless remote (its button word, bytes 2–3 of wirelessRemote): latched
+    within the bound; a reset is refused while the buttons are held and succeeds once released."""
+    with _link() as (robot, backend):
+        robot.inject("estop")
+        assert _wait(lambda: backend.latched)
+        assert backend.latch_reason == "E-stop: remote buttons 0x0220 pressed (E-stop mask 0x0220)"
+        assert backend.t0 + backend.latched_at - robot.fault_sent_at < BOUND
+        assert _wait(lambda: backend.fresh_at > backend.latched_at)
+        with pytest.raises(u.LinkError, match="E-stop buttons are still pressed"):
+            backend.reset_safety()
+        robot.inject(None)
+        assert _wait(lambda: _resets(backend)) and not backend.latched
+
+
+def test_estop_buttons_are_named_and_can_be_turned_off():
+    assert u.button_mask(("L2", "B")) == 0x0220 and u.button_mask(()) == 0
+    with pytest.raises(ValueError, match="E-stop buttons must be"):
+        u.button_mask(("L3",))
+    with _link(estop_buttons=()) as (robot, backend):
+        robot.inject("estop")
+        n = backend.received
+        assert _wait(lambda: backend.received >= n + 30) and not backend.latched

@@ -529,6 +529,8 @@ def test_the_compiled_link_decodes_every_state_as_the_codec(row):
     for field in ("quaternion_wxyz", "gyroscope", "accelerometer", "q", "dq", "tau_est", "foot_force"):
         np.testing.assert_array_equal(getattr(decoded, field), getattr(ref, field), err_msg=field)
     assert (decoded.tick, decoded.level_flag) == (ref.tick, ref.level_flag)
+    remote = w.LowStateCodec().decode(wire)["wirelessRemote"]
+    assert decoded.remote_buttons == int(remote[2]) | int(remote[3]) << 8  # xKeySwitchUnion
     assert lib.sc_decode_state(ctypes.byref(layout), buffer, len(wire) - 1, ctypes.byref(state)) == 1  # length
 
 
@@ -559,7 +561,7 @@ def test_the_robot_side_packs_states_as_the_codec_encodes_them():
         state = u.LowState(rng.normal(size=4), rng.normal(size=3), rng.normal(0, 9, 3), rng.normal(0, 2, 12),
                            rng.normal(0, 10, 12), rng.normal(0, 30 if k % 2 else 300, 12),
                            rng.normal(0, 200 if k % 3 else 50000, 4), int(rng.integers(0, 2**32)),
-                           int(rng.integers(0, 256)))
+                           int(rng.integers(0, 256)), int(rng.integers(0, 2**16)))
         codec = w.LowStateCodec()
         record, motors = codec.record, codec.record["motorState"]
         motors["mode"][:12], motors["temperature"][:12] = u.MOTOR_MODE_SERVO, 30
@@ -573,6 +575,7 @@ def test_the_robot_side_packs_states_as_the_codec_encodes_them():
         foot[u._SDK_FOOT_TO_MODEL] = state.foot_force
         record["footForce"] = np.clip(np.rint(foot), -32768, 32767)
         record["tick"] = state.tick
+        record["wirelessRemote"][2:4] = state.remote_buttons & 0xFF, state.remote_buttons >> 8
         assert packer.pack(state) == codec.encode().tobytes(), k
 
 

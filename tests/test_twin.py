@@ -170,6 +170,15 @@ def test_a_fault_in_the_twin_latches_the_walk_at_once_and_says_why():
     assert log.arrays()["t"][-1] < 0.3 + (twin["ticks"] - twin["steps"]) * 1e-3 + 0.05
 
 
+def test_the_remotes_estop_in_the_twin_latches_the_walk():
+    from safecoop.runtime import walk
+
+    log = walk.run(walk.Command(), 1.0, backend="twin", faults=TwinFaults(estop_at=0.3), link_options=PATIENT)
+    safety = walk.summary(log)["safety"]
+    assert safety["latched"] and safety["reason"].startswith("E-stop: remote buttons 0x0220"), safety
+    assert 0 <= safety["latched_after_twin_fault_ms"] < LATCH_BOUND * 1e3
+
+
 def test_a_latched_walk_exits_3_with_one_line(tmp_path):
     import json
 

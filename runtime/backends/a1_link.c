@@ -42,6 +42,7 @@ typedef struct {
     int32_t cmd_motor_at, cmd_motor_stride, cmd_q, cmd_dq, cmd_tau, cmd_kp, cmd_kd; /* offsets within a motor */
     int32_t st_level, st_imu, st_gyro, st_acc; /* gyro, acc: offsets within the IMU */
     int32_t st_motor_at, st_motor_stride, st_q, st_dq, st_tau, st_q_raw, st_dq_raw, st_foot, st_tick;
+    int32_t st_buttons; /* the remote's button word: wirelessRemote + 2 (unitree_joystick.h, xKeySwitchUnion) */
     int32_t joint_slot[SC_JOINTS]; /* model joint j is SDK motor slot joint_slot[j] */
     int32_t foot_slot[SC_FEET];    /* model foot i is SDK foot foot_slot[i] */
     double tau_max, kd_max;        /* what an int16 holds: 32767/256 N m, 32767/16 N m s/rad */
@@ -55,6 +56,7 @@ typedef struct {
     double joint_lower[SC_JOINTS], joint_upper[SC_JOINTS]; /* [rad] latch outside these */
     double range_lower[SC_JOINTS], range_upper[SC_JOINTS]; /* [rad] the nominal range, for messages */
     double velocity_limit;                                  /* [rad/s] */
+    int32_t estop_mask;                                     /* remote buttons that, all pressed, latch; 0: off */
     int32_t number;                                         /* robot number, 1-based */
     char robot[64];                                         /* "ip:port", for messages */
     char joint_names[SC_JOINTS][16];
@@ -64,7 +66,7 @@ typedef struct {
     double quaternion[4], gyroscope[3], accelerometer[3];
     double q[SC_JOINTS], dq[SC_JOINTS], tau_est[SC_JOINTS], foot_force[SC_FEET];
     uint32_t tick;
-    int32_t level;
+    int32_t level, buttons;
 } sc_state;
 
 typedef struct {
@@ -195,6 +197,7 @@ int32_t sc_decode_state(const sc_layout *L, const uint8_t *p, int32_t len, sc_st
     for (int i = 0; i < SC_FEET; ++i) s->foot_force[i] = get_i16(p + L->st_foot + 2 * L->foot_slot[i]);
     s->tick = get_u32(p + L->st_tick);
     s->level = p[L->st_level];
+    s->buttons = (int32_t)p[L->st_buttons] | (int32_t)p[L->st_buttons + 1] << 8;
     return 0;
 }
 
@@ -229,6 +232,8 @@ void sc_pack_state(const sc_layout *L, const uint8_t *template_, const sc_state 
     }
     put_u32(out + L->st_tick, s->tick);
     out[L->st_level] = (uint8_t)s->level;
+    out[L->st_buttons] = (uint8_t)(s->buttons & 0xFF);
+    out[L->st_buttons + 1] = (uint8_t)((s->buttons >> 8) & 0xFF);
     put_u32(out + L->state_size - 4, sc_crc32(out, L->state_size));
 }
 
@@ -285,6 +290,10 @@ static int non_finite(const sc_link *l, const sc_state *s, char *out, int cap) {
                 return 1;
             }
     return 0;
+}
+
+static int estop_pressed(const sc_link *l, const sc_state *s) {
+    return l->cfg.estop_mask && (s->buttons & l->cfg.estop_mask) == l->cfg.estop_mask;
 }
 
 static int out_of_limits(const sc_link *l, const sc_state *s, char *out, int cap) {
@@ -349,6 +358,12 @@ static void accept_packet(sc_link *l, const uint8_t *p, int32_t n, double now) {
     double power = 0.0;
     for (int j = 0; j < SC_JOINTS; ++j) power += fabs(s.tau_est[j] * s.dq[j]);
     l->st.power_w = power;
+    if (estop_pressed(l, &s)) {
+        snprintf(why, SC_REASON, "E-stop: remote buttons 0x%04x pressed (E-stop mask 0x%04x)", (unsigned)s.buttons,
+                 (unsigned)l->cfg.estop_mask);
+        latch(l, why, now, NAN, 1);
+        return;
+    }
     if (out_of_limits(l, &s, why, SC_REASON)) {
         latch(l, why, now, NAN, 1);
         return;
@@ -551,6 +566,8 @@ static int reset_refused(sc_link *l, double now, char *msg, int cap) {
     else if (age > l->cfg.timeout)
         snprintf(problem, sizeof problem, "the newest valid LowState is %.1f ms old, fresh means ≤ %.0f ms",
                  age * 1e3, l->cfg.timeout * 1e3);
+    else if (estop_pressed(l, &l->last))
+        snprintf(problem, sizeof problem, "the remote's E-stop buttons are still pressed");
     else if (out_of_limits(l, &l->last, problem, (int)sizeof problem)) {
     } else if (l->st.power_w > l->cfg.power_budget)
         snprintf(problem, sizeof problem, "power %.0f W above the %.0f W budget", l->st.power_w, l->cfg.power_budget);

@@ -47,6 +47,9 @@ fresh state arrived.
       that reboots goes backwards)                         latch at once
     tick unchanged             dropped and counted (`repeated_ticks`): a frozen robot replaying
                                its last packet does not keep the link alive; latches by age
+    E-stop: every button of `estop_buttons` (default L2 + B) held on the wireless remote, whose
+      bytes the robot forwards in each LowState (wirelessRemote)         latch at once; a reset
+                               is refused while they are held. () turns it off
     joint outside its range by more than `joint_margin` = 0.05 rad, |q̇| > 21 rad/s
                                latch at once. The margin: a joint pressed into its stop reads a
                                little past it (MuJoCo's soft limits: 2 mrad); a broken encoder
@@ -126,6 +129,13 @@ JOINT_UPPER = np.tile([0.802, 4.19, -0.916], 4)
 VELOCITY_LIMIT = 21.0  # [rad/s], URDF
 JOINT_RANGE_MARGIN = 0.05  # [rad] a reading this far past the range is a sensor fault, not a joint at its stop
 DAMPING_KD = 3.0  # [N m s/rad] in the damping command
+# The wireless remote's 16 buttons, bit by bit: the xKeySwitchUnion at byte 2 of the 40-byte
+# wirelessRemote field (unitree_legged_sdk v3.3.1, unitree_joystick.h; bit fields from the least
+# significant bit, as GCC lays them out on x86 and ARM)
+REMOTE_BUTTONS = ("R1", "L1", "start", "select", "R2", "L2", "F1", "F2", "A", "B", "X", "Y", "up", "right", "down",
+                  "left")
+REMOTE_BUTTONS_AT = 2  # [byte] in wirelessRemote
+ESTOP_BUTTONS = ("L2", "B")  # all pressed → latch: the remote's damping chord in Unitree's own modes
 
 STATE_TIMEOUT = 0.015  # [s] no fresh state for this long → latch
 LATCH_BOUND = 0.020  # [s] from a fault's onset to the latch, what the tests hold the link to
@@ -213,6 +223,7 @@ class LowState:
     foot_force: np.ndarray  # (4,) model order, raw sensor units
     tick: int  # [µs]
     level_flag: int = LOWLEVEL
+    remote_buttons: int = 0  # the wireless remote's button word (`REMOTE_BUTTONS`)
 
 
 @dataclass
@@ -265,6 +276,7 @@ class StatePacker:
         v[0:4], v[4:7], v[7:10] = state.quaternion_wxyz, state.gyroscope, state.accelerometer
         v[10:22], v[22:34], v[34:46], v[46:50] = state.q, state.dq, state.tau_est, state.foot_force
         self._state.tick, self._state.level = state.tick % 2**32, state.level_flag
+        self._state.buttons = state.remote_buttons
         self._lib.sc_pack_state(ctypes.byref(self._layout), self._template, ctypes.byref(self._state), self._out)
         return bytes(self._out)
 
@@ -341,7 +353,7 @@ class _Layout(ctypes.Structure):
     _fields_ = ([(name, ctypes.c_int32) for name in (
         "cmd_size", "state_size", "cmd_motor_at", "cmd_motor_stride", "cmd_q", "cmd_dq", "cmd_tau", "cmd_kp", "cmd_kd",
         "st_level", "st_imu", "st_gyro", "st_acc", "st_motor_at", "st_motor_stride", "st_q", "st_dq", "st_tau",
-        "st_q_raw", "st_dq_raw", "st_foot", "st_tick")]
+        "st_q_raw", "st_dq_raw", "st_foot", "st_tick", "st_buttons")]
         + [("joint_slot", ctypes.c_int32 * 12), ("foot_slot", ctypes.c_int32 * 4),
            ("tau_max", ctypes.c_double), ("kd_max", ctypes.c_double), ("vel_stop", ctypes.c_double)])
 
@@ -352,11 +364,13 @@ class _Config(ctypes.Structure):
                 ("power_window", ctypes.c_double), ("joint_lower", ctypes.c_double * 12),
                 ("joint_upper", ctypes.c_double * 12), ("range_lower", ctypes.c_double * 12),
                 ("range_upper", ctypes.c_double * 12), ("velocity_limit", ctypes.c_double),
+                ("estop_mask", ctypes.c_int32),
                 ("number", ctypes.c_int32), ("robot", ctypes.c_char * 64), ("joint_names", (ctypes.c_char * 16) * 12)]
 
 
 class _State(ctypes.Structure):
-    _fields_ = [("values", ctypes.c_double * _STATE_VALUES), ("tick", ctypes.c_uint32), ("level", ctypes.c_int32)]
+    _fields_ = [("values", ctypes.c_double * _STATE_VALUES), ("tick", ctypes.c_uint32), ("level", ctypes.c_int32),
+                ("buttons", ctypes.c_int32)]
 
 
 _COUNTERS = ("received", "bad_length", "bad_crc", "repeated_ticks", "refused", "sent", "sent_commands",
@@ -380,7 +394,7 @@ def _layout() -> _Layout:
         *(motor_cmd[name][1] for name in ("q", "dq", "tau", "Kp", "Kd")), state["levelFlag"][1], state["imu"][1],
         IMU.fields["gyroscope"][1], IMU.fields["accelerometer"][1], state["motorState"][1], MOTOR_STATE_WIRE.itemsize,
         *(motor_state[name][1] for name in ("q", "dq", "tauEst", "q_raw", "dq_raw")), state["footForce"][1],
-        state["tick"][1],
+        state["tick"][1], state["wirelessRemote"][1] + REMOTE_BUTTONS_AT,
         (ctypes.c_int32 * 12)(*_MODEL_SLOT), (ctypes.c_int32 * 4)(*np.argsort(_SDK_FOOT_TO_MODEL)),
         TAU_MAX, KD_MAX, VEL_STOP_F)
 
@@ -422,7 +436,15 @@ def _bytes_pointer(buffer):
 def _low_state_of(state: _State) -> LowState:
     v = np.array(state.values)
     return LowState(v[0:4], v[4:7], v[7:10], v[10:22], v[22:34], v[34:46], v[46:50], int(state.tick),
-                    int(state.level))
+                    int(state.level), int(state.buttons))
+
+
+def button_mask(buttons) -> int:
+    """The remote's button word with `buttons` (names of REMOTE_BUTTONS) pressed; () → 0 (off)."""
+    unknown = [b for b in buttons if b not in REMOTE_BUTTONS]
+    if unknown or isinstance(buttons, str):
+        raise ValueError(f"E-stop buttons must be a tuple of {', '.join(REMOTE_BUTTONS)}; got {buttons!r}")
+    return sum(1 << REMOTE_BUTTONS.index(b) for b in set(buttons))
 
 
 def checked_torques(tau) -> tuple[np.ndarray | None, str | None]:
@@ -526,8 +548,8 @@ class A1UdpBackend(Backend):
                  estimator=None, timeout: float = STATE_TIMEOUT, *, local_host: str = "0.0.0.0",
                  command_timeout: float = COMMAND_TIMEOUT, power_budget: float = POWER_BUDGET,
                  power_window: float = POWER_WINDOW, damping_kd: float = DAMPING_KD, realtime: bool = True,
-                 joint_margin: float = JOINT_RANGE_MARGIN, spin: bool = True, number: int = 1,
-                 sender: Sender | None = None):
+                 joint_margin: float = JOINT_RANGE_MARGIN, spin: bool = True,
+                 estop_buttons: tuple = ESTOP_BUTTONS, number: int = 1, sender: Sender | None = None):
         if not dt > 0:
             raise ValueError(f"dt must be > 0 s, got {dt!r}")
         if not joint_margin >= 0:
@@ -546,6 +568,7 @@ class A1UdpBackend(Backend):
         config.range_lower[:], config.range_upper[:] = JOINT_LOWER, JOINT_UPPER
         for j, name in enumerate(JOINT_NAMES):
             config.joint_names[j].value = name.encode()
+        config.estop_mask = button_mask(estop_buttons)
         self._own_sender = sender is None
         self._sender = sender or Sender(dt, realtime)
         try:
@@ -752,9 +775,10 @@ class MockA1:
     "backwards" (the tick steps back 1 s and goes on from there, as after a reboot), "bad_crc",
     "short" (one byte short), "level" (levelFlag 0x00), "nan:<field>" (q, dq, quaternion,
     gyroscope or accelerometer; valid CRC), "power" (τ_est 20 N·m and q̇ 10 rad/s on every joint:
-    2400 W), "other_port" (valid replies, sent from another local port)."""
+    2400 W), "other_port" (valid replies, sent from another local port), "estop" (the remote's
+    E-stop buttons held)."""
 
-    FAULTS = ("silent", "freeze", "backwards", "bad_crc", "short", "level", "power", "other_port")
+    FAULTS = ("silent", "freeze", "backwards", "bad_crc", "short", "level", "power", "other_port", "estop")
     NAN_FIELDS = ("q", "dq", "quaternion", "gyroscope", "accelerometer")
 
     def __init__(self, host: str = "127.0.0.1"):
@@ -844,6 +868,8 @@ class MockA1:
             state.level_flag = 0x00
         elif fault == "power":
             state.tau_est, state.dq = np.full(12, 20.0), np.full(12, 10.0)
+        elif fault == "estop":
+            state.remote_buttons = button_mask(ESTOP_BUTTONS)
         elif fault is not None and fault.startswith("nan:"):
             field = {"quaternion": "quaternion_wxyz"}.get(fault[4:], fault[4:])
             values = np.array(getattr(state, field), dtype=float)

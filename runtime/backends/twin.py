@@ -57,7 +57,7 @@ import numpy as np
 from safecoop.models.errors import InputError, SafecoopError
 
 from . import mujoco_scene
-from .a1_udp import POS_STOP_F, VEL_STOP_F, CommandReader, LowState, StatePacker
+from .a1_udp import ESTOP_BUTTONS, POS_STOP_F, VEL_STOP_F, CommandReader, LowState, StatePacker, button_mask
 from .a1_wire import WireError
 from .mujoco_backend import MujocoBackend, SensorNoise
 
@@ -129,11 +129,12 @@ class TwinFaults:
     duplicate: float = 0.0  # probability a state goes out twice
     nan_at: float | None = None  # [s] twin time from which every state has q[0] = NaN
     silence_at: float | None = None  # [s] twin time from which no state goes out
+    estop_at: float | None = None  # [s] twin time from which the remote's E-stop buttons are held
     seed: int = 0
 
     @classmethod
     def parse(cls, text: str | None, where: str = "--faults") -> "TwinFaults":
-        """`loss=P,latency=S,reorder=P,duplicate=P,nan_at=T,silence_at=T,seed=N` (any subset)."""
+        """`loss=P,latency=S,reorder=P,duplicate=P,nan_at=T,silence_at=T,estop_at=T,seed=N` (any subset)."""
         if not text:
             return cls()
         known = {f.name for f in fields(cls)}
@@ -150,7 +151,7 @@ class TwinFaults:
                 raise InputError(where, name, f"{value!r} is not allowed: a number") from None
             if name in ("loss", "reorder", "duplicate") and not 0.0 <= number <= 1.0:
                 raise InputError(where, name, f"{value} is not allowed: a probability in [0, 1]")
-            if name in ("latency", "nan_at", "silence_at") and not (math.isfinite(number) and number >= 0):
+            if name in ("latency", "nan_at", "silence_at", "estop_at") and not (math.isfinite(number) and number >= 0):
                 raise InputError(where, name, f"{value} is not allowed: seconds ≥ 0")
             values[name] = number
         return cls(**values)
@@ -194,6 +195,7 @@ class _Twin:
             self.socks.append(sock)
         self.ports = tuple(s.getsockname()[1] for s in self.socks)
         self._commands = CommandReader()
+        self._estop_buttons = button_mask(ESTOP_BUTTONS)
         self._packers = [StatePacker() for _ in range(self.n)]
         b = self.backend
         self._qpos_rows = [np.arange(b._root_q[r], b._root_q[r] + 7) for r in range(self.n)]
@@ -319,7 +321,8 @@ class _Twin:
         f = self.spec.faults
         silent = f.silence_at is not None and t >= f.silence_at
         nan = f.nan_at is not None and t >= f.nan_at
-        if (silent or nan) and self.fault_at is None:
+        estop = f.estop_at is not None and t >= f.estop_at
+        if (silent or nan or estop) and self.fault_at is None:
             self.fault_at, self.fault_tick = now, tick
         if silent:
             return
@@ -329,7 +332,8 @@ class _Twin:
             if nan:
                 q[0] = np.nan  # m is this tick's own
             packet = self._packers[r].pack(LowState(np.array([w, x, y, z]), m.gyro, m.accelerometer, q,
-                                                    m.joint_v, tau[r], m.foot_force, tick))
+                                                    m.joint_v, tau[r], m.foot_force, tick,
+                                                    remote_buttons=self._estop_buttons if estop else 0))
             self._send(r, packet, now)
 
     def write_truth(self) -> None:
