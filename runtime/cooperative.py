@@ -179,32 +179,34 @@ def _run_twin(scenario, duration, gait, progress, noise, faults, pushes, open_lo
         control_us.append(stack.control_us)
         return policy(k)  # latched: the links send damping whatever is written, the run ends there
 
-    with tempfile.TemporaryDirectory() as tmp:
-        spec = TwinSpec(scene=scene, states=tuple(standing_state(p, robot=r) for p, r in zip(starts, team)),
-                        noise=noise, faults=faults or TwinFaults(), pushes=tuple(pushes),
-                        truth_path=f"{tmp}/truth.csv")
-        recorder = Recorder(sample)
-        with TwinProcess(spec) as twin:
-            local = free_udp_ports(2)
-            link = A1PairBackend([RobotAddress(i + 1, spec.host, twin.ports[i], local[i]) for i in range(2)],
-                                 dt=rates.dt, local_host=spec.host, **link_options)
-            try:
-                for robot in link.robots:
-                    wait_for_state(robot)
-                wall = time.perf_counter()
-                policy = watched(link, stack)
-                log.controller_error = run_guarded(link, lambda: loop.run(
-                    link, stack, rates, duration, recorder, progress=progress, stop=after_tick))
-                log.wall_s = time.perf_counter() - wall
-            finally:
-                link.close()
-                planner.close()
-            log.link = {"period_ms": [r.period_stats() for r in link.robots],
-                        "loop_period_ms": link.robots[-1].loop_period_stats(),
-                        "overruns": max(r.overruns for r in link.robots), "latched": link.latched}
-            log.link["twin"] = twin.close()
-            log.link["safety"] = with_twin_fault(link.safety, link.t0, log.link["twin"])
-        truth = read_truth(spec.truth_path)
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            spec = TwinSpec(scene=scene, states=tuple(standing_state(p, robot=r) for p, r in zip(starts, team)),
+                            noise=noise, faults=faults or TwinFaults(), pushes=tuple(pushes),
+                            truth_path=f"{tmp}/truth.csv")
+            recorder = Recorder(sample)
+            with TwinProcess(spec) as twin:
+                local = free_udp_ports(2)
+                link = A1PairBackend([RobotAddress(i + 1, spec.host, twin.ports[i], local[i]) for i in range(2)],
+                                     dt=rates.dt, local_host=spec.host, **link_options)
+                try:
+                    for robot in link.robots:
+                        wait_for_state(robot)
+                    wall = time.perf_counter()
+                    policy = watched(link, stack)
+                    log.controller_error = run_guarded(link, lambda: loop.run(
+                        link, stack, rates, duration, recorder, progress=progress, stop=after_tick))
+                    log.wall_s = time.perf_counter() - wall
+                finally:
+                    link.close()
+                log.link = {"period_ms": [r.period_stats() for r in link.robots],
+                            "loop_period_ms": link.robots[-1].loop_period_stats(),
+                            "overruns": max(r.overruns for r in link.robots), "latched": link.latched}
+                log.link["twin"] = twin.close()
+                log.link["safety"] = with_twin_fault(link.safety, link.t0, log.link["twin"])
+            truth = read_truth(spec.truth_path)
+    finally:
+        planner.close()  # its path worker, whatever happened
     log.ticks = len(control_us)
     log.control_us = np.array(control_us)
     log.columns = recorder.arrays()

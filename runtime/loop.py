@@ -144,7 +144,7 @@ class Recorder:
 
 
 @contextlib.contextmanager
-def _collector_paused(pause: bool):
+def collector_paused(pause: bool = True):
     """No garbage collection while real robots run: one full pass stalled a process 11.5 ms (a
     tick is 1 ms, a command goes stale after 5). The loop makes no reference cycles."""
     if not pause:
@@ -173,7 +173,7 @@ def run(backend, controller, rates: Rates, duration: float, recorder: Recorder |
     active = [False] * len(pushes)
     report = max(1, n // 200)
     k, iterations = 0, 0
-    with _collector_paused(realtime):
+    with collector_paused(realtime):
         while k < n:
             t = k * rates.dt
             y = backend.read()

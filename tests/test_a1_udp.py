@@ -570,3 +570,54 @@ def test_estop_buttons_are_named_and_can_be_turned_off():
         robot.inject("estop")
         n = backend.received
         assert _wait(lambda: backend.received >= n + 30) and not backend.latched
+
+
+def test_a_command_goes_out_at_its_write_and_the_grid_does_not_repeat_it():
+    """Send on write: the packet leaves inside the write call (before it, only damping went out);
+    with one write per period the grid adds nothing, so about one packet a period."""
+    with _link() as (robot, backend):
+        assert backend.sent_commands == 0
+        backend.write([np.full(12, 1.5)])
+        assert backend.sent_commands == 1 and backend.last_command_sent_at >= backend.last_write_at
+        assert _wait(lambda: any(_decoded(p)[0][0] == 1.5 for p in list(robot.commands)))
+        sent, start = backend.sent, time.perf_counter()
+        for _ in range(300):
+            backend.read()
+            backend.write([np.full(12, 1.5)])
+            backend.step()
+        periods = (time.perf_counter() - start) / 1e-3
+        assert backend.sent - sent <= periods * 1.1 + 5  # one a period, not two
+
+
+def test_no_command_goes_out_on_a_stale_state_or_after_the_sender_stopped():
+    with _link(timeout=0.05) as (robot, backend):
+        robot.inject("silent")
+        assert _wait(lambda: backend.latched)  # the state went stale: latched by age ...
+        commands = backend.sent_commands
+        backend.write([np.full(12, 2.0)])  # ... and a write is ignored, not sent
+        assert backend.sent_commands == commands and backend.ignored_writes == 1
+    with _link() as (robot, backend):
+        backend._sender.stop()  # the sender stopped (its last packet: damping)
+        commands = backend.sent_commands
+        backend.write([np.full(12, 2.0)])
+        assert backend.sent_commands == commands
+
+
+def test_a_closed_link_says_so():
+    with _link() as (robot, backend):
+        pass
+    for call in (backend.read, lambda: backend.write([np.zeros(12)]), lambda: backend._write(np.zeros(12))):
+        with pytest.raises(u.LinkError, match="is closed"):
+            call()
+
+
+def test_the_c_link_refuses_what_python_would_not_send():
+    with _link() as (robot, backend):
+        with pytest.raises(u.CommandError, match="shape"):
+            backend._write(np.zeros(11))
+        with pytest.raises(u.CommandError, match="finite"):
+            backend._write(np.r_[np.nan, np.zeros(11)])
+        backend._write(np.full(12, 500.0))  # clamped in C to the joints' limits
+        assert _wait(lambda: any(_decoded(p)[0][0] > 30 for p in list(robot.commands)))
+        tau = next(_decoded(p)[0] for p in list(robot.commands) if _decoded(p)[0][0] > 30)
+        np.testing.assert_allclose(tau, u.A1_TORQUE_LIMITS[u.SDK_TO_MODEL], atol=1 / 256)

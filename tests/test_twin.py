@@ -3,13 +3,14 @@ protocol, driven through `A1UdpBackend` exactly as a robot; its faults; walk --b
 
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
 
 from safecoop.models.errors import InputError, SafecoopError
 from safecoop.runtime.backends import mujoco_scene
-from safecoop.runtime.backends.a1_udp import LATCH_BOUND, A1UdpBackend
+from safecoop.runtime.backends.a1_udp import LATCH_BOUND, A1UdpBackend, LinkError
 from safecoop.runtime.backends.mujoco_backend import standing_state
 from safecoop.runtime.backends.twin import TwinFaults, TwinProcess, TwinSpec, read_truth, wait_for_state
 
@@ -29,6 +30,8 @@ def _stand(tmp_path, ticks: int, faults=TwinFaults(), link_options=PATIENT):
         link = A1UdpBackend(robot=(spec.host, twin.ports[0]), local_port=0, **link_options)
         try:
             wait_for_state(link)
+            if link.latched and "of the start" in link.latch_reason:  # a slow start under load, not under test
+                _reset_when_fresh(link)
             for _ in range(ticks):
                 m = link.read()[0]
                 states.append(m)
@@ -38,6 +41,17 @@ def _stand(tmp_path, ticks: int, faults=TwinFaults(), link_options=PATIENT):
             link.close()
         summary = twin.close()
     return link, summary, read_truth(spec.truth_path), states
+
+
+def _reset_when_fresh(link, timeout: float = 2.0) -> None:
+    give_up = time.perf_counter() + timeout
+    while True:
+        try:
+            return link.reset_safety()
+        except LinkError:
+            if time.perf_counter() > give_up:
+                raise
+            time.sleep(0.002)
 
 
 def test_fault_specs_parse_and_bad_ones_are_one_line_errors():

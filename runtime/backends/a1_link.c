@@ -7,8 +7,8 @@
  * to read the newest state, write a command, wait for a tick and read counters, each one short
  * critical section under the group's mutex.
  *
- * The policy is `a1_udp`'s module doc, unchanged: the same checks in the same order, the same
- * latch rules and reasons, the same grid. The wire layout (offsets, motor slots) comes in from
+ * The policy is `a1_udp`'s module doc: the checks, the latch rules and reasons, the grid, and
+ * a command sent when the controller writes it. The wire layout (offsets, motor slots) comes in from
  * Python's `a1_wire` (sc_layout), so there is one description of the packet. Times are
  * CLOCK_MONOTONIC seconds, which is Python's time.perf_counter() on Linux; the times stored
  * for Python (latched_at, fault_at, ...) are backend time, t - t0. Host byte order must be little
@@ -56,6 +56,7 @@ typedef struct {
     double joint_lower[SC_JOINTS], joint_upper[SC_JOINTS]; /* [rad] latch outside these */
     double range_lower[SC_JOINTS], range_upper[SC_JOINTS]; /* [rad] the nominal range, for messages */
     double velocity_limit;                                  /* [rad/s] */
+    double torque_limit[SC_JOINTS];                         /* [N m] commands are clamped to these */
     int32_t estop_mask;                                     /* remote buttons that, all pressed, latch; 0: off */
     int32_t number;                                         /* robot number, 1-based */
     char robot[64];                                         /* "ip:port", for messages */
@@ -107,7 +108,7 @@ typedef struct sc_group {
     pthread_mutex_t mu;
     pthread_cond_t ticked;
     pthread_t thread;
-    int running, stop, want_realtime, realtime, shared_latch, first;
+    int running, stop, want_realtime, realtime, started, shared_latch, first;
     double dt, min_spacing; /* [s], [periods] the least time between two packets */
     int n;
     sc_link *links[SC_MAX_LINKS];
@@ -381,6 +382,7 @@ static void accept_packet(sc_link *l, const uint8_t *p, int32_t n, double now) {
 }
 
 static void poll_link(sc_link *l) {
+    if (l->st.closed) return; /* its socket is Python's and may be closed, its number reused */
     for (;;) {
         ssize_t n = recv(l->fd, l->buffer, sizeof l->buffer, MSG_DONTWAIT);
         if (n < 0) {
@@ -415,10 +417,10 @@ static void check_age(sc_link *l, double now) {
     latch(l, why, now, l->fresh_at_abs, 1);
 }
 
-static void send_packet(sc_link *l, const uint8_t *packet, double now, int command, double deadline) {
+static int send_packet(sc_link *l, const uint8_t *packet, double now, int command, double deadline) {
     if (send(l->fd, packet, (size_t)l->cfg.layout.cmd_size, MSG_DONTWAIT) < 0) {
         l->st.send_errors++; /* refused, no route, no buffer: the state's age will tell */
-        return;
+        return 0;
     }
     int64_t k = l->st.sent % SC_PERIOD_LOG;
     l->sent_times[k] = now;
@@ -430,31 +432,45 @@ static void send_packet(sc_link *l, const uint8_t *packet, double now, int comma
     } else {
         l->st.sent_damping++;
     }
+    return 1;
 }
 
-/* One sender tick: drain and validate, check the timeouts, send the fresh command or damping. */
-static void tick_link(sc_link *l, double deadline) {
+/* Drain and validate, then latch on age: what every link gets before anything is sent. */
+static void check_link(sc_link *l) {
     poll_link(l);
-    double now = now_s();
-    check_age(l, now);
-    int command = !l->st.latched && l->has_cmd && l->st.has_state && now - l->cmd_at <= l->cfg.command_timeout;
-    if (command && l->encoded_serial != l->serial) {
+    check_age(l, now_s());
+}
+
+/* The controller's command may go out: the sender runs, the link is not latched, there is a
+ * state, and the command is fresh. Encodes it if it is new. */
+static int command_ready(sc_link *l, double now) {
+    int ready = l->g->running && !l->st.latched && !l->st.closed && l->has_cmd && l->st.has_state &&
+                now - l->cmd_at <= l->cfg.command_timeout;
+    if (ready && l->encoded_serial != l->serial) {
         sc_encode_command(&l->cfg.layout, l->damping, l->tau, NULL, l->command);
         l->encoded_serial = l->serial;
     }
-    if (!(command && l->sent_since_tick)) /* else this period's command went out at its write */
-        send_packet(l, command ? l->command : l->damping, now, command, deadline);
+    return ready;
+}
+
+/* A grid point's packet: the fresh command, unless it went out at its write since the last grid
+ * point; damping when there is none. */
+static void send_link(sc_link *l, double deadline) {
+    double now = now_s();
+    int command = command_ready(l, now);
+    if (!(command && l->sent_since_tick)) send_packet(l, command ? l->command : l->damping, now, command, deadline);
     l->sent_since_tick = 0;
     __atomic_store_n(&l->st.ticks, l->st.ticks + 1, __ATOMIC_RELEASE); /* sc_link_step may spin on it */
 }
 
 static void *run(void *arg) {
     sc_group *g = arg;
-    if (g->want_realtime) {
-        struct sched_param param = {.sched_priority = SC_REALTIME_PRIORITY};
-        g->realtime = pthread_setschedparam(pthread_self(), SCHED_FIFO, &param) == 0;
-    }
+    struct sched_param param = {.sched_priority = SC_REALTIME_PRIORITY};
+    int realtime = g->want_realtime && pthread_setschedparam(pthread_self(), SCHED_FIFO, &param) == 0;
     pthread_mutex_lock(&g->mu);
+    g->realtime = realtime;
+    g->started = 1;
+    pthread_cond_broadcast(&g->ticked); /* sc_group_start waits for this */
     double start = now_s();
     int64_t k = 0;
     for (int i = 0; i < g->n; ++i) g->links[i]->st.grid_start = start - g->links[i]->cfg.t0;
@@ -471,8 +487,11 @@ static void *run(void *arg) {
         while (clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &ts, NULL) == EINTR) {}
         pthread_mutex_lock(&g->mu);
         if (g->stop) break;
+        /* every link is checked before any is sent to: a latch on one reaches all in this tick */
         for (int i = 0; i < g->n; ++i)
-            if (!g->links[i]->st.closed) tick_link(g->links[i], deadline);
+            if (!g->links[i]->st.closed) check_link(g->links[i]);
+        for (int i = 0; i < g->n; ++i)
+            if (!g->links[i]->st.closed) send_link(g->links[i], deadline);
         pthread_cond_broadcast(&g->ticked);
     }
     for (int i = 0; i < g->n; ++i) /* the last packet of every open link: damping */
@@ -508,9 +527,12 @@ sc_group *sc_group_new(double dt, double min_spacing, int32_t realtime, int32_t 
 /* 0 or an errno. */
 int32_t sc_group_start(sc_group *g) {
     pthread_mutex_lock(&g->mu);
-    g->running = 1;
+    __atomic_store_n(&g->running, 1, __ATOMIC_RELEASE);
     int err = pthread_create(&g->thread, NULL, run, g);
-    if (err) g->running = 0;
+    if (err)
+        __atomic_store_n(&g->running, 0, __ATOMIC_RELEASE);
+    else
+        while (!g->started) pthread_cond_wait(&g->ticked, &g->mu); /* its priority is known from here */
     pthread_mutex_unlock(&g->mu);
     return err;
 }
@@ -538,7 +560,12 @@ void sc_group_free(sc_group *g) {
     free(g);
 }
 
-int32_t sc_group_realtime(sc_group *g) { return g->realtime; }
+int32_t sc_group_realtime(sc_group *g) {
+    pthread_mutex_lock(&g->mu);
+    int32_t realtime = g->realtime;
+    pthread_mutex_unlock(&g->mu);
+    return realtime;
+}
 
 /* The index of the first link to latch since the start or the last reset, or -1. */
 int32_t sc_group_first(sc_group *g) {
@@ -642,7 +669,7 @@ sc_link *sc_link_new(sc_group *g, int32_t fd, const sc_config *cfg, const uint8_
 /* The newest fresh state and its age [s]; 1 if there is none yet. Drains the socket first. */
 int32_t sc_link_read(sc_link *l, sc_state *out, double *age) {
     pthread_mutex_lock(&l->g->mu);
-    if (!l->st.closed) poll_link(l);
+    poll_link(l);
     int32_t none = !l->st.has_state;
     *out = l->last;
     *age = now_s() - l->fresh_at_abs;
@@ -650,36 +677,42 @@ int32_t sc_link_read(sc_link *l, sc_state *out, double *age) {
     return none;
 }
 
-/* Store a checked, clamped command (model order, [N m]), sent from the next tick while fresh.
- * 1: ignored, the link is latched. */
+/* Store a command (model order, [N m]), clamped to the joints' limits, and send it at once if
+ * it may go out (`command_ready`: after draining and checking the state's age, as a tick does);
+ * else the grid sends damping. 0: stored; 1: ignored, the link is latched (or closed);
+ * 2: refused, a value is not finite (nothing stored). */
 int32_t sc_link_write(sc_link *l, const double *tau) {
+    for (int j = 0; j < SC_JOINTS; ++j)
+        if (!isfinite(tau[j])) return 2;
     pthread_mutex_lock(&l->g->mu);
-    int32_t ignored = l->st.latched;
+    int32_t ignored = l->st.latched || l->st.closed;
     if (ignored) {
         l->st.ignored_writes++;
     } else {
         double now = now_s();
-        memcpy(l->tau, tau, sizeof l->tau);
+        for (int j = 0; j < SC_JOINTS; ++j) {
+            double limit = l->cfg.torque_limit[j];
+            l->tau[j] = tau[j] < -limit ? -limit : (tau[j] > limit ? limit : tau[j]);
+        }
         l->serial++;
         l->has_cmd = 1;
         l->cmd_at = now;
         l->st.last_write_at = now - l->cfg.t0;
-        if (l->st.has_state && !l->st.closed) { /* out at once: a state's command waits for no grid point */
-            sc_encode_command(&l->cfg.layout, l->damping, l->tau, NULL, l->command);
-            l->encoded_serial = l->serial;
-            send_packet(l, l->command, now, 1, now);
-            l->sent_since_tick = 1;
-        }
+        check_link(l);
+        now = now_s();
+        if (command_ready(l, now) && send_packet(l, l->command, now, 1, now))
+            l->sent_since_tick = 1; /* a state's command waits for no grid point */
     }
     l->ticks_at_write = l->st.ticks; /* an ignored write paces step() as well: one tick per iteration */
     pthread_mutex_unlock(&l->g->mu);
     return ignored;
 }
 
-/* Wait until the command written since the last step is on the wire. 0: done; 1: the link is
- * closed; 2: the sender has stopped or not ticked within `timeout` [s]. `spin`: busy-wait (the
- * mutex released) instead of sleeping on the condition: a thread that sleeps lets its CPU halt,
- * and on a virtual machine the next tick's work then runs on cold caches, measured 4-5x slower. */
+/* Wait for the sender's next grid point after the last write (the loop's pace: one iteration per
+ * period). 0: done; 1: the link is closed; 2: the sender has stopped or not ticked within
+ * `timeout` [s]. `spin`: busy-wait (the mutex released) instead of sleeping on the condition: a
+ * thread that sleeps lets its CPU halt, and on a virtual machine the next tick's work then runs
+ * on cold caches, measured 4-5x slower. */
 int32_t sc_link_step(sc_link *l, double timeout, int32_t spin) {
     sc_group *g = l->g;
     pthread_mutex_lock(&g->mu);

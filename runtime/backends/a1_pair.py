@@ -246,7 +246,7 @@ class A1PairBackend(Backend):
                 raise CommandError(f"torques[{k}] (robot {k + 1}) {problem} (nothing sent to any robot)")
             checked.append(values)
         for robot, tau in zip(self.robots, checked):
-            robot.write_checked(tau)
+            robot._write(tau)
 
     def step(self) -> None:
         """Return once every robot's sender has put this step's command on the wire."""

@@ -17,21 +17,28 @@ In Python the same thread cost the controller: it held the GIL ≈ 100 µs a rob
 millisecond and the pair's controller ran 2–3× slower beside it. The thread wakes on an
 absolute grid (dt = 1 ms, CLOCK_MONOTONIC = `time.perf_counter`), so the period does not drift
 with the work done; a tick that ran late goes out late, once, and grid points less than dt/4
-after it are skipped (`missed_ticks`): never a burst. Each tick it drains and validates every
-state that arrived, checks the timeouts, and sends one LowCmd:
+after it are skipped (`missed_ticks`): never a burst. Each grid point it drains and validates
+every state that arrived on every robot, checks the timeouts (a latch on one robot of a pair
+reaches the others before anything is sent), then sends each robot one LowCmd unless the
+controller's command already went out since the last grid point:
   - the controller's latest command while it is fresh (written ≤ `command_timeout` = 5 ms ago);
   - otherwise damping: τ = 0, Kp = 0, Kd = `damping_kd` = 3 N·m·s/rad towards q̇ = 0. So damping
     goes out before the first valid state, whenever the controller has stopped or raised (the
     thread does not depend on it), after `reset_safety()` until the controller writes again,
     always while latched, and as the last packet at `close()`.
-`step()` does not sleep: it returns as soon as the sender has put the command written since the
-last `step()` on the wire (the first tick after that `write`), so read → compute → write → step
-runs phase-locked to the sender's grid. It busy-waits (`spin`, the default) without the GIL:
-a thread that sleeps lets its CPU halt, and on a virtual machine the next tick's work then
-runs on cold caches, measured 4–5× slower (a 1.4 µs C read took 8 µs). A loop iteration that
-spans more than one tick is counted in `overruns` (the previous command, while fresh, went out
-meanwhile). The sender asks for SCHED_FIFO (`realtime=True`; needs CAP_SYS_NICE, else it runs
-as it is: `self.realtime` says which).
+`write()` sends its command at once, by the same rule (after draining and checking the state's
+age; never while latched, before a state, or once the sender stopped): a state's command waits
+for no grid point. Held for the next grid point, the delay from a state to its command was
+1–3 ms, and the pair, whose whole-body control tolerates 2 ms but not 3, stamped through the
+twin until a calf hit its stop; sent at once it walks (README). The packets then follow the
+controller's pace, not the grid's.
+`step()` does not sleep: it returns at the sender's next grid point after the last `write`, so
+read → compute → write → step runs phase-locked to the grid. It busy-waits (`spin`, the
+default) without the GIL: a thread that sleeps lets its CPU halt, and on a virtual machine the
+next tick's work then runs on cold caches, measured 4–5× slower (a 1.4 µs C read took 8 µs). A
+loop iteration that spans more than one grid point is counted in `overruns`. The sender asks for
+SCHED_FIFO (`realtime=True`; needs CAP_SYS_NICE, else it runs as it is: `self.realtime` says
+which).
 
 State validation, every packet in arrival order. "Fresh" = valid, tick advanced, received
 ≤ `timeout` = 15 ms ago; `state_age_s` (and `A1Measurement.age_s`) is the time since the newest
@@ -64,8 +71,10 @@ fresh state arrived.
     no fresh state for `timeout` = 15 ms (silence, bad packets, a frozen tick; from the start
       too)                     latch
 15 ms, plus the 1 ms check period and scheduling, keeps the latch within `LATCH_BOUND` = 20 ms of
-the fault's onset (the newest fresh state). A packet that fails validation never reaches the
-controller: `read()` returns the newest valid state.
+the fault's onset (the newest fresh state). A packet with a wrong length, CRC or level, a
+non-finite value or a tick that does not advance never reaches the controller: `read()` returns
+the newest one that passed those checks. A state past a limit (a joint, power, the E-stop) is a
+true measurement: it is kept as the newest, and latches.
 
 Latch: damping only until `reset_safety()`, which succeeds only on a fresh, valid, in-limit state
 that arrived after the latch (else a one-line LinkError), and never re-sends an earlier command:
@@ -80,7 +89,8 @@ means the controller is broken. Nothing is stored, so the previous command goes 
 is 5 ms old, then damping. Finite torques beyond ±33.5 N·m (the A1 URDF's effort limit, `models/robots/a1.toml`) are
 clamped, not refused: a controller saturating at the edge of its envelope is normal, the motor
 saturates there anyway, and refusing would drop to damping just when the robot carries the most
-load. Everything sent is encoded by `LowCmdCodec.encode_clamped`, so nothing non-finite or
+load. The C link checks and clamps again where it encodes (`sc_link_write`, int16 fields
+clamped before conversion, as `LowCmdCodec.encode_clamped` does), so nothing non-finite or
 wrapped can reach the wire.
 
 What cannot be checked here: no A1 is attached to this machine, so the wire format is checked
@@ -89,6 +99,7 @@ against the SDK's recorded packets and the link against `MockA1` (a loopback pee
 
 from __future__ import annotations
 
+import atexit
 import ctypes
 import errno
 import functools
@@ -143,7 +154,6 @@ COMMAND_TIMEOUT = 0.005  # [s] a command older than this is replaced by damping
 POWER_BUDGET = 1000.0  # [W] Σ|τ_est·q̇|
 POWER_WINDOW = 0.010  # [s] over budget on every packet for this long → latch
 MIN_SPACING = 0.25  # [periods] the least time between two packets: a later grid point is skipped
-REALTIME_PRIORITY = 10  # SCHED_FIFO priority of the sender thread, when allowed
 STEP_TIMEOUT = 0.1  # [s] step() gives up when the sender has not ticked for this long
 _PERIOD_LOG = 16384  # send times kept for `period_stats` (16 s at 1 kHz)
 
@@ -309,20 +319,6 @@ def pack_low_state(state: LowState) -> bytes:
     return StatePacker().pack(state)
 
 
-def _non_finite(s: LowState) -> str | None:
-    """The first non-finite measured value, named, or None."""
-    if np.isfinite(np.concatenate((s.q, s.dq, s.quaternion_wxyz, s.gyroscope, s.accelerometer))).all():
-        return None
-    for name, values, labels in (("q", s.q, JOINT_NAMES), ("dq", s.dq, JOINT_NAMES),
-                                 ("quaternion", s.quaternion_wxyz, "wxyz"), ("gyroscope", s.gyroscope, "xyz"),
-                                 ("accelerometer", s.accelerometer, "xyz")):
-        bad = ~np.isfinite(values)
-        if bad.any():
-            i = int(np.argmax(bad))
-            return f"{name}[{labels[i]}] = {values[i]}"
-    return None
-
-
 def _open_socket(local_host: str, local_port: int, robot: tuple[str, int]) -> socket.socket:
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
@@ -364,7 +360,7 @@ class _Config(ctypes.Structure):
                 ("power_window", ctypes.c_double), ("joint_lower", ctypes.c_double * 12),
                 ("joint_upper", ctypes.c_double * 12), ("range_lower", ctypes.c_double * 12),
                 ("range_upper", ctypes.c_double * 12), ("velocity_limit", ctypes.c_double),
-                ("estop_mask", ctypes.c_int32),
+                ("torque_limit", ctypes.c_double * 12), ("estop_mask", ctypes.c_int32),
                 ("number", ctypes.c_int32), ("robot", ctypes.c_char * 64), ("joint_names", (ctypes.c_char * 16) * 12)]
 
 
@@ -429,10 +425,6 @@ def link_library() -> ctypes.CDLL:
     return lib
 
 
-def _bytes_pointer(buffer):
-    return ctypes.cast(buffer, ctypes.POINTER(ctypes.c_uint8))
-
-
 def _low_state_of(state: _State) -> LowState:
     v = np.array(state.values)
     return LowState(v[0:4], v[4:7], v[7:10], v[10:22], v[22:34], v[34:46], v[46:50], int(state.tick),
@@ -466,25 +458,36 @@ class Sender:
     more links (module doc, "Sender"). A link makes its own unless given one; `A1PairBackend`
     gives its robots one with `shared_latch`, so a latch on any robot latches every robot in the
     same tick. Add every link, then `start()`; `stop()` ends the grid and sends each open link's
-    damping last. The C group lives as long as this object (links keep a reference)."""
+    damping last. The C group lives as long as this object (links keep a reference to it; it
+    keeps none to them)."""
 
     def __init__(self, dt: float, realtime: bool = True, shared_latch: bool = False):
-        self.dt, self.links, self._lib = dt, [], link_library()
-        self._group = self._lib.sc_group_new(dt, MIN_SPACING, int(realtime), int(shared_latch))
-        if not self._group:
+        self.dt, self._lib, self.n_links = dt, link_library(), 0
+        group = self._lib.sc_group_new(dt, MIN_SPACING, int(realtime), int(shared_latch))
+        if not group:
             raise MemoryError("the A1 link's sender group could not be allocated")
-        self._free = weakref.finalize(self, self._lib.sc_group_free, self._group)
+        self._group = group
+        # at exit, stop (damping goes out last) but never free: threads may still call in
+        stop_at_exit = functools.partial(self._lib.sc_group_stop, group)
+        atexit.register(stop_at_exit)
+
+        def release(lib=self._lib):
+            atexit.unregister(stop_at_exit)
+            lib.sc_group_free(group)
+
+        self._free = weakref.finalize(self, release)
+        self._free.atexit = False
         self.started = False
 
-    def add(self, link: "A1UdpBackend", config: _Config, fd: int, damping: bytes) -> int:
-        """Register a link before `start()`; returns its C handle."""
+    def add(self, config: _Config, fd: int, damping: bytes) -> int:
+        """Register a link before `start()`; returns its C handle (its index is `n_links` before)."""
         if self.started:
             raise RuntimeError("add every link before the sender starts")
         packet = (ctypes.c_uint8 * len(damping)).from_buffer_copy(damping)
         handle = self._lib.sc_link_new(self._group, fd, ctypes.byref(config), packet)
         if not handle:
             raise LinkError("the A1 link could not be set up (at most 8 robots per sender, little-endian host)")
-        self.links.append(link)
+        self.n_links += 1
         return handle
 
     def start(self) -> None:
@@ -502,7 +505,7 @@ class Sender:
         return bool(self._lib.sc_group_realtime(self._group))
 
     def first_latched(self) -> int | None:
-        """The index (0-based, in `links`) of the first link to latch since the start or the last
+        """The index (0-based, in the order added) of the first link to latch since the start or the last
         reset, or None."""
         first = self._lib.sc_group_first(self._group)
         return None if first < 0 else first
@@ -512,7 +515,7 @@ class Sender:
         (the index of a link that refused, why) with nothing changed."""
         message = ctypes.create_string_buffer(512)
         refused = self._lib.sc_group_reset(self._group, message, len(message))
-        return (None, "") if refused == 0 else (refused - 1, message.value.decode())
+        return (None, "") if refused == 0 else (refused - 1, message.value.decode(errors="replace"))
 
     def hold(self, seconds: float) -> None:
         """Stall the sender for `seconds` (tests: what a preemption does)."""
@@ -566,13 +569,14 @@ class A1UdpBackend(Backend):
                          number=number, robot=f"{self.robot[0]}:{self.robot[1]}".encode()[:63])
         config.joint_lower[:], config.joint_upper[:] = JOINT_LOWER - joint_margin, JOINT_UPPER + joint_margin
         config.range_lower[:], config.range_upper[:] = JOINT_LOWER, JOINT_UPPER
+        config.torque_limit[:] = A1_TORQUE_LIMITS
         for j, name in enumerate(JOINT_NAMES):
             config.joint_names[j].value = name.encode()
         config.estop_mask = button_mask(estop_buttons)
         self._own_sender = sender is None
         self._sender = sender or Sender(dt, realtime)
         try:
-            self._link = self._sender.add(self, config, self.sock.fileno(), damping)
+            self._link = self._sender.add(config, self.sock.fileno(), damping)
         except BaseException:
             self.sock.close()
             raise
@@ -580,7 +584,11 @@ class A1UdpBackend(Backend):
         self._log = (np.empty(_PERIOD_LOG), np.empty(_PERIOD_LOG))
         self._closed = False
         if self._own_sender:
-            self._sender.start()
+            try:
+                self._sender.start()
+            except BaseException:
+                self.sock.close()
+                raise
 
     @property
     def realtime(self) -> bool:
@@ -611,12 +619,13 @@ class A1UdpBackend(Backend):
     @property
     def latch_reason(self) -> str | None:
         status = self._status()
-        return status.reason.decode() if status.latched else None
+        return status.reason.decode(errors="replace") if status.latched else None
 
     def latch(self, reason: str, fault_at: float | None = None) -> None:
         """Latch from outside (a controller's fault): damping from the next tick, and on every
         robot of a shared sender. `fault_at`: the fault's onset, perf_counter [s] (default now)."""
-        self._lib.sc_link_latch(self._link, reason.encode()[:300], math.nan if fault_at is None else fault_at)
+        text = reason.encode()[:300].decode(errors="ignore").encode()  # ≤ 300 bytes, whole characters
+        self._lib.sc_link_latch(self._link, text, math.nan if fault_at is None else fault_at)
 
     @property
     def safety(self) -> dict:
@@ -625,7 +634,7 @@ class A1UdpBackend(Backend):
         s = self._status()
         if not s.latched:
             return {"latched": False, "reason": None, "fault_at": None, "latched_at": None, "latched_after_ms": None}
-        return {"latched": True, "reason": s.reason.decode(), "fault_at": s.fault_at, "latched_at": s.latched_at,
+        return {"latched": True, "reason": s.reason.decode(errors="replace"), "fault_at": s.fault_at, "latched_at": s.latched_at,
                 "latched_after_ms": (s.latched_at - s.fault_at) * 1e3}
 
     # -- Backend ---------------------------------------------------------------------------------
@@ -652,7 +661,12 @@ class A1UdpBackend(Backend):
         none = self._lib.sc_link_read(self._link, ctypes.byref(self._state), ctypes.byref(self._age))
         return None if none else _low_state_of(self._state)
 
+    def _check_open(self) -> None:
+        if self._closed:
+            raise LinkError(f"the A1 link to {self.robot[0]}:{self.robot[1]} is closed")
+
     def read(self) -> list:
+        self._check_open()
         if self._lib.sc_link_read(self._link, ctypes.byref(self._state), ctypes.byref(self._age)):
             raise SafecoopError(f"no LowState received from {self.robot[0]}:{self.robot[1]} yet")
         s, age = _low_state_of(self._state), self._age.value
@@ -667,8 +681,9 @@ class A1UdpBackend(Backend):
         return [RobotState(q, v)]
 
     def write(self, torques: list[np.ndarray]) -> None:
-        """Joint torques [N m], model order, as [array of 12]: clamped to ±TORQUE_LIMIT, sent from
-        the next tick while fresh. Malformed → CommandError; ignored (counted) while latched."""
+        """Joint torques [N m], model order, as [array of 12]: clamped to ±TORQUE_LIMIT and sent at
+        once (module doc, "Sender"). Malformed → CommandError; ignored (counted) while latched;
+        LinkError once closed."""
         if isinstance(torques, np.ndarray) and torques.shape == (12,):
             raise CommandError("torques must be a list of one (12,) array (one robot): wrap the array in a list")
         try:
@@ -681,16 +696,21 @@ class A1UdpBackend(Backend):
         tau, problem = checked_torques(torques[0])
         if problem:
             raise CommandError(f"torques[0] {problem} (nothing sent)")
-        self.write_checked(tau)
+        self._write(tau)
 
-    def write_checked(self, tau: np.ndarray) -> None:
-        """`write` of torques `checked_torques` accepted (a fresh float (12,) array, clamped here)."""
-        np.clip(tau, -A1_TORQUE_LIMITS, A1_TORQUE_LIMITS, out=tau)
-        self._lib.sc_link_write(self._link, tau.ctypes.data_as(ctypes.POINTER(ctypes.c_double)))
+    def _write(self, tau: np.ndarray) -> None:
+        """`write` of torques `checked_torques` accepted: a float (12,) array. The C link refuses
+        non-finite values itself and clamps to the joints' limits (a1_link.c, sc_link_write)."""
+        self._check_open()
+        tau = np.ascontiguousarray(tau, dtype=float)
+        if tau.shape != (12,):
+            raise CommandError(f"torques must have shape (12,), got {tau.shape} (nothing sent)")
+        if self._lib.sc_link_write(self._link, tau.ctypes.data_as(ctypes.POINTER(ctypes.c_double))) == 2:
+            raise CommandError(f"torques must be 12 finite numbers, got {tau!r} (nothing sent)")
 
     def step(self) -> None:
-        """Return once the command written since the last step() is on the wire (no sleep: the
-        sender's grid is the period)."""
+        """Return at the sender's next grid point after the last write (no sleep: the sender's
+        grid is the period; the command went out at its write)."""
         result = self._lib.sc_link_step(self._link, STEP_TIMEOUT, int(self.spin))
         if result == 1:
             raise LinkError(f"the A1 link to {self.robot[0]}:{self.robot[1]} is closed")

@@ -38,7 +38,6 @@ twin time on nothing is sent). Twin time is the physics' time; `tick` runs from 
 
 from __future__ import annotations
 
-import gc
 import json
 import math
 import os
@@ -59,6 +58,7 @@ from safecoop.models.errors import InputError, SafecoopError
 from . import mujoco_scene
 from .a1_udp import ESTOP_BUTTONS, POS_STOP_F, VEL_STOP_F, CommandReader, LowState, StatePacker, button_mask
 from .a1_wire import WireError
+from ..loop import collector_paused
 from .mujoco_backend import MujocoBackend, SensorNoise
 
 PERIOD = 0.001  # [s] the twin's physics step and state rate
@@ -380,33 +380,31 @@ def serve(spec: TwinSpec, ready=None, stop=None, duration: float | None = None) 
     median, 1.6 ms p99, with 35–68 late grid points in 10 s; busy-waiting 0.31–0.40 ms, 0.8–1.4 ms."""
     twin = _Twin(spec)
     prioritized = _prioritize()
-    # no garbage collector while serving: one full pass over what the twin holds took 11.5 ms
-    # (a tick is 1 ms; the link latches after 15). The loop makes no reference cycles.
-    gc.collect()
-    gc.freeze()
-    gc.disable()
     if ready is not None:
         ready(twin.ports)
     start, k, late = time.perf_counter(), 0, 0
     work, n_work = np.zeros(60_000), 0  # each tick's duration [s], the last minute
-    try:
-        while not (stop is not None and stop.is_set()):
-            if duration is not None and twin.ticks * PERIOD >= duration:
-                break
-            k += 1
-            due = start + k * PERIOD
-            if time.perf_counter() > due + PERIOD:  # a late grid point: go on from now, never a burst
-                late += 1
-                start, k = time.perf_counter(), 0
-            while time.perf_counter() < due:
-                pass
-            began = time.perf_counter()
-            twin.tick(began)
-            work[n_work % len(work)] = time.perf_counter() - began
-            n_work += 1
-    finally:
-        twin.write_truth()
-        twin.close()
+    # no garbage collector while serving (`loop.collector_paused`): a full pass over what the twin
+    # holds took 11.5 ms, a tick is 1 ms, and the link latches after 15
+    with collector_paused():
+        try:
+            while not (stop is not None and stop.is_set()):
+                if duration is not None and twin.ticks * PERIOD >= duration:
+                    break
+                k += 1
+                due = start + k * PERIOD
+                if time.perf_counter() > due + PERIOD:  # a late grid point: go on from now, never a burst
+                    late += 1
+                    start, k = time.perf_counter(), 0
+                while time.perf_counter() < due:
+                    pass
+                began = time.perf_counter()
+                twin.tick(began)
+                work[n_work % len(work)] = time.perf_counter() - began
+                n_work += 1
+        finally:
+            twin.write_truth()
+            twin.close()
     return {"prioritized": prioritized, "steps": twin.steps, "ticks": twin.ticks, "sent": twin.sent,
             "dropped": twin.dropped, "bad_commands": twin.bad_commands, "late_restarts": late,
             "tick_ms": _spread(work[:min(n_work, len(work))] * 1e3), "fault_at": twin.fault_at,
