@@ -10,7 +10,7 @@ import pytest
 
 from safecoop.models.errors import InputError, SafecoopError
 from safecoop.runtime.backends import mujoco_scene
-from safecoop.runtime.backends.a1_udp import LATCH_BOUND, A1UdpBackend, LinkError
+from safecoop.runtime.backends.a1_udp import LATCH_BOUND, A1UdpBackend
 from safecoop.runtime.backends.mujoco_backend import standing_state
 from safecoop.runtime.backends.twin import TwinFaults, TwinProcess, TwinSpec, read_truth, wait_for_state
 
@@ -30,8 +30,6 @@ def _stand(tmp_path, ticks: int, faults=TwinFaults(), link_options=PATIENT):
         link = A1UdpBackend(robot=(spec.host, twin.ports[0]), local_port=0, **link_options)
         try:
             wait_for_state(link)
-            if link.latched and "of the start" in link.latch_reason:  # a slow start under load, not under test
-                _reset_when_fresh(link)
             for _ in range(ticks):
                 m = link.read()[0]
                 states.append(m)
@@ -41,17 +39,6 @@ def _stand(tmp_path, ticks: int, faults=TwinFaults(), link_options=PATIENT):
             link.close()
         summary = twin.close()
     return link, summary, read_truth(spec.truth_path), states
-
-
-def _reset_when_fresh(link, timeout: float = 2.0) -> None:
-    give_up = time.perf_counter() + timeout
-    while True:
-        try:
-            return link.reset_safety()
-        except LinkError:
-            if time.perf_counter() > give_up:
-                raise
-            time.sleep(0.002)
 
 
 def test_fault_specs_parse_and_bad_ones_are_one_line_errors():
@@ -285,3 +272,25 @@ def test_safecoop_twin_keeps_an_existing_truth_file(tmp_path):
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "not overwritten without --force" in r.stderr
     assert truth.read_text() == "mine\n"
+
+
+def test_a_slow_start_is_left_once_the_twin_answers():
+    """The link starts before the twin listens: no state within 15 ms of its start, so it
+    latches (only damping went out). `wait_for_state` leaves that latch, by the link's reset
+    rule, once the twin answers."""
+    from safecoop.runtime.backends.twin import free_udp_ports
+
+    port = free_udp_ports(1)[0]
+    link = A1UdpBackend(robot=("127.0.0.1", port), local_port=0, local_host="127.0.0.1")
+    try:
+        give_up = time.perf_counter() + 2.0
+        while not link.latched and time.perf_counter() < give_up:
+            time.sleep(0.001)
+        assert link.latched and "of the start" in link.latch_reason
+        spec = TwinSpec(scene=mujoco_scene.SceneSpec(bases=((0.0, 0.0, 0.27),)), states=(standing_state(),),
+                        ports=(port,))
+        with TwinProcess(spec):
+            wait_for_state(link)
+            assert not link.latched and link.resets == 1
+    finally:
+        link.close()
