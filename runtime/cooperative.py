@@ -158,55 +158,56 @@ def _run_twin(scenario, duration, gait, progress, noise, faults, pushes, open_lo
     import tempfile
 
     from .backends.a1_pair import A1PairBackend, RobotAddress
-    from .backends.twin import (TwinFaults, TwinProcess, TwinSpec, free_udp_ports, read_truth, wait_for_state,
-                                with_twin_fault)
+    from .backends.twin import (TwinFaults, TwinProcess, TwinSpec, cpus_apart, free_udp_ports, read_truth,
+                                wait_for_state, with_twin_fault)
     from .fault_policy import run_guarded, watched
 
     ests = [estimators.make("kf", None, i, rates.dt, bases[i], robots[i]) for i in range(2)]
-    planner = planner or Planner(scenario)
-    planner.plan_paths_in_background()  # real time: a path search must not stall the tick
-    stack = PairStack(planner, ests, rates, gait, open_loop=open_loop, robots=robots)
-    log = CooperativeLog(planner_stats=planner.stats, eta=planner.library.eta, estimator="kf",
-                         open_loop=open_loop, dt=rates.dt, robots=robots,
-                         fall_heights=tuple(r.fall_height for r in team), backend="twin")
-    ticks, control_us = [], []
+    with cpus_apart() as twin_cpu:  # the twin and the path worker on one CPU, the controller on the rest
+        planner = planner or Planner(scenario)
+        planner.plan_paths_in_background(twin_cpu)  # real time: a path search must not stall the tick
+        stack = PairStack(planner, ests, rates, gait, open_loop=open_loop, robots=robots)
+        log = CooperativeLog(planner_stats=planner.stats, eta=planner.library.eta, estimator="kf",
+                             open_loop=open_loop, dt=rates.dt, robots=robots,
+                             fall_heights=tuple(r.fall_height for r in team), backend="twin")
+        ticks, control_us = [], []
 
-    def sample(k, t, y):
-        ticks.append(y[0].tick)
-        return _controller_sample(stack, planner, t)
+        def sample(k, t, y):
+            ticks.append(y[0].tick)
+            return _controller_sample(stack, planner, t)
 
-    def after_tick(k):
-        control_us.append(stack.control_us)
-        return policy(k)  # latched: the links send damping whatever is written, the run ends there
+        def after_tick(k):
+            control_us.append(stack.control_us)
+            return policy(k)  # latched: the links send damping whatever is written, the run ends there
 
-    try:
-        with tempfile.TemporaryDirectory() as tmp:
-            spec = TwinSpec(scene=scene, states=tuple(standing_state(p, robot=r) for p, r in zip(starts, team)),
-                            noise=noise, faults=faults or TwinFaults(), pushes=tuple(pushes),
-                            truth_path=f"{tmp}/truth.csv")
-            recorder = Recorder(sample)
-            with TwinProcess(spec) as twin:
-                local = free_udp_ports(2)
-                link = A1PairBackend([RobotAddress(i + 1, spec.host, twin.ports[i], local[i]) for i in range(2)],
-                                     dt=rates.dt, local_host=spec.host, **link_options)
-                try:
-                    for robot in link.robots:
-                        wait_for_state(robot)
-                    wall = time.perf_counter()
-                    policy = watched(link, stack)
-                    log.controller_error = run_guarded(link, lambda: loop.run(
-                        link, stack, rates, duration, recorder, progress=progress, stop=after_tick))
-                    log.wall_s = time.perf_counter() - wall
-                finally:
-                    link.close()
-                log.link = {"period_ms": [r.period_stats() for r in link.robots],
-                            "loop_period_ms": link.robots[-1].loop_period_stats(),
-                            "overruns": max(r.overruns for r in link.robots), "latched": link.latched}
-                log.link["twin"] = twin.close()
-                log.link["safety"] = with_twin_fault(link.safety, link.t0, log.link["twin"])
-            truth = read_truth(spec.truth_path)
-    finally:
-        planner.close()  # its path worker, whatever happened
+        try:
+            with tempfile.TemporaryDirectory() as tmp:
+                states = tuple(standing_state(p, robot=r) for p, r in zip(starts, team))
+                spec = TwinSpec(scene=scene, states=states, noise=noise, faults=faults or TwinFaults(),
+                                pushes=tuple(pushes), truth_path=f"{tmp}/truth.csv", cpu=twin_cpu)
+                recorder = Recorder(sample)
+                with TwinProcess(spec) as twin:
+                    local = free_udp_ports(2)
+                    addresses = [RobotAddress(i + 1, spec.host, twin.ports[i], local[i]) for i in range(2)]
+                    link = A1PairBackend(addresses, dt=rates.dt, local_host=spec.host, **link_options)
+                    try:
+                        for robot in link.robots:
+                            wait_for_state(robot)
+                        wall = time.perf_counter()
+                        policy = watched(link, stack)
+                        log.controller_error = run_guarded(link, lambda: loop.run(
+                            link, stack, rates, duration, recorder, progress=progress, stop=after_tick))
+                        log.wall_s = time.perf_counter() - wall
+                    finally:
+                        link.close()
+                    log.link = {"period_ms": [r.period_stats() for r in link.robots],
+                                "loop_period_ms": link.robots[-1].loop_period_stats(),
+                                "overruns": max(r.overruns for r in link.robots), "latched": link.latched}
+                    log.link["twin"] = twin.close()
+                    log.link["safety"] = with_twin_fault(link.safety, link.t0, log.link["twin"])
+                truth = read_truth(spec.truth_path)
+        finally:
+            planner.close()  # its path worker, whatever happened
     log.ticks = len(control_us)
     log.control_us = np.array(control_us)
     log.columns = recorder.arrays()

@@ -39,6 +39,7 @@ its current nominal, still CBF-filtered, until the path arrives.
 from __future__ import annotations
 
 import multiprocessing
+import os
 import time
 from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass, field
@@ -136,6 +137,10 @@ def _centre_heading(phi: np.ndarray) -> tuple[np.ndarray, float]:
     return 0.5 * (phi[0:2] + phi[2:4]), float(np.arctan2(d[1], d[0]))
 
 
+def _pin(cpu: int) -> None:
+    os.sched_setaffinity(0, {cpu})
+
+
 def _timed_plan(*args) -> tuple:
     t0 = time.perf_counter()
     return rod_path.plan(*args), time.perf_counter() - t0
@@ -186,15 +191,17 @@ class Planner:
         self._workers: ProcessPoolExecutor | None = None  # plan_paths_in_background
         self._pending: Future | None = None  # a path being searched for
 
-    def plan_paths_in_background(self) -> None:
-        """Search rod paths in a worker process from now on, started here, once. It is forked
-        (nothing to import again, and a script without a `__main__` guard works), so call this
-        before the run starts other threads (link, twin reader). `close()` ends it."""
+    def plan_paths_in_background(self, cpu: int | None = None) -> None:
+        """Search rod paths in a worker process from now on, started here, once; on `cpu` if
+        given (`twin.cpus_apart`). It is forked (nothing to import again, and a script without a
+        `__main__` guard works), so call this before the run starts other threads (link, twin
+        reader). `close()` ends it."""
         if self._detector is None or self._workers is not None:
             return
         # not niced: beside a busy-waiting loop and twin, a 0.25 s search took > 36 s at nice 19
         # and 1.4 s at nice 5 (the stall went on meanwhile), 0.48 s at nice 0
-        self._workers = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("fork"))
+        self._workers = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("fork"),
+                                            initializer=None if cpu is None else _pin, initargs=(cpu,))
         self._workers.submit(int).result()  # the worker is up
 
     def close(self) -> None:

@@ -114,7 +114,8 @@ def _run_twin(command, duration, pushes, gait, settle, progress, noise, faults, 
     import tempfile
 
     from .backends.a1_udp import A1UdpBackend
-    from .backends.twin import TwinFaults, TwinProcess, TwinSpec, read_truth, wait_for_state, with_twin_fault
+    from .backends.twin import (TwinFaults, TwinProcess, TwinSpec, cpus_apart, read_truth, wait_for_state,
+                                with_twin_fault)
     from .fault_policy import run_guarded, watched
 
     est = estimators.make("kf", None, 0, rates.dt, base, "a1")
@@ -127,29 +128,30 @@ def _run_twin(command, duration, pushes, gait, settle, progress, noise, faults, 
         ticks.append(y[0].tick)
         return _controller_sample(stack, t)
 
-    with tempfile.TemporaryDirectory() as tmp:
-        truth_path = f"{tmp}/truth.csv"
-        spec = TwinSpec(scene=scene, states=(standing_state(robot=robot_models.load("a1")),), noise=noise,
-                        faults=faults or TwinFaults(), pushes=tuple(pushes), truth_path=truth_path)
-        recorder = Recorder(sample)
-        with TwinProcess(spec) as twin:
-            link = A1UdpBackend(robot=(spec.host, twin.ports[0]), local_port=0, dt=rates.dt, **link_options)
-            try:
-                wait_for_state(link)
-                wall = time.perf_counter()
-                # a latched link sends damping whatever is written: the run ends there
-                log.controller_error = run_guarded(link, lambda: loop.run(
-                    link, stack, rates, settle + duration, recorder, progress=progress, stop=watched(link, stack)))
-                log.wall_s = time.perf_counter() - wall
-            finally:
-                link.close()
-            log.link = {"period_ms": link.period_stats(), "loop_period_ms": link.loop_period_stats(),
-                        "overruns": link.overruns, "latched": link.latched,
-                        "latch_reason": link.latch_reason, "bad_crc": link.bad_crc, "bad_length": link.bad_length,
-                        "repeated_ticks": link.repeated_ticks}
-            log.link["twin"] = twin.close()
-            log.link["safety"] = with_twin_fault(link.safety, link.t0, log.link["twin"])
-        truth = read_truth(truth_path)
+    with cpus_apart() as twin_cpu:  # the twin on its own CPU, the controller on the rest
+        with tempfile.TemporaryDirectory() as tmp:
+            truth_path = f"{tmp}/truth.csv"
+            spec = TwinSpec(scene=scene, states=(standing_state(robot=robot_models.load("a1")),), noise=noise,
+                            faults=faults or TwinFaults(), pushes=tuple(pushes), truth_path=truth_path, cpu=twin_cpu)
+            recorder = Recorder(sample)
+            with TwinProcess(spec) as twin:
+                link = A1UdpBackend(robot=(spec.host, twin.ports[0]), local_port=0, dt=rates.dt, **link_options)
+                try:
+                    wait_for_state(link)
+                    wall = time.perf_counter()
+                    # a latched link sends damping whatever is written: the run ends there
+                    log.controller_error = run_guarded(link, lambda: loop.run(
+                        link, stack, rates, settle + duration, recorder, progress=progress, stop=watched(link, stack)))
+                    log.wall_s = time.perf_counter() - wall
+                finally:
+                    link.close()
+                log.link = {"period_ms": link.period_stats(), "loop_period_ms": link.loop_period_stats(),
+                            "overruns": link.overruns, "latched": link.latched,
+                            "latch_reason": link.latch_reason, "bad_crc": link.bad_crc, "bad_length": link.bad_length,
+                            "repeated_ticks": link.repeated_ticks}
+                log.link["twin"] = twin.close()
+                log.link["safety"] = with_twin_fault(link.safety, link.t0, log.link["twin"])
+            truth = read_truth(truth_path)
     log.columns = recorder.arrays()
     log.columns.update(_truth_at(truth, np.array(ticks), 1))
     log.mpc_failures = stack.mpc.failures
@@ -201,7 +203,8 @@ def summary(log: WalkLog, settle: float = 0.5) -> dict:
         "estimator": log.estimator,
         "estimator_error": estimator_errors(a["base"], a["est_base"], a["v_world"], a["est_v_world"]),
         "backend": log.backend,
-        **({"deadlines": deadlines(log.link["loop_period_ms"], [log.link["period_ms"]], log.link["overruns"], a["wbc_us"]),
+        **({"deadlines": deadlines(log.link["loop_period_ms"], [log.link["period_ms"]], log.link["overruns"],
+                                   a["wbc_us"]),
             "safety": log.link["safety"], "link": log.link} if log.link else {}),
     }
 

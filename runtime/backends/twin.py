@@ -38,6 +38,7 @@ twin time on nothing is sent). Twin time is the physics' time; `tick` runs from 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -168,6 +169,7 @@ class TwinSpec:
     faults: TwinFaults = field(default_factory=TwinFaults)
     pushes: tuple = ()  # loop.Push, at twin time
     truth_path: str | None = None  # CSV written when the twin stops
+    cpu: int | None = None  # the CPU the twin runs on (`cpus_apart`); None: wherever the kernel puts it
 
 
 def truth_header(n_robots: int, rod: bool) -> list[str]:
@@ -359,6 +361,26 @@ def _spread(x: np.ndarray) -> dict:
 TWIN_NICE = -10  # the twin's CFS niceness, where allowed: it is the robot, the rest of the machine waits
 
 
+@contextlib.contextmanager
+def cpus_apart():
+    """The twin is the robot's own computer: give it a CPU of its own. Yields that CPU (the last
+    this thread may use) and, meanwhile, keeps the calling thread (and the threads it starts:
+    the link's sender) on the others; restores the caller's CPUs after. With one CPU it yields
+    None and changes nothing. Measured on this 2-core VM, the pair through the twin with the
+    stall's path search (its worker on the twin's CPU too): 3 runs of 3 reached the goal, against
+    5 of 7 unpinned, where the two failures came as the search competed with the controller."""
+    mine = os.sched_getaffinity(0)
+    if len(mine) < 2:
+        yield None
+        return
+    twin = max(mine)
+    os.sched_setaffinity(0, mine - {twin})
+    try:
+        yield twin
+    finally:
+        os.sched_setaffinity(0, mine)
+
+
 def _prioritize() -> bool:
     """Raise the twin's CPU share where allowed; True if it was. Not SCHED_FIFO: a FIFO thread
     that busy-waits is throttled by the kernel for 50 ms of every second (sched_rt_runtime_us),
@@ -381,6 +403,8 @@ def serve(spec: TwinSpec, ready=None, stop=None, duration: float | None = None) 
     median, 1.6 ms p99, with 35–68 late grid points in 10 s; busy-waiting 0.31–0.40 ms, 0.8–1.4 ms."""
     twin = _Twin(spec)
     prioritized = _prioritize()
+    if spec.cpu is not None:
+        os.sched_setaffinity(0, {spec.cpu})
     if ready is not None:
         ready(twin.ports)
     start, k, late = time.perf_counter(), 0, 0
