@@ -431,6 +431,14 @@ def _low_state_of(state: _State) -> LowState:
                     int(state.level), int(state.buttons))
 
 
+def spread(x: np.ndarray, suffix: str = "") -> dict:
+    """{median, p99, max}`suffix` of x, or {} when x is empty (timing reports)."""
+    if x.size == 0:
+        return {}
+    return {f"median{suffix}": float(np.median(x)), f"p99{suffix}": float(np.percentile(x, 99)),
+            f"max{suffix}": float(x.max())}
+
+
 def button_mask(buttons) -> int:
     """The remote's button word with `buttons` (names of REMOTE_BUTTONS) pressed; () → 0 (off)."""
     unknown = [b for b in buttons if b not in REMOTE_BUTTONS]
@@ -743,11 +751,7 @@ class A1UdpBackend(Backend):
         controller runs at; `period_stats` is the packets'."""
         times = self._log[0]
         n = self._lib.sc_link_step_log(self._link, times.ctypes.data_as(ctypes.POINTER(ctypes.c_double)), _PERIOD_LOG)
-        periods = np.diff(np.sort(times[:n])) * 1e3
-        if periods.size == 0:
-            return {"iterations": int(n)}
-        return {"iterations": int(n), "median_ms": float(np.median(periods)),
-                "p99_ms": float(np.percentile(periods, 99)), "max_ms": float(periods.max())}
+        return {"iterations": int(n), **spread(np.diff(np.sort(times[:n])) * 1e3, "_ms")}
 
     def sent_times(self) -> np.ndarray:
         """perf_counter times [s] of the last ≤ 16384 packets, in order."""
@@ -757,13 +761,10 @@ class A1UdpBackend(Backend):
         """The sender over its last ≤ 16384 packets [ms]: the period (median, p99, max), how late
         after its grid point a packet went out (median, p99), and the grid points it missed."""
         times, late = self._sent_log()
-        periods, late, missed = np.diff(times) * 1e3, late * 1e3, self.missed_ticks
-        if periods.size == 0:
-            return {"packets": int(times.size), "missed_ticks": missed}
-        return {"packets": int(times.size), "median_ms": float(np.median(periods)),
-                "p99_ms": float(np.percentile(periods, 99)), "max_ms": float(periods.max()),
-                "late_median_ms": float(np.median(late)), "late_p99_ms": float(np.percentile(late, 99)),
-                "missed_ticks": missed}
+        periods = np.diff(times) * 1e3
+        lateness = {} if periods.size == 0 else {"late_median_ms": float(np.median(late * 1e3)),
+                                                 "late_p99_ms": float(np.percentile(late * 1e3, 99))}
+        return {"packets": int(times.size), **spread(periods, "_ms"), **lateness, "missed_ticks": self.missed_ticks}
 
     def close(self) -> None:
         """Stop sending (the last packet is damping) and release the socket."""

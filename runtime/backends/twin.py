@@ -58,7 +58,7 @@ from safecoop.models.errors import InputError, SafecoopError
 
 from . import mujoco_scene
 from .a1_udp import (ESTOP_BUTTONS, POS_STOP_F, VEL_STOP_F, CommandReader, LinkError, LowState, StatePacker,
-                     button_mask)
+                     button_mask, spread)
 from .a1_wire import WireError
 from ..loop import collector_paused
 from .mujoco_backend import MujocoBackend, SensorNoise
@@ -98,9 +98,7 @@ def deadlines(loop_period: dict, packet_periods: list[dict], overruns: int, cont
     return {"control_period_ms": {k: loop_period.get(k) for k in spread},
             "packet_interval_ms": {k: max((p[k] for p in packet_periods if k in p), default=None) for k in spread},
             "missed_deadlines": int(max(p.get("missed_ticks", 0) for p in packet_periods) + overruns),
-            "controller_latency_us": {"median": float(np.median(control_us)),
-                                      "p99": float(np.percentile(control_us, 99)),
-                                      "max": float(np.max(control_us))}}
+            "controller_latency_us": spread(control_us)}
 
 
 def with_twin_fault(safety: dict, link_t0: float, twin_summary: dict) -> dict:
@@ -352,12 +350,6 @@ class _Twin:
             s.close()
 
 
-def _spread(x: np.ndarray) -> dict:
-    if x.size == 0:
-        return {}
-    return {"median": float(np.median(x)), "p99": float(np.percentile(x, 99)), "max": float(x.max())}
-
-
 TWIN_NICE = -10  # the twin's CFS niceness, where allowed: it is the robot, the rest of the machine waits
 
 
@@ -432,7 +424,7 @@ def serve(spec: TwinSpec, ready=None, stop=None, duration: float | None = None) 
             twin.close()
     return {"prioritized": prioritized, "steps": twin.steps, "ticks": twin.ticks, "sent": twin.sent,
             "dropped": twin.dropped, "bad_commands": twin.bad_commands, "late_restarts": late,
-            "tick_ms": _spread(work[:min(n_work, len(work))] * 1e3), "fault_at": twin.fault_at,
+            "tick_ms": spread(work[:min(n_work, len(work))] * 1e3), "fault_at": twin.fault_at,
             "fault_tick": twin.fault_tick}
 
 
