@@ -94,9 +94,9 @@ def deadlines(loop_period: dict, packet_periods: list[dict], overruns: int, cont
     points missed plus the loop iterations that spanned more than one tick, and the
     controller's latency [µs] per iteration."""
     control_us = np.asarray(control_us, dtype=float)
-    spread = ("median_ms", "p99_ms", "max_ms")
-    return {"control_period_ms": {k: loop_period.get(k) for k in spread},
-            "packet_interval_ms": {k: max((p[k] for p in packet_periods if k in p), default=None) for k in spread},
+    keys = ("median_ms", "p99_ms", "max_ms")
+    return {"control_period_ms": {k: loop_period.get(k) for k in keys},
+            "packet_interval_ms": {k: max((p[k] for p in packet_periods if k in p), default=None) for k in keys},
             "missed_deadlines": int(max(p.get("missed_ticks", 0) for p in packet_periods) + overruns),
             "controller_latency_us": spread(control_us)}
 
