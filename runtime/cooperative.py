@@ -22,7 +22,7 @@ from safecoop.models import robot as robot_models
 from safecoop.models.scenario import Scenario
 from safecoop.models.world import ROBOT_GOAL_TOLERANCE
 
-from . import clearance, loop
+from . import clearance, loop, realtime
 from .backends import mujoco_scene
 from .backends.mujoco_backend import MujocoBackend, SensorNoise, standing_state
 from .backends.twin import check_backend, deadlines
@@ -63,12 +63,13 @@ def run(scenario: Scenario, duration: float = 60.0, gait: Gait = Gait(), progres
         estimator: str = "kf", pushes: tuple = (), open_loop: bool = False,
         noise: SensorNoise = SensorNoise(), record_every: int = 0,
         planner: Planner | None = None, on_tick=None, robots: tuple | None = None,
-        backend: str = "mujoco", faults=None, link_options=None) -> CooperativeLog:
+        backend: str = "mujoco", faults=None, link_options=None, addresses=None) -> CooperativeLog:
     """`robots` (names of `models/robots/`, default the scenario's agents' `robot`) say who
     carries the rod. `on_tick(backend, stack)`, if given, is called before the first tick and
-    after every tick (benchmarks time the loop with it). `backend`: "mujoco" or "twin"
+    after every tick (benchmarks time the loop with it). `backend`: "mujoco", "twin"
     (`faults`: the twin's `TwinFaults`, `link_options` each `A1UdpBackend`'s limits; A1s, the
-    Kalman filter, no video)."""
+    Kalman filter, no video) or "a1": real A1s at `addresses` (two `a1_pair.RobotAddress`es),
+    stood up first and sat down after (`realtime.drive`)."""
     rates = Rates.for_scenario(scenario)
     robots = tuple(robots or scenario.robots)
     for name in robots:
@@ -82,11 +83,14 @@ def run(scenario: Scenario, duration: float = 60.0, gait: Gait = Gait(), progres
         bases=tuple(bases), rod_length=scenario.rod_length,
         obstacles=tuple((*o.center, o.radius) for o in scenario.obstacles), robots=robots,
         rod_mounts=tuple(map(tuple, rod_mounts)))
+    if backend != "mujoco" and on_tick is not None:
+        raise ValueError("on_tick needs the in-process backend")
     if backend == "twin":
-        if on_tick is not None:
-            raise ValueError("on_tick needs the in-process backend")
         return _run_twin(scenario, duration, gait, progress, noise, faults, pushes, open_loop, planner, robots,
                          rates, scene, starts, bases, team, link_options or {})
+    if backend == "a1":
+        return _run_a1(scenario, duration, gait, progress, open_loop, planner, robots, rates, bases, team,
+                       addresses, link_options or {})
     backend = MujocoBackend.from_scene(scene, noise)
     backend.set_state([standing_state(p, robot=r) for p, r in zip(starts, team)])
     ests = [estimators.make(estimator, backend, i, rates.dt, bases[i], robots[i]) for i in range(2)]
@@ -158,64 +162,93 @@ def _run_twin(scenario, duration, gait, progress, noise, faults, pushes, open_lo
     import tempfile
 
     from .backends.a1_pair import A1PairBackend, RobotAddress
-    from .backends.twin import (TwinFaults, TwinProcess, TwinSpec, cpus_apart, free_udp_ports, read_truth,
-                                wait_for_state, with_twin_fault)
-    from .fault_policy import run_guarded, watched
+    from .backends.twin import TwinFaults, TwinProcess, TwinSpec, cpus_apart, free_udp_ports, read_truth, with_twin_fault
 
-    ests = [estimators.make("kf", None, i, rates.dt, bases[i], robots[i]) for i in range(2)]
     with cpus_apart() as twin_cpu:  # the twin and the path worker on one CPU, the controller on the rest
         planner = planner or Planner(scenario)
-        planner.plan_paths_in_background(twin_cpu)  # real time: a path search must not stall the tick
-        stack = PairStack(planner, ests, rates, gait, open_loop=open_loop, robots=robots)
-        log = CooperativeLog(planner_stats=planner.stats, eta=planner.library.eta, estimator="kf",
-                             open_loop=open_loop, dt=rates.dt, robots=robots,
-                             fall_heights=tuple(r.fall_height for r in team), backend="twin")
-        ticks, control_us = [], []
-
-        def sample(k, t, y):
-            ticks.append(y[0].tick)
-            return _controller_sample(stack, planner, t)
-
-        def after_tick(k):
-            control_us.append(stack.control_us)
-            return policy(k)  # latched: the links send damping whatever is written, the run ends there
-
         try:
+            planner.plan_paths_in_background(twin_cpu)  # real time: a path search must not stall the tick
+            stack, log, recorder, ticks, control_us = _realtime_parts(planner, rates, bases, gait, open_loop,
+                                                                      robots, team, "twin")
             with tempfile.TemporaryDirectory() as tmp:
                 states = tuple(standing_state(p, robot=r) for p, r in zip(starts, team))
                 spec = TwinSpec(scene=scene, states=states, noise=noise, faults=faults or TwinFaults(),
                                 pushes=tuple(pushes), truth_path=f"{tmp}/truth.csv", cpu=twin_cpu)
-                recorder = Recorder(sample)
                 with TwinProcess(spec) as twin:
                     local = free_udp_ports(2)
                     addresses = [RobotAddress(i + 1, spec.host, twin.ports[i], local[i]) for i in range(2)]
-                    link = A1PairBackend(addresses, dt=rates.dt, local_host=spec.host, **link_options)
-                    try:
-                        for robot in link.robots:
-                            wait_for_state(robot)
-                        wall = time.perf_counter()
-                        policy = watched(link, stack)
-                        log.controller_error = run_guarded(link, lambda: loop.run(
-                            link, stack, rates, duration, recorder, progress=progress, stop=after_tick))
-                        log.wall_s = time.perf_counter() - wall
-                    finally:
-                        link.close()
-                    log.link = {"period_ms": [r.period_stats() for r in link.robots],
-                                "loop_period_ms": link.robots[-1].loop_period_stats(),
-                                "overruns": max(r.overruns for r in link.robots), "latched": link.latched}
+                    with A1PairBackend(addresses, dt=rates.dt, local_host=spec.host, **link_options) as link:
+                        report = realtime.drive(link, stack, rates, duration, recorder, progress,
+                                                after_tick=lambda k: control_us.append(stack.control_us))
+                    log.link = realtime.link_log(link)
                     log.link["twin"] = twin.close()
                     log.link["safety"] = with_twin_fault(link.safety, link.t0, log.link["twin"])
                 truth = read_truth(spec.truth_path)
         finally:
             planner.close()  # its path worker, whatever happened
+    _finish(log, report, recorder, control_us, stack)
+    log.columns.update(_pair_truth_at(truth, np.array(ticks), np.array(robot_models.rod_mounts(team)),
+                                      scenario.obstacle_array(), log.eta))
+    return log
+
+
+def _run_a1(scenario, duration, gait, progress, open_loop, planner, robots, rates, bases, team, addresses,
+            link_options) -> CooperativeLog:
+    """The pair on real A1s at `addresses` (two `RobotAddress`es): stand up, plan, sit down
+    (`realtime.drive`). There is no truth: the log's true columns are the estimated mounts and
+    bases, and the summary says so (`judged_on`)."""
+    from .backends.a1_pair import A1PairBackend
+
+    planner = planner or Planner(scenario)
+    try:
+        planner.plan_paths_in_background(None)  # off the control thread; the CPU is the kernel's choice
+        stack, log, recorder, _, control_us = _realtime_parts(planner, rates, bases, gait, open_loop, robots,
+                                                              team, "a1")
+        with A1PairBackend(addresses, dt=rates.dt, **link_options) as link:
+            report = realtime.drive(link, stack, rates, duration, recorder, progress, stand=tuple(team),
+                                    after_tick=lambda k: control_us.append(stack.control_us))
+        log.link = {**realtime.link_log(link), "safety": link.safety, "posture": report.posture_dict()}
+    finally:
+        planner.close()
+    _finish(log, report, recorder, control_us, stack)
+    c = log.columns
+    if c:
+        c.update({"mounts": c["est_mounts"], "base": c["est_base"], "v_world": c["est_v_world"],
+                  "mount_velocity": c["est_v_world"], "rod_error": np.full(len(c["t"]), np.nan),
+                  **_clearances_over_time(c["est_mounts"], scenario.obstacle_array(), log.eta)})
+    return log
+
+
+def _realtime_parts(planner, rates, bases, gait, open_loop, robots, team, backend: str):
+    """The stack (Kalman filters, no plant), its log, a recorder of what the controllers knew,
+    the robots' state ticks (to join the twin's truth) and a list for every tick's controller time."""
+    ests = [estimators.make("kf", None, i, rates.dt, bases[i], robots[i]) for i in range(2)]
+    stack = PairStack(planner, ests, rates, gait, open_loop=open_loop, robots=robots)
+    log = CooperativeLog(planner_stats=planner.stats, eta=planner.library.eta, estimator="kf",
+                         open_loop=open_loop, dt=rates.dt, robots=robots,
+                         fall_heights=tuple(r.fall_height for r in team), backend=backend)
+    ticks = []
+
+    def sample(k, t, y):
+        ticks.append(y[0].tick)
+        return _controller_sample(stack, planner, t)
+
+    return stack, log, Recorder(sample), ticks, []
+
+
+def _finish(log, report, recorder, control_us, stack) -> None:
+    log.wall_s, log.controller_error = report.wall_s, report.controller_error
     log.ticks = len(control_us)
     log.control_us = np.array(control_us)
     log.columns = recorder.arrays()
-    log.columns.update(_pair_truth_at(truth, np.array(ticks), np.array(robot_models.rod_mounts(team)),
-                                      scenario.obstacle_array(), log.eta))
     log.mpc_failures = stack.mpc.failures
     log.wbc_failures = tuple(w.failures for w in stack.wbc)
-    return log
+
+
+def _clearances_over_time(mounts: np.ndarray, obstacles, eta: int) -> dict:
+    """h of the rod's points and of the whole rod at every sample of mounts (T, 2, 3)."""
+    h = [_clearances(m, obstacles, eta) for m in mounts]
+    return {"h_points": np.array([x["h_points"] for x in h]), "h_rod": np.array([x["h_rod"] for x in h])}
 
 
 def _pair_truth_at(truth: dict, ticks: np.ndarray, rod_mounts: np.ndarray, obstacles, eta: int) -> dict:
@@ -232,16 +265,22 @@ def _pair_truth_at(truth: dict, ticks: np.ndarray, rod_mounts: np.ndarray, obsta
         out["base"].append(base)
         out["v_world"].append(v_world)
     out = {k: np.stack(v, axis=1) for k, v in out.items()}
-    h = [_clearances(m, obstacles, eta) for m in out["mounts"]]
-    out["h_points"] = np.array([x["h_points"] for x in h])
-    out["h_rod"] = np.array([x["h_rod"] for x in h])
+    out.update(_clearances_over_time(out["mounts"], obstacles, eta))
     out["rod_error"] = rows["rod_residual"]
     return out
 
 
 def summary(log: CooperativeLog, scenario: Scenario) -> dict:
-    """Goal, falls, truth clearances, tracking, estimator errors and layer statistics."""
+    """Goal, falls, truth clearances, tracking, estimator errors and layer statistics. On real
+    robots (`judged_on` "estimate") the clearances are the estimate's, named so
+    (`estimated_min_…`, `clear_by_estimate`), and there is no estimator error or rod residual."""
     a = log.arrays()
+    if len(a.get("t", ())) < 2:
+        return {"layers": "planner,mpc,wbc", "robots": list(log.robots), "backend": log.backend, "ran": False,
+                "controller_error": log.controller_error, "safety": log.link.get("safety"), "link": log.link}
+    truth = log.backend != "a1"
+    judged = "truth" if truth else "estimate"
+    named = "truth" if truth else "estimated"
     mounts_xy = a["mounts"][:, :, :2]
     goal_error = float(np.linalg.norm(mounts_xy[-1] - scenario.goals.reshape(2, 2), axis=1).max())
     h = clearance.minima(mounts_xy.reshape(len(a["t"]), 4), scenario.obstacle_array(), log.eta)
@@ -259,18 +298,20 @@ def summary(log: CooperativeLog, scenario: Scenario) -> dict:
         "goal_error_m": goal_error,
         "fell": bool((a["base"][:, :, 2].min(axis=0) < np.array(log.fall_heights)).any()),
         "base_height_min_m": float(a["base"][:, :, 2].min()),
-        "truth_min_agent_h_m": h["min_agent_h"],
-        "truth_min_coordination_h_m": h["min_coordination_h"],
-        "truth_min_whole_rod_h_m": h["min_whole_rod_h"],
-        "clear_by_truth": bool(min(h.values()) > 0),
+        "ran": True,
+        "judged_on": judged,
+        f"{named}_min_agent_h_m": h["min_agent_h"],
+        f"{named}_min_coordination_h_m": h["min_coordination_h"],
+        f"{named}_min_whole_rod_h_m": h["min_whole_rod_h"],
+        f"clear_by_{judged}": bool(min(h.values()) > 0),
         "velocity_tracking_rms_m_per_s": float(np.sqrt(np.mean(velocity_error**2))),
-        "estimator_error": {
+        "estimator_error": None if not truth else {
             "position_rms_m": [float(v) for v in np.sqrt(np.mean(est_error**2, axis=(0, 1)))],
             "position_max_m": float(np.linalg.norm(est_error, axis=2).max()),
             "velocity_rms_m_per_s": [float(v) for v in
                                      np.sqrt(np.mean((a["est_v_world"] - a["v_world"]) ** 2, axis=(0, 1)))],
             "mount_error_max_m": float(np.linalg.norm(a["est_mounts"] - a["mounts"], axis=2).max())},
-        "rod_connect_error_max_m": float(a["rod_error"].max()),
+        "rod_connect_error_max_m": float(a["rod_error"].max()) if truth else None,
         "mount_distance_m": [float(distance.min()), float(distance.max())],
         "wbc_failures": [int(f) for f in log.wbc_failures],
         "wbc_success_rate": float(1 - sum(log.wbc_failures) / (2 * log.ticks)),
@@ -287,7 +328,7 @@ def summary(log: CooperativeLog, scenario: Scenario) -> dict:
         "control_tick_us": {"median": float(np.median(log.control_us)),  # every tick
                             "p99": float(np.percentile(log.control_us, 99))},
         "real_time_factor": float(a["t"][-1] + log.dt * loop.Rates.for_scenario(scenario).every("record"))
-        / log.wall_s if log.backend == "twin" else log.ticks * log.dt / log.wall_s,
+        / log.wall_s if log.backend != "mujoco" else log.ticks * log.dt / log.wall_s,
         "backend": log.backend,
         **({"deadlines": deadlines(log.link["loop_period_ms"], log.link["period_ms"], log.link["overruns"],
                                    log.control_us),

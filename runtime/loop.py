@@ -146,8 +146,9 @@ class Recorder:
 @contextlib.contextmanager
 def collector_paused(pause: bool = True):
     """No garbage collection while real robots run: one full pass stalled a process 11.5 ms (a
-    tick is 1 ms, a command goes stale after 5). The loop makes no reference cycles."""
-    if not pause:
+    tick is 1 ms, a command goes stale after 5). The loop makes no reference cycles. Nested
+    inside another pause (`realtime.drive`'s), it does nothing: no collection mid-sequence."""
+    if not pause or not gc.isenabled():
         yield
         return
     gc.collect()

@@ -4,10 +4,12 @@ The one loop (`runtime.loop`) at 1 kHz with `stacks.single.SingleRobotStack` (es
 whole-body QP; its docstring has the math) against a backend: `MujocoBackend` in this process
 (`backend="mujoco"`, the default), or the UDP twin (`backend="twin"`: MuJoCo in its own process
 behind the A1's wire protocol, `backends/twin.py`, driven through `A1UdpBackend` in real time,
-as a real A1 would be). The robot settles for `settle` s trotting in place, then follows the
+as a real A1 would be), or a real A1 (`backend="a1"`, the same link; stand-up and sit-down
+around the walk, `runtime/realtime.py`). The robot settles for `settle` s trotting in place, then follows the
 command; pushes are world-frame forces on the trunk at simulation times. The log holds the
 simulator's truth beside the estimate; with the twin the truth comes from its log, joined
-through the tick of the state each control tick used.
+through the tick of the state each control tick used; a real robot has none, and its summary
+is judged on the estimate (`judged_on`).
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ import numpy as np
 
 from safecoop.models import robot as robot_models
 
-from . import loop
+from . import loop, realtime
 from .backends import mujoco_scene
 from .backends.mujoco_backend import MujocoBackend, SensorNoise, standing_state
 from .backends.twin import check_backend, deadlines
@@ -41,7 +43,7 @@ class WalkLog:
     estimator: str = "kf"
     robot: str = "a1"
     backend: str = "mujoco"
-    link: dict = field(default_factory=dict)  # twin: the sender's period, the link's and twin's counters
+    link: dict = field(default_factory=dict)  # twin, a1: the sender's period, the link's (and twin's) counters
     controller_error: str | None = None  # what the controller raised in a real-time run (it latched)
 
     def arrays(self) -> dict:
@@ -51,12 +53,13 @@ class WalkLog:
 def run(command: Command = Command(), duration: float = 10.0, pushes: tuple = (),
         gait: Gait = Gait(), settle: float = 0.5, progress=None, record_every: int = 0,
         open_viewer=None, estimator: str = "kf", noise: SensorNoise = SensorNoise(),
-        robot: str = "a1", backend: str = "mujoco", faults=None, link_options=None) -> WalkLog:
+        robot: str = "a1", backend: str = "mujoco", faults=None, link_options=None, addresses=None) -> WalkLog:
     """Settle for `settle` s trotting in place, then follow `command` for `duration` s.
     `record_every` > 0 stores MuJoCo's qpos every that many ticks; `open_viewer(model, data)`,
     if given, returns a passive MuJoCo viewer that is synced every 20 ms. `backend`: "mujoco"
     or "twin" (`faults`: the twin's `TwinFaults`; `link_options`: `A1UdpBackend`'s limits,
-    e.g. {"timeout": 0.05})."""
+    e.g. {"timeout": 0.05}), or "a1": a real A1 at `addresses` (one `a1_pair.RobotAddress`),
+    stood up first and sat down after (`realtime.drive`)."""
     check_backend(backend, robot, estimator, video=bool(record_every or open_viewer))
     rates = Rates(loop.BASE_RATE_HZ, mpc_hz=loop.MPC_RATE_HZ, record_hz=loop.BASE_RATE_HZ)
     model = robot_models.load(robot)
@@ -65,6 +68,8 @@ def run(command: Command = Command(), duration: float = 10.0, pushes: tuple = ()
     if backend == "twin":
         return _run_twin(command, duration, pushes, gait, settle, progress, noise, faults, rates, scene, base,
                          link_options or {})
+    if backend == "a1":
+        return _run_a1(command, duration, gait, settle, progress, rates, base, addresses, link_options or {})
     plant = MujocoBackend.from_scene(scene, noise)
     plant.set_state([standing_state(robot=model)])
     est = estimators.make(estimator, plant, 0, rates.dt, base, robot)
@@ -105,7 +110,7 @@ def _controller_sample(stack, t) -> dict:
     e, cmd = stack.state, stack.command(t)
     return {"t": t, "est_base": e.q[0:3].copy(), "est_velocity": e.v[0:3].copy(), "est_v_world": e.world_velocity,
             "command": (cmd.vx, cmd.vy, cmd.wz), "tau": stack.last.tau, "contact": stack.legs.contact.copy(),
-            "wbc_status": stack.last.status, "wbc_us": stack.control_us}
+            "wbc_status": stack.last.status, "wbc_us": stack.control_us, "est_yaw_rate": e.v[5]}
 
 
 def _run_twin(command, duration, pushes, gait, settle, progress, noise, faults, rates, scene, base,
@@ -114,48 +119,61 @@ def _run_twin(command, duration, pushes, gait, settle, progress, noise, faults, 
     import tempfile
 
     from .backends.a1_udp import A1UdpBackend
-    from .backends.twin import (TwinFaults, TwinProcess, TwinSpec, cpus_apart, read_truth, wait_for_state,
-                                with_twin_fault)
-    from .fault_policy import run_guarded, watched
+    from .backends.twin import TwinFaults, TwinProcess, TwinSpec, cpus_apart, read_truth, with_twin_fault
 
+    stack, log, recorder, ticks = _realtime_parts(command, gait, settle, rates, base, "twin")
+    with cpus_apart() as twin_cpu:  # the twin on its own CPU, the controller on the rest
+        with tempfile.TemporaryDirectory() as tmp:
+            truth_path = f"{tmp}/truth.csv"
+            spec = TwinSpec(scene=scene, states=(standing_state(robot=robot_models.load("a1")),), noise=noise,
+                            faults=faults or TwinFaults(), pushes=tuple(pushes), truth_path=truth_path, cpu=twin_cpu)
+            with TwinProcess(spec) as twin:
+                with A1UdpBackend(robot=(spec.host, twin.ports[0]), local_port=0, dt=rates.dt, **link_options) as link:
+                    report = realtime.drive(link, stack, rates, settle + duration, recorder, progress)
+                log.link = realtime.link_log(link)
+                log.link["twin"] = twin.close()
+                log.link["safety"] = with_twin_fault(link.safety, link.t0, log.link["twin"])
+            truth = read_truth(truth_path)
+    log.wall_s, log.controller_error = report.wall_s, report.controller_error
+    log.columns = recorder.arrays()
+    log.columns.update(_truth_at(truth, np.array(ticks), 1))
+    log.mpc_failures = stack.mpc.failures
+    return log
+
+
+def _run_a1(command, duration, gait, settle, progress, rates, base, addresses, link_options) -> WalkLog:
+    """The walk on a real A1 (`addresses`: one `RobotAddress`): stand up, walk, sit down
+    (`realtime.drive`). There is no truth: the log's true columns are the estimate's, and the
+    summary says so (`judged_on`)."""
+    from .backends.a1_pair import A1PairBackend
+
+    stack, log, recorder, _ = _realtime_parts(command, gait, settle, rates, base, "a1")
+    with A1PairBackend(addresses, dt=rates.dt, **link_options) as link:
+        report = realtime.drive(link, stack, rates, settle + duration, recorder, progress,
+                                stand=(robot_models.load("a1"),))
+    log.link = {**realtime.link_log(link), "safety": link.safety, "posture": report.posture_dict()}
+    log.wall_s, log.controller_error = report.wall_s, report.controller_error
+    log.columns = recorder.arrays()
+    if log.columns:
+        log.columns.update({"base": log.columns["est_base"], "velocity": log.columns["est_velocity"],
+                            "yaw_rate": log.columns["est_yaw_rate"], "v_world": log.columns["est_v_world"]})
+    log.mpc_failures = stack.mpc.failures
+    return log
+
+
+def _realtime_parts(command, gait, settle, rates, base, backend: str):
+    """The stack (Kalman filter, no plant), its log and a recorder of what the controller knew,
+    with the robot's state ticks (to join the twin's truth)."""
     est = estimators.make("kf", None, 0, rates.dt, base, "a1")
     stack = SingleRobotStack(est, rates, gait, command=lambda t: command if t >= settle else Command(),
                              robot="a1")
-    log = WalkLog(estimator="kf", robot="a1", backend="twin")
     ticks = []
 
     def sample(k, t, y):
         ticks.append(y[0].tick)
         return _controller_sample(stack, t)
 
-    with cpus_apart() as twin_cpu:  # the twin on its own CPU, the controller on the rest
-        with tempfile.TemporaryDirectory() as tmp:
-            truth_path = f"{tmp}/truth.csv"
-            spec = TwinSpec(scene=scene, states=(standing_state(robot=robot_models.load("a1")),), noise=noise,
-                            faults=faults or TwinFaults(), pushes=tuple(pushes), truth_path=truth_path, cpu=twin_cpu)
-            recorder = Recorder(sample)
-            with TwinProcess(spec) as twin:
-                link = A1UdpBackend(robot=(spec.host, twin.ports[0]), local_port=0, dt=rates.dt, **link_options)
-                try:
-                    wait_for_state(link)
-                    wall = time.perf_counter()
-                    # a latched link sends damping whatever is written: the run ends there
-                    log.controller_error = run_guarded(link, lambda: loop.run(
-                        link, stack, rates, settle + duration, recorder, progress=progress, stop=watched(link, stack)))
-                    log.wall_s = time.perf_counter() - wall
-                finally:
-                    link.close()
-                log.link = {"period_ms": link.period_stats(), "loop_period_ms": link.loop_period_stats(),
-                            "overruns": link.overruns, "latched": link.latched,
-                            "latch_reason": link.latch_reason, "bad_crc": link.bad_crc, "bad_length": link.bad_length,
-                            "repeated_ticks": link.repeated_ticks}
-                log.link["twin"] = twin.close()
-                log.link["safety"] = with_twin_fault(link.safety, link.t0, log.link["twin"])
-            truth = read_truth(truth_path)
-    log.columns = recorder.arrays()
-    log.columns.update(_truth_at(truth, np.array(ticks), 1))
-    log.mpc_failures = stack.mpc.failures
-    return log
+    return stack, WalkLog(estimator="kf", robot="a1", backend=backend), Recorder(sample), ticks
 
 
 def _truth_at(truth: dict, ticks: np.ndarray, robot: int) -> dict:
@@ -170,8 +188,14 @@ def _truth_at(truth: dict, ticks: np.ndarray, robot: int) -> dict:
 
 def summary(log: WalkLog, settle: float = 0.5) -> dict:
     """Velocity tracking over the commanded period, height, torques, QP statistics. A run that
-    ended (latched) before the command began is judged over what ran (`commanded` False)."""
+    ended (latched) before the command began is judged over what ran (`commanded` False); one
+    that never controlled (latched before its second tick, or while standing up) has `ran` False
+    and its `safety`. `judged_on`: "truth" (the simulator's), or "estimate" on a real robot."""
     a = log.arrays()
+    judged_on = "estimate" if log.backend == "a1" else "truth"
+    if len(a.get("t", ())) < 2:
+        return {"robot": log.robot, "backend": log.backend, "ran": False, "judged_on": judged_on,
+                "controller_error": log.controller_error, "safety": log.link.get("safety"), "link": log.link}
     k = a["t"] >= settle
     commanded = bool(k.any())
     if not commanded:
@@ -201,9 +225,12 @@ def summary(log: WalkLog, settle: float = 0.5) -> dict:
         "control_tick_us": {"median": float(np.median(a["wbc_us"])), "p99": float(np.percentile(a["wbc_us"], 99))},
         "real_time_factor": duration / log.wall_s,
         "estimator": log.estimator,
-        "estimator_error": estimator_errors(a["base"], a["est_base"], a["v_world"], a["est_v_world"]),
+        "estimator_error": None if judged_on == "estimate" else
+        estimator_errors(a["base"], a["est_base"], a["v_world"], a["est_v_world"]),
         "backend": log.backend,
-        **({"deadlines": deadlines(log.link["loop_period_ms"], [log.link["period_ms"]], log.link["overruns"],
+        "ran": True,
+        "judged_on": judged_on,
+        **({"deadlines": deadlines(log.link["loop_period_ms"], log.link["period_ms"], log.link["overruns"],
                                    a["wbc_us"]),
             "safety": log.link["safety"], "link": log.link} if log.link else {}),
     }

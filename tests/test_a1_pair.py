@@ -88,7 +88,7 @@ def test_robot_specs_parse_into_addresses_in_model_order():
     assert robots[1].remote == ("192.168.123.11", 8007)
 
 
-BAD_SPECS = [  # (--robot values, what the one-line message must say)
+BAD_SPECS = [  # (--link values, what the one-line message must say)
     (["1192.168.123.10:8007@8080"], r"'1192.168.123.10:8007@8080' is not allowed: expected N=IP:PORT@LOCALPORT"),
     (["1=192.168.123.10:8007"], r"is not allowed: expected N=IP:PORT@LOCALPORT\[%IFACE\]"),
     (["1=192.168.123.256:8007@8080"], r"IP '192.168.123.256' is not allowed: an IPv4 address"),
@@ -114,7 +114,7 @@ BAD_SPECS = [  # (--robot values, what the one-line message must say)
 def test_a_bad_robot_spec_is_a_one_line_input_error(texts, message):
     with pytest.raises(InputError, match=message) as error:
         p.parse_robot_specs(texts)
-    assert str(error.value).startswith("--robot: ") and "\n" not in str(error.value)
+    assert str(error.value).startswith("--link: ") and "\n" not in str(error.value)
     assert error.value.__cause__ is None
 
 

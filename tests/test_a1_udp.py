@@ -486,6 +486,72 @@ def test_nothing_non_finite_or_over_the_torque_limit_reaches_the_wire():
         np.testing.assert_array_equal(last[:3], [A1_TORQUE_LIMIT, -A1_TORQUE_LIMIT, A1_TORQUE_LIMIT])
 
 
+def _model_order(values: np.ndarray) -> np.ndarray:
+    return values[u.SDK_TO_MODEL.argsort()]
+
+
+def test_joint_targets_reach_the_wire_for_the_motors_pd():
+    with _link() as (robot, backend):
+        q = robot.q + 0.05
+        backend.write_joints(q, kp=60.0, kd=np.linspace(1, 3, 12), dq=0.1, tau=np.full(12, 0.5))
+        backend.step()
+        sent = [_decoded(p) for p in _received(robot, backend) if not _is_damping(p)]
+        tau, kp, kd, q_sent, dq = (_model_order(x) for x in sent[0])
+        np.testing.assert_array_equal(q_sent, q.astype(np.float32))
+        np.testing.assert_array_equal(kp, 60.0)
+        np.testing.assert_allclose(kd, np.linspace(1, 3, 12), atol=1 / 16)  # int16 ×16, truncated
+        np.testing.assert_allclose(dq, 0.1, rtol=1e-6)
+        np.testing.assert_array_equal(tau, 0.5)
+
+
+def test_joint_targets_are_clamped_so_the_motor_torque_stays_within_its_limit():
+    """A target outside the joint's range goes out at the range's edge; one far from the measured
+    angle goes out where |τ| + K_p |q − q_m| + K_d |q̇ − q̇_m| meets the torque limit."""
+    with _link() as (robot, backend):
+        q = robot.q.copy()
+        q[1], q[2], q[0] = 9.0, -9.0, 0.5  # FL thigh, calf beyond their ranges; FL hip 0.5 rad away
+        backend.write_joints(q, kp=100.0, kd=2.0, tau=5.0)
+        backend.step()
+        sent = [_decoded(p) for p in _received(robot, backend) if not _is_damping(p)]
+        tau, kp, kd, q_sent, dq = (_model_order(x) for x in sent[0])
+        motor = np.abs(tau + kp * (q_sent - robot.q) + kd * (dq - robot.dq))
+        assert (motor <= u.A1_TORQUE_LIMITS + 1e-3).all(), motor
+        assert u.JOINT_LOWER[2] <= q_sent[2] and q_sent[1] <= u.JOINT_UPPER[1]
+        bound = np.abs(tau) + kp * np.abs(q_sent - robot.q) + kd * np.abs(dq - robot.dq)  # what is clamped
+        np.testing.assert_allclose(bound[:3], u.A1_TORQUE_LIMITS[:3], rtol=1e-5)
+        np.testing.assert_array_equal(q_sent[3:], robot.q[3:].astype(np.float32))  # in range: untouched
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"kp": 200.0, "kd": 1.0}, r"kp = 200…200 is not allowed: 0 … 150 N m/rad"),
+    ({"kp": 10.0, "kd": -1.0}, r"kd = -1…-1 is not allowed"),
+    ({"kp": 10.0, "kd": 1.0, "dq": np.nan}, r"dq must be finite"),
+    ({"kp": np.ones(11), "kd": 1.0}, r"kp must be a number or 12 numbers"),
+])
+def test_joint_targets_refuse_what_they_may_not_send(kwargs, message):
+    with _link() as (robot, backend):
+        sent = backend.sent_commands
+        with pytest.raises(u.CommandError, match=message) as error:
+            backend.write_joints(robot.q, **kwargs)
+        assert "\n" not in str(error.value) and backend.sent_commands == sent
+
+
+def test_joint_targets_need_a_state_and_are_ignored_while_latched():
+    backend = u.A1UdpBackend(robot=("127.0.0.1", 9), local_port=0, local_host="127.0.0.1")
+    try:
+        with pytest.raises(u.LinkError, match="no state .* yet"):
+            backend.write_joints(np.zeros(12), kp=10.0, kd=1.0)
+    finally:
+        backend.close()
+    with _link() as (robot, backend):
+        backend.latch("test")
+        ignored = backend.ignored_writes
+        backend.write_joints(robot.q, kp=10.0, kd=1.0)
+        assert backend.ignored_writes == ignored + 1
+        backend.step()
+        assert all(_is_damping(p) for p in _received(robot, backend)[-2:])
+
+
 # --- the sender: fixed period, watchdog ----------------------------------------------------------
 
 def test_watchdog_damps_when_the_controller_stops_writing():

@@ -550,6 +550,33 @@ def test_the_compiled_link_encodes_commands_as_the_python_link():
         assert bytes(out) == reference.packet(tau, kd), k
 
 
+def test_the_compiled_link_encodes_joint_targets_as_the_codec():
+    """Joint-target commands (stand-up, sit-down): random q, dq, τ, K_p, K_d (zero gains and
+    values beyond the wire's range included) against LowCmdCodec's clamped encoder, which the
+    golden vectors check: byte for byte. A zero gain sends the SDK's stop value as its target."""
+    u, lib, layout, ctypes = _c_link()
+    rng = np.random.default_rng(8)
+    template = (ctypes.c_uint8 * w.CMD_SIZE).from_buffer_copy(u._TorqueCommand().packet(np.zeros(12), np.full(12, 3.0)))
+    out = (ctypes.c_uint8 * w.CMD_SIZE)()
+    doubles = ctypes.POINTER(ctypes.c_double)
+    for k in range(300):
+        q, dq, tau = rng.normal(0, 2, 12), rng.normal(0, 10, 12), rng.normal(0, 40 if k % 3 else 200, 12)
+        kp = np.where(rng.random(12) < 0.3, 0.0, rng.uniform(0, 100 if k % 2 else 3000, 12))
+        kd = np.where(rng.random(12) < 0.3, 0.0, rng.uniform(0, 10 if k % 2 else 5000, 12))
+        lib.sc_encode_joint_command(ctypes.byref(layout), template,
+                                    *(x.ctypes.data_as(doubles) for x in (tau, q, dq, kp, kd)), out)
+        codec = w.LowCmdCodec()
+        codec.record["levelFlag"] = u.LOWLEVEL
+        motors = codec.record["motorCmd"]
+        motors["mode"][:12] = u.MOTOR_MODE_SERVO
+        motors["q"], motors["dq"] = u.POS_STOP_F, u.VEL_STOP_F
+        slots = u.SDK_TO_MODEL
+        motors["tau"][:12], motors["Kp"][:12], motors["Kd"][:12] = tau[slots], kp[slots], kd[slots]
+        motors["q"][:12] = np.where(kp[slots] == 0, u.POS_STOP_F, q[slots])
+        motors["dq"][:12] = np.where(kd[slots] == 0, u.VEL_STOP_F, dq[slots])
+        assert bytes(out) == codec.encode_clamped().tobytes(), k
+
+
 def test_the_robot_side_packs_states_as_the_codec_encodes_them():
     """StatePacker (C) against LowStateCodec on random states, wrapping torques and foot counts
     beyond int16 included: byte for byte."""

@@ -129,12 +129,13 @@ def cmd_plan(args) -> int:
         raise InputError("--layers", None,
                          f"{args.layers!r} is not allowed: planner, planner,mpc or planner,mpc,wbc")
     for flag, given in (("--push", args.push), ("--video", args.video), ("--robots", args.robots),
-                        ("--backend", args.backend != "mujoco"), ("--faults", args.faults)):
+                        ("--backend", args.backend != "mujoco"), ("--faults", args.faults), ("--link", args.link)):
         if given and "wbc" not in layers:
             raise InputError(flag, None, "needs the robots: use --layers planner,mpc,wbc")
     pushes = _pushes(args)
     faults = _faults(args)
-    if args.video and args.backend != "twin":
+    addresses = _addresses(args, 2) if "wbc" in layers else None
+    if args.video and args.backend == "mujoco":
         from . import video
 
         video.prepare_offscreen()  # before MuJoCo is imported
@@ -161,7 +162,7 @@ def cmd_plan(args) -> int:
                    "mujoco": outputs.plan_mujoco(s, out, args.duration, progress=_progress_bar("MuJoCo pair"),
                                                  estimator=args.estimator, pushes=pushes,
                                                  open_loop=args.open_loop_planner, video=args.video,
-                                                 backend=args.backend, faults=faults)}
+                                                 backend=args.backend, faults=faults, addresses=addresses)}
         print(f"{s.name} mujoco: {outputs.one_line_mujoco(summary['mujoco'])}")
         written = ["summary.json", *summary["mujoco"]["files"]]
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -170,6 +171,22 @@ def cmd_plan(args) -> int:
 
 
 LATCHED_EXIT = 3  # a real-time run whose link latched (the robots were damped)
+
+
+def _addresses(args, n_robots: int):
+    """--link (real A1s' addresses), checked: one per robot with --backend a1, none otherwise."""
+    if args.backend != "a1":
+        if args.link:
+            raise InputError("--link", None, f"{args.link[0]!r} needs --backend a1 (real robots)")
+        return None
+    if not args.link:
+        raise InputError("--link", None, f"--backend a1 needs one --link per robot ({n_robots}), e.g. "
+                                         "--link 1=192.168.123.10:8007@8080")
+    if args.push:
+        raise InputError("--push", None, "is not allowed with --backend a1: a real robot is pushed by hand")
+    from ..backends.a1_pair import parse_robot_specs
+
+    return parse_robot_specs(args.link, n_robots)
 
 
 def _faults(args):
@@ -221,7 +238,7 @@ def cmd_walk(args) -> int:
     if args.viewer and not os.environ.get("DISPLAY"):
         raise SafecoopError("--viewer needs a display and DISPLAY is not set; "
                             "use --video for an offscreen MP4 instead")
-    if args.video and args.backend != "twin":
+    if args.video and args.backend == "mujoco":
         from . import video
 
         video.prepare_offscreen()  # before MuJoCo is imported
@@ -231,6 +248,7 @@ def cmd_walk(args) -> int:
 
     check_backend(args.backend, robot, args.estimator, video=args.video or args.viewer)
     faults = _faults(args)
+    addresses = _addresses(args, 1)
     out = _prepare_out(Path(args.out), args.force)
     open_viewer = None
     if args.viewer:
@@ -241,24 +259,28 @@ def cmd_walk(args) -> int:
     log = walk.run(walk.Command(args.vx, args.vy, args.wz), args.duration, pushes=pushes,
                    progress=_progress_bar("walk"), record_every=int(1000 / fps) if args.video else 0,
                    open_viewer=open_viewer, estimator=args.estimator, robot=robot, backend=args.backend,
-                   faults=faults)
+                   faults=faults, addresses=addresses)
     summary = walk.summary(log)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    if not summary["ran"]:
+        print(f"walk: the controller never ran; wrote {out}/summary.json")
+        return _latched_exit(summary)
     walk.write_csv(out / "walk.csv", log)
     written = ["summary.json", "walk.csv", *plots.save_walk(out, log)]
     e = summary["velocity_rms_error_m_per_s"]
     est = summary["estimator_error"]
+    estimator = ("judged on the estimate (no truth on a real robot)" if est is None else
+                 f"estimator ({summary['estimator']}): velocity RMS {max(est['velocity_rms_m_per_s']):.3f} m/s, "
+                 f"drift {est['horizontal_drift_m']:.3f} m, height max {100 * est['height_max_m']:.2f} cm")
     print(f"walk: RMS velocity error vx {e['vx']:.3f} vy {e['vy']:.3f} m/s, yaw rate "
           f"{summary['yaw_rate_rms_error_rad_per_s']:.3f} rad/s; fell={summary['fell']}; WBC "
           f"{100 * summary['wbc_success_rate']:.2f} % solved; |τ| ≤ {summary['torque_max_N_m']:.1f} N m; "
-          f"estimator ({summary['estimator']}): velocity RMS {max(est['velocity_rms_m_per_s']):.3f} m/s, "
-          f"drift {est['horizontal_drift_m']:.3f} m, height max {100 * est['height_max_m']:.2f} cm; "
-          f"real-time factor {summary['real_time_factor']:.2f}")
+          f"{estimator}; real-time factor {summary['real_time_factor']:.2f}")
     if "deadlines" in summary:
         d, link = summary["deadlines"], summary["link"]
         period = {k: "n/a" if v is None else f"{v:.3f} ms" for k, v in d["control_period_ms"].items()}
         packets = d["packet_interval_ms"]
-        print(f"twin: control period median {period['median_ms']}, p99 {period['p99_ms']}, max "
+        print(f"{args.backend}: control period median {period['median_ms']}, p99 {period['p99_ms']}, max "
               f"{period['max_ms']} (packets p99 {packets['p99_ms'] or float('nan'):.3f} ms); "
               f"{d['missed_deadlines']} missed deadlines; controller "
               f"{d['controller_latency_us']['median']:.0f} µs median; latched: "
@@ -349,7 +371,7 @@ def cmd_twin(args) -> int:
                                    rod_length=1.0 if args.robots == 2 else None)
     spec = TwinSpec(scene=scene, states=tuple(standing_state(xy) for xy in starts),
                     ports=tuple(args.port + i for i in range(args.robots)), host=args.host,
-                    **({"faults": faults} if faults else {}), truth_path=args.truth)
+                    **({"faults": faults} if faults else {}), truth_path=args.truth, lying=args.lying)
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -385,12 +407,16 @@ def _robot_options(p, video: bool = True) -> None:
 
 
 def _backend_options(p) -> None:
-    p.add_argument("--backend", choices=["mujoco", "twin"], default="mujoco",
+    p.add_argument("--backend", choices=["mujoco", "twin", "a1"], default="mujoco",
                    help="mujoco: the physics in this process (default); twin: the UDP twin (MuJoCo in "
-                        "its own process behind the A1's wire protocol, in real time; A1s only). A run "
-                        f"whose link latches exits with {LATCHED_EXIT}")
+                        "its own process behind the A1's wire protocol, in real time; A1s only); a1: real "
+                        "A1s at --link addresses (stand up, run, sit down). A run whose link latches "
+                        f"exits with {LATCHED_EXIT}")
     p.add_argument("--faults", default=None, metavar="NAME=VALUE,...",
                    help="twin only: loss=P, latency=S, reorder=P, duplicate=P, nan_at=T, silence_at=T, seed=N")
+    p.add_argument("--link", action="append", default=None, metavar="N=IP:PORT@LOCALPORT[%%IFACE]",
+                   help="a1 only, one per robot: robot N's low-level endpoint and this machine's UDP port "
+                        "for it, e.g. 1=192.168.123.10:8007@8080 (%%eth1: bind to that interface)")
 
 
 def parser() -> argparse.ArgumentParser:
@@ -474,6 +500,9 @@ def parser() -> argparse.ArgumentParser:
     tw.add_argument("--faults", default=None, metavar="NAME=VALUE,...",
                     help="loss=P, latency=S, reorder=P, duplicate=P, nan_at=T, silence_at=T, seed=N")
     tw.add_argument("--truth", default=None, help="write the truth CSV here when it stops")
+    tw.add_argument("--lying", action="store_true",
+                    help="start the robots lying on the ground, as A1s are switched on (rehearse "
+                         "--backend a1's stand-up and sit-down against it)")
     tw.add_argument("--duration", type=_positive("--duration"), default=None,
                     help="stop after this many seconds (default: at Ctrl-C)")
     tw.add_argument("--force", action="store_true", help="overwrite --truth")

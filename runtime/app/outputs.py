@@ -78,14 +78,17 @@ VIDEO_FPS = 25.0  # [frames/s]
 
 def plan_mujoco(s: scenarios.Scenario, out: Path, duration: float, progress=None, estimator: str = "kf",
                 pushes: tuple = (), open_loop: bool = False, video: bool = False, prefix: str = "",
-                backend: str = "mujoco", faults=None) -> dict:
+                backend: str = "mujoco", faults=None, addresses=None) -> dict:
     """Two robots (the scenario's; A1s by default) on the rod in MuJoCo under all three layers,
     one run: mujoco.csv, Fig. 10/11/12, and with `video` pair.mp4 and snapshots.png; returns the summary's `mujoco` section."""
     from .. import cooperative
 
     every = int(round(1000 / VIDEO_FPS)) if video else 0
     log = cooperative.run(s, duration, progress=progress, estimator=estimator, pushes=pushes,
-                          open_loop=open_loop, record_every=every, backend=backend, faults=faults)
+                          open_loop=open_loop, record_every=every, backend=backend, faults=faults,
+                          addresses=addresses)
+    if len(log.arrays().get("t", ())) < 2:  # latched before it controlled (e.g. standing up)
+        return {**cooperative.summary(log, s), "files": []}
     cooperative.write_csv(out / f"{prefix}mujoco.csv", log, s)
     written = [f"{prefix}mujoco.csv", *plots.save_mujoco_figures(out, log, s, prefix)]
     if video:
@@ -111,11 +114,15 @@ def one_line_mpc(m: dict) -> str:
 
 
 def one_line_mujoco(m: dict) -> str:
+    if not m.get("ran", True):
+        return f"the controller never ran (latched: {(m.get('safety') or {}).get('reason')})"
     e = m["estimator_error"]
+    judged, named = ("truth", "truth") if m.get("judged_on", "truth") == "truth" else ("estimate", "estimated")
+    estimator = "judged on the estimate" if e is None else f"estimator({m['estimator']}) max {100 * e['position_max_m']:.1f} cm"
     return (f"reached_goal={m['reached_goal']} goal_error={m['goal_error_m']:.3f} m fell={m['fell']} "
-            f"clear_by_truth={m['clear_by_truth']} (min h agent/rod {m['truth_min_agent_h_m']:.3f}/"
-            f"{m['truth_min_whole_rod_h_m']:.3f} m) velocity RMS {m['velocity_tracking_rms_m_per_s']:.3f} m/s "
-            f"estimator({m['estimator']}) max {100 * e['position_max_m']:.1f} cm; planner relaxed "
+            f"clear_by_{judged}={m[f'clear_by_{judged}']} (min h agent/rod {m[f'{named}_min_agent_h_m']:.3f}/"
+            f"{m[f'{named}_min_whole_rod_h_m']:.3f} m) velocity RMS {m['velocity_tracking_rms_m_per_s']:.3f} m/s "
+            f"{estimator}; planner relaxed "
             f"{m['planner_relaxed_ticks']}/{m['planner_ticks']}; WBC {100 * m['wbc_success_rate']:.2f} % "
             f"solved; real-time factor {m['real_time_factor']:.2f}")
 

@@ -47,6 +47,7 @@ typedef struct {
     int32_t foot_slot[SC_FEET];    /* model foot i is SDK foot foot_slot[i] */
     double tau_max, kd_max;        /* what an int16 holds: 32767/256 N m, 32767/16 N m s/rad */
     double vel_stop;               /* VelStopF: dq of a motor without damping */
+    double kp_max, pos_stop;       /* 32767/32 N m/rad; PosStopF: q of a motor without stiffness */
 } sc_layout;
 
 typedef struct {
@@ -61,6 +62,7 @@ typedef struct {
     int32_t number;                                         /* robot number, 1-based */
     char robot[64];                                         /* "ip:port", for messages */
     char joint_names[SC_JOINTS][16];
+    double kp_limit, kd_limit;                              /* [N m/rad], [N m s/rad] joint-target gains */
 } sc_config;
 
 typedef struct {
@@ -95,7 +97,8 @@ typedef struct sc_link {
     double fresh_at_abs;              /* [s] perf time of the newest fresh state (or the start) */
     double power_since;               /* [s] perf time power went over budget; NaN: under */
     double tau[SC_JOINTS];            /* the controller's latest command [N m], model order */
-    int has_cmd;
+    double q_des[SC_JOINTS], dq_des[SC_JOINTS], kp[SC_JOINTS], kd[SC_JOINTS]; /* its joint targets */
+    int has_cmd, joint_mode;          /* joint_mode: the command has joint targets (the motors' PD) */
     int64_t serial, encoded_serial, ticks_at_write;
     int sent_since_tick; /* the controller's write sent its command since the last sender tick */
     double cmd_at;                    /* [s] perf time it was written */
@@ -175,6 +178,23 @@ void sc_encode_command(const sc_layout *L, const uint8_t *template_, const doubl
         double gain = kd ? kd[j] : 0.0;
         put_i16(m + L->cmd_kd, to_int16(gain, 16.0, L->kd_max));
         put_f32(m + L->cmd_dq, gain == 0.0 ? (float)L->vel_stop : 0.0f);
+    }
+    put_u32(out + L->cmd_size - 4, sc_crc32(out, L->cmd_size));
+}
+
+/* A joint-target command: each motor applies tau + kp (q - q_motor) + kd (dq - dq_motor) on its
+ * own (~10 kHz on the A1), so stiffness does not wait for the link. A zero gain sends its target
+ * as the SDK's stop value (PosStopF, VelStopF), as the SDK's examples do. */
+void sc_encode_joint_command(const sc_layout *L, const uint8_t *template_, const double *tau, const double *q,
+                             const double *dq, const double *kp, const double *kd, uint8_t *out) {
+    memcpy(out, template_, (size_t)L->cmd_size);
+    for (int j = 0; j < SC_JOINTS; ++j) {
+        uint8_t *m = out + L->cmd_motor_at + L->cmd_motor_stride * L->joint_slot[j];
+        put_i16(m + L->cmd_tau, to_int16(tau[j], 256.0, L->tau_max));
+        put_i16(m + L->cmd_kp, to_int16(kp[j], 32.0, L->kp_max));
+        put_i16(m + L->cmd_kd, to_int16(kd[j], 16.0, L->kd_max));
+        put_f32(m + L->cmd_q, kp[j] == 0.0 ? (float)L->pos_stop : (float)q[j]);
+        put_f32(m + L->cmd_dq, kd[j] == 0.0 ? (float)L->vel_stop : (float)dq[j]);
     }
     put_u32(out + L->cmd_size - 4, sc_crc32(out, L->cmd_size));
 }
@@ -447,7 +467,10 @@ static int command_ready(sc_link *l, double now) {
     int ready = l->g->running && !l->st.latched && !l->st.closed && l->has_cmd && l->st.has_state &&
                 now - l->cmd_at <= l->cfg.command_timeout;
     if (ready && l->encoded_serial != l->serial) {
-        sc_encode_command(&l->cfg.layout, l->damping, l->tau, NULL, l->command);
+        if (l->joint_mode)
+            sc_encode_joint_command(&l->cfg.layout, l->damping, l->tau, l->q_des, l->dq_des, l->kp, l->kd, l->command);
+        else
+            sc_encode_command(&l->cfg.layout, l->damping, l->tau, NULL, l->command);
         l->encoded_serial = l->serial;
     }
     return ready;
@@ -677,10 +700,26 @@ int32_t sc_link_read(sc_link *l, sc_state *out, double *age) {
     return none;
 }
 
-/* Store a command (model order, [N m]), clamped to the joints' limits, and send it at once if
- * it may go out (`command_ready`: after draining and checking the state's age, as a tick does);
- * else the grid sends damping. 0: stored; 1: ignored, the link is latched (or closed);
- * 2: refused, a value is not finite (nothing stored). */
+static double clamp(double x, double lo, double hi) { return x < lo ? lo : (x > hi ? hi : x); }
+
+/* The command just stored (l->tau, and the targets in joint mode) goes out at once if it may
+ * (`command_ready`: after draining and checking the state's age, as a tick does); else the grid
+ * sends damping. Called with the lock held, not latched. */
+static void store_command(sc_link *l) {
+    double now = now_s();
+    l->serial++;
+    l->has_cmd = 1;
+    l->cmd_at = now;
+    l->st.last_write_at = now - l->cfg.t0;
+    check_link(l);
+    now = now_s();
+    if (command_ready(l, now) && send_packet(l, l->command, now, 1, now))
+        l->sent_since_tick = 1; /* a state's command waits for no grid point */
+}
+
+/* Store a command (model order, [N m]), clamped to the joints' limits, and send it at once if it
+ * may (store_command). 0: stored; 1: ignored, the link is latched (or closed); 2: refused, a value
+ * is not finite (nothing stored). */
 int32_t sc_link_write(sc_link *l, const double *tau) {
     for (int j = 0; j < SC_JOINTS; ++j)
         if (!isfinite(tau[j])) return 2;
@@ -689,23 +728,61 @@ int32_t sc_link_write(sc_link *l, const double *tau) {
     if (ignored) {
         l->st.ignored_writes++;
     } else {
-        double now = now_s();
-        for (int j = 0; j < SC_JOINTS; ++j) {
-            double limit = l->cfg.torque_limit[j];
-            l->tau[j] = tau[j] < -limit ? -limit : (tau[j] > limit ? limit : tau[j]);
-        }
-        l->serial++;
-        l->has_cmd = 1;
-        l->cmd_at = now;
-        l->st.last_write_at = now - l->cfg.t0;
-        check_link(l);
-        now = now_s();
-        if (command_ready(l, now) && send_packet(l, l->command, now, 1, now))
-            l->sent_since_tick = 1; /* a state's command waits for no grid point */
+        for (int j = 0; j < SC_JOINTS; ++j)
+            l->tau[j] = clamp(tau[j], -l->cfg.torque_limit[j], l->cfg.torque_limit[j]);
+        l->joint_mode = 0;
+        store_command(l);
     }
     l->ticks_at_write = l->st.ticks; /* an ignored write paces step() as well: one tick per iteration */
     pthread_mutex_unlock(&l->g->mu);
     return ignored;
+}
+
+/* Store joint targets (model order: feed-forward [N m], q [rad], dq [rad/s], kp [N m/rad], kd
+ * [N m s/rad]) and send them at once if they may go out, as sc_link_write. Clamped first: gains to
+ * [0, kp_limit] and [0, kd_limit], q to the joint's range, tau to its limit, and then q towards the
+ * newest measured joint angle so that the torque the motor would apply at that state,
+ * |tau + kp (q - q_m) + kd (dq - dq_m)|, stays within the joint's torque limit. 0: stored;
+ * 1: ignored (latched, closed); 2: refused, a value is not finite or a gain negative; 3: refused,
+ * no state yet (the bound needs one). */
+int32_t sc_link_write_joint(sc_link *l, const double *tau, const double *q, const double *dq, const double *kp,
+                            const double *kd) {
+    for (int j = 0; j < SC_JOINTS; ++j)
+        if (!isfinite(tau[j]) || !isfinite(q[j]) || !isfinite(dq[j]) || !(kp[j] >= 0.0 && isfinite(kp[j]))
+            || !(kd[j] >= 0.0 && isfinite(kd[j])))
+            return 2;
+    pthread_mutex_lock(&l->g->mu);
+    int32_t result = l->st.latched || l->st.closed;
+    poll_link(l);
+    if (result) {
+        l->st.ignored_writes++;
+    } else if (!l->st.has_state) {
+        result = 3;
+    } else {
+        for (int j = 0; j < SC_JOINTS; ++j) {
+            double limit = l->cfg.torque_limit[j];
+            double t = clamp(tau[j], -limit, limit), p = clamp(kp[j], 0.0, l->cfg.kp_limit);
+            double d = clamp(kd[j], 0.0, l->cfg.kd_limit);
+            double target = clamp(q[j], l->cfg.range_lower[j], l->cfg.range_upper[j]);
+            double rate = clamp(dq[j], -l->cfg.velocity_limit, l->cfg.velocity_limit);
+            double room = limit - fabs(t) - d * fabs(rate - l->last.dq[j]); /* [N m] left for kp */
+            if (room < 0.0) { /* the damping term alone is over: aim dq at the measured rate */
+                rate = l->last.dq[j];
+                room = limit - fabs(t);
+            }
+            if (p > 0.0) target = clamp(target, l->last.q[j] - room / p, l->last.q[j] + room / p);
+            l->tau[j] = t;
+            l->kp[j] = p;
+            l->kd[j] = d;
+            l->q_des[j] = target;
+            l->dq_des[j] = rate;
+        }
+        l->joint_mode = 1;
+        store_command(l);
+    }
+    if (result != 3) l->ticks_at_write = l->st.ticks;
+    pthread_mutex_unlock(&l->g->mu);
+    return result;
 }
 
 /* Wait for the sender's next grid point after the last write (the loop's pace: one iteration per

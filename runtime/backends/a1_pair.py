@@ -1,8 +1,9 @@
 """Two A1s as one backend: one hardened `A1UdpBackend` per robot, latched together.
 
-Addresses. On the command line each robot is `--robot N=IP:PORT@LOCALPORT[%IFACE]`, e.g.
+Addresses. On the command line each robot is `--link N=IP:PORT@LOCALPORT[%IFACE]` (the issue's
+`--robot`, renamed: `walk --robot` already names the robot model), e.g.
 
-    --robot 1=192.168.123.10:8007@8080 --robot 2=192.168.123.11:8007@8081%eth1
+    --link 1=192.168.123.10:8007@8080 --link 2=192.168.123.11:8007@8081%eth1
 
 N numbers the robots 1..n in the model's order (each once, no gaps); IP:PORT is the robot's
 low-level endpoint (the SDK's default is 192.168.123.10:8007); LOCALPORT is this machine's UDP
@@ -11,7 +12,7 @@ binds that robot's socket to the interface's IPv4 address. A1UdpBackend binds an
 an interface (it has no SO_BINDTODEVICE), so outgoing packets still follow the routing table:
 two robots on two network cards need two different IPs (checked: two robots may not share
 IP:PORT), and the interface only fixes the source address and which replies are accepted.
-Bad input is an `InputError` on `--robot`, one line naming the value and what is allowed.
+Bad input is an `InputError` on `--link`, one line naming the value and what is allowed.
 
 Each robot keeps all of A1UdpBackend's link safety (its own connect()ed socket, validation,
 1 kHz sender with the damping watchdog, its latch and reset rule); nothing of it is redone here.
@@ -43,7 +44,7 @@ from safecoop.models.errors import InputError
 from .a1_udp import A1UdpBackend, CommandError, LinkError, Sender, checked_torques
 from .base import Backend
 
-WHERE = "--robot"
+WHERE = "--link"
 SPELLING = "N=IP:PORT@LOCALPORT[%IFACE], e.g. 1=192.168.123.10:8007@8080"
 _SPEC = re.compile(r"(?P<robot>[^=]*)=(?P<ip>[^:@%]*):(?P<port>[^@%]*)@(?P<local>[^%]*)(?:%(?P<iface>.*))?")
 _IFACE = re.compile(r"[A-Za-z0-9_.:-]{1,15}")  # Linux: IFNAMSIZ − 1 characters
@@ -93,7 +94,7 @@ def _problem(robot, ip, port, local_port, interface) -> str | None:
 
 
 def parse_robot_spec(text: str) -> RobotAddress:
-    """One `N=IP:PORT@LOCALPORT[%IFACE]` (the CLI's --robot) → RobotAddress; InputError if bad."""
+    """One `N=IP:PORT@LOCALPORT[%IFACE]` (the CLI's --link) → RobotAddress; InputError if bad."""
     match = _SPEC.fullmatch(text.strip())
     if not match:
         raise InputError(WHERE, None, f"{text!r} is not allowed: expected {SPELLING}")
@@ -133,7 +134,7 @@ def check_robots(robots: Sequence[RobotAddress], n_robots: int | None = None) ->
 
 
 def parse_robot_specs(texts: Sequence[str], n_robots: int | None = None) -> list[RobotAddress]:
-    """Every --robot value → RobotAddress, in model order, checked as a set (`check_robots`)."""
+    """Every --link value → RobotAddress, in model order, checked as a set (`check_robots`)."""
     return check_robots([parse_robot_spec(text) for text in texts], n_robots)
 
 

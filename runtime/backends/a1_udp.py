@@ -118,7 +118,7 @@ from safecoop.codegen import build as c_build
 from safecoop.models import robot as robot_models
 from safecoop.models.errors import SafecoopError
 
-from .a1_wire import (IMU, KD_MAX, LOW_CMD_WIRE, LOW_STATE_WIRE, MOTOR_CMD_WIRE, MOTOR_STATE_WIRE, STATE_SIZE,
+from .a1_wire import (IMU, KD_MAX, KP_MAX, LOW_CMD_WIRE, LOW_STATE_WIRE, MOTOR_CMD_WIRE, MOTOR_STATE_WIRE, STATE_SIZE,
                       TAU_MAX, LowCmdCodec, LowStateCodec, WireCrcError, WireLengthError, crc32)
 from .base import Backend, Measurement, RobotState
 
@@ -140,6 +140,8 @@ JOINT_UPPER = np.tile([0.802, 4.19, -0.916], 4)
 VELOCITY_LIMIT = 21.0  # [rad/s], URDF
 JOINT_RANGE_MARGIN = 0.05  # [rad] a reading this far past the range is a sensor fault, not a joint at its stop
 DAMPING_KD = 3.0  # [N m s/rad] in the damping command
+KP_LIMIT = 150.0  # [N m/rad] the largest joint stiffness `write_joints` sends (stand-up uses 60)
+KD_LIMIT = 10.0  # [N m s/rad] the largest joint damping it sends
 # The wireless remote's 16 buttons, bit by bit: the xKeySwitchUnion at byte 2 of the 40-byte
 # wirelessRemote field (unitree_legged_sdk v3.3.1, unitree_joystick.h; bit fields from the least
 # significant bit, as GCC lays them out on x86 and ARM)
@@ -351,7 +353,8 @@ class _Layout(ctypes.Structure):
         "st_level", "st_imu", "st_gyro", "st_acc", "st_motor_at", "st_motor_stride", "st_q", "st_dq", "st_tau",
         "st_q_raw", "st_dq_raw", "st_foot", "st_tick", "st_buttons")]
         + [("joint_slot", ctypes.c_int32 * 12), ("foot_slot", ctypes.c_int32 * 4),
-           ("tau_max", ctypes.c_double), ("kd_max", ctypes.c_double), ("vel_stop", ctypes.c_double)])
+           ("tau_max", ctypes.c_double), ("kd_max", ctypes.c_double), ("vel_stop", ctypes.c_double),
+           ("kp_max", ctypes.c_double), ("pos_stop", ctypes.c_double)])
 
 
 class _Config(ctypes.Structure):
@@ -361,7 +364,8 @@ class _Config(ctypes.Structure):
                 ("joint_upper", ctypes.c_double * 12), ("range_lower", ctypes.c_double * 12),
                 ("range_upper", ctypes.c_double * 12), ("velocity_limit", ctypes.c_double),
                 ("torque_limit", ctypes.c_double * 12), ("estop_mask", ctypes.c_int32),
-                ("number", ctypes.c_int32), ("robot", ctypes.c_char * 64), ("joint_names", (ctypes.c_char * 16) * 12)]
+                ("number", ctypes.c_int32), ("robot", ctypes.c_char * 64), ("joint_names", (ctypes.c_char * 16) * 12),
+                ("kp_limit", ctypes.c_double), ("kd_limit", ctypes.c_double)]
 
 
 class _State(ctypes.Structure):
@@ -392,7 +396,7 @@ def _layout() -> _Layout:
         *(motor_state[name][1] for name in ("q", "dq", "tauEst", "q_raw", "dq_raw")), state["footForce"][1],
         state["tick"][1], state["wirelessRemote"][1] + REMOTE_BUTTONS_AT,
         (ctypes.c_int32 * 12)(*_MODEL_SLOT), (ctypes.c_int32 * 4)(*np.argsort(_SDK_FOOT_TO_MODEL)),
-        TAU_MAX, KD_MAX, VEL_STOP_F)
+        TAU_MAX, KD_MAX, VEL_STOP_F, KP_MAX, POS_STOP_F)
 
 
 @functools.cache
@@ -408,6 +412,7 @@ def link_library() -> ctypes.CDLL:
     for name, res, args in (
             ("sc_crc32", ctypes.c_uint32, [u8, i32]),
             ("sc_encode_command", None, [ctypes.POINTER(_Layout), u8, dp, dp, u8]),
+            ("sc_encode_joint_command", None, [ctypes.POINTER(_Layout), u8, dp, dp, dp, dp, dp, u8]),
             ("sc_decode_state", i32, [ctypes.POINTER(_Layout), u8, i32, ctypes.POINTER(_State)]),
             ("sc_pack_state", None, [ctypes.POINTER(_Layout), u8, ctypes.POINTER(_State), u8]),
             ("sc_unpack_command", i32, [ctypes.POINTER(_Layout), u8, i32, dp]),
@@ -416,6 +421,7 @@ def link_library() -> ctypes.CDLL:
             ("sc_group_hold", None, [p, d]), ("sc_group_reset", i32, [p, ctypes.c_char_p, i32]),
             ("sc_link_new", p, [p, i32, ctypes.POINTER(_Config), u8]),
             ("sc_link_read", i32, [p, ctypes.POINTER(_State), dp]), ("sc_link_write", i32, [p, dp]),
+            ("sc_link_write_joint", i32, [p, dp, dp, dp, dp, dp]),
             ("sc_link_step", i32, [p, d, i32]), ("sc_link_latch", None, [p, ctypes.c_char_p, d]),
             ("sc_link_status", None, [p, ctypes.POINTER(_Status)]),
             ("sc_link_sent_log", i32, [p, dp, dp, i32]), ("sc_link_step_log", i32, [p, dp, i32]),
@@ -560,7 +566,8 @@ class A1UdpBackend(Backend):
                  command_timeout: float = COMMAND_TIMEOUT, power_budget: float = POWER_BUDGET,
                  power_window: float = POWER_WINDOW, damping_kd: float = DAMPING_KD, realtime: bool = True,
                  joint_margin: float = JOINT_RANGE_MARGIN, spin: bool = True,
-                 estop_buttons: tuple = ESTOP_BUTTONS, number: int = 1, sender: Sender | None = None):
+                 estop_buttons: tuple = ESTOP_BUTTONS, number: int = 1, sender: Sender | None = None,
+                 kp_limit: float = KP_LIMIT, kd_limit: float = KD_LIMIT):
         if not dt > 0:
             raise ValueError(f"dt must be > 0 s, got {dt!r}")
         if not joint_margin >= 0:
@@ -581,6 +588,9 @@ class A1UdpBackend(Backend):
         for j, name in enumerate(JOINT_NAMES):
             config.joint_names[j].value = name.encode()
         config.estop_mask = button_mask(estop_buttons)
+        config.kp_limit, config.kd_limit = min(kp_limit, KP_MAX), min(kd_limit, KD_MAX)
+        self.kp_limit, self.kd_limit = config.kp_limit, config.kd_limit
+        self._targets = np.zeros((5, 12))  # write_joints' tau, q, dq, kp, kd
         self._own_sender = sender is None
         self._sender = sender or Sender(dt, realtime)
         try:
@@ -715,6 +725,37 @@ class A1UdpBackend(Backend):
             raise CommandError(f"torques must have shape (12,), got {tau.shape} (nothing sent)")
         if self._lib.sc_link_write(self._link, tau.ctypes.data_as(ctypes.POINTER(ctypes.c_double))) == 2:
             raise CommandError(f"torques must be 12 finite numbers, got {tau!r} (nothing sent)")
+
+    def write_joints(self, q, kp, kd, dq=None, tau=None) -> None:
+        """Joint targets for the motors' own PD, model order: each motor applies
+        τ = tau + kp (q − q_m) + kd (dq − dq_m) at its own rate, so the stiffness does not wait for
+        the link (stand-up and sit-down, `posture`). q [rad], kp [N m/rad], kd [N m s/rad] (scalars
+        or 12 values), dq [rad/s] and tau [N m] default to 0. Sent at once by `write`'s rule. Before
+        it goes out the C link clamps q to the joint's range, and towards the newest measured
+        angle so that the torque at that state stays within the joint's limit (a1_link.c,
+        sc_link_write_joint). Gains above `kp_limit`, `kd_limit`, a negative gain or a non-finite
+        value: CommandError, nothing sent; ignored (counted) while latched."""
+        t = self._targets
+        for row, (name, value, default) in enumerate((("tau", tau, 0.0), ("q", q, None), ("dq", dq, 0.0),
+                                                      ("kp", kp, None), ("kd", kd, None))):
+            value = default if value is None else value
+            try:
+                t[row] = value
+            except (TypeError, ValueError):
+                raise CommandError(f"write_joints {name} must be a number or 12 numbers, got {value!r} "
+                                   "(nothing sent)") from None
+            if not np.isfinite(t[row]).all():
+                raise CommandError(f"write_joints {name} must be finite, got {value!r} (nothing sent)")
+        for row, name, limit, unit in ((3, "kp", self.kp_limit, "N m/rad"), (4, "kd", self.kd_limit, "N m s/rad")):
+            if t[row].min() < 0 or t[row].max() > limit:
+                raise CommandError(f"write_joints {name} = {t[row].min():g}…{t[row].max():g} is not allowed: "
+                                   f"0 … {limit:g} {unit} (nothing sent)")
+        self._check_open()
+        doubles = ctypes.POINTER(ctypes.c_double)
+        result = self._lib.sc_link_write_joint(self._link, *(row.ctypes.data_as(doubles) for row in t))
+        if result == 3:
+            raise LinkError(f"no state from {self.robot[0]}:{self.robot[1]} yet: joint targets need one "
+                            "(wait_for_state first)")
 
     def step(self) -> None:
         """Return at the sender's next grid point after the last write (no sleep: the sender's

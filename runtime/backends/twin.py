@@ -67,25 +67,27 @@ PERIOD = 0.001  # [s] the twin's physics step and state rate
 READY_TIMEOUT = 60.0  # [s] for the twin process to import, build its scene and listen
 
 
-BACKENDS = ("mujoco", "twin")
+BACKENDS = ("mujoco", "twin", "a1")
 
 
 def check_backend(backend: str, robot: str, estimator: str, video: bool = False) -> None:
-    """What the twin allows: the A1 (its wire protocol), the Kalman filter (the truth is in the
-    twin's process), no video or viewer (so is the physics). One-line InputError otherwise."""
+    """What the twin and real robots (a1) allow: the A1 (its wire protocol), the Kalman filter
+    (the truth is in the twin's process, or nowhere), no video or viewer (no physics here).
+    One-line InputError otherwise."""
     if backend not in BACKENDS:
         raise InputError("--backend", None, f"{backend!r} is not allowed: one of {', '.join(BACKENDS)}")
-    if backend != "twin":
+    if backend == "mujoco":
         return
     if robot != "a1":
-        raise InputError("--robot", None, f"{robot!r} is not allowed with --backend twin: the twin "
+        raise InputError("--robot", None, f"{robot!r} is not allowed with --backend {backend}: the link "
                                           "speaks the A1's protocol (a1)")
     if estimator != "kf":
-        raise InputError("--estimator", None, f"{estimator!r} is not allowed with --backend twin: "
-                                              "the truth is in the twin's process (kf)")
+        where = "in the twin's process" if backend == "twin" else "not measured on a real robot"
+        raise InputError("--estimator", None, f"{estimator!r} is not allowed with --backend {backend}: "
+                                              f"the truth is {where} (kf)")
     if video:
-        raise InputError("--backend", None, "twin is not allowed with --video or --viewer: the "
-                                            "physics runs in the twin's process")
+        raise InputError("--backend", None, f"{backend} is not allowed with --video or --viewer: the "
+                                            "physics does not run in this process")
 
 
 def deadlines(loop_period: dict, packet_periods: list[dict], overruns: int, control_us) -> dict:
@@ -168,6 +170,7 @@ class TwinSpec:
     pushes: tuple = ()  # loop.Push, at twin time
     truth_path: str | None = None  # CSV written when the twin stops
     cpu: int | None = None  # the CPU the twin runs on (`cpus_apart`); None: wherever the kernel puts it
+    lying: bool = False  # start lying on the ground at rest (`posture.LYING_JOINTS`), as an A1 is switched on
 
 
 def truth_header(n_robots: int, rod: bool) -> list[str]:
@@ -188,6 +191,8 @@ class _Twin:
         self.backend = MujocoBackend.from_scene(spec.scene, spec.noise)
         self.backend.set_state(list(spec.states))
         self.n = self.backend.n_robots
+        if spec.lying:
+            self._lie_down()
         self.socks = []
         for r in range(self.n):
             sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -220,6 +225,21 @@ class _Twin:
         self.fault_at: float | None = None  # perf_counter time the first NaN or silent tick went out
         self.fault_tick: int | None = None  # and its tick [µs]
         self._limits = self.backend._tau_max
+
+    def _lie_down(self, seconds: float = 1.5) -> None:
+        """Each robot folded (`posture.LYING_JOINTS`) and dropped from 0.15 m, its joints held by PD
+        while the physics settles: at rest on the ground before the first state goes out."""
+        from ..posture import LYING_JOINTS
+
+        b = self.backend
+        for r in range(self.n):
+            b.data.qpos[b._joint_q[r]] = LYING_JOINTS
+            b.data.qpos[b._root_q[r] + 2] = 0.15
+        b.data.qvel[:] = 0.0
+        for _ in range(int(round(seconds / PERIOD))):
+            b.write([80.0 * (LYING_JOINTS - b.data.qpos[b._joint_q[r]]) - 3.0 * b.data.qvel[b._joint_v[r]]
+                     for r in range(self.n)])
+            b.step()
 
     def _drain(self) -> None:
         for r, sock in enumerate(self.socks):
