@@ -138,7 +138,7 @@ def test_walk_against_the_twin_joins_its_truth_and_reports_deadlines():
     d = s["deadlines"]
     assert 0.9 < d["control_period_ms"]["median_ms"] < 1.1  # the loop's iterations
     assert 0.9 < d["packet_interval_ms"]["median_ms"] < 1.1  # the wire
-    assert d["missed_deadlines"] == s["link"]["period_ms"]["missed_ticks"] + s["link"]["overruns"]
+    assert d["missed_deadlines"] == s["link"]["period_ms"][0]["missed_ticks"] + s["link"]["overruns"]
     assert s["link"]["twin"]["bad_commands"] == 0
 
 
