@@ -98,7 +98,8 @@ def _run_against_a_lying_twin(tmp_path, robots: int, command: list[str]) -> tupl
 
 def test_walk_backend_a1_stands_walks_and_sits_down(tmp_path):
     out = tmp_path / "walk"
-    run, truth = _run_against_a_lying_twin(tmp_path, 1, ["walk", "--vx", "0.3", "--duration", "1.5", "--out", str(out)])
+    run, truth = _run_against_a_lying_twin(tmp_path, 1, ["walk", "--vx", "0.3", "--duration", "1.5", "--power-budget", "400",
+                                                         "--out", str(out)])
     assert run.returncode == 0, run.stderr
     s = json.loads((out / "summary.json").read_text())
     assert s["backend"] == "a1" and s["ran"] and s["judged_on"] == "estimate" and s["estimator_error"] is None
@@ -134,6 +135,8 @@ def test_plan_backend_a1_stands_the_pair_up_plans_and_sits_it_down(tmp_path):
     (["--backend", "a1", "--link", "1=10.0.0.1:8007@8080", "--push", "1,1,0.1,10,0"],
      "--push: is not allowed with --backend a1"),
     (["--backend", "a1", "--link", "1=10.0.0.1:8007@8080", "--faults", "loss=0.1"], "needs --backend twin"),
+    (["--power-budget", "300"], "--power-budget: needs --backend twin or a1"),
+    (["--backend", "a1", "--link", "1=10.0.0.1:8007@8080", "--power-budget", "-1"], "--power-budget"),
     (["--backend", "a1", "--link", "1=10.0.0.1:8007@8080", "--robot", "go1"],
      "--robot: 'go1' is not allowed with --backend a1"),
 ])

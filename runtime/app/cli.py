@@ -129,12 +129,14 @@ def cmd_plan(args) -> int:
         raise InputError("--layers", None,
                          f"{args.layers!r} is not allowed: planner, planner,mpc or planner,mpc,wbc")
     for flag, given in (("--push", args.push), ("--video", args.video), ("--robots", args.robots),
-                        ("--backend", args.backend != "mujoco"), ("--faults", args.faults), ("--link", args.link)):
+                        ("--backend", args.backend != "mujoco"), ("--faults", args.faults), ("--link", args.link),
+                        ("--power-budget", args.power_budget)):
         if given and "wbc" not in layers:
             raise InputError(flag, None, "needs the robots: use --layers planner,mpc,wbc")
     pushes = _pushes(args)
     faults = _faults(args)
     addresses = _addresses(args, 2) if "wbc" in layers else None
+    link_options = _link_options(args)
     if args.video and args.backend == "mujoco":
         from . import video
 
@@ -162,7 +164,8 @@ def cmd_plan(args) -> int:
                    "mujoco": outputs.plan_mujoco(s, out, args.duration, progress=_progress_bar("MuJoCo pair"),
                                                  estimator=args.estimator, pushes=pushes,
                                                  open_loop=args.open_loop_planner, video=args.video,
-                                                 backend=args.backend, faults=faults, addresses=addresses)}
+                                                 backend=args.backend, faults=faults, addresses=addresses,
+                                                 link_options=link_options)}
         print(f"{s.name} mujoco: {outputs.one_line_mujoco(summary['mujoco'])}")
         written = ["summary.json", *summary["mujoco"]["files"]]
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -187,6 +190,15 @@ def _addresses(args, n_robots: int):
     from ..backends.a1_pair import parse_robot_specs
 
     return parse_robot_specs(args.link, n_robots)
+
+
+def _link_options(args) -> dict:
+    """The link's limits from the command line (--power-budget), for twin and a1 runs."""
+    if args.power_budget is None:
+        return {}
+    if args.backend == "mujoco":
+        raise InputError("--power-budget", None, "needs --backend twin or a1 (the link's limit)")
+    return {"power_budget": args.power_budget}
 
 
 def _faults(args):
@@ -249,6 +261,7 @@ def cmd_walk(args) -> int:
     check_backend(args.backend, robot, args.estimator, video=args.video or args.viewer)
     faults = _faults(args)
     addresses = _addresses(args, 1)
+    link_options = _link_options(args)
     out = _prepare_out(Path(args.out), args.force)
     open_viewer = None
     if args.viewer:
@@ -259,7 +272,7 @@ def cmd_walk(args) -> int:
     log = walk.run(walk.Command(args.vx, args.vy, args.wz), args.duration, pushes=pushes,
                    progress=_progress_bar("walk"), record_every=int(1000 / fps) if args.video else 0,
                    open_viewer=open_viewer, estimator=args.estimator, robot=robot, backend=args.backend,
-                   faults=faults, addresses=addresses)
+                   faults=faults, addresses=addresses, link_options=link_options)
     summary = walk.summary(log)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     if not summary["ran"]:
@@ -414,6 +427,9 @@ def _backend_options(p) -> None:
                         f"exits with {LATCHED_EXIT}")
     p.add_argument("--faults", default=None, metavar="NAME=VALUE,...",
                    help="twin only: loss=P, latency=S, reorder=P, duplicate=P, nan_at=T, silence_at=T, seed=N")
+    p.add_argument("--power-budget", type=_positive("--power-budget"), default=None, metavar="W",
+                   help="twin and a1: latch when Σ|τ·q̇| stays above W watts for 10 ms (default 1000, the "
+                        "SDK's highest PowerProtect; 100–300 for a first bring-up)")
     p.add_argument("--link", action="append", default=None, metavar="N=IP:PORT@LOCALPORT[%%IFACE]",
                    help="a1 only, one per robot: robot N's low-level endpoint and this machine's UDP port "
                         "for it, e.g. 1=192.168.123.10:8007@8080 (%%eth1: bind to that interface)")
