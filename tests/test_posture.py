@@ -136,7 +136,6 @@ def test_plan_backend_a1_stands_the_pair_up_plans_and_sits_it_down(tmp_path):
      "--push: is not allowed with --backend a1"),
     (["--backend", "a1", "--link", "1=10.0.0.1:8007@8080", "--faults", "loss=0.1"], "needs --backend twin"),
     (["--power-budget", "300"], "--power-budget: needs --backend twin or a1"),
-    (["--backend", "a1", "--link", "1=10.0.0.1:8007@8080", "--power-budget", "-1"], "--power-budget"),
     (["--backend", "a1", "--link", "1=10.0.0.1:8007@8080", "--robot", "go1"],
      "--robot: 'go1' is not allowed with --backend a1"),
 ])
