@@ -32,6 +32,9 @@ from .robot import available as robot_names
 
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 ROD_ROWS = ("sampled-data", "paper")
+# The planner formulations compared in `reproduce` and campaigns: safecoop's (sampled-data rod
+# rows, deadlock resolution) and the paper's as written (`plan --paper-plain`).
+FORMULATIONS = {"safecoop": {}, "paper-plain": {"rod_rows": "paper", "deadlock_resolution": False}}
 # Start/goal must satisfy | ||p1 - p2|| - L | <= this; the paper's band is ±ε/2·L ≈ 2.5e-5 m.
 ROD_LENGTH_TOLERANCE = 1e-6  # [m]
 
@@ -164,6 +167,31 @@ def parse(data: dict, src: str = "<memory>") -> Scenario:
                         planner=planner, source=src, robots=tuple(robots))
     _check_geometry(scenario, src)
     return scenario
+
+
+def to_toml(s: Scenario) -> str:
+    """The scenario as a scenario file (`load` reads it back to an equal Scenario): name, rod,
+    agents, obstacles and the planner settings that differ from PlannerConfig's defaults."""
+    def number(x) -> str:
+        return repr(float(x))
+
+    lines = [f"name = {s.name!r}".replace("'", '"'), "", "[rod]", f"length = {number(s.rod_length)}"]
+    for k in range(2):
+        start, goal = s.starts[2 * k:2 * k + 2], s.goals[2 * k:2 * k + 2]
+        lines += ["", "[[agents]]", f"start = [{number(start[0])}, {number(start[1])}]",
+                  f"goal = [{number(goal[0])}, {number(goal[1])}]", f'robot = "{s.robots[k]}"']
+    for ob in s.obstacles:
+        lines += ["", "[[obstacles]]", f"center = [{number(ob.center[0])}, {number(ob.center[1])}]",
+                  f"radius = {number(ob.radius)}"]
+    changed = {f.name: getattr(s.planner, f.name) for f in fields(PlannerConfig)
+               if getattr(s.planner, f.name) != f.default}
+    if changed:
+        lines += ["", "[planner]"]
+        for key, value in changed.items():
+            text = ("true" if value else "false") if isinstance(value, bool) else \
+                f'"{value}"' if isinstance(value, str) else number(value)
+            lines.append(f"{key} = {text}")
+    return "\n".join(lines) + "\n"
 
 
 def _planner(table: dict, src: str) -> PlannerConfig:

@@ -65,7 +65,7 @@ def _load_scenario(args) -> scenarios.Scenario:
     s = scenarios.load(args.scenario)
     overrides = {}
     if getattr(args, "paper_plain", False):
-        overrides.update(rod_rows="paper", deadlock_resolution=False)
+        overrides.update(scenarios.FORMULATIONS["paper-plain"])
     if getattr(args, "solver", None):
         overrides["solver"] = args.solver
     s = s.with_planner(**overrides) if overrides else s
@@ -307,15 +307,15 @@ def cmd_walk(args) -> int:
     return _latched_exit(summary)
 
 
-def _progress_bar(label: str):
-    """A tqdm bar over simulated ticks (on stderr); call as progress(k, n)."""
+def _progress_bar(label: str, unit: str = "tick"):
+    """A tqdm bar over simulated ticks (or `unit`s, on stderr); call as progress(k, n)."""
     from tqdm import tqdm
 
     state = {"bar": None}
 
     def update(k: int, n: int) -> None:
         if state["bar"] is None:
-            state["bar"] = tqdm(total=n, desc=label, unit="tick", unit_scale=True, leave=False,
+            state["bar"] = tqdm(total=n, desc=label, unit=unit, unit_scale=unit == "tick", leave=False,
                                 file=sys.stderr, mininterval=0.5)
         bar = state["bar"]
         bar.update(k - bar.n)
@@ -400,6 +400,30 @@ def cmd_twin(args) -> int:
         raise SafecoopError(f"the twin cannot listen on {args.host}:{args.port}…: {exc.strerror or exc}") from None
     print(f"twin: {summary['steps']} physics steps, {summary['sent']} states sent, "
           f"{summary['bad_commands']} bad commands" + (f"; truth in {args.truth}" if args.truth else ""))
+    return 0
+
+
+def cmd_campaign(args) -> int:
+    """Randomized runs on Dask (runtime/campaign.py): runs.csv, report.md, figures."""
+    from safecoop.models import campaign as campaigns
+
+    from .. import campaign
+
+    spec = campaigns.load(args.spec)
+    if args.workers < 1:
+        raise InputError("--workers", None, f"{args.workers} is not allowed: ≥ 1")
+    if args.scheduler is not None and args.workers != 2:
+        raise InputError("--workers", None, "is the local cluster's size: not used with --scheduler")
+    campaigns.draw(spec, 0)  # an impossible field fails here, before anything runs
+    out = _prepare_out(Path(args.out), args.force)
+    result = campaign.run(spec, out, workers=args.workers, scheduler=args.scheduler,
+                          progress=_progress_bar("campaign", unit="run"), log=print)
+    written = campaign.write_report(spec, out, result)
+    for name, s in campaign.statistics(result["rows"], spec.compare).items():
+        low, high = s["ci95"]
+        print(f"{name}: {s['successes']}/{s['runs']} succeeded ({100 * s['rate']:.1f} %, 95 % interval "
+              f"[{100 * low:.1f} %, {100 * high:.1f} %]), {s['collisions']} collisions, {s['errors']} errors")
+    print(f"ran {result['ran']} rows in {result['wall_s']:.1f} s; wrote {out}/{', '.join(written)}")
     return 0
 
 
@@ -523,6 +547,15 @@ def parser() -> argparse.ArgumentParser:
                     help="stop after this many seconds (default: at Ctrl-C)")
     tw.add_argument("--force", action="store_true", help="overwrite --truth")
     tw.set_defaults(fn=cmd_twin)
+
+    ca = sub.add_parser("campaign", help="many randomized runs on Dask: success rates with exact intervals")
+    ca.add_argument("spec", help="a campaign TOML file ([campaign], [field], [disturbance]: models/campaign.py)")
+    ca.add_argument("--out", required=True, help="output directory; rerun into it to resume")
+    ca.add_argument("--workers", type=int, default=2, help="local Dask worker processes (default 2)")
+    ca.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                    help="an existing Dask scheduler, e.g. tcp://10.0.0.5:8786 (its workers run the rows)")
+    ca.add_argument("--force", action="store_true", help="write into a non-empty foreign --out")
+    ca.set_defaults(fn=cmd_campaign)
 
     sc = sub.add_parser("scenarios", help="list the bundled scenarios")
     sc.set_defaults(fn=cmd_scenarios)

@@ -142,9 +142,8 @@ def reproduce(out: Path, duration: float, seed: int, log=print) -> dict:
     the paper's plain formulation; Fig. 8, Fig. 9 and a comparison of the rod rows."""
     results: dict = {}
     runs: dict = {}
-    variants = {"safecoop": {}, "paper-plain": {"rod_rows": "paper", "deadlock_resolution": False}}
     for name in PAPER_SCENARIOS:
-        for variant, overrides in variants.items():
+        for variant, overrides in scenarios.FORMULATIONS.items():
             s = scenarios.load(name).with_planner(**overrides)
             for noise in (None, PAPER_NOISE_DB):
                 run = simulate.run(s, duration, noise_db=noise, seed=seed)

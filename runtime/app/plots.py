@@ -265,3 +265,42 @@ def save_mujoco_panels(out: Path, runs: list) -> list[str]:
         axes[0, c].set_title(name)
     _save(fig, out / "fig12_cbf.png", 120)
     return ["fig10_trajectories.png", "fig11_velocities.png", "fig12_cbf.png"]
+
+
+def save_campaign(out: Path, rows: list, stats: dict, formulations) -> list[str]:
+    """A campaign's figures: success rates with their 95 % intervals, and the distributions
+    (ECDF) of min h and of time to goal, one line per formulation."""
+    fig, ax = plt.subplots(figsize=(1.6 + 1.4 * len(formulations), 3.2))
+    for k, f in enumerate(formulations):
+        s = stats[f]
+        low, high = s["ci95"]
+        ax.bar(k, 100 * s["rate"], color=f"C{k}", width=0.6)
+        ax.errorbar(k, 100 * s["rate"], yerr=[[100 * (s["rate"] - low)], [100 * (high - s["rate"])]],
+                    color="k", capsize=6)
+        ax.text(k, 2, f"{s['successes']}/{s['runs']}", ha="center", color="w")
+    ax.set_xticks(range(len(formulations)), formulations)
+    ax.set_ylim(0, 105)
+    ax.set_ylabel("success [%] (95 % Clopper–Pearson)")
+    fig.tight_layout()
+    fig.savefig(out / "success_rate.png", dpi=120)
+    plt.close(fig)
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
+    for k, f in enumerate(formulations):
+        rs = [r for r in rows if r["formulation"] == f]
+        h = np.sort([min(r["min_agent_h_m"], r["min_whole_rod_h_m"]) for r in rs if r["min_agent_h_m"] is not None])
+        t = np.sort([r["time_to_goal_s"] for r in rs if r["time_to_goal_s"] is not None])
+        for ax, x in ((axes[0], h), (axes[1], t)):
+            if x.size:
+                ax.step(x, np.arange(1, x.size + 1) / len(rs), where="post", color=f"C{k}", label=f)
+    axes[0].axvline(0.0, color="k", lw=0.8, ls="--")
+    axes[0].set_xlabel("min h over the run (agents, whole rod) [m]")
+    axes[1].set_xlabel("time to goal [s] (runs that arrived)")
+    for ax in axes:
+        ax.set_ylabel("fraction of runs")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="lower right")
+    fig.tight_layout()
+    fig.savefig(out / "distributions.png", dpi=120)
+    plt.close(fig)
+    return ["success_rate.png", "distributions.png"]

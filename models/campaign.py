@@ -1,0 +1,227 @@
+"""Campaign files: many randomized runs of one field of obstacles, for safety statistics.
+
+    [campaign]
+    runs = 200
+    seed = 1                     # per-run seeds: numpy SeedSequence(seed).spawn(runs)
+    layers = "planner"           # or "planner,mpc" (SRB plant), "planner,mpc,wbc" (MuJoCo, slow)
+    duration = 120.0             # [s] simulated
+    compare = ["safecoop", "paper-plain"]   # optional (default ["safecoop"]): each run's field
+                                            # under each planner formulation
+    [field]
+    base = "paper-4"             # a scenario (name or path): starts, goals, rod, planner
+    obstacles = [4, 7]           # count range, inclusive
+    radius = [0.2, 0.45]         # [m] uniform
+    region = [[1.2, 3.8], [-1.4, 0.9]]      # [m] centres uniform in x ∈ [1.2, 3.8], y ∈ [-1.4, 0.9]
+    clearance = 0.3              # [m] from the agents and the rod at the starts and goals
+    [disturbance]                # optional
+    noise_db = -43               # input noise [dB] (layers = "planner" only)
+    pushes = [0, 2]              # random pushes a run (planner,mpc,wbc only)
+
+`draw(spec, index)` builds run `index`'s scenario from its own seed, the same on every machine:
+the obstacle count, then each obstacle's radius and centre, redrawn (up to 1000 times) until it
+clears every start and goal by `clearance`. Every problem is one `InputError` naming the file,
+the field and what is allowed.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from . import scenario as scenarios
+from .errors import InputError
+
+LAYERS = ("planner", "planner,mpc", "planner,mpc,wbc")
+DRAW_ATTEMPTS = 1000  # redraws of one obstacle before the field is declared impossible
+PUSH_FORCE_N = (20.0, 60.0)  # [N] horizontal push magnitude range (MuJoCo runs)
+PUSH_DURATION_S = 0.2  # [s]
+
+
+@dataclass(frozen=True)
+class CampaignSpec:
+    source: str
+    runs: int
+    seed: int
+    layers: str
+    duration: float  # [s]
+    compare: tuple[str, ...]
+    base: scenarios.Scenario
+    base_name: str
+    obstacles: tuple[int, int]
+    radius: tuple[float, float]  # [m]
+    region: tuple[tuple[float, float], tuple[float, float]]  # [m] (x range, y range)
+    clearance: float  # [m]
+    noise_db: float | None = None
+    pushes: tuple[int, int] = (0, 0)
+
+    def run_seed(self, index: int) -> int:
+        """Run `index`'s seed: the first word of the index-th child of SeedSequence(seed)."""
+        return int(np.random.SeedSequence(self.seed).spawn(self.runs)[index].generate_state(1)[0])
+
+    def as_dict(self) -> dict:
+        """What a row's key hashes (with the run's seed, formulation and the code's commit)."""
+        return {"runs": self.runs, "seed": self.seed, "layers": self.layers, "duration": self.duration,
+                "base": scenarios.to_toml(self.base), "obstacles": list(self.obstacles),
+                "radius": list(self.radius), "region": [list(r) for r in self.region],
+                "clearance": self.clearance, "noise_db": self.noise_db, "pushes": list(self.pushes)}
+
+
+def load(path: str | Path) -> CampaignSpec:
+    path = Path(path)
+    src = str(path)
+    if not path.is_file():
+        raise InputError(src, None, "no such campaign file")
+    try:
+        data = tomllib.loads(path.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(src, None, f"not valid TOML: {exc}") from None
+    return parse(data, src)
+
+
+def parse(data: dict, src: str = "<memory>") -> CampaignSpec:
+    _known(data, {"campaign", "field", "disturbance"}, src, "")
+    c = _table(data, "campaign", src, required=True)
+    _known(c, {"runs", "seed", "layers", "duration", "compare"}, src, "campaign.")
+    runs = _integer(c, "runs", src, "campaign.", low=1)
+    seed = _integer(c, "seed", src, "campaign.", low=0)
+    layers = c.get("layers", "planner")
+    if layers not in LAYERS:
+        raise InputError(src, "campaign.layers", f"{layers!r} is not allowed: one of {', '.join(LAYERS)}")
+    duration = _positive(c, "duration", src, "campaign.")
+    compare = c.get("compare", ["safecoop"])
+    if (not isinstance(compare, list) or not compare or len(set(compare)) != len(compare)
+            or any(f not in scenarios.FORMULATIONS for f in compare)):
+        raise InputError(src, "campaign.compare", f"{compare!r} is not allowed: a list of distinct names "
+                                                  f"from {', '.join(scenarios.FORMULATIONS)}")
+
+    f = _table(data, "field", src, required=True)
+    _known(f, {"base", "obstacles", "radius", "region", "clearance"}, src, "field.")
+    base_name = f.get("base")
+    if not isinstance(base_name, str) or not base_name:
+        raise InputError(src, "field.base", f"{base_name!r} is not allowed: a scenario name or path")
+    try:
+        base = scenarios.load(str(path_beside(src, base_name)))
+    except InputError as exc:
+        raise InputError(src, "field.base", f"{base_name!r}: {exc}") from None
+    obstacles = _range(f, "obstacles", src, integer=True, low=0)
+    radius = _range(f, "radius", src, low=0.0, strict=True)
+    region = f.get("region")
+    if not (isinstance(region, list) and len(region) == 2):
+        raise InputError(src, "field.region", f"{region!r} is not allowed: [[x_min, x_max], [y_min, y_max]] [m]")
+    region = tuple(_range({"region": r}, "region", src) for r in region)
+    clearance = _positive(f, "clearance", src, "field.", allow_zero=True)
+
+    d = _table(data, "disturbance", src, required=False)
+    _known(d, {"noise_db", "pushes"}, src, "disturbance.")
+    noise_db = None
+    if "noise_db" in d:
+        noise_db = d["noise_db"]
+        if isinstance(noise_db, bool) or not isinstance(noise_db, (int, float)) or not math.isfinite(noise_db):
+            raise InputError(src, "disturbance.noise_db", f"{noise_db!r} is not allowed: a finite number [dB]")
+        noise_db = float(noise_db)
+        if layers != "planner":
+            raise InputError(src, "disturbance.noise_db", "is the planner plant's input noise: layers = \"planner\"")
+    pushes = _range(d, "pushes", src, integer=True, low=0) if "pushes" in d else (0, 0)
+    if pushes != (0, 0) and layers != "planner,mpc,wbc":
+        raise InputError(src, "disturbance.pushes", "needs robots to push: layers = \"planner,mpc,wbc\"")
+    return CampaignSpec(src, runs, seed, layers, duration, tuple(compare), base, base_name, obstacles, radius,
+                        region, clearance, noise_db, pushes)
+
+
+def path_beside(src: str, name: str) -> Path | str:
+    """A base scenario named by a relative .toml path is found beside the campaign file."""
+    if name.endswith(".toml") and not Path(name).is_absolute() and src != "<memory>":
+        return Path(src).parent / name
+    return name
+
+
+def draw(spec: CampaignSpec, index: int) -> scenarios.Scenario:
+    """Run `index`'s field: the base scenario with its own random obstacles (module doc)."""
+    rng = np.random.default_rng(spec.run_seed(index))
+    base = spec.base
+    points = [base.starts, base.goals]
+    segments = [(phi[0:2], phi[2:4]) for phi in points]
+    count = int(rng.integers(spec.obstacles[0], spec.obstacles[1] + 1))
+    obstacles = []
+    for k in range(count):
+        for _ in range(DRAW_ATTEMPTS):
+            r = float(rng.uniform(*spec.radius))
+            c = np.array([rng.uniform(*spec.region[0]), rng.uniform(*spec.region[1])])
+            if all(_segment_distance(c, a, b) >= r + spec.clearance for a, b in segments):
+                obstacles.append(scenarios.Obstacle((round(float(c[0]), 6), round(float(c[1]), 6)), round(r, 6)))
+                break
+        else:
+            raise InputError(spec.source, "field", f"run {index}: obstacle {k + 1} found no place {spec.clearance} m "
+                                                   f"clear of the starts and goals in {DRAW_ATTEMPTS} draws: "
+                                                   "widen field.region or lower field.clearance")
+    return replace(base, name=f"{spec.base.name}-run{index}", obstacles=tuple(obstacles), source=spec.source)
+
+
+def draw_pushes(spec: CampaignSpec, index: int) -> list[str]:
+    """Run `index`'s pushes as the CLI spells them (`plan --push AGENT,T,DURATION,FX,FY`, AGENT
+    1-based, [s], [N]), from its own seed (a stream apart from the field's)."""
+    rng = np.random.default_rng([spec.run_seed(index), 1])
+    out = []
+    for _ in range(int(rng.integers(spec.pushes[0], spec.pushes[1] + 1))):
+        angle, magnitude = rng.uniform(0, 2 * np.pi), rng.uniform(*PUSH_FORCE_N)
+        start = rng.uniform(2.0, max(2.0, spec.duration - 2.0))
+        out.append(f"{int(rng.integers(1, 3))},{start:.3f},{PUSH_DURATION_S:g},"
+                   f"{magnitude * np.cos(angle):.2f},{magnitude * np.sin(angle):.2f}")
+    return out
+
+
+def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    ab = b - a
+    t = float(np.clip(np.dot(p - a, ab) / np.dot(ab, ab), 0.0, 1.0))
+    return float(np.linalg.norm(p - (a + t * ab)))
+
+
+def _known(table: dict, allowed: set, src: str, prefix: str) -> None:
+    for key in table:
+        if key not in allowed:
+            raise InputError(src, f"{prefix}{key}", f"unknown key (allowed: {', '.join(sorted(allowed))})")
+
+
+def _table(data: dict, key: str, src: str, required: bool) -> dict:
+    if key not in data:
+        if required:
+            raise InputError(src, key, "missing table")
+        return {}
+    if not isinstance(data[key], dict):
+        raise InputError(src, key, f"must be a table, got {type(data[key]).__name__}")
+    return data[key]
+
+
+def _integer(table: dict, key: str, src: str, prefix: str, low: int) -> int:
+    value = table.get(key)
+    if isinstance(value, bool) or not isinstance(value, int) or value < low:
+        raise InputError(src, f"{prefix}{key}", f"{value!r} is not allowed: an integer ≥ {low}")
+    return value
+
+
+def _positive(table: dict, key: str, src: str, prefix: str, allow_zero: bool = False) -> float:
+    value = table.get(key)
+    ok = (not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value)
+          and (value >= 0 if allow_zero else value > 0))
+    if not ok:
+        raise InputError(src, f"{prefix}{key}", f"{value!r} is not allowed: a number {'≥' if allow_zero else '>'} 0")
+    return float(value)
+
+
+def _range(table: dict, key: str, src: str, integer: bool = False, low: float | None = None,
+           strict: bool = False) -> tuple:
+    value = table.get(key)
+    kind = "integers" if integer else "numbers"
+    ok = (isinstance(value, list) and len(value) == 2
+          and all(not isinstance(v, bool) and isinstance(v, int if integer else (int, float))
+                  and math.isfinite(v) for v in value))
+    ok = ok and value[0] <= value[1] and (low is None or (value[0] > low if strict else value[0] >= low))
+    if not ok:
+        bound = "" if low is None else f", {'>' if strict else '≥'} {low:g}"
+        raise InputError(src, f"field.{key}" if key != "pushes" else "disturbance.pushes",
+                         f"{value!r} is not allowed: [low, high] {kind}, low ≤ high{bound}")
+    return (int(value[0]), int(value[1])) if integer else (float(value[0]), float(value[1]))

@@ -1,0 +1,359 @@
+"""Monte-Carlo safety campaigns on Dask distributed: many randomized runs, one row each.
+
+A campaign (`models/campaign.py`) is `runs` random fields, each run under every formulation of
+`compare`. Each (run, formulation) is one task on a Dask cluster: a `LocalCluster` of K worker
+processes (one thread each) by default, or an existing scheduler. A worker keeps the compiled
+planner library it loaded for every later task (`_planner_library`).
+
+Rows are keyed by a hash of (the spec's content, the run's seed, the formulation, the commit), and
+`runs.csv` gets each row as it completes: an interrupted campaign resumes where it stopped, and a
+finished one reruns nothing. A row is judged on its sampled trajectory (the planar plant's, the
+SRB plant's COM-based mounts, or MuJoCo's true mounts):
+
+    success = at the goal  ∧  min h > 0 for the agents and for the whole rod  ∧  rod length in
+              its band (planner runs)  ∧  nobody fell (MuJoCo runs)  ∧  the run did not raise
+
+The report gives the success rate with its exact (Clopper–Pearson) 95 % interval,
+    [B(α/2; k, n − k + 1), B(1 − α/2; k + 1, n − k)]   (B⁻¹ of the beta distribution, α = 0.05),
+the distributions of min h and time to goal, and every failure with a command that reproduces it
+(its field is written to `failures/run-NNNN.toml`).
+"""
+
+from __future__ import annotations
+
+import csv
+import functools
+import hashlib
+import json
+import os
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+
+from safecoop.models import campaign as campaigns
+from safecoop.models import scenario as scenarios
+from safecoop.models.errors import SafecoopError
+from safecoop.models.world import GOAL_TOLERANCE, ROBOT_GOAL_TOLERANCE
+
+FIELDS = ("key", "index", "seed", "formulation", "layers", "obstacles", "success", "reached_goal",
+          "goal_error_m", "time_to_goal_s", "min_agent_h_m", "min_whole_rod_h_m", "min_coordination_h_m",
+          "rod_in_band", "fell", "qp_failures", "deadlocks_detected", "deadlocks_resolved", "wall_s", "error",
+          "commit")
+ROWS = "runs.csv"
+
+
+def commit() -> str:
+    """The checkout's commit (with "+dirty" for uncommitted changes), or "unknown" outside git."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
+                              timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return head + ("+dirty" if dirty else "")
+
+
+def row_key(spec: campaigns.CampaignSpec, index: int, formulation: str, code: str) -> str:
+    blob = json.dumps([spec.as_dict(), spec.run_seed(index), formulation, code], sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+@functools.cache
+def _planner_library():
+    from .library import load_planner_library
+
+    return load_planner_library()
+
+
+def run_row(spec: campaigns.CampaignSpec, index: int, formulation: str, code: str) -> dict:
+    """One (run, formulation): draw its field, run it, judge it (module doc). Never raises: an
+    exception becomes the row's `error` (and a failure)."""
+    start = time.perf_counter()
+    key = row_key(spec, index, formulation, code)
+    seed = spec.run_seed(index)
+    row = {name: None for name in FIELDS}
+    row.update(key=key, index=index, seed=seed, formulation=formulation, layers=spec.layers, commit=code)
+    try:
+        scenario = campaigns.draw(spec, index).with_planner(**scenarios.FORMULATIONS[formulation])
+        row["obstacles"] = len(scenario.obstacles)
+        row.update(_judged(spec, scenario, index, seed))
+        row["success"] = bool(row["reached_goal"] and row["min_agent_h_m"] > 0 and row["min_whole_rod_h_m"] > 0
+                              and row["rod_in_band"] is not False and not row["fell"])
+    except Exception as exc:  # noqa: BLE001 — one broken run must not end the campaign
+        row.update(success=False, error=f"{type(exc).__name__}: {exc}"[:300])
+    row["wall_s"] = time.perf_counter() - start
+    return row
+
+
+def _judged(spec, scenario, index: int, seed: int) -> dict:
+    """The layers' run and what the row records of it, judged on the sampled trajectory."""
+    from . import clearance
+    from .planner import Planner
+
+    planner = Planner(scenario, library=_planner_library())
+    obstacles, eta = scenario.obstacle_array(), planner.library.eta
+    if spec.layers == "planner":
+        from . import simulate
+
+        run = simulate.run(scenario, spec.duration, noise_db=spec.noise_db, seed=seed % 2**32, planner=planner)
+        s = simulate.summary(run)
+        h = clearance.minima(run.phi, obstacles, eta)
+        return {"reached_goal": s["reached_goal"], "goal_error_m": s["goal_error_m"],
+                "time_to_goal_s": s["time_to_goal_s"], "rod_in_band": s["rod_in_safe_set"], "fell": False,
+                **_h(h), **_planner_counts(planner)}
+    if spec.layers == "planner,mpc":
+        from . import layered
+
+        run = layered.run(scenario, spec.duration, planner=planner)
+        s = layered.summary(run)
+        return {"reached_goal": s["reached_goal"], "goal_error_m": s["goal_error_m"], "time_to_goal_s": None,
+                "rod_in_band": None, "fell": False, "min_agent_h_m": s["min_agent_h_actual"],
+                "min_whole_rod_h_m": s["min_whole_rod_h_actual"],
+                "min_coordination_h_m": s["min_coordination_h_actual"], **_planner_counts(planner)}
+    from . import cooperative
+    from .loop import Push
+
+    pushes = tuple(Push.parse(text, 2) for text in campaigns.draw_pushes(spec, index))
+    log = cooperative.run(scenario, spec.duration, pushes=pushes, planner=planner)
+    s = cooperative.summary(log, scenario)
+    mounts = log.arrays()["mounts"][:, :, :2].reshape(-1, 4)
+    return {"reached_goal": s["reached_goal"], "goal_error_m": s["goal_error_m"],
+            "time_to_goal_s": _time_to_goal(log.arrays()["t"], mounts, scenario.goals, ROBOT_GOAL_TOLERANCE),
+            "rod_in_band": None, "fell": s["fell"], **_h(clearance.minima(mounts, obstacles, eta)),
+            **_planner_counts(planner)}
+
+
+def _h(h: dict) -> dict:
+    return {"min_agent_h_m": h["min_agent_h"], "min_whole_rod_h_m": h["min_whole_rod_h"],
+            "min_coordination_h_m": h["min_coordination_h"]}
+
+
+def _planner_counts(planner) -> dict:
+    st = planner.stats
+    return {"qp_failures": st.qp_failures, "deadlocks_detected": st.deadlocks_detected,
+            "deadlocks_resolved": st.deadlocks_resolved}
+
+
+def _time_to_goal(t, phi, goals, tolerance: float) -> float | None:
+    err = phi - goals
+    e = np.maximum(np.hypot(err[:, 0], err[:, 1]), np.hypot(err[:, 2], err[:, 3]))
+    inside = e <= tolerance
+    if not inside[-1]:
+        return None
+    out = np.flatnonzero(~inside)
+    return float(t[out[-1] + 1]) if out.size else 0.0
+
+
+# -- the rows file -----------------------------------------------------------------------------
+
+def read_rows(path: Path) -> list[dict]:
+    """The rows of a runs.csv (typed), [] if there is none; SafecoopError if it is not ours."""
+    if not path.exists():
+        return []
+    with path.open(newline="") as f:
+        reader = csv.DictReader(f)
+        if tuple(reader.fieldnames or ()) != FIELDS:
+            raise SafecoopError(f"{path}: its columns are not this safecoop's campaign rows; "
+                                "choose another --out")
+        return [_typed(r) for r in reader]
+
+
+def _typed(r: dict) -> dict:
+    out = {}
+    for k, v in r.items():
+        if v == "":
+            out[k] = None
+        elif k in ("index", "seed", "obstacles", "qp_failures", "deadlocks_detected", "deadlocks_resolved"):
+            out[k] = int(v)
+        elif k in ("success", "reached_goal", "rod_in_band", "fell"):
+            out[k] = v == "True"
+        elif k in ("goal_error_m", "time_to_goal_s", "min_agent_h_m", "min_whole_rod_h_m",
+                   "min_coordination_h_m", "wall_s"):
+            out[k] = float(v)
+        else:
+            out[k] = v
+    return out
+
+
+class RowWriter:
+    """Appends rows to runs.csv as they come (flushed, so an interrupted campaign keeps them)."""
+
+    def __init__(self, path: Path):
+        new = not path.exists()
+        self._file = path.open("a", newline="")
+        self._writer = csv.DictWriter(self._file, fieldnames=FIELDS)
+        if new:
+            self._writer.writeheader()
+            self._file.flush()
+
+    def write(self, row: dict) -> None:
+        self._writer.writerow({k: "" if row[k] is None else row[k] for k in FIELDS})
+        self._file.flush()
+
+    def close(self) -> None:
+        self._file.close()
+
+
+# -- running --------------------------------------------------------------------------------------
+
+def run(spec: campaigns.CampaignSpec, out: Path, workers: int = 2, scheduler: str | None = None,
+        progress=None, log=print) -> dict:
+    """Every (run, formulation) of `spec` not yet in out/runs.csv, on Dask; then the report.
+    Returns {"rows": all of this spec's rows, "ran": how many ran now, "wall_s": …}."""
+    code = commit()
+    tasks = [(i, f) for i in range(spec.runs) for f in spec.compare]
+    keys = {row_key(spec, i, f, code): (i, f) for i, f in tasks}
+    done = {r["key"]: r for r in read_rows(out / ROWS) if r["key"] in keys}
+    todo = [(i, f) for i, f in tasks if row_key(spec, i, f, code) not in done]
+    log(f"campaign: {len(tasks)} rows ({spec.runs} runs × {', '.join(spec.compare)}), "
+        f"{len(done)} done before, {len(todo)} to run")
+    start = time.perf_counter()
+    if todo:
+        writer = RowWriter(out / ROWS)
+        try:
+            for row in _on_dask(spec, todo, code, workers, scheduler, progress):
+                writer.write(row)
+                done[row["key"]] = row
+        finally:
+            writer.close()
+    wall = time.perf_counter() - start
+    rows = sorted(done.values(), key=lambda r: (r["index"], spec.compare.index(r["formulation"])))
+    return {"rows": rows, "ran": len(todo), "wall_s": wall, "commit": code}
+
+
+def _on_dask(spec, todo, code, workers, scheduler, progress):
+    """Yield each task's row as it completes."""
+    os.environ.setdefault("OMP_NUM_THREADS", "1")  # one thread a worker: K workers use K cores
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    from distributed import Client, LocalCluster, as_completed
+
+    cluster = None
+    try:
+        if scheduler:
+            try:
+                client = Client(scheduler, timeout="10s")
+            except (OSError, TimeoutError) as exc:
+                raise SafecoopError(f"--scheduler {scheduler}: no Dask scheduler answers there ({exc})") from None
+        else:
+            cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                   dashboard_address=None, silence_logs=40)
+            client = Client(cluster)
+        with client:
+            futures = [client.submit(run_row, spec, i, f, code, pure=False) for i, f in todo]
+            for n, future in enumerate(as_completed(futures), start=1):
+                yield future.result()
+                if progress is not None:
+                    progress(n, len(futures))
+    finally:
+        if cluster is not None:
+            cluster.close()
+
+
+# -- statistics and the report ----------------------------------------------------------------------
+
+def clopper_pearson(k: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
+    """The exact binomial interval of k successes in n trials (module doc)."""
+    from scipy.stats import beta
+
+    a = 1.0 - confidence
+    low = 0.0 if k == 0 else float(beta.ppf(a / 2, k, n - k + 1))
+    high = 1.0 if k == n else float(beta.ppf(1 - a / 2, k + 1, n - k))
+    return low, high
+
+
+def statistics(rows: list[dict], formulations) -> dict:
+    """Per formulation: runs, successes, rate and its 95 % interval, min h and time to goal."""
+    out = {}
+    for f in formulations:
+        rs = [r for r in rows if r["formulation"] == f]
+        n, k = len(rs), sum(bool(r["success"]) for r in rs)
+        h = np.array([min(r["min_agent_h_m"], r["min_whole_rod_h_m"]) for r in rs if r["min_agent_h_m"] is not None])
+        ttg = np.array([r["time_to_goal_s"] for r in rs if r["time_to_goal_s"] is not None])
+        low, high = clopper_pearson(k, n) if n else (float("nan"), float("nan"))
+        out[f] = {"runs": n, "successes": k, "rate": k / n if n else float("nan"), "ci95": [low, high],
+                  "collisions": int(np.sum(h <= 0)), "errors": sum(r["error"] is not None for r in rs),
+                  "min_h_m": {"min": float(h.min()) if h.size else None,
+                              "p05": float(np.percentile(h, 5)) if h.size else None,
+                              "median": float(np.median(h)) if h.size else None},
+                  "time_to_goal_s": {"median": float(np.median(ttg)) if ttg.size else None,
+                                     "p95": float(np.percentile(ttg, 95)) if ttg.size else None}}
+    return out
+
+
+def why_failed(r: dict) -> str:
+    if r["error"]:
+        return f"raised {r['error']}"
+    reasons = []
+    if r["min_agent_h_m"] is not None and min(r["min_agent_h_m"], r["min_whole_rod_h_m"]) <= 0:
+        reasons.append(f"collision (min h {min(r['min_agent_h_m'], r['min_whole_rod_h_m']):.3f} m)")
+    if r["rod_in_band"] is False:
+        reasons.append("rod length left its band")
+    if r["fell"]:
+        reasons.append("a robot fell")
+    if not r["reached_goal"]:
+        reasons.append(f"not at the goal ({r['goal_error_m']:.2f} m off)")
+    return "; ".join(reasons) or "?"
+
+
+def reproduce_command(spec, r: dict, toml: Path) -> str:
+    """The `safecoop plan` command that reruns row r's field, formulation and disturbance."""
+    parts = ["safecoop plan", str(toml), "--duration", f"{spec.duration:g}", "--out", f"out/run-{r['index']:04d}"]
+    if spec.layers != "planner":
+        parts += ["--layers", spec.layers]
+    if spec.layers == "planner" and spec.noise_db is not None:
+        parts += ["--noise-db", f"{spec.noise_db:g}", "--seed", str(r["seed"] % 2**32)]
+    if r["formulation"] == "paper-plain":
+        parts.append("--paper-plain")
+    parts += [f"--push {p}" for p in (campaigns.draw_pushes(spec, r["index"]) if spec.layers.endswith("wbc") else [])]
+    return " ".join(parts)
+
+
+def write_report(spec, out: Path, result: dict) -> list[str]:
+    """report.md, summary.json and the figures; the failing fields under failures/."""
+    from .app import plots
+
+    rows = result["rows"]
+    stats = statistics(rows, spec.compare)
+    failures = [r for r in rows if not r["success"]]
+    if failures:
+        (out / "failures").mkdir(exist_ok=True)
+    commands = {}
+    for r in failures:
+        toml = out / "failures" / f"run-{r['index']:04d}.toml"
+        if not toml.exists():
+            toml.write_text(scenarios.to_toml(campaigns.draw(spec, r["index"])))
+        commands[(r["index"], r["formulation"])] = reproduce_command(spec, r, toml)
+    figures = plots.save_campaign(out, rows, stats, spec.compare)
+    (out / "summary.json").write_text(json.dumps({"spec": spec.source, "commit": result["commit"],
+                                                  "layers": spec.layers, "duration_s": spec.duration,
+                                                  "statistics": stats}, indent=2) + "\n")
+    tolerance = GOAL_TOLERANCE if spec.layers == "planner" else ROBOT_GOAL_TOLERANCE
+    lines = [f"# Campaign {Path(spec.source).name}", "",
+             f"{spec.runs} runs of `{spec.base_name}` with {spec.obstacles[0]}–{spec.obstacles[1]} random obstacles "
+             f"(radius {spec.radius[0]:g}–{spec.radius[1]:g} m), layers `{spec.layers}`, {spec.duration:g} s each"
+             + (f", input noise {spec.noise_db:g} dB" if spec.noise_db is not None else "")
+             + (f", {spec.pushes[0]}–{spec.pushes[1]} pushes" if spec.pushes != (0, 0) else "")
+             + f"; seed {spec.seed}, commit `{result['commit'][:12]}`.", "",
+             f"Success: at the goal (within {tolerance:g} m), min h > 0 for the agents and the whole rod on the "
+             "sampled trajectory, the rod in its band (planner runs), nobody fell (MuJoCo runs).", "",
+             "| formulation | runs | successes | rate | 95 % interval (Clopper–Pearson) | collisions | "
+             "min h: min / 5 % / median [m] | time to goal: median / 95 % [s] |", "|---|---|---|---|---|---|---|---|"]
+    for f, s in stats.items():
+        h, t = s["min_h_m"], s["time_to_goal_s"]
+        fmt = lambda x, d=3: "–" if x is None else f"{x:.{d}f}"  # noqa: E731
+        lines.append(f"| {f} | {s['runs']} | {s['successes']} | {100 * s['rate']:.1f} % | "
+                     f"[{100 * s['ci95'][0]:.1f} %, {100 * s['ci95'][1]:.1f} %] | {s['collisions']} | "
+                     f"{fmt(h['min'])} / {fmt(h['p05'])} / {fmt(h['median'])} | {fmt(t['median'], 1)} / {fmt(t['p95'], 1)} |")
+    lines += ["", *[f"![{name}]({name})" for name in figures], ""]
+    lines += [f"## Failures ({len(failures)})", ""]
+    if not failures:
+        lines.append("None.")
+    for r in failures:
+        lines += [f"- run {r['index']} ({r['formulation']}, {r['obstacles']} obstacles): {why_failed(r)}",
+                  f"  `{commands[(r['index'], r['formulation'])]}`"]
+    (out / "report.md").write_text("\n".join(lines) + "\n")
+    return ["runs.csv", "report.md", "summary.json", *figures] + (["failures/"] if failures else [])
