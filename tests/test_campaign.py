@@ -1,0 +1,199 @@
+"""Campaigns (`models/campaign.py`, `runtime/campaign.py`): the spec and its one-line errors,
+the random fields, the exact interval, and `safecoop campaign` end to end on Dask: rows, resume,
+a reproducible failure, an existing scheduler."""
+
+import csv
+import os
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from scipy.stats import binomtest
+
+from safecoop.models import campaign as campaigns
+from safecoop.models import scenario as scenarios
+from safecoop.models.errors import InputError
+from safecoop.runtime import campaign
+
+CLI = [sys.executable, "-m", "safecoop.runtime.app.cli"]
+SPEC = """
+[campaign]
+runs = 4
+seed = 3
+layers = "planner"
+duration = 60.0
+compare = ["safecoop", "paper-plain"]
+[field]
+base = "paper-4"
+obstacles = [4, 7]
+radius = [0.2, 0.45]
+region = [[1.2, 3.8], [-1.4, 0.9]]
+clearance = 0.3
+"""
+
+
+def _spec(text: str = SPEC, path=None):
+    return campaigns.parse(__import__("tomllib").loads(text), str(path) if path else "<memory>")
+
+
+@pytest.mark.parametrize("old,new,where,message", [
+    ("runs = 4", "runs = 0", "campaign.runs", "an integer ≥ 1"),
+    ('layers = "planner"', 'layers = "wbc"', "campaign.layers", "one of planner, planner,mpc, planner,mpc,wbc"),
+    ('compare = ["safecoop", "paper-plain"]', 'compare = ["safecoop", "safecoop"]', "campaign.compare", "distinct"),
+    ("obstacles = [4, 7]", "obstacles = [7, 4]", "field.obstacles", "low ≤ high"),
+    ("radius = [0.2, 0.45]", "radius = [0.0, 0.45]", "field.radius", "> 0"),
+    ('base = "paper-4"', 'base = "nowhere"', "field.base", "no such scenario file"),
+    ("clearance = 0.3", "clearance = -1", "field.clearance", "≥ 0"),
+    ("clearance = 0.3", "clearance = 0.3\nextra = 1", "field.extra", "unknown key"),
+    ("[field]", '[disturbance]\npushes = [0, 2]\n[field]', "disturbance.pushes", "planner,mpc,wbc"),
+])
+def test_bad_specs_are_one_line_errors_naming_the_field(old, new, where, message):
+    assert old in SPEC
+    with pytest.raises(InputError) as error:
+        _spec(SPEC.replace(old, new))
+    text = str(error.value)
+    assert where in text and message in text and "\n" not in text, text
+
+
+def test_each_run_draws_its_own_field_the_same_every_time_and_clear_of_starts_and_goals():
+    spec = _spec(SPEC.replace("runs = 4", "runs = 50"))
+    fields = [campaigns.draw(spec, i) for i in range(50)]
+    assert campaigns.draw(spec, 7).obstacles == fields[7].obstacles  # reproducible
+    assert len({f.obstacles for f in fields}) == 50  # each run its own
+    counts = [len(f.obstacles) for f in fields]
+    assert min(counts) >= 4 and max(counts) <= 7 and len(set(counts)) == 4  # the whole range is used
+    for f in fields:
+        for ob in f.obstacles:
+            assert 0.2 <= ob.radius <= 0.45 and 1.2 <= ob.center[0] <= 3.8 and -1.4 <= ob.center[1] <= 0.9
+            for phi in (f.starts, f.goals):
+                gamma = np.linspace(0, 1, 201)[:, None]
+                rod = gamma * phi[0:2] + (1 - gamma) * phi[2:4]
+                assert np.linalg.norm(rod - ob.center, axis=1).min() >= ob.radius + 0.3 - 1e-6
+    seeds = [spec.run_seed(i) for i in range(50)]
+    assert seeds == [int(s.generate_state(1)[0]) for s in np.random.SeedSequence(3).spawn(50)]
+
+
+def test_an_impossible_field_is_a_clear_error():
+    spec = _spec(SPEC.replace("clearance = 0.3", "clearance = 5.0"))
+    with pytest.raises(InputError, match="found no place 5.0 m clear"):
+        campaigns.draw(spec, 0)
+
+
+def test_a_drawn_field_survives_its_toml():
+    spec = _spec()
+    s = campaigns.draw(spec, 2)
+    path = __import__("pathlib").Path(os.environ.get("TMPDIR", "/tmp")) / f"safecoop-field-{os.getpid()}.toml"
+    path.write_text(scenarios.to_toml(s))
+    try:
+        back = scenarios.load(str(path))
+    finally:
+        path.unlink()
+    assert back.obstacles == s.obstacles and back.planner == s.planner
+    np.testing.assert_array_equal(back.starts, s.starts)
+
+
+@pytest.mark.parametrize("k,n", [(0, 10), (10, 10), (3, 40), (37, 40), (180, 200), (1, 1)])
+def test_the_interval_is_the_exact_clopper_pearson_one(k, n):
+    low, high = campaign.clopper_pearson(k, n)
+    ref = binomtest(k, n).proportion_ci(confidence_level=0.95, method="exact")
+    assert low == pytest.approx(ref.low, abs=1e-12) and high == pytest.approx(ref.high, abs=1e-12)
+    if k == 0:
+        assert high == pytest.approx(1 - 0.025 ** (1 / n))  # the closed form at zero successes
+
+
+def _rows(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_campaign_writes_its_rows_and_report_and_a_rerun_runs_nothing(tmp_path):
+    spec_path = tmp_path / "spec.toml"
+    spec_path.write_text(SPEC)
+    out = tmp_path / "out"
+    r = subprocess.run([*CLI, "campaign", str(spec_path), "--out", str(out), "--workers", "2"],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    rows = _rows(out / "runs.csv")
+    assert len(rows) == 8 and {(x["index"], x["formulation"]) for x in rows} == \
+        {(str(i), f) for i in range(4) for f in ("safecoop", "paper-plain")}
+    assert all(x["error"] == "" for x in rows)
+    report = (out / "report.md").read_text()
+    assert "Clopper–Pearson" in report and (out / "success_rate.png").exists() and (out / "distributions.png").exists()
+    # judged on the sampled trajectory: success is exactly its conditions
+    for x in rows:
+        ok = (x["reached_goal"] == "True" and float(x["min_agent_h_m"]) > 0 and float(x["min_whole_rod_h_m"]) > 0
+              and x["rod_in_band"] == "True")
+        assert (x["success"] == "True") == ok
+
+    again = subprocess.run([*CLI, "campaign", str(spec_path), "--out", str(out)], capture_output=True, text=True,
+                           timeout=600)
+    assert again.returncode == 0, again.stderr
+    assert "8 done before, 0 to run" in again.stdout and _rows(out / "runs.csv") == rows
+
+    # interrupted: the rows not yet written run, and only those
+    with open(out / "runs.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows[:5])
+    resumed = subprocess.run([*CLI, "campaign", str(spec_path), "--out", str(out)], capture_output=True, text=True,
+                             timeout=600)
+    assert resumed.returncode == 0 and "5 done before, 3 to run" in resumed.stdout, resumed.stdout + resumed.stderr
+    after = _rows(out / "runs.csv")
+    assert len(after) == 8
+    by_key = {x["key"]: x for x in rows}
+    for x in after:  # the rerun rows are the same runs, with the same results
+        for name in ("success", "goal_error_m", "min_agent_h_m", "min_whole_rod_h_m"):
+            assert x[name] == by_key[x["key"]][name], name
+
+    failures = [x for x in rows if x["success"] == "False"]
+    assert failures and len(failures) < len(rows)  # seed 3's fields: some runs succeed, some fail
+    x = failures[0]
+    line = next(l for l in report.splitlines() if l.strip().startswith("`safecoop plan") and
+                f"run-{int(x['index']):04d}.toml" in l and (x["formulation"] == "paper-plain") == ("--paper-plain" in l))
+    command = line.strip().strip("`").split()[2:]  # after "safecoop plan"
+    command[command.index("--out") + 1] = str(tmp_path / "again")
+    rerun = subprocess.run([*CLI, "plan", *command], capture_output=True, text=True, timeout=600)
+    assert rerun.returncode == 0, rerun.stderr
+    summary = __import__("json").loads((tmp_path / "again" / "summary.json").read_text())
+    assert summary["goal_error_m"] == pytest.approx(float(x["goal_error_m"]), abs=1e-9)  # the same run
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_campaign_runs_on_a_separately_started_scheduler(tmp_path):
+    spec_path = tmp_path / "spec.toml"
+    spec_path.write_text(SPEC.replace("runs = 4", "runs = 2"))
+    port = _free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    bin_dir = os.path.dirname(sys.executable)
+    scheduler = subprocess.Popen([os.path.join(bin_dir, "dask"), "scheduler", "--host", "127.0.0.1", "--port",
+                                  str(port), "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    worker = subprocess.Popen([os.path.join(bin_dir, "dask"), "worker", address, "--nworkers", "1", "--nthreads", "1",
+                               "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        time.sleep(2.0)
+        r = subprocess.run([*CLI, "campaign", str(spec_path), "--out", str(tmp_path / "out"), "--scheduler", address],
+                           capture_output=True, text=True, timeout=600)
+        assert r.returncode == 0, r.stderr
+        assert len(_rows(tmp_path / "out" / "runs.csv")) == 4
+    finally:
+        worker.terminate()
+        scheduler.terminate()
+        worker.wait(timeout=30)
+        scheduler.wait(timeout=30)
+
+
+def test_no_scheduler_there_is_a_one_line_error(tmp_path):
+    spec_path = tmp_path / "spec.toml"
+    spec_path.write_text(SPEC)
+    r = subprocess.run([*CLI, "campaign", str(spec_path), "--out", str(tmp_path / "out"), "--scheduler",
+                        f"tcp://127.0.0.1:{_free_port()}"], capture_output=True, text=True, timeout=120)
+    assert r.returncode != 0 and "no Dask scheduler answers there" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1, r.stderr
