@@ -13,6 +13,12 @@ SRB plant's COM-based mounts, or MuJoCo's true mounts):
     success = at the goal  ∧  min h > 0 for the agents and for the whole rod  ∧  rod length in
               its band (planner runs)  ∧  nobody fell (MuJoCo runs)  ∧  the run did not raise
 
+The rod's band [√((1−ε)ψ), √((1+ε)ψ)] is judged to the accuracy the planner's QP is accepted at:
+a primal residual of 1e-7 in the rod rows' units (m², h = (1±ε)ψ − ‖p₁ − p₂‖²) is δ‖p₁ − p₂‖ =
+1e-7 / (2L) = 5e-8 m at L = 1 m (`band_tolerance`). A rod resting on its band's edge reads up to
+1e-12 m outside it (measured), which is arithmetic, not a violation; `rod_band_excess_m` keeps
+how far outside the band each run went, whatever the verdict.
+
 The report gives the success rate with its exact (Clopper–Pearson) 95 % interval,
     [B(α/2; k, n − k + 1), B(1 − α/2; k + 1, n − k)]   (B⁻¹ of the beta distribution, α = 0.05),
 the distributions of min h and time to goal, and every failure with a command that reproduces it
@@ -39,7 +45,7 @@ from safecoop.models.world import GOAL_TOLERANCE, ROBOT_GOAL_TOLERANCE
 
 FIELDS = ("key", "index", "seed", "formulation", "layers", "obstacles", "success", "reached_goal",
           "goal_error_m", "time_to_goal_s", "min_agent_h_m", "min_whole_rod_h_m", "min_coordination_h_m",
-          "rod_in_band", "fell", "qp_failures", "deadlocks_detected", "deadlocks_resolved", "wall_s", "error",
+          "rod_in_band", "rod_band_excess_m", "fell", "qp_failures", "deadlocks_detected", "deadlocks_resolved", "wall_s", "error",
           "commit")
 ROWS = "runs.csv"
 
@@ -102,8 +108,11 @@ def _judged(spec, scenario, index: int, seed: int) -> dict:
         run = simulate.run(scenario, spec.duration, noise_db=spec.noise_db, seed=seed % 2**32, planner=planner)
         s = simulate.summary(run)
         h = clearance.minima(run.phi, obstacles, eta)
+        low, high = s["rod_safe_set_m"]
+        excess = max(low - s["distance_min_m"], s["distance_max_m"] - high, 0.0)
         return {"reached_goal": s["reached_goal"], "goal_error_m": s["goal_error_m"],
-                "time_to_goal_s": s["time_to_goal_s"], "rod_in_band": s["rod_in_safe_set"], "fell": False,
+                "time_to_goal_s": s["time_to_goal_s"], "rod_band_excess_m": excess,
+                "rod_in_band": excess <= band_tolerance(scenario.rod_length), "fell": False,
                 **_h(h), **_planner_counts(planner)}
     if spec.layers == "planner,mpc":
         from . import layered
@@ -125,6 +134,13 @@ def _judged(spec, scenario, index: int, seed: int) -> dict:
             "time_to_goal_s": _time_to_goal(log.arrays()["t"], mounts, scenario.goals, ROBOT_GOAL_TOLERANCE),
             "rod_in_band": None, "fell": s["fell"], **_h(clearance.minima(mounts, obstacles, eta)),
             **_planner_counts(planner)}
+
+
+def band_tolerance(rod_length: float) -> float:
+    """[m] the rod length's accuracy at the planner QP's accepted residual (module doc)."""
+    from .qp import PRIMAL_TOLERANCE
+
+    return PRIMAL_TOLERANCE / (2.0 * rod_length)
 
 
 def _h(h: dict) -> dict:
@@ -172,7 +188,7 @@ def _typed(r: dict) -> dict:
         elif k in ("success", "reached_goal", "rod_in_band", "fell"):
             out[k] = v == "True"
         elif k in ("goal_error_m", "time_to_goal_s", "min_agent_h_m", "min_whole_rod_h_m",
-                   "min_coordination_h_m", "wall_s"):
+                   "min_coordination_h_m", "rod_band_excess_m", "wall_s"):
             out[k] = float(v)
         else:
             out[k] = v
@@ -280,6 +296,9 @@ def statistics(rows: list[dict], formulations) -> dict:
         low, high = clopper_pearson(k, n) if n else (float("nan"), float("nan"))
         out[f] = {"runs": n, "successes": k, "rate": k / n if n else float("nan"), "ci95": [low, high],
                   "collisions": int(np.sum(h <= 0)), "errors": sum(r["error"] is not None for r in rs),
+                  "rod_out_of_band": sum(r["rod_in_band"] is False for r in rs),
+                  "not_at_goal": sum(not r["reached_goal"] for r in rs if r["error"] is None),
+                  "fell": sum(bool(r["fell"]) for r in rs),
                   "min_h_m": {"min": float(h.min()) if h.size else None,
                               "p05": float(np.percentile(h, 5)) if h.size else None,
                               "median": float(np.median(h)) if h.size else None},
@@ -295,7 +314,7 @@ def why_failed(r: dict) -> str:
     if r["min_agent_h_m"] is not None and min(r["min_agent_h_m"], r["min_whole_rod_h_m"]) <= 0:
         reasons.append(f"collision (min h {min(r['min_agent_h_m'], r['min_whole_rod_h_m']):.3f} m)")
     if r["rod_in_band"] is False:
-        reasons.append("rod length left its band")
+        reasons.append(f"rod length left its band by {r['rod_band_excess_m']:.1e} m")
     if r["fell"]:
         reasons.append("a robot fell")
     if not r["reached_goal"]:
@@ -344,13 +363,17 @@ def write_report(spec, out: Path, result: dict) -> list[str]:
              + f"; seed {spec.seed}, commit `{result['commit'][:12]}`.", "",
              f"Success: at the goal (within {tolerance:g} m), min h > 0 for the agents and the whole rod on the "
              "sampled trajectory, the rod in its band (planner runs), nobody fell (MuJoCo runs).", "",
-             "| formulation | runs | successes | rate | 95 % interval (Clopper–Pearson) | collisions | "
-             "min h: min / 5 % / median [m] | time to goal: median / 95 % [s] |", "|---|---|---|---|---|---|---|---|"]
+             f"The rod's band is judged to {band_tolerance(spec.base.rod_length):.0e} m, the accuracy of the "
+             "planner's accepted QP residual.", "",
+             "| formulation | runs | successes | rate | 95 % interval (Clopper–Pearson) | collisions | rod out of "
+             "band | not at goal | min h: min / 5 % / median [m] | time to goal: median / 95 % [s] |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for f, s in stats.items():
         h, t = s["min_h_m"], s["time_to_goal_s"]
         fmt = lambda x, d=3: "–" if x is None else f"{x:.{d}f}"  # noqa: E731
         lines.append(f"| {f} | {s['runs']} | {s['successes']} | {100 * s['rate']:.1f} % | "
                      f"[{100 * s['ci95'][0]:.1f} %, {100 * s['ci95'][1]:.1f} %] | {s['collisions']} | "
+                     f"{s['rod_out_of_band']} | {s['not_at_goal']} | "
                      f"{fmt(h['min'])} / {fmt(h['p05'])} / {fmt(h['median'])} | {fmt(t['median'], 1)} / {fmt(t['p95'], 1)} |")
     lines += ["", *[f"![{name}]({name})" for name in figures], ""]
     lines += [f"## Failures ({len(failures)})", ""]

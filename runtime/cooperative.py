@@ -196,7 +196,7 @@ def _run_a1(scenario, duration, gait, progress, open_loop, planner, robots, rate
             link_options) -> CooperativeLog:
     """The pair on real A1s at `addresses` (two `RobotAddress`es): stand up, plan, sit down
     (`realtime.drive`). There is no truth: the log's true columns are the estimated mounts and
-    bases, and the summary says so (`judged_on`)."""
+    bases (the base's velocity stands in for the mount's), and the summary says so (`judged_on`)."""
     from .backends.a1_pair import A1PairBackend
 
     planner = planner or Planner(scenario)

@@ -126,6 +126,7 @@ def test_campaign_writes_its_rows_and_report_and_a_rerun_runs_nothing(tmp_path):
     for x in rows:
         ok = (x["reached_goal"] == "True" and float(x["min_agent_h_m"]) > 0 and float(x["min_whole_rod_h_m"]) > 0
               and x["rod_in_band"] == "True")
+        assert (x["rod_in_band"] == "True") == (float(x["rod_band_excess_m"]) <= campaign.band_tolerance(1.0))
         assert (x["success"] == "True") == ok
 
     again = subprocess.run([*CLI, "campaign", str(spec_path), "--out", str(out)], capture_output=True, text=True,
