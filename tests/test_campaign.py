@@ -198,3 +198,17 @@ def test_no_scheduler_there_is_a_one_line_error(tmp_path):
                         f"tcp://127.0.0.1:{_free_port()}"], capture_output=True, text=True, timeout=120)
     assert r.returncode != 0 and "no Dask scheduler answers there" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_a_mujoco_campaign_row_is_judged_on_the_true_mounts_with_its_pushes():
+    spec = _spec(SPEC.replace('layers = "planner"', 'layers = "planner,mpc,wbc"').replace("duration = 60.0", "duration = 2.0")
+                 .replace('compare = ["safecoop", "paper-plain"]', 'compare = ["safecoop"]')
+                 + "[disturbance]\npushes = [1, 1]\n")
+    pushes = campaigns.draw_pushes(spec, 0)
+    assert len(pushes) == 1 and pushes == campaigns.draw_pushes(spec, 0)
+    row = campaign.run_row(spec, 0, "safecoop", "test")
+    assert row["error"] is None, row["error"]
+    assert row["fell"] is False and row["min_whole_rod_h_m"] > 0 and not row["reached_goal"]  # 2 s: on its way
+    assert row["success"] is False and row["rod_in_band"] is None
+    command = campaign.reproduce_command(spec, row, "f.toml")
+    assert "--layers planner,mpc,wbc" in command and f"--push {pushes[0]}" in command
