@@ -1,6 +1,6 @@
 """The planner alone on its reduced-order plant (paper Sec. V-A), and its summary.
 
-The plant (`backends.planar.PlanarPair`) is the planner's own kinematic model under a
+The plant (`backends.planar.PlanarPoints`) is the planner's own kinematic model under a
 zero-order hold at the planner rate, φ_{k+1} = φ_k + Δt (φ̇_s,k + n_k), with optional white
 input noise of power `noise_db` (−43 dB is σ ≈ 7.1 mm/s, the order of the paper's ε = 5·10⁻⁵).
 """
@@ -16,7 +16,7 @@ from safecoop.models.scenario import Scenario
 from safecoop.models.world import GOAL_TOLERANCE
 
 from . import loop
-from .backends.planar import PlanarPair
+from .backends.planar import PlanarPoints
 from .loop import Rates, Recorder
 from .planner import Planner, PlannerStats
 from .stacks.planar import PlannerStack
@@ -41,7 +41,7 @@ def run(scenario: Scenario, duration: float = 120.0, noise_db: float | None = No
     planner = planner or Planner(scenario)
     rates = Rates(scenario.planner.rate_hz, planner_hz=scenario.planner.rate_hz,
                   record_hz=scenario.planner.rate_hz, source=scenario.source)
-    plant = PlanarPair(scenario.starts, rates.dt, noise_db, seed)
+    plant = PlanarPoints(scenario.starts, rates.dt, noise_db, seed)
     stack = PlannerStack(planner)
     recorder = Recorder(lambda k, t, phi: {"phi": phi, "u": stack.u.copy(), "h": planner.h.copy(),
                                            "tick_ns": stack.tick_ns})

@@ -123,7 +123,47 @@ def _pushes(args, n_robots: int = 2) -> tuple:
     return tuple(Push.parse(text, n_robots) for text in (args.push or []))
 
 
+def cmd_plan_formation(args) -> int:
+    """`plan` of a formation file (N agents, `[[rods]]`): the planner on its planar plant."""
+    from dataclasses import replace
+
+    from safecoop.models import formation as formations
+
+    from .. import formation
+    from . import plots
+
+    if args.layers.replace(" ", "") != "planner":
+        raise InputError("--layers", None, f"{args.layers!r} is not allowed for {args.scenario}: N-robot "
+                                           "formations run the planner only for now (no N-body MPC or MuJoCo yet)")
+    for flag, given in (("--robots", args.robots), ("--open-loop-planner", args.open_loop_planner),
+                        ("--push", args.push), ("--video", args.video), ("--backend", args.backend != "mujoco")):
+        if given:
+            raise InputError(flag, None, "needs robots: a formation runs the planner only")
+    f = formations.load(args.scenario)
+    overrides = dict(scenarios.FORMULATIONS["paper-plain"]) if args.paper_plain else {}
+    overrides.pop("deadlock_resolution", None)  # formations have none yet
+    if args.solver:
+        overrides["solver"] = args.solver
+    if overrides:
+        f = replace(f, planner=replace(f.planner, **overrides))
+    out = _prepare_out(Path(args.out), args.force)
+    run = formation.run(f, args.duration, noise_db=args.noise_db, seed=args.seed,
+                        progress=_progress_bar(f.name))
+    summary = formation.summary(run)
+    summary["noise_db"], summary["seed"] = args.noise_db, args.seed
+    formation.write_csv(out / "trajectory.csv", run)
+    plots.save_formation(out / "trajectory.png", run)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(formation.one_line(summary))
+    print(f"wrote {out}/summary.json, trajectory.csv, trajectory.png")
+    return 0
+
+
 def cmd_plan(args) -> int:
+    from safecoop.models import formation as formations
+
+    if formations.is_formation(args.scenario):
+        return cmd_plan_formation(args)
     layers = [layer.strip() for layer in args.layers.split(",")]
     if layers not in (["planner"], ["planner", "mpc"], ["planner", "mpc", "wbc"]):
         raise InputError("--layers", None,
@@ -428,7 +468,14 @@ def cmd_campaign(args) -> int:
 
 
 def cmd_scenarios(args) -> int:
+    from safecoop.models import formation as formations
+
     for name in scenarios.available():
+        if formations.is_formation(name):
+            f = formations.load(name)
+            print(f"{name:12s} {len(f.obstacles)} obstacles, {f.n_agents} agents on {len(f.rods)} rods "
+                  f"({f.topology}; planner only)  ({f.source})")
+            continue
         s = scenarios.load(name)
         print(f"{name:12s} {len(s.obstacles)} obstacles, rod {s.rod_length} m  ({s.source})")
     return 0

@@ -304,3 +304,43 @@ def save_campaign(out: Path, rows: list, stats: dict, formulations) -> list[str]
     fig.savefig(out / "distributions.png", dpi=120)
     plt.close(fig)
     return ["success_rate.png", "distributions.png"]
+
+
+def save_formation(path: Path, run) -> None:
+    """N agents on their rods: obstacles, each agent's path, every rod every ROD_EVERY_S (left);
+    each rod's length against its band (right)."""
+    f = run.formation
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(12, 4.2), gridspec_kw={"width_ratios": [1.5, 1]})
+    for ob in f.obstacles:
+        ax.add_patch(plt.Circle(ob.center, ob.radius, color="0.6", alpha=0.6, lw=0))
+    xy = run.phi.reshape(len(run.t), f.n_agents, 2)
+    every = max(1, int(round(ROD_EVERY_S / (run.t[1] - run.t[0]))))
+    for k in range(0, len(run.t), every):
+        for rod in f.rods:
+            i, j = rod.agents
+            ax.plot(xy[k, [i, j], 0], xy[k, [i, j], 1], "k-", lw=0.8, alpha=0.6)
+    for i in range(f.n_agents):
+        ax.plot(xy[:, i, 0], xy[:, i, 1], "-", color=f"C{i}", lw=1.5, label=f"agent {i + 1}")
+    ax.plot(f.starts[:, 0], f.starts[:, 1], "ko", ms=4, label="start")
+    ax.plot(f.goals[:, 0], f.goals[:, 1], "k*", ms=8, label="goal")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best", fontsize=7)
+    ax.set_title(f"{f.name}: {f.n_agents} agents, {len(f.rods)} rods ({f.topology})")
+    eps = f.planner.epsilon
+    for k, rod in enumerate(f.rods):
+        pair = f.rod_pair(rod, run.phi)
+        bx.plot(run.t, np.linalg.norm(pair[:, 0:2] - pair[:, 2:4], axis=1) - rod.length, lw=1,
+                label=f"rod {k + 1} (agents {rod.agents[0] + 1}–{rod.agents[1] + 1})")
+    lengths = {rod.length for rod in f.rods}
+    for length in lengths:
+        for sign in (-1, 1):
+            bx.axhline(np.sqrt((1 + sign * eps) * length**2) - length, color="k", ls="--", lw=0.8)
+    bx.set_xlabel("t [s]")
+    bx.set_ylabel("rod length − L [m] (band dashed)")
+    bx.ticklabel_format(axis="y", useOffset=False, style="sci", scilimits=(-3, 3))
+    bx.grid(alpha=0.3)
+    bx.legend(loc="best", fontsize=7)
+    _save(fig, path, 120)

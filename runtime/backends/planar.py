@@ -1,4 +1,4 @@
-"""The planner's own plant: the rod's two points under a zero-order hold (paper Sec. V-A).
+"""The planner's own plant: the agents' points under a zero-order hold (paper Sec. V-A).
 
 φ_{k+1} = φ_k + Δt (u_k + n_k) with the commanded velocity u_k held for one planner period and
 optional white input noise n_k: `noise_db` = X sets the noise power per velocity component to
@@ -17,17 +17,17 @@ def noise_sigma(noise_db: float) -> float:
     return float(np.sqrt(10.0 ** (noise_db / 10.0)))
 
 
-class PlanarPair(Backend):
-    """read() → φ (4,) [m]; write([u (4,) m/s]); the plant is its own truth."""
-
-    n_robots = 2
+class PlanarPoints(Backend):
+    """N planar points (the pair: N = 2): read() → φ (2N,) [m]; write([u (2N,) m/s]); the plant
+    is its own truth."""
 
     def __init__(self, phi0: np.ndarray, dt: float, noise_db: float | None = None, seed: int = 0):
         self.phi = np.asarray(phi0, dtype=float).copy()
+        self.n_robots = len(self.phi) // 2
         self.dt = dt
         self._sigma = noise_sigma(noise_db) if noise_db is not None else 0.0
         self._rng = np.random.default_rng(seed)
-        self._u = np.zeros(4)
+        self._u = np.zeros_like(self.phi)
         self._k = 0
 
     def read(self) -> np.ndarray:
@@ -40,7 +40,7 @@ class PlanarPair(Backend):
         self._u[:] = commands[0]
 
     def step(self) -> None:
-        noise = self._rng.normal(0.0, self._sigma, 4) if self._sigma > 0 else 0.0
+        noise = self._rng.normal(0.0, self._sigma, len(self.phi)) if self._sigma > 0 else 0.0
         self.phi += self.dt * (self._u + noise)
         self._k += 1
 

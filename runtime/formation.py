@@ -1,0 +1,229 @@
+"""The planner for N agents on any rod graph (`models/formation.py`), its plant and its summary.
+
+At φ = (x₁, y₁, …, x_N, y_N) [m] each tick solves
+
+    φ̇_s = argmin_u (u − k_d)ᵀ P_s (u − k_d)      P_s = w·I_{2N}, k_d = gain·(goal − φ) [m/s]
+          s.t.  G(φ) u ≤ b(φ)
+
+whose rows are the pair planner's, rod by rod. Every CBF of the pair planner (`Planner`, paper
+Sec. III-A) is a function of one rod's two ends only: the agents' and the rod points' obstacle
+CBFs, and the two length CBFs (input-to-state safe, with the sampled-data margin). So the rows
+of rod r = (i, j) are the generated pair rows evaluated at φ_r = (p_i, p_j), with their four
+columns placed at u_i and u_j, with every obstacle inflated so that the CBF's points keep the
+whole rod clear, not only themselves (`inflated`). An agent on several rods gets its own
+obstacle rows once (from its first rod): the rest would repeat them. A closed loop (a triangle) gives more length rows
+than the N agents have independent distances; as inequalities they are redundant, not
+contradictory, and the QP stays feasible where the starts are (the file is checked for it).
+
+The QP is solved by DAQP (dual active set) and accepted only at max(G u − b) ≤ 1e-7; else the
+minimum-violation relaxation, then zero (counted), as the pair planner does. Not generalized yet:
+deadlock resolution (the pair's SE(2) path search) and obstacle culling; a formation that stalls
+stays stalled and says so (`reached_goal` false).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from safecoop.models.formation import Formation
+from safecoop.models.world import GOAL_TOLERANCE
+
+from . import clearance, loop
+from .backends.planar import PlanarPoints
+from .library import PlannerLibrary, RowsCall, load_planner_library
+from .loop import Rates, Recorder
+from .qp import MinimumViolation, make_solver
+
+
+def inflated(obstacles: np.ndarray, length: float, eta: int) -> np.ndarray:
+    """Obstacles (qx, qy, r) with r → R = √(r² + (s/2)²), s = L/(η + 1) the spacing of the rod's
+    CBF points (agents included): if every point is ≥ R from q, so is no point of the rod closer
+    than r. (Between two points s apart, both ≥ R from q, the segment's nearest point to q is
+    ≥ √(R² − s²/4) = r from it.) With the true r the rod may cut an obstacle between two points
+    by up to r − √(r² − s²/4): 1.7 cm for r = 0.3 m and s = 0.2 m, measured so before this."""
+    out = np.array(obstacles, dtype=float).reshape(-1, 3)
+    out[:, 2] = np.sqrt(out[:, 2] ** 2 + (0.5 * length / (eta + 1)) ** 2)
+    return out
+
+
+@dataclass
+class FormationStats:
+    ticks: int = 0
+    qp_failures: int = 0
+    relaxed: int = 0
+    zero_velocity: int = 0
+    failure_statuses: dict = field(default_factory=dict)
+
+
+class FormationPlanner:
+    """The CBF-QP of the module doc; `step(φ)` → u (2N,) [m/s]."""
+
+    def __init__(self, formation: Formation, library: PlannerLibrary | None = None):
+        f, cfg = formation, formation.planner
+        self.formation, self.config = f, cfg
+        self.library = library or load_planner_library()
+        obstacles = f.obstacle_array()
+        sampled = cfg.rod_rows == "sampled-data"
+        self.rows = []
+        for rod in f.rods:
+            gains = {"alpha_agent": cfg.alpha_agent, "alpha_co": cfg.alpha_co, "alpha_hc": cfg.alpha_hc_value,
+                     "psi": rod.psi, "eps": cfg.epsilon, "dt": cfg.dt, "w_max": cfg.tangential_speed_max}
+            self.rows.append(RowsCall(self.library, inflated(obstacles, rod.length, self.library.eta),
+                                      np.array([gains[k] for k in self.library.gains_layout()]), sampled))
+        n_obs, per = len(obstacles), self.library.rows_per_obstacle
+        self._keep, self._columns, covered = [], [], set()
+        for rod, rows in zip(f.rods, self.rows):
+            mask = np.ones(rows.m, dtype=bool)
+            for end, agent in enumerate(rod.agents):  # rows end, end + per, …: this end's obstacle rows
+                if agent in covered:
+                    mask[end:n_obs * per:per] = False
+                covered.add(agent)
+            self._keep.append(np.flatnonzero(mask))
+            i, j = rod.agents
+            self._columns.append(np.array([2 * i, 2 * i + 1, 2 * j, 2 * j + 1]))
+        self.n = 2 * f.n_agents
+        self.m = sum(len(k) for k in self._keep)
+        self.G = np.zeros((self.m, self.n))
+        self.b = np.zeros(self.m)
+        P = 2.0 * cfg.weight * np.eye(self.n)
+        self._solver = make_solver("daqp" if cfg.solver == "generated" else cfg.solver, P, self.m)
+        self._relaxation = MinimumViolation(P, self.m)
+        self.goal = f.goals.ravel().copy()
+        self.u = np.zeros(self.n)
+        self.status = "solved"
+        self.stats = FormationStats()
+
+    def rod_h(self) -> list[np.ndarray]:
+        """Each rod's CBF values at the last step (the pair planner's layout, per rod)."""
+        return [rows.h.copy() for rows in self.rows]
+
+    def step(self, phi: np.ndarray) -> np.ndarray:
+        start = 0
+        for rod, rows, keep, cols in zip(self.formation.rods, self.rows, self._keep, self._columns):
+            rows(self.formation.rod_pair(rod, phi))
+            block = slice(start, start + len(keep))
+            self.G[block] = 0.0
+            self.G[block][:, cols] = rows.G[keep]  # the four columns of this rod's ends
+            self.b[block] = rows.b[keep]
+            start += len(keep)
+        kd = self.config.gain * (self.goal - phi)
+        q = -2.0 * self.config.weight * kd
+        sol = self._solver.solve(q, self.G, self.b)
+        self.stats.ticks += 1
+        self.status = "solved"
+        if sol.ok:
+            self.u[:] = sol.x
+            return self.u
+        self.stats.qp_failures += 1
+        self.stats.failure_statuses[sol.status] = self.stats.failure_statuses.get(sol.status, 0) + 1
+        relaxed, _ = self._relaxation.solve(q, self.G, self.b)
+        if relaxed.ok:
+            self.u[:], self.status = relaxed.x, "relaxed"
+            self.stats.relaxed += 1
+        else:
+            self.u[:], self.status = 0.0, "zero"
+            self.stats.zero_velocity += 1
+        return self.u
+
+
+class FormationStack:
+    """The planner alone on the planar plant: every tick the measured φ in, φ̇_s out."""
+
+    def __init__(self, planner: FormationPlanner):
+        self.planner = planner
+        self.tick_ns = 0
+
+    def step(self, k: int, t: float, phi: np.ndarray) -> list:
+        t0 = time.perf_counter_ns()
+        u = self.planner.step(phi)
+        self.tick_ns = time.perf_counter_ns() - t0
+        return [u]
+
+
+@dataclass
+class FormationRun:
+    formation: Formation
+    t: np.ndarray  # (T,) [s]
+    phi: np.ndarray  # (T, 2N) [m]
+    u: np.ndarray  # (T, 2N) [m/s]
+    tick_ns: np.ndarray
+    stats: FormationStats
+    eta: int
+
+
+def run(formation: Formation, duration: float = 120.0, noise_db: float | None = None, seed: int = 0,
+        planner: FormationPlanner | None = None, progress=None) -> FormationRun:
+    """`duration` seconds of the planner on the planar plant (the one loop, at the planner's rate)."""
+    planner = planner or FormationPlanner(formation)
+    hz = formation.planner.rate_hz
+    rates = Rates(hz, planner_hz=hz, record_hz=hz, source=formation.source)
+    plant = PlanarPoints(formation.starts.ravel(), rates.dt, noise_db, seed)
+    stack = FormationStack(planner)
+    recorder = Recorder(lambda k, t, phi: {"phi": phi, "u": planner.u.copy(), "tick_ns": stack.tick_ns})
+    loop.run(plant, stack, rates, duration + rates.dt, recorder, progress=progress)
+    a = recorder.arrays()
+    return FormationRun(formation, np.arange(len(a["phi"])) * rates.dt, a["phi"], a["u"], a["tick_ns"],
+                        planner.stats, planner.library.eta)
+
+
+def summary(r: FormationRun) -> dict:
+    """What `plan` reports for a formation, every safety number judged on the sampled trajectory:
+    goals, each rod's length band and obstacle clearance (agents, the CBF's rod points, the whole
+    rod), the QP's record."""
+    f = r.formation
+    obstacles = f.obstacle_array()
+    err = (r.phi - f.goals.ravel()).reshape(len(r.t), f.n_agents, 2)
+    e = np.linalg.norm(err, axis=2).max(axis=1)
+    inside = e <= GOAL_TOLERANCE
+    last_out = np.flatnonzero(~inside)
+    rods, minima = [], []
+    eps = f.planner.epsilon
+    for k, rod in enumerate(f.rods):
+        pair = f.rod_pair(rod, r.phi)
+        d = np.linalg.norm(pair[:, 0:2] - pair[:, 2:4], axis=1)
+        lo, hi = np.sqrt((1 - eps) * rod.psi), np.sqrt((1 + eps) * rod.psi)
+        h = clearance.minima(pair, obstacles, r.eta) if len(obstacles) else {
+            "min_agent_h": np.inf, "min_coordination_h": np.inf, "min_whole_rod_h": np.inf}
+        minima.append(h)
+        rods.append({"rod": k + 1, "agents": [a + 1 for a in rod.agents], "length_m": rod.length,
+                     "distance_min_m": float(d.min()), "distance_max_m": float(d.max()), "band_m": [lo, hi],
+                     "in_band": bool(d.min() >= lo and d.max() <= hi),
+                     "min_whole_rod_h_m": float(h["min_whole_rod_h"])})
+    us = r.tick_ns / 1e3
+    least = {key: float(min(h[key] for h in minima)) for key in ("min_agent_h", "min_coordination_h", "min_whole_rod_h")}
+    return {
+        "scenario": f.name,
+        "agents": f.n_agents,
+        "rods": rods,
+        "topology": f.topology,
+        "duration_s": float(r.t[-1]),
+        "reached_goal": bool(inside[-1]),
+        "goal_error_m": float(e[-1]),
+        "time_to_goal_s": (float(r.t[last_out[-1] + 1]) if last_out.size else 0.0) if inside[-1] else None,
+        **least,
+        "clear": bool(min(least.values()) > 0),
+        "rods_in_band": all(x["in_band"] for x in rods),
+        "qp_failures": r.stats.qp_failures,
+        "relaxed_ticks": r.stats.relaxed,
+        "zero_velocity_ticks": r.stats.zero_velocity,
+        "ticks": int(len(r.t)),
+        "solve_time_us": {"median": float(np.median(us)), "p99": float(np.percentile(us, 99)), "max": float(us.max())},
+    }
+
+
+def write_csv(path, r: FormationRun) -> None:
+    """trajectory.csv: t, x1, y1, …, xN, yN [s, m], every digit (%.17g reads back exactly): the
+    rods rest on their bands' edges, 2.5e-5 m from L, and 9 digits would move them 1e-8 m."""
+    header = ["t"] + [f"{c}{i + 1}" for i in range(r.formation.n_agents) for c in "xy"]
+    np.savetxt(path, np.column_stack([r.t, r.phi]), delimiter=",", fmt="%.17g", header=",".join(header), comments="")
+
+
+def one_line(s: dict) -> str:
+    return (f"{s['scenario']} ({s['agents']} agents, {len(s['rods'])} rods, {s['topology']}): "
+            f"reached_goal={s['reached_goal']} goal_error={s['goal_error_m']:.4f} m clear={s['clear']} "
+            f"(min h agent/rod {s['min_agent_h']:.4f}/{s['min_whole_rod_h']:.4f} m) rods in band={s['rods_in_band']} "
+            f"qp_failures={s['qp_failures']} tick median/p99={s['solve_time_us']['median']:.1f}/"
+            f"{s['solve_time_us']['p99']:.1f} µs")

@@ -1,0 +1,148 @@
+"""N agents on any rod graph (`models/formation.py`, `runtime/formation.py`): the file and its
+errors, the rows composed rod by rod (against the pair planner), the inflation that keeps the
+whole rod clear, and `safecoop plan chain-3|chain-4|triangle-3` judged from trajectory.csv and
+the scenario file alone."""
+
+import csv
+import json
+import subprocess
+import sys
+import tomllib
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from safecoop.models import formation as formations
+from safecoop.models import scenario as scenarios
+from safecoop.models.errors import InputError
+from safecoop.runtime import formation
+from safecoop.runtime.planner import Planner
+
+CLI = [sys.executable, "-m", "safecoop.runtime.app.cli"]
+SCENARIOS = Path(scenarios.SCENARIO_DIR)
+
+
+def _chain3(**changes) -> str:
+    text = (SCENARIOS / "chain-3.toml").read_text()
+    for old, new in changes.items():
+        assert old in text, old
+        text = text.replace(old, new)
+    return text
+
+
+@pytest.mark.parametrize("old,new,where,message", [
+    ("agents = [2, 3]", "agents = [2, 4]", "rods[1].agents", "two different agents of 1..3"),
+    ("agents = [2, 3]", "agents = [2, 2]", "rods[1].agents", "two different agents"),
+    ("agents = [2, 3]", "agents = [2, 1]", "rods[1].agents", "already share a rod"),
+    ("agents = [2, 3]\nlength = 1.0", "agents = [2, 3]\nlength = 1.5", "rods[1]", "1.000000 m apart at the start"),
+    ("start = [0.0, -2.0]", "start = [0.0, -2.5]", "rods[1]", "apart at the start"),
+    ("center = [2, 0.7]  # [m]", "center = [0.0, -1.5]  # [m]", "obstacles[0]", "inside this obstacle"),
+])
+def test_bad_formations_are_one_line_errors_naming_the_field(old, new, where, message):
+    with pytest.raises(InputError) as error:
+        formations.parse(tomllib.loads(_chain3(**{old: new})), "chain.toml")
+    text = str(error.value)
+    assert text.startswith("chain.toml") and where in text and message in text and "\n" not in text, text
+
+
+def test_an_agent_on_no_rod_is_refused():
+    text = _chain3(**{"[[rods]]\nagents = [2, 3]\nlength = 1.0  # [m]\n": ""})
+    with pytest.raises(InputError, match="agent 3 is on no rod"):
+        formations.parse(tomllib.loads(text), "x")
+
+
+def test_topologies_are_named():
+    assert formations.load("chain-3").topology == "chain" and formations.load("chain-4").topology == "chain"
+    assert formations.load("triangle-3").topology == "closed loops"
+    pair = formations.load("paper-4")  # a pair scenario loads as one rod
+    assert pair.n_agents == 2 and pair.rods == (formations.Rod((0, 1), 1.0),)
+
+
+def test_the_inflated_points_keep_the_whole_rod_clear():
+    """R = √(r² + (s/2)²): every segment of length s whose ends are ≥ R from q is ≥ r from q,
+    and R is the least such radius (q on the bisector at √(R² − s²/4) = r)."""
+    rng = np.random.default_rng(1)
+    s, r = 0.2, 0.3
+    R = formation.inflated(np.array([[0.0, 0.0, r]]), 5 * s, 4)[0, 2]
+    assert R == pytest.approx(np.hypot(r, s / 2))
+    worst = np.inf
+    for _ in range(20000):
+        a = rng.uniform(-1, 1, 2)
+        a *= max(1.0, R / np.linalg.norm(a)) * rng.uniform(1.0, 1.3)
+        angle = rng.uniform(0, 2 * np.pi)
+        b = a + s * np.array([np.cos(angle), np.sin(angle)])
+        if np.linalg.norm(b) < R:
+            continue
+        t = np.clip(-a @ (b - a) / s**2, 0, 1)
+        worst = min(worst, np.linalg.norm(a + t * (b - a)))
+    assert worst >= r - 1e-12
+    mid = np.array([np.sqrt(R**2 - s**2 / 4), 0.0])  # the tight case: the segment's middle touches
+    assert np.linalg.norm(mid) == pytest.approx(r)
+
+
+def test_one_rod_is_the_pair_planner_on_the_inflated_obstacles():
+    """The composed QP of a two-agent formation is the pair planner's (rows, DAQP) when that
+    planner is given the inflated obstacles: the same velocity at every φ of a run."""
+    pair = scenarios.load("paper-3").with_planner(solver="daqp", deadlock_resolution=False)
+    f = formations.of_pair(pair)
+    planner = formation.FormationPlanner(f)
+    grown = formation.inflated(pair.obstacle_array(), pair.rod_length, planner.library.eta)
+    reference = Planner(replace(pair, obstacles=tuple(scenarios.Obstacle((x, y), r) for x, y, r in grown)), cull=False)
+    run = formation.run(f, 20.0)
+    for phi in run.phi[::50]:
+        np.testing.assert_allclose(planner.step(phi), reference.step(phi), atol=1e-9)
+
+
+def test_rows_of_a_chain_sit_on_their_rods_and_an_agents_obstacle_rows_come_once():
+    f = formations.load("chain-3")
+    p = formation.FormationPlanner(f)
+    p.step(f.starts.ravel())
+    per, n_obs = p.library.rows_per_obstacle, len(f.obstacles)
+    rod_rows = p.rows[0].m - n_obs * per
+    assert p.m == 2 * (n_obs * per + rod_rows) - n_obs  # agent 2's obstacle rows once
+    first = p.G[:p.rows[0].m]
+    second = p.G[p.rows[0].m:]
+    assert not first[:, 4:].any() and not second[:, :2].any()  # rod 1 on u1, u2; rod 2 on u2, u3
+    np.testing.assert_allclose(p.b, np.concatenate([p.rows[0].b, np.delete(p.rows[1].b, np.arange(0, n_obs * per, per))]))
+
+
+def _segment_distance(q, a, b):
+    d = b - a
+    t = np.clip(np.einsum("ij,ij->i", q - a, d) / np.einsum("ij,ij->i", d, d), 0, 1)
+    return np.linalg.norm(a + t[:, None] * d - q, axis=1)
+
+
+@pytest.mark.parametrize("name", ["chain-3", "chain-4", "triangle-3"])
+def test_plan_brings_every_formation_to_its_goals_safely(tmp_path, name):
+    """The issue's check, from trajectory.csv and the scenario file only: goals reached, every rod
+    in its band at every sample, every agent and the whole of every rod clear of every obstacle."""
+    r = subprocess.run([*CLI, "plan", name, "--out", str(tmp_path)], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    spec = tomllib.loads((SCENARIOS / f"{name}.toml").read_text())
+    with open(tmp_path / "trajectory.csv", newline="") as fh:
+        rows = list(csv.reader(fh))
+    n = len(spec["agents"])
+    assert rows[0] == ["t"] + [f"{c}{i + 1}" for i in range(n) for c in "xy"]
+    xy = np.array(rows[1:], dtype=float)[:, 1:].reshape(-1, n, 2)
+    goals = np.array([a["goal"] for a in spec["agents"]])
+    assert np.linalg.norm(xy[-1] - goals, axis=1).max() <= 0.05
+    eps = scenarios.PlannerConfig().epsilon
+    for rod in spec["rods"]:
+        i, j = (a - 1 for a in rod["agents"])
+        d = np.linalg.norm(xy[:, i] - xy[:, j], axis=1)
+        L = rod["length"]
+        assert np.sqrt((1 - eps) * L**2) <= d.min() and d.max() <= np.sqrt((1 + eps) * L**2)
+        for ob in spec["obstacles"]:
+            q = np.array(ob["center"])
+            assert _segment_distance(q, xy[:, i], xy[:, j]).min() > ob["radius"]
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["reached_goal"] and s["clear"] and s["rods_in_band"] and s["agents"] == n
+
+
+def test_formations_run_the_planner_only_and_say_so(tmp_path):
+    r = subprocess.run([*CLI, "plan", "chain-3", "--layers", "planner,mpc,wbc", "--out", str(tmp_path / "o")],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and "--layers: 'planner,mpc,wbc' is not allowed for chain-3" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "o").exists()
