@@ -18,4 +18,4 @@ def test_notebook_executes(path):
 
 def test_each_layer_has_its_notebook():
     assert {"planner_cbf.ipynb", "srb_model.ipynb", "a1_full_order.ipynb", "estimator.ipynb",
-            "robots.ipynb"} <= {p.name for p in NOTEBOOKS}
+            "robots.ipynb", "formations.ipynb"} <= {p.name for p in NOTEBOOKS}
