@@ -8,7 +8,8 @@
     compare = ["safecoop", "paper-plain"]   # optional (default ["safecoop"]): each run's field
                                             # under each planner formulation
     [field]
-    base = "paper-4"             # a scenario (name or path): starts, goals, rod, planner
+    base = "paper-4"             # a scenario (name or path): starts, goals, rod(s), planner; a
+                                 # formation (chain-3, …) runs layers = "planner" only
     obstacles = [4, 7]           # count range, inclusive
     radius = [0.2, 0.45]         # [m] uniform
     region = [[1.2, 3.8], [-1.4, 0.9]]      # [m] centres uniform in x ∈ [1.2, 3.8], y ∈ [-1.4, 0.9]
@@ -32,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import formation as formations
 from . import scenario as scenarios
 from .errors import InputError
 
@@ -49,7 +51,7 @@ class CampaignSpec:
     layers: str
     duration: float  # [s]
     compare: tuple[str, ...]
-    base: scenarios.Scenario
+    base: scenarios.Scenario | formations.Formation  # a formation ([[rods]]) runs the planner only
     base_name: str
     obstacles: tuple[int, int]
     radius: tuple[float, float]  # [m]
@@ -65,7 +67,7 @@ class CampaignSpec:
     def as_dict(self) -> dict:
         """What a row's key hashes (with the run's seed, formulation and the code's commit)."""
         return {"runs": self.runs, "seed": self.seed, "layers": self.layers, "duration": self.duration,
-                "base": scenarios.to_toml(self.base), "obstacles": list(self.obstacles),
+                "base": to_toml(self.base), "obstacles": list(self.obstacles),
                 "radius": list(self.radius), "region": [list(r) for r in self.region],
                 "clearance": self.clearance, "noise_db": self.noise_db, "pushes": list(self.pushes)}
 
@@ -103,10 +105,14 @@ def parse(data: dict, src: str = "<memory>") -> CampaignSpec:
     base_name = f.get("base")
     if not isinstance(base_name, str) or not base_name:
         raise InputError(src, "field.base", f"{base_name!r} is not allowed: a scenario name or path")
+    where = str(path_beside(src, base_name))
     try:
-        base = scenarios.load(str(path_beside(src, base_name)))
+        base = formations.load(where) if formations.is_formation(where) else scenarios.load(where)
     except InputError as exc:
         raise InputError(src, "field.base", f"{base_name!r}: {exc}") from None
+    if isinstance(base, formations.Formation) and layers != "planner":
+        raise InputError(src, "campaign.layers", f"{layers!r} is not allowed with the formation {base_name!r}: "
+                                                 "N-robot formations run the planner only for now")
     obstacles = _range(f, "obstacles", src, integer=True, low=0)
     radius = _range(f, "radius", src, low=0.0, strict=True)
     region = f.get("region")
@@ -143,8 +149,11 @@ def draw(spec: CampaignSpec, index: int) -> scenarios.Scenario:
     """Run `index`'s field: the base scenario with its own random obstacles (module doc)."""
     rng = np.random.default_rng(spec.run_seed(index))
     base = spec.base
-    points = [base.starts, base.goals]
-    segments = [(phi[0:2], phi[2:4]) for phi in points]
+    if isinstance(base, formations.Formation):  # every rod at the start and at the goal
+        segments = [(points[rod.agents[0]], points[rod.agents[1]]) for points in (base.starts, base.goals)
+                    for rod in base.rods]
+    else:
+        segments = [(phi[0:2], phi[2:4]) for phi in (base.starts, base.goals)]
     count = int(rng.integers(spec.obstacles[0], spec.obstacles[1] + 1))
     obstacles = []
     for k in range(count):
@@ -172,6 +181,11 @@ def draw_pushes(spec: CampaignSpec, index: int) -> list[str]:
         out.append(f"{int(rng.integers(1, 3))},{start:.3f},{PUSH_DURATION_S:g},"
                    f"{magnitude * np.cos(angle):.2f},{magnitude * np.sin(angle):.2f}")
     return out
+
+
+def to_toml(base) -> str:
+    """A scenario's or a formation's file text."""
+    return formations.to_toml(base) if isinstance(base, formations.Formation) else scenarios.to_toml(base)
 
 
 def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:

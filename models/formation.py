@@ -23,7 +23,7 @@ the field and what is allowed.
 from __future__ import annotations
 
 import tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -32,7 +32,7 @@ from . import scenario as scenarios
 from .errors import InputError
 from .robot import available as robot_names
 from .scenario import (ROD_LENGTH_TOLERANCE, Obstacle, PlannerConfig, _known, _number, _planner, _point,
-                       _string, _table)
+                       _string, _table, toml_number, toml_obstacles_and_planner)
 
 
 @dataclass(frozen=True)
@@ -67,6 +67,9 @@ class Formation:
         """The pair configuration (x_i, y_i, x_j, y_j) of `rod` in φ (…, 2N)."""
         i, j = rod.agents
         return np.concatenate([phi[..., 2 * i:2 * i + 2], phi[..., 2 * j:2 * j + 2]], axis=-1)
+
+    def with_planner(self, **overrides) -> "Formation":
+        return replace(self, planner=replace(self.planner, **overrides))
 
     @property
     def topology(self) -> str:
@@ -103,6 +106,18 @@ def load(name_or_path: str) -> Formation:
 def of_pair(s: scenarios.Scenario) -> Formation:
     return Formation(s.name, s.starts.reshape(2, 2), s.goals.reshape(2, 2), (Rod((0, 1), s.rod_length),),
                      s.obstacles, s.planner, s.source, s.robots)
+
+
+def to_toml(f: Formation) -> str:
+    """The formation as a formation file (`load` reads it back to an equal Formation)."""
+    lines = [f'name = "{f.name}"']
+    for k in range(f.n_agents):
+        lines += ["", "[[agents]]", f"start = [{toml_number(f.starts[k, 0])}, {toml_number(f.starts[k, 1])}]",
+                  f"goal = [{toml_number(f.goals[k, 0])}, {toml_number(f.goals[k, 1])}]", f'robot = "{f.robots[k]}"']
+    for rod in f.rods:
+        lines += ["", "[[rods]]", f"agents = [{rod.agents[0] + 1}, {rod.agents[1] + 1}]",
+                  f"length = {toml_number(rod.length)}"]
+    return "\n".join(lines + toml_obstacles_and_planner(f.obstacles, f.planner)) + "\n"
 
 
 def parse(data: dict, src: str = "<memory>") -> Formation:

@@ -172,26 +172,33 @@ def parse(data: dict, src: str = "<memory>") -> Scenario:
 def to_toml(s: Scenario) -> str:
     """The scenario as a scenario file (`load` reads it back to an equal Scenario): name, rod,
     agents, obstacles and the planner settings that differ from PlannerConfig's defaults."""
-    def number(x) -> str:
-        return repr(float(x))
-
-    lines = [f"name = {s.name!r}".replace("'", '"'), "", "[rod]", f"length = {number(s.rod_length)}"]
+    lines = [f'name = "{s.name}"', "", "[rod]", f"length = {toml_number(s.rod_length)}"]
     for k in range(2):
         start, goal = s.starts[2 * k:2 * k + 2], s.goals[2 * k:2 * k + 2]
-        lines += ["", "[[agents]]", f"start = [{number(start[0])}, {number(start[1])}]",
-                  f"goal = [{number(goal[0])}, {number(goal[1])}]", f'robot = "{s.robots[k]}"']
-    for ob in s.obstacles:
-        lines += ["", "[[obstacles]]", f"center = [{number(ob.center[0])}, {number(ob.center[1])}]",
-                  f"radius = {number(ob.radius)}"]
-    changed = {f.name: getattr(s.planner, f.name) for f in fields(PlannerConfig)
-               if getattr(s.planner, f.name) != f.default}
+        lines += ["", "[[agents]]", f"start = [{toml_number(start[0])}, {toml_number(start[1])}]",
+                  f"goal = [{toml_number(goal[0])}, {toml_number(goal[1])}]", f'robot = "{s.robots[k]}"']
+    return "\n".join(lines + toml_obstacles_and_planner(s.obstacles, s.planner)) + "\n"
+
+
+def toml_number(x) -> str:
+    return repr(float(x))  # every digit: the file reads back to the same float
+
+
+def toml_obstacles_and_planner(obstacles, planner: PlannerConfig) -> list[str]:
+    """Scenario-file lines of the obstacles and of the planner settings that differ from the defaults."""
+    lines = []
+    for ob in obstacles:
+        lines += ["", "[[obstacles]]", f"center = [{toml_number(ob.center[0])}, {toml_number(ob.center[1])}]",
+                  f"radius = {toml_number(ob.radius)}"]
+    changed = {f.name: getattr(planner, f.name) for f in fields(PlannerConfig)
+               if getattr(planner, f.name) != f.default}
     if changed:
         lines += ["", "[planner]"]
         for key, value in changed.items():
             text = ("true" if value else "false") if isinstance(value, bool) else \
-                f'"{value}"' if isinstance(value, str) else number(value)
+                f'"{value}"' if isinstance(value, str) else toml_number(value)
             lines.append(f"{key} = {text}")
-    return "\n".join(lines) + "\n"
+    return lines
 
 
 def _planner(table: dict, src: str) -> PlannerConfig:

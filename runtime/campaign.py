@@ -88,7 +88,7 @@ def run_row(spec: campaigns.CampaignSpec, index: int, formulation: str, code: st
         row["obstacles"] = len(scenario.obstacles)
         row.update(_judged(spec, scenario, index, seed))
         row["success"] = bool(row["reached_goal"] and row["min_agent_h_m"] > 0 and row["min_whole_rod_h_m"] > 0
-                              and row["rod_in_band"] is not False and not row["fell"])
+                              and row["rod_in_band"] in (True, None) and not row["fell"])
     except Exception as exc:  # noqa: BLE001 — one broken run must not end the campaign
         row.update(success=False, error=f"{type(exc).__name__}: {exc}"[:300])
     row["wall_s"] = time.perf_counter() - start
@@ -97,8 +97,13 @@ def run_row(spec: campaigns.CampaignSpec, index: int, formulation: str, code: st
 
 def _judged(spec, scenario, index: int, seed: int) -> dict:
     """The layers' run and what the row records of it, judged on the sampled trajectory."""
+    from safecoop.models.formation import Formation
+
     from . import clearance
     from .planner import Planner
+
+    if isinstance(scenario, Formation):
+        return _judged_formation(spec, scenario, seed)
 
     planner = Planner(scenario, library=_planner_library())
     obstacles, eta = scenario.obstacle_array(), planner.library.eta
@@ -112,7 +117,7 @@ def _judged(spec, scenario, index: int, seed: int) -> dict:
         excess = max(low - s["distance_min_m"], s["distance_max_m"] - high, 0.0)
         return {"reached_goal": s["reached_goal"], "goal_error_m": s["goal_error_m"],
                 "time_to_goal_s": s["time_to_goal_s"], "rod_band_excess_m": excess,
-                "rod_in_band": excess <= band_tolerance(scenario.rod_length), "fell": False,
+                "rod_in_band": bool(excess <= band_tolerance(scenario.rod_length)), "fell": False,
                 **_h(h), **_planner_counts(planner)}
     if spec.layers == "planner,mpc":
         from . import layered
@@ -134,6 +139,24 @@ def _judged(spec, scenario, index: int, seed: int) -> dict:
             "time_to_goal_s": _time_to_goal(log.arrays()["t"], mounts, scenario.goals, ROBOT_GOAL_TOLERANCE),
             "rod_in_band": None, "fell": s["fell"], **_h(clearance.minima(mounts, obstacles, eta)),
             **_planner_counts(planner)}
+
+
+def _judged_formation(spec, f, seed: int) -> dict:
+    """A formation's planner run (`runtime/formation.py`): every rod's band and clearance."""
+    from . import formation
+
+    run = formation.run(f, spec.duration, noise_db=spec.noise_db, seed=seed % 2**32,
+                        planner=formation.FormationPlanner(f, library=_planner_library()))
+    s = formation.summary(run)
+    excess = float(max(max(r["band_m"][0] - r["distance_min_m"], r["distance_max_m"] - r["band_m"][1], 0.0)
+                       for r in s["rods"]))
+    shortest = min(rod.length for rod in f.rods)
+    return {"reached_goal": s["reached_goal"], "goal_error_m": s["goal_error_m"],
+            "time_to_goal_s": s["time_to_goal_s"], "rod_band_excess_m": excess,
+            "rod_in_band": bool(excess <= band_tolerance(shortest)), "fell": False,
+            "min_agent_h_m": s["min_agent_h"], "min_whole_rod_h_m": s["min_whole_rod_h"],
+            "min_coordination_h_m": s["min_coordination_h"], "qp_failures": s["qp_failures"],
+            "deadlocks_detected": None, "deadlocks_resolved": None}
 
 
 def band_tolerance(rod_length: float) -> float:
@@ -348,13 +371,14 @@ def write_report(spec, out: Path, result: dict) -> list[str]:
     for r in failures:
         toml = out / "failures" / f"run-{r['index']:04d}.toml"
         if not toml.exists():
-            toml.write_text(scenarios.to_toml(campaigns.draw(spec, r["index"])))
+            toml.write_text(campaigns.to_toml(campaigns.draw(spec, r["index"])))
         commands[(r["index"], r["formulation"])] = reproduce_command(spec, r, toml)
     figures = plots.save_campaign(out, rows, stats, spec.compare)
     (out / "summary.json").write_text(json.dumps({"spec": spec.source, "commit": result["commit"],
                                                   "layers": spec.layers, "duration_s": spec.duration,
                                                   "statistics": stats}, indent=2) + "\n")
     tolerance = GOAL_TOLERANCE if spec.layers == "planner" else ROBOT_GOAL_TOLERANCE
+    shortest = min(rod.length for rod in spec.base.rods) if hasattr(spec.base, "rods") else spec.base.rod_length
     lines = [f"# Campaign {Path(spec.source).name}", "",
              f"{spec.runs} runs of `{spec.base_name}` with {spec.obstacles[0]}–{spec.obstacles[1]} random obstacles "
              f"(radius {spec.radius[0]:g}–{spec.radius[1]:g} m), layers `{spec.layers}`, {spec.duration:g} s each"
@@ -363,7 +387,7 @@ def write_report(spec, out: Path, result: dict) -> list[str]:
              + f"; seed {spec.seed}, commit `{result['commit'][:12]}`.", "",
              f"Success: at the goal (within {tolerance:g} m), min h > 0 for the agents and the whole rod on the "
              "sampled trajectory, the rod in its band (planner runs), nobody fell (MuJoCo runs).", "",
-             f"The rod's band is judged to {band_tolerance(spec.base.rod_length):.0e} m, the accuracy of the "
+             f"The rod's band is judged to {band_tolerance(shortest):.0e} m, the accuracy of the "
              "planner's accepted QP residual.", "",
              "| formulation | runs | successes | rate | 95 % interval (Clopper–Pearson) | collisions | rod out of "
              "band | not at goal | min h: min / 5 % / median [m] | time to goal: median / 95 % [s] |",

@@ -212,3 +212,21 @@ def test_a_mujoco_campaign_row_is_judged_on_the_true_mounts_with_its_pushes():
     assert row["success"] is False and row["rod_in_band"] is None
     command = campaign.reproduce_command(spec, row, "f.toml")
     assert "--layers planner,mpc,wbc" in command and f"--push {pushes[0]}" in command
+
+
+def test_a_formation_campaign_judges_every_rod_and_the_paper_rows_leave_the_band():
+    spec = _spec(SPEC.replace('base = "paper-4"', 'base = "chain-3"').replace("runs = 4", "runs = 1")
+                 .replace("region = [[1.2, 3.8], [-1.4, 0.9]]", "region = [[1.2, 3.8], [-2.0, 1.0]]"))
+    field = campaigns.draw(spec, 0)
+    assert field.n_agents == 3 and 4 <= len(field.obstacles) <= 7
+    rows = {f: campaign.run_row(spec, 0, f, "test") for f in ("safecoop", "paper-plain")}
+    for row in rows.values():
+        assert row["error"] is None, row["error"]
+        assert type(row["rod_in_band"]) is bool and type(row["success"]) is bool
+        assert row["rod_in_band"] == (row["rod_band_excess_m"] <= campaign.band_tolerance(1.0))
+        assert row["success"] == (row["reached_goal"] and row["rod_in_band"] and row["min_agent_h_m"] > 0
+                                  and row["min_whole_rod_h_m"] > 0)
+    assert rows["safecoop"]["rod_in_band"] and rows["safecoop"]["min_whole_rod_h_m"] > 0
+    assert rows["paper-plain"]["rod_band_excess_m"] > 1e-5  # the paper's rows drift out of the band
+    with pytest.raises(InputError, match="formations run the planner only"):
+        _spec(SPEC.replace('base = "paper-4"', 'base = "chain-3"').replace('layers = "planner"', 'layers = "planner,mpc,wbc"'))
