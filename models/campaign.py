@@ -61,12 +61,14 @@ class CampaignSpec:
     pushes: tuple[int, int] = (0, 0)
 
     def run_seed(self, index: int) -> int:
-        """Run `index`'s seed: the first word of the index-th child of SeedSequence(seed)."""
-        return int(np.random.SeedSequence(self.seed).spawn(self.runs)[index].generate_state(1)[0])
+        """Run `index`'s seed: the first word of the index-th child of SeedSequence(seed), i.e. of
+        SeedSequence(seed, spawn_key=(index,)) — the same whatever `runs` is."""
+        return int(np.random.SeedSequence(self.seed, spawn_key=(index,)).generate_state(1)[0])
 
     def as_dict(self) -> dict:
-        """What a row's key hashes (with the run's seed, formulation and the code's commit)."""
-        return {"runs": self.runs, "seed": self.seed, "layers": self.layers, "duration": self.duration,
+        """What a row's key hashes (with the run's seed, formulation and the code's commit). Not
+        `runs`: a campaign given more runs keeps the rows it has."""
+        return {"seed": self.seed, "layers": self.layers, "duration": self.duration,
                 "base": to_toml(self.base), "obstacles": list(self.obstacles),
                 "radius": list(self.radius), "region": [list(r) for r in self.region],
                 "clearance": self.clearance, "noise_db": self.noise_db, "pushes": list(self.pushes)}
@@ -95,8 +97,8 @@ def parse(data: dict, src: str = "<memory>") -> CampaignSpec:
         raise InputError(src, "campaign.layers", f"{layers!r} is not allowed: one of {', '.join(LAYERS)}")
     duration = _positive(c, "duration", src, "campaign.")
     compare = c.get("compare", ["safecoop"])
-    if (not isinstance(compare, list) or not compare or len(set(compare)) != len(compare)
-            or any(f not in scenarios.FORMULATIONS for f in compare)):
+    if (not isinstance(compare, list) or not compare or not all(isinstance(f, str) for f in compare)
+            or len(set(compare)) != len(compare) or any(f not in scenarios.FORMULATIONS for f in compare)):
         raise InputError(src, "campaign.compare", f"{compare!r} is not allowed: a list of distinct names "
                                                   f"from {', '.join(scenarios.FORMULATIONS)}")
 

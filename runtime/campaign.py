@@ -7,7 +7,8 @@ planner library it loaded for every later task (`_planner_library`).
 
 Rows are keyed by a hash of (the spec's content, the run's seed, the formulation, the commit), and
 `runs.csv` gets each row as it completes: an interrupted campaign resumes where it stopped, and a
-finished one reruns nothing. A row is judged on its sampled trajectory (the planar plant's, the
+finished one reruns nothing but the rows that raised (an error may be the machine's). `runs` is
+not in the key: raising it adds runs and keeps the rows there are. A row is judged on its sampled trajectory (the planar plant's, the
 SRB plant's COM-based mounts, or MuJoCo's true mounts):
 
     success = at the goal  ∧  min h > 0 for the agents and for the whole rod  ∧  rod length in
@@ -51,16 +52,17 @@ ROWS = "runs.csv"
 
 
 def commit() -> str:
-    """The checkout's commit (with "+dirty" for uncommitted changes), or "unknown" outside git."""
+    """The checkout's commit, with "+" and a hash of `git diff HEAD` when there are uncommitted
+    changes (two different edits are two different codes), or "unknown" outside git. With
+    `--scheduler` it is the client's checkout: the workers must run the same one."""
     root = Path(__file__).resolve().parents[1]
     try:
         head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
                               timeout=10, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=10).stdout.strip()
+        diff = subprocess.run(["git", "-C", str(root), "diff", "HEAD"], capture_output=True, timeout=30).stdout
     except (OSError, subprocess.SubprocessError):
         return "unknown"
-    return head + ("+dirty" if dirty else "")
+    return head + (f"+{hashlib.sha256(diff).hexdigest()[:12]}" if diff else "")
 
 
 def row_key(spec: campaigns.CampaignSpec, index: int, formulation: str, code: str) -> str:
@@ -92,6 +94,14 @@ def run_row(spec: campaigns.CampaignSpec, index: int, formulation: str, code: st
     except Exception as exc:  # noqa: BLE001 — one broken run must not end the campaign
         row.update(success=False, error=f"{type(exc).__name__}: {exc}"[:300])
     row["wall_s"] = time.perf_counter() - start
+    return row
+
+
+def failed_row(spec, index: int, formulation: str, code: str, error: str) -> dict:
+    """The row of a task that did not return one."""
+    row = {name: None for name in FIELDS}
+    row.update(key=row_key(spec, index, formulation, code), index=index, seed=spec.run_seed(index),
+               formulation=formulation, layers=spec.layers, commit=code, success=False, error=error[:300])
     return row
 
 
@@ -130,13 +140,14 @@ def _judged(spec, scenario, index: int, seed: int) -> dict:
                 "min_coordination_h_m": s["min_coordination_h_actual"], **_planner_counts(planner)}
     from . import cooperative
     from .loop import Push
+    from .simulate import time_to_goal
 
     pushes = tuple(Push.parse(text, 2) for text in campaigns.draw_pushes(spec, index))
     log = cooperative.run(scenario, spec.duration, pushes=pushes, planner=planner)
     s = cooperative.summary(log, scenario)
     mounts = log.arrays()["mounts"][:, :, :2].reshape(-1, 4)
     return {"reached_goal": s["reached_goal"], "goal_error_m": s["goal_error_m"],
-            "time_to_goal_s": _time_to_goal(log.arrays()["t"], mounts, scenario.goals, ROBOT_GOAL_TOLERANCE),
+            "time_to_goal_s": time_to_goal(log.arrays()["t"], _goal_error(mounts, scenario.goals), ROBOT_GOAL_TOLERANCE),
             "rod_in_band": None, "fell": s["fell"], **_h(clearance.minima(mounts, obstacles, eta)),
             **_planner_counts(planner)}
 
@@ -148,12 +159,11 @@ def _judged_formation(spec, f, seed: int) -> dict:
     run = formation.run(f, spec.duration, noise_db=spec.noise_db, seed=seed % 2**32,
                         planner=formation.FormationPlanner(f, library=_planner_library()))
     s = formation.summary(run)
-    excess = float(max(max(r["band_m"][0] - r["distance_min_m"], r["distance_max_m"] - r["band_m"][1], 0.0)
-                       for r in s["rods"]))
-    shortest = min(rod.length for rod in f.rods)
+    excess = [max(r["band_m"][0] - r["distance_min_m"], r["distance_max_m"] - r["band_m"][1], 0.0) for r in s["rods"]]
+    in_band = all(e <= band_tolerance(rod.length) for e, rod in zip(excess, f.rods))  # each rod to its own
     return {"reached_goal": s["reached_goal"], "goal_error_m": s["goal_error_m"],
-            "time_to_goal_s": s["time_to_goal_s"], "rod_band_excess_m": excess,
-            "rod_in_band": bool(excess <= band_tolerance(shortest)), "fell": False,
+            "time_to_goal_s": s["time_to_goal_s"], "rod_band_excess_m": float(max(excess)),
+            "rod_in_band": bool(in_band), "fell": False,
             "min_agent_h_m": s["min_agent_h"], "min_whole_rod_h_m": s["min_whole_rod_h"],
             "min_coordination_h_m": s["min_coordination_h"], "qp_failures": s["qp_failures"],
             "deadlocks_detected": None, "deadlocks_resolved": None}
@@ -166,6 +176,11 @@ def band_tolerance(rod_length: float) -> float:
     return PRIMAL_TOLERANCE / (2.0 * rod_length)
 
 
+def _goal_error(phi: np.ndarray, goals: np.ndarray) -> np.ndarray:
+    err = phi - goals
+    return np.maximum(np.hypot(err[:, 0], err[:, 1]), np.hypot(err[:, 2], err[:, 3]))
+
+
 def _h(h: dict) -> dict:
     return {"min_agent_h_m": h["min_agent_h"], "min_whole_rod_h_m": h["min_whole_rod_h"],
             "min_coordination_h_m": h["min_coordination_h"]}
@@ -175,16 +190,6 @@ def _planner_counts(planner) -> dict:
     st = planner.stats
     return {"qp_failures": st.qp_failures, "deadlocks_detected": st.deadlocks_detected,
             "deadlocks_resolved": st.deadlocks_resolved}
-
-
-def _time_to_goal(t, phi, goals, tolerance: float) -> float | None:
-    err = phi - goals
-    e = np.maximum(np.hypot(err[:, 0], err[:, 1]), np.hypot(err[:, 2], err[:, 3]))
-    inside = e <= tolerance
-    if not inside[-1]:
-        return None
-    out = np.flatnonzero(~inside)
-    return float(t[out[-1] + 1]) if out.size else 0.0
 
 
 # -- the rows file -----------------------------------------------------------------------------
@@ -246,7 +251,8 @@ def run(spec: campaigns.CampaignSpec, out: Path, workers: int = 2, scheduler: st
     code = commit()
     tasks = [(i, f) for i in range(spec.runs) for f in spec.compare]
     keys = {row_key(spec, i, f, code): (i, f) for i, f in tasks}
-    done = {r["key"]: r for r in read_rows(out / ROWS) if r["key"] in keys}
+    # a row that raised is tried again: its error may have been the machine's (a killed worker)
+    done = {r["key"]: r for r in read_rows(out / ROWS) if r["key"] in keys and r["error"] is None}
     todo = [(i, f) for i, f in tasks if row_key(spec, i, f, code) not in done]
     # the longest first, so that no worker is left with a long run at the end: a run costs more
     # the more obstacles it has (0.64 s with 4, 1.12 s with 7, measured)
@@ -286,9 +292,12 @@ def _on_dask(spec, todo, code, workers, scheduler, progress):
                                    dashboard_address=None, silence_logs=40)
             client = Client(cluster)
         with client:
-            futures = [client.submit(run_row, spec, i, f, code, pure=False) for i, f in todo]
-            for n, future in enumerate(as_completed(futures), start=1):
-                yield future.result()
+            futures = {client.submit(run_row, spec, i, f, code, pure=False): (i, f) for i, f in todo}
+            for n, future in enumerate(as_completed(list(futures)), start=1):
+                try:
+                    yield future.result()
+                except Exception as exc:  # noqa: BLE001 — a lost worker: an error row, tried again next time
+                    yield failed_row(spec, *futures[future], code, f"{type(exc).__name__} on the cluster: {exc}")
                 if progress is not None:
                     progress(n, len(futures))
     finally:
@@ -369,9 +378,8 @@ def write_report(spec, out: Path, result: dict) -> list[str]:
         (out / "failures").mkdir(exist_ok=True)
     commands = {}
     for r in failures:
-        toml = out / "failures" / f"run-{r['index']:04d}.toml"
-        if not toml.exists():
-            toml.write_text(campaigns.to_toml(campaigns.draw(spec, r["index"])))
+        toml = out / "failures" / f"run-{r['index']:04d}.toml"  # this spec's field, whatever was there
+        toml.write_text(campaigns.to_toml(campaigns.draw(spec, r["index"])))
         commands[(r["index"], r["formulation"])] = reproduce_command(spec, r, toml)
     figures = plots.save_campaign(out, rows, stats, spec.compare)
     (out / "summary.json").write_text(json.dumps({"spec": spec.source, "commit": result["commit"],

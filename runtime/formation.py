@@ -11,7 +11,8 @@ CBFs, and the two length CBFs (input-to-state safe, with the sampled-data margin
 of rod r = (i, j) are the generated pair rows evaluated at φ_r = (p_i, p_j), with their four
 columns placed at u_i and u_j, with every obstacle inflated so that the CBF's points keep the
 whole rod clear, not only themselves (`inflated`). An agent on several rods gets its own
-obstacle rows once (from its first rod): the rest would repeat them. A closed loop (a triangle) gives more length rows
+obstacle rows once, from its longest rod: that rod's inflation is the largest, and the shorter
+rods' segments from the agent need no more (the rest would repeat weaker rows). A closed loop (a triangle) gives more length rows
 than the N agents have independent distances; as inequalities they are redundant, not
 contradictory, and the QP stays feasible where the starts are (the file is checked for it).
 
@@ -32,6 +33,7 @@ from safecoop.models.formation import Formation
 from safecoop.models.world import GOAL_TOLERANCE
 
 from . import clearance, loop
+from .simulate import time_to_goal
 from .backends.planar import PlanarPoints
 from .library import PlannerLibrary, RowsCall, load_planner_library
 from .loop import Rates, Recorder
@@ -74,13 +76,16 @@ class FormationPlanner:
             self.rows.append(RowsCall(self.library, inflated(obstacles, rod.length, self.library.eta),
                                       np.array([gains[k] for k in self.library.gains_layout()]), sampled))
         n_obs, per = len(obstacles), self.library.rows_per_obstacle
-        self._keep, self._columns, covered = [], [], set()
-        for rod, rows in zip(f.rods, self.rows):
+        # an agent's own obstacle rows come from its longest rod: the largest inflation, which
+        # every rod's segments from that agent need (`inflated`)
+        longest = {a: max((k for k, rod in enumerate(f.rods) if a in rod.agents), key=lambda k: f.rods[k].length)
+                   for a in range(f.n_agents)}
+        self._keep, self._columns = [], []
+        for k, (rod, rows) in enumerate(zip(f.rods, self.rows)):
             mask = np.ones(rows.m, dtype=bool)
             for end, agent in enumerate(rod.agents):  # rows end, end + per, …: this end's obstacle rows
-                if agent in covered:
+                if longest[agent] != k:
                     mask[end:n_obs * per:per] = False
-                covered.add(agent)
             self._keep.append(np.flatnonzero(mask))
             i, j = rod.agents
             self._columns.append(np.array([2 * i, 2 * i + 1, 2 * j, 2 * j + 1]))
@@ -177,34 +182,33 @@ def summary(r: FormationRun) -> dict:
     obstacles = f.obstacle_array()
     err = (r.phi - f.goals.ravel()).reshape(len(r.t), f.n_agents, 2)
     e = np.linalg.norm(err, axis=2).max(axis=1)
-    inside = e <= GOAL_TOLERANCE
-    last_out = np.flatnonzero(~inside)
     rods, minima = [], []
     eps = f.planner.epsilon
     for k, rod in enumerate(f.rods):
         pair = f.rod_pair(rod, r.phi)
         d = np.linalg.norm(pair[:, 0:2] - pair[:, 2:4], axis=1)
         lo, hi = np.sqrt((1 - eps) * rod.psi), np.sqrt((1 + eps) * rod.psi)
-        h = clearance.minima(pair, obstacles, r.eta) if len(obstacles) else {
-            "min_agent_h": np.inf, "min_coordination_h": np.inf, "min_whole_rod_h": np.inf}
+        h = clearance.minima(pair, obstacles, r.eta) if len(obstacles) else {  # None: nothing to hit
+            "min_agent_h": None, "min_coordination_h": None, "min_whole_rod_h": None}
         minima.append(h)
         rods.append({"rod": k + 1, "agents": [a + 1 for a in rod.agents], "length_m": rod.length,
                      "distance_min_m": float(d.min()), "distance_max_m": float(d.max()), "band_m": [lo, hi],
                      "in_band": bool(d.min() >= lo and d.max() <= hi),
-                     "min_whole_rod_h_m": float(h["min_whole_rod_h"])})
+                     "min_whole_rod_h_m": None if h["min_whole_rod_h"] is None else float(h["min_whole_rod_h"])})
     us = r.tick_ns / 1e3
-    least = {key: float(min(h[key] for h in minima)) for key in ("min_agent_h", "min_coordination_h", "min_whole_rod_h")}
+    least = {key: None if not len(obstacles) else float(min(h[key] for h in minima))
+             for key in ("min_agent_h", "min_coordination_h", "min_whole_rod_h")}
     return {
         "scenario": f.name,
         "agents": f.n_agents,
         "rods": rods,
         "topology": f.topology,
         "duration_s": float(r.t[-1]),
-        "reached_goal": bool(inside[-1]),
+        "reached_goal": bool(e[-1] <= GOAL_TOLERANCE),
         "goal_error_m": float(e[-1]),
-        "time_to_goal_s": (float(r.t[last_out[-1] + 1]) if last_out.size else 0.0) if inside[-1] else None,
+        "time_to_goal_s": time_to_goal(r.t, e, GOAL_TOLERANCE),
         **least,
-        "clear": bool(min(least.values()) > 0),
+        "clear": not len(obstacles) or bool(min(least.values()) > 0),
         "rods_in_band": all(x["in_band"] for x in rods),
         "qp_failures": r.stats.qp_failures,
         "relaxed_ticks": r.stats.relaxed,
@@ -222,8 +226,10 @@ def write_csv(path, r: FormationRun) -> None:
 
 
 def one_line(s: dict) -> str:
+    h = ("no obstacles" if s["min_agent_h"] is None else
+         f"min h agent/rod {s['min_agent_h']:.4f}/{s['min_whole_rod_h']:.4f} m")
     return (f"{s['scenario']} ({s['agents']} agents, {len(s['rods'])} rods, {s['topology']}): "
             f"reached_goal={s['reached_goal']} goal_error={s['goal_error_m']:.4f} m clear={s['clear']} "
-            f"(min h agent/rod {s['min_agent_h']:.4f}/{s['min_whole_rod_h']:.4f} m) rods in band={s['rods_in_band']} "
+            f"({h}) rods in band={s['rods_in_band']} "
             f"qp_failures={s['qp_failures']} tick median/p99={s['solve_time_us']['median']:.1f}/"
             f"{s['solve_time_us']['p99']:.1f} µs")

@@ -13,7 +13,9 @@ N·m·s/rad hold a standing A1 (≈ 5 N·m per knee) within ≈ 0.06 rad of the 
 every target to the joint's range and so that the motor's torque at the measured state stays
 within its limit.
 
-    stand_up   lying → the controller's standing pose in 2 s, held 0.5 s
+    stand_up   lying → the controller's standing pose in 2 s, held 0.5 s; a joint still more
+               than STAND_TOLERANCE = 0.15 rad off then (a leg caught, a motor weak): no
+               controller, the robots sit down again (`realtime.drive`)
     sit_down   wherever the joints are → the standing pose in 1 s (feet in swing come down),
                then → lying in 2 s, held 0.5 s; damping afterwards (the link's default)
 
@@ -30,6 +32,7 @@ import numpy as np
 
 from safecoop.models.errors import SafecoopError
 
+STAND_TOLERANCE = 0.15  # [rad] a stand-up that ends farther than this from the pose hands over to no controller
 LYING_JOINTS = np.tile([0.0, 1.1, -2.6], 4)  # [rad] model order (hip, thigh, calf per leg): A1 folded, 0.1 rad off the calf's stop
 
 
@@ -63,7 +66,7 @@ def min_jerk(q0: np.ndarray, q1: np.ndarray, seconds: float, dt: float) -> tuple
     return q0 + (q1 - q0) * sigma, (q1 - q0) * rate
 
 
-def _links(link) -> list:
+def links_of(link) -> list:
     """The per-robot `A1UdpBackend`s of a link (one robot, or `A1PairBackend.robots`)."""
     return list(getattr(link, "robots", [link]))
 
@@ -79,7 +82,7 @@ def move(link, targets, seconds: float, gains: PostureGains = PostureGains(), ho
          progress=None) -> float:
     """Every robot from its measured joints to its `targets` (one (12,) pose per robot) in
     `seconds`, then held `hold` s; returns the largest joint error at the end [rad]."""
-    links = _links(link)
+    links = links_of(link)
     if len(targets) != len(links):
         raise ValueError(f"targets: one pose per robot ({len(links)}), got {len(targets)}")
     dt = links[0].dt

@@ -22,6 +22,7 @@ import time
 from dataclasses import dataclass
 
 from . import loop, posture
+from .posture import links_of
 from .fault_policy import run_guarded, watched
 
 
@@ -39,11 +40,6 @@ class RunReport:
     def posture_dict(self) -> dict:
         return {"stand_error_rad": self.stand_error_rad, "sit_error_rad": self.sit_error_rad,
                 "stopped": self.posture_error}
-
-
-def links_of(link) -> list:
-    """The per-robot `A1UdpBackend`s (one robot, or `A1PairBackend.robots`)."""
-    return list(getattr(link, "robots", [link]))
 
 
 def drive(link, stack, rates, duration: float, recorder, progress=None, after_tick=None,
@@ -64,6 +60,11 @@ def _drive(link, stack, rates, duration, recorder, progress, after_tick, stand, 
     if stand is not None:
         try:
             report.stand_error_rad = posture.stand_up(link, stand)
+            if report.stand_error_rad > posture.STAND_TOLERANCE:
+                report.posture_error = (f"stand-up ended {report.stand_error_rad:.3f} rad from the pose "
+                                        f"(tolerance {posture.STAND_TOLERANCE} rad): no controller, sat down again")
+                report.sit_error_rad = posture.sit_down(link, stand)
+                return report
         except posture.PostureError as exc:
             report.posture_error = str(exc)
             return report

@@ -100,9 +100,15 @@ def summary(r: Run) -> dict:
 
 def _time_to_goal(r: Run) -> float | None:
     err = r.phi - r.scenario.goals
-    e = np.maximum(np.hypot(err[:, 0], err[:, 1]), np.hypot(err[:, 2], err[:, 3]))
-    inside = e <= GOAL_TOLERANCE
+    return time_to_goal(r.t, np.maximum(np.hypot(err[:, 0], err[:, 1]), np.hypot(err[:, 2], err[:, 3])),
+                        GOAL_TOLERANCE)
+
+
+def time_to_goal(t: np.ndarray, error: np.ndarray, tolerance: float) -> float | None:
+    """When the run entered its goal for good: the first sample after the last one whose goal
+    error [m] exceeded `tolerance`; None if it ended outside, 0 if it never left."""
+    inside = error <= tolerance
     if not inside[-1]:
         return None
     last_out = np.flatnonzero(~inside)
-    return float(r.t[last_out[-1] + 1]) if last_out.size else 0.0
+    return float(t[last_out[-1] + 1]) if last_out.size else 0.0

@@ -687,3 +687,40 @@ def test_the_c_link_refuses_what_python_would_not_send():
         assert _wait(lambda: any(_decoded(p)[0][0] > 30 for p in list(robot.commands)))
         tau = next(_decoded(p)[0] for p in list(robot.commands) if _decoded(p)[0][0] > 30)
         np.testing.assert_allclose(tau, u.A1_TORQUE_LIMITS[u.SDK_TO_MODEL], atol=1 / 256)
+
+
+def test_joint_targets_of_before_a_latch_are_never_sent_again():
+    with _link(command_timeout=10.0) as (robot, backend):  # the old targets would stay "fresh" for 10 s
+        backend.write_joints(robot.q, 40.0, 2.0)
+        backend.step()
+        robot.inject("estop", 3)  # latched by whichever poll sees it first: the sender's or the write's
+        for _ in range(50):
+            backend.write_joints(robot.q, 40.0, 2.0)
+            backend.step()
+            if backend.latched:
+                break
+        assert backend.latched and "E-stop" in backend.latch_reason
+        latched_packet = backend.latched_at_packet
+        assert _wait(lambda: _resets(backend))
+        reset_packet = backend.sent
+        assert _wait(lambda: backend.sent >= reset_packet + 20)
+        packets = _received(robot, backend)
+        assert _decoded(packets[latched_packet - 1])[1][0] == 40.0  # K_p of the targets before
+        assert all(_is_damping(p) for p in packets[latched_packet:])
+
+
+def test_joint_targets_whose_damping_alone_is_over_the_limit_aim_at_the_measured_rate():
+    with _link() as (robot, backend):
+        backend.write_joints(robot.q, 10.0, 10.0, dq=21.0)  # K_d·|21 − 0| = 210 N m > 33.5
+        backend.step()
+        sent = [_decoded(p) for p in _received(robot, backend) if not _is_damping(p)]
+        tau, kp, kd, q, dq = (_model_order(x) for x in sent[0])
+        np.testing.assert_array_equal(dq, robot.dq)  # no damping torque at the measured state
+        assert (np.abs(tau + kp * (q - robot.q) + kd * (dq - robot.dq)) <= u.A1_TORQUE_LIMITS).all()
+
+
+@pytest.mark.parametrize("name", ["kp_limit", "kd_limit"])
+@pytest.mark.parametrize("value", [float("nan"), -1.0, float("inf")])
+def test_joint_target_limits_must_be_finite_gains(name, value):
+    with pytest.raises(ValueError, match=f"{name} must be a finite gain"):
+        u.A1UdpBackend(robot=("127.0.0.1", 9), local_port=0, local_host="127.0.0.1", **{name: value})

@@ -146,3 +146,20 @@ def test_formations_run_the_planner_only_and_say_so(tmp_path):
                        capture_output=True, text=True)
     assert r.returncode == 2 and "--layers: 'planner,mpc,wbc' is not allowed for chain-3" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "o").exists()
+
+
+def test_an_agent_on_rods_of_two_lengths_keeps_the_longer_rods_inflation():
+    """Agent 2 between a 1 m and a 2 m rod: its own obstacle rows come from the 2 m rod, whose
+    inflation R₂ > R₁ every segment from agent 2 needs; the 1 m rod's block leaves them out."""
+    text = _chain3(**{"start = [0.0, -2.0]": "start = [0.0, -3.0]", "goal = [4.0, -1.5]": "goal = [4.0, -2.5]",
+                      "agents = [2, 3]\nlength = 1.0": "agents = [2, 3]\nlength = 2.0"})
+    f = formations.parse(tomllib.loads(text), "x")
+    p = formation.FormationPlanner(f)
+    per, n_obs = p.library.rows_per_obstacle, len(f.obstacles)
+    agent_rows = lambda end: set(range(end, n_obs * per, per))  # noqa: E731
+    assert not agent_rows(1) & set(p._keep[0]) and agent_rows(0) <= set(p._keep[0])  # rod 1: agent 1's, not 2's
+    assert agent_rows(0) <= set(p._keep[1]) and agent_rows(1) <= set(p._keep[1])  # rod 2: agents 2 and 3
+    r1, r2 = (formation.inflated(f.obstacle_array(), rod.length, p.library.eta)[:, 2] for rod in f.rods)
+    assert (r2 > r1).all()
+    run = formation.run(f, 60.0, planner=p)
+    assert formation.summary(run)["min_whole_rod_h"] > 0

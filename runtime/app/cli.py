@@ -125,8 +125,6 @@ def _pushes(args, n_robots: int = 2) -> tuple:
 
 def cmd_plan_formation(args) -> int:
     """`plan` of a formation file (N agents, `[[rods]]`): the planner on its planar plant."""
-    from dataclasses import replace
-
     from safecoop.models import formation as formations
 
     from .. import formation
@@ -136,16 +134,16 @@ def cmd_plan_formation(args) -> int:
         raise InputError("--layers", None, f"{args.layers!r} is not allowed for {args.scenario}: N-robot "
                                            "formations run the planner only for now (no N-body MPC or MuJoCo yet)")
     for flag, given in (("--robots", args.robots), ("--open-loop-planner", args.open_loop_planner),
-                        ("--push", args.push), ("--video", args.video), ("--backend", args.backend != "mujoco")):
+                        ("--push", args.push), ("--video", args.video), ("--backend", args.backend != "mujoco"),
+                        ("--faults", args.faults), ("--link", args.link), ("--power-budget", args.power_budget),
+                        ("--estimator", args.estimator != "kf")):
         if given:
             raise InputError(flag, None, "needs robots: a formation runs the planner only")
     f = formations.load(args.scenario)
     overrides = dict(scenarios.FORMULATIONS["paper-plain"]) if args.paper_plain else {}
-    overrides.pop("deadlock_resolution", None)  # formations have none yet
     if args.solver:
         overrides["solver"] = args.solver
-    if overrides:
-        f = replace(f, planner=replace(f.planner, **overrides))
+    f = f.with_planner(**overrides)
     out = _prepare_out(Path(args.out), args.force)
     run = formation.run(f, args.duration, noise_db=args.noise_db, seed=args.seed,
                         progress=_progress_bar(f.name))
@@ -253,10 +251,16 @@ def _faults(args):
 
 
 def _latched_exit(summary: dict) -> int:
+    """3 if the link latched (the robots were damped); 1 if the controller never ran for another
+    reason (a stand-up that did not reach the pose); else 0."""
     safety = summary.get("safety")
     if safety and safety["latched"]:
         print(f"safecoop: the link latched: {safety['reason']} (the robots were damped)", file=sys.stderr)
         return LATCHED_EXIT
+    if not summary.get("ran", True):
+        why = (summary.get("link") or {}).get("posture", {}).get("stopped") or summary.get("controller_error")
+        print(f"safecoop: the controller never ran: {why}", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -365,7 +369,13 @@ def _progress_bar(label: str, unit: str = "tick"):
 
 
 def cmd_bench(args) -> int:
+    from safecoop.models import formation as formations
+
     from . import bench
+
+    if formations.is_formation(args.scenario):
+        raise InputError("--scenario", None, f"{args.scenario!r} is a formation (N agents): the benchmarks "
+                                             "run pair scenarios (paper-2, paper-3, paper-4, …)")
 
     if args.target == "loop":
         if args.ticks is not None:
@@ -450,13 +460,14 @@ def cmd_campaign(args) -> int:
     from .. import campaign
 
     spec = campaigns.load(args.spec)
-    if args.workers < 1:
-        raise InputError("--workers", None, f"{args.workers} is not allowed: ≥ 1")
-    if args.scheduler is not None and args.workers != 2:
+    if args.scheduler is not None and args.workers is not None:
         raise InputError("--workers", None, "is the local cluster's size: not used with --scheduler")
+    workers = 2 if args.workers is None else args.workers
+    if workers < 1:
+        raise InputError("--workers", None, f"{workers} is not allowed: ≥ 1")
     campaigns.draw(spec, 0)  # an impossible field fails here, before anything runs
     out = _prepare_out(Path(args.out), args.force)
-    result = campaign.run(spec, out, workers=args.workers, scheduler=args.scheduler,
+    result = campaign.run(spec, out, workers=workers, scheduler=args.scheduler,
                           progress=_progress_bar("campaign", unit="run"), log=print)
     written = campaign.write_report(spec, out, result)
     for name, s in campaign.statistics(result["rows"], spec.compare).items():
@@ -598,7 +609,7 @@ def parser() -> argparse.ArgumentParser:
     ca = sub.add_parser("campaign", help="many randomized runs on Dask: success rates with exact intervals")
     ca.add_argument("spec", help="a campaign TOML file ([campaign], [field], [disturbance]: models/campaign.py)")
     ca.add_argument("--out", required=True, help="output directory; rerun into it to resume")
-    ca.add_argument("--workers", type=int, default=2, help="local Dask worker processes (default 2)")
+    ca.add_argument("--workers", type=int, default=None, help="local Dask worker processes (default 2)")
     ca.add_argument("--scheduler", default=None, metavar="ADDRESS",
                     help="an existing Dask scheduler, e.g. tcp://10.0.0.5:8786 (its workers run the rows)")
     ca.add_argument("--force", action="store_true", help="write into a non-empty foreign --out")

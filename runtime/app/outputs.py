@@ -115,7 +115,7 @@ def one_line_mpc(m: dict) -> str:
 
 def one_line_mujoco(m: dict) -> str:
     if not m.get("ran", True):
-        return f"the controller never ran (latched: {(m.get('safety') or {}).get('reason')})"
+        return "the controller never ran"
     e = m["estimator_error"]
     judged, named = ("truth", "truth") if m.get("judged_on", "truth") == "truth" else ("estimate", "estimated")
     estimator = "judged on the estimate" if e is None else f"estimator({m['estimator']}) max {100 * e['position_max_m']:.1f} cm"

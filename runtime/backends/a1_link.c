@@ -752,8 +752,8 @@ int32_t sc_link_write_joint(sc_link *l, const double *tau, const double *q, cons
             || !(kd[j] >= 0.0 && isfinite(kd[j])))
             return 2;
     pthread_mutex_lock(&l->g->mu);
+    if (!l->st.closed) poll_link(l); /* first: a latch this poll finds must not be written over */
     int32_t result = l->st.latched || l->st.closed;
-    poll_link(l);
     if (result) {
         l->st.ignored_writes++;
     } else if (!l->st.has_state) {

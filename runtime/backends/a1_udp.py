@@ -572,6 +572,9 @@ class A1UdpBackend(Backend):
             raise ValueError(f"dt must be > 0 s, got {dt!r}")
         if not joint_margin >= 0:
             raise ValueError(f"joint_margin must be ≥ 0 rad, got {joint_margin!r}")
+        for name, value in (("kp_limit", kp_limit), ("kd_limit", kd_limit)):
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be a finite gain ≥ 0, got {value!r}")
         self.robot = (str(robot[0]), int(robot[1]))
         self.dt, self.estimator, self.timeout, self.command_timeout = dt, estimator, timeout, command_timeout
         self.power_budget, self.power_window, self.number, self.spin = power_budget, power_window, number, spin
