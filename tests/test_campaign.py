@@ -230,3 +230,12 @@ def test_a_formation_campaign_judges_every_rod_and_the_paper_rows_leave_the_band
     assert rows["paper-plain"]["rod_band_excess_m"] > 1e-5  # the paper's rows drift out of the band
     with pytest.raises(InputError, match="formations run the planner only"):
         _spec(SPEC.replace('base = "paper-4"', 'base = "chain-3"').replace('layers = "planner"', 'layers = "planner,mpc,wbc"'))
+
+
+def test_more_runs_keep_the_rows_there_are(tmp_path):
+    short = SPEC.replace("duration = 60.0", "duration = 5.0").replace('compare = ["safecoop", "paper-plain"]',
+                                                                      'compare = ["safecoop"]')
+    first = campaign.run(_spec(short.replace("runs = 4", "runs = 2")), tmp_path, workers=1, log=lambda *a: None)
+    more = campaign.run(_spec(short.replace("runs = 4", "runs = 3")), tmp_path, workers=1, log=lambda *a: None)
+    assert first["ran"] == 2 and more["ran"] == 1 and len(more["rows"]) == 3
+    assert {r["key"] for r in first["rows"]} <= {r["key"] for r in more["rows"]}

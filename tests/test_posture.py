@@ -158,3 +158,24 @@ def test_plan_backend_a1_errors_are_one_line(tmp_path, args, message):
                        capture_output=True, text=True)
     assert r.returncode == 2 and message in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
     assert not out.exists()
+
+
+def test_a_stand_up_that_misses_the_pose_hands_over_to_no_controller(tmp_path, monkeypatch):
+    """Beyond STAND_TOLERANCE the sequence sits the robot down again instead of starting the
+    controller (here the tolerance is set below what the PD reaches, ≈ 0.08 rad)."""
+    from safecoop.runtime import realtime
+
+    monkeypatch.setattr(posture, "STAND_TOLERANCE", 0.01)
+
+    class NeverCalled:
+        def step(self, *args):
+            raise AssertionError("the controller ran")
+
+    spec, process = _lying_twin(tmp_path)
+    with process as twin:
+        with A1UdpBackend(robot=(spec.host, twin.ports[0]), local_port=0) as link:
+            report = realtime.drive(link, NeverCalled(), None, 1.0, None, stand=(A1,))
+            assert not link.latched, link.latch_reason
+        twin.close()
+    assert "no controller, sat down again" in report.posture_error and report.sit_error_rad < 0.1
+    assert read_truth(spec.truth_path)["r1_z"][-1] < 0.12
