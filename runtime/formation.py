@@ -17,9 +17,13 @@ than the N agents have independent distances; as inequalities they are redundant
 contradictory, and the QP stays feasible where the starts are (the file is checked for it).
 
 The QP is solved by DAQP (dual active set) and accepted only at max(G u − b) ≤ 1e-7; else the
-minimum-violation relaxation, then zero (counted), as the pair planner does. Not generalized yet:
-deadlock resolution (the pair's SE(2) path search) and obstacle culling; a formation that stalls
-stays stalled and says so (`reached_goal` false).
+minimum-violation relaxation, then zero (counted), as the pair planner does.
+
+Deadlocks (`deadlock_resolution`, on by default as for the pair): the pair's stall detector on
+Φ; on a stall the formation, frozen in the shape it has, is planned a path over its centre and
+heading (`formation_path`: one rigid body whatever N) and follows it as the new nominal, the
+CBF-QP filtering every step. A formation that would have to bend to pass gets no path and
+stays stalled, and says so (`reached_goal` false). Not generalized: obstacle culling.
 """
 
 from __future__ import annotations
@@ -32,7 +36,8 @@ import numpy as np
 from safecoop.models.formation import Formation
 from safecoop.models.world import GOAL_TOLERANCE
 
-from . import clearance, loop
+from . import clearance, formation_path, loop, rod_path
+from .deadlock import StallDetector
 from .simulate import time_to_goal
 from .backends.planar import PlanarPoints
 from .library import PlannerLibrary, RowsCall, load_planner_library
@@ -58,6 +63,10 @@ class FormationStats:
     relaxed: int = 0
     zero_velocity: int = 0
     failure_statuses: dict = field(default_factory=dict)
+    deadlocks_detected: int = 0
+    deadlocks_resolved: int = 0
+    path_plans_failed: int = 0
+    events: list = field(default_factory=list)  # (tick, what happened)
 
 
 class FormationPlanner:
@@ -100,6 +109,10 @@ class FormationPlanner:
         self.u = np.zeros(self.n)
         self.status = "solved"
         self.stats = FormationStats()
+        self._detector = (StallDetector(cfg.dt, cfg.deadlock_window_s, cfg.deadlock_progress)
+                          if cfg.deadlock_resolution else None)
+        self._path: rod_path.PathFollower | None = None
+        self._stall_origin: np.ndarray | None = None
 
     def rod_h(self) -> list[np.ndarray]:
         """Each rod's CBF values at the last step (the pair planner's layout, per rod)."""
@@ -114,11 +127,13 @@ class FormationPlanner:
             self.G[block][:, cols] = rows.G[keep]  # the four columns of this rod's ends
             self.b[block] = rows.b[keep]
             start += len(keep)
-        kd = self.config.gain * (self.goal - phi)
+        kd = self.config.gain * (self.goal - phi) if self._path is None else self._path.nominal(phi)
         q = -2.0 * self.config.weight * kd
         sol = self._solver.solve(q, self.G, self.b)
         self.stats.ticks += 1
         self.status = "solved"
+        if self._detector is not None:
+            self._watch_deadlock(phi, kd)
         if sol.ok:
             self.u[:] = sol.x
             return self.u
@@ -132,6 +147,32 @@ class FormationPlanner:
             self.u[:], self.status = 0.0, "zero"
             self.stats.zero_velocity += 1
         return self.u
+
+
+    def _watch_deadlock(self, phi: np.ndarray, kd: np.ndarray) -> None:
+        centre = phi.reshape(-1, 2).mean(axis=0)
+        if self._stall_origin is not None and np.linalg.norm(centre - self._stall_origin) > rod_path.ESCAPE_DISTANCE:
+            self.stats.deadlocks_resolved += 1
+            self._stall_origin = None
+            self.stats.events.append((self.stats.ticks, "deadlock resolved"))
+        at_goal = np.linalg.norm((phi - self.goal).reshape(-1, 2), axis=1).max() <= GOAL_TOLERANCE
+        if not self._detector.update(phi, kd) or at_goal:
+            return
+        self._detector.reset()
+        if self._stall_origin is None:
+            self.stats.deadlocks_detected += 1
+            self._stall_origin = centre
+        start = time.perf_counter()
+        path = formation_path.plan(phi.copy(), self.goal, self.formation.rods, self.formation.obstacle_array(),
+                                   self.config.path_clearance)
+        took = time.perf_counter() - start
+        if path is None:
+            self.stats.path_plans_failed += 1
+            self.stats.events.append((self.stats.ticks, f"stall: no rigid path found ({took:.2f} s)"))
+            return
+        self._path = rod_path.PathFollower(path, self.config.path_speed)
+        self.stats.events.append((self.stats.ticks, f"stall: following a {len(path)}-waypoint rigid path "
+                                                    f"({took:.2f} s to plan)"))
 
 
 class FormationStack:
@@ -211,6 +252,10 @@ def summary(r: FormationRun) -> dict:
         "clear": not len(obstacles) or bool(min(least.values()) > 0),
         "rods_in_band": all(x["in_band"] for x in rods),
         "qp_failures": r.stats.qp_failures,
+        "deadlocks_detected": r.stats.deadlocks_detected,
+        "deadlocks_resolved": r.stats.deadlocks_resolved,
+        "path_plans_failed": r.stats.path_plans_failed,
+        "events": [{"t_s": k * f.planner.dt, "event": e} for k, e in r.stats.events],
         "relaxed_ticks": r.stats.relaxed,
         "zero_velocity_ticks": r.stats.zero_velocity,
         "ticks": int(len(r.t)),
@@ -231,5 +276,6 @@ def one_line(s: dict) -> str:
     return (f"{s['scenario']} ({s['agents']} agents, {len(s['rods'])} rods, {s['topology']}): "
             f"reached_goal={s['reached_goal']} goal_error={s['goal_error_m']:.4f} m clear={s['clear']} "
             f"({h}) rods in band={s['rods_in_band']} "
-            f"qp_failures={s['qp_failures']} tick median/p99={s['solve_time_us']['median']:.1f}/"
+            f"qp_failures={s['qp_failures']} deadlocks={s['deadlocks_resolved']}/{s['deadlocks_detected']} "
+            f"tick median/p99={s['solve_time_us']['median']:.1f}/"
             f"{s['solve_time_us']['p99']:.1f} µs")

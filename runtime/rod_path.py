@@ -64,6 +64,24 @@ def plan(phi: np.ndarray, goal: np.ndarray, obstacles: np.ndarray, length: float
     clr = clearance(xs[:, None, None], ys[None, :, None], ths[None, None, :], obstacles, length)
     step_factor = np.where(clr <= 0, np.inf,
                            1.0 + PENALTY * np.clip(1.0 - clr / preferred_clearance, 0.0, 1.0)).ravel()
+    chain = lattice_astar(step_factor, (nx, ny, nt), lo, start, target, 0.5 * length)
+    if chain is None:
+        return None
+    idx = np.array(chain)
+    cx, cy = xs[idx // (ny * nt)], ys[(idx // nt) % ny]
+    theta = np.unwrap(ths[idx % nt])
+    path = phi_of(cx, cy, theta, length)
+    path[0], path[-1] = phi, goal
+    return path
+
+
+def lattice_astar(step_factor: np.ndarray, dims: tuple[int, int, int], lo: np.ndarray, start, goal,
+                  radius: float) -> list[int] | None:
+    """A* over the (x, y, θ) lattice of `dims` (origin `lo`, steps RESOLUTION and 2π/N_THETA) from
+    the node nearest config `start` to the node nearest `goal`, (x [m], y [m], θ [rad]). A move to
+    a neighbour costs √(Δx² + Δy² + (radius·Δθ)²) [m] times the target's `step_factor` (flat, inf:
+    blocked); the heuristic is that metric without the factor. The node chain, or None."""
+    nx, ny, nt = dims
 
     def node(c):
         i = int(np.clip(round((c[0] - lo[0]) / RESOLUTION), 0, nx - 1))
@@ -71,17 +89,16 @@ def plan(phi: np.ndarray, goal: np.ndarray, obstacles: np.ndarray, length: float
         k = round(c[2] / (2 * math.pi / N_THETA)) % nt
         return (i * ny + j) * nt + k
 
-    half = 0.5 * length
     dth = 2 * math.pi / N_THETA
-    moves = [(di, dj, dk, math.sqrt((di * RESOLUTION) ** 2 + (dj * RESOLUTION) ** 2 + (dk * dth * half) ** 2))
+    moves = [(di, dj, dk, math.sqrt((di * RESOLUTION) ** 2 + (dj * RESOLUTION) ** 2 + (dk * dth * radius) ** 2))
              for di in (-1, 0, 1) for dj in (-1, 0, 1) for dk in (-1, 0, 1) if (di, dj, dk) != (0, 0, 0)]
-    s, g = node(start), node(target)
+    s, g = node(start), node(goal)
     gi, gj, gk = g // (ny * nt), (g // nt) % ny, g % nt
 
     def heuristic(i, j, k):
         dk = abs(k - gk) % nt
         dk = min(dk, nt - dk)
-        return math.sqrt(((i - gi) * RESOLUTION) ** 2 + ((j - gj) * RESOLUTION) ** 2 + (dk * dth * half) ** 2)
+        return math.sqrt(((i - gi) * RESOLUTION) ** 2 + ((j - gj) * RESOLUTION) ** 2 + (dk * dth * radius) ** 2)
 
     cost = {s: 0.0}
     parent = {s: -1}
@@ -117,12 +134,7 @@ def plan(phi: np.ndarray, goal: np.ndarray, obstacles: np.ndarray, length: float
     while parent[chain[-1]] != -1:
         chain.append(parent[chain[-1]])
     chain.reverse()
-    idx = np.array(chain)
-    cx, cy = xs[idx // (ny * nt)], ys[(idx // nt) % ny]
-    theta = np.unwrap(ths[idx % nt])
-    path = phi_of(cx, cy, theta, length)
-    path[0], path[-1] = phi, goal
-    return path
+    return chain
 
 
 class PathFollower:
@@ -133,7 +145,7 @@ class PathFollower:
         self.index = 0
         self.gain = speed / (LOOKAHEAD * RESOLUTION)  # [1/s]
         self.speed_cap = 2.0 * speed  # per agent [m/s]
-        self._kd = np.zeros(4)
+        self._kd = np.zeros(path.shape[1])
 
     def nominal(self, phi: np.ndarray) -> np.ndarray:
         ahead = self.path[self.index:self.index + 4 * LOOKAHEAD] - phi
@@ -142,7 +154,7 @@ class PathFollower:
         kd = self._kd
         np.subtract(target, phi, out=kd)
         kd *= self.gain
-        for i in (0, 2):
+        for i in range(0, len(kd), 2):  # each agent
             speed = math.hypot(kd[i], kd[i + 1])
             if speed > self.speed_cap:
                 kd[i:i + 2] *= self.speed_cap / speed

@@ -163,3 +163,39 @@ def test_an_agent_on_rods_of_two_lengths_keeps_the_longer_rods_inflation():
     assert (r2 > r1).all()
     run = formation.run(f, 60.0, planner=p)
     assert formation.summary(run)["min_whole_rod_h"] > 0
+
+
+def test_a_stalled_formation_follows_a_rigid_path_out_and_without_resolution_stays_stalled():
+    """chain-3 with paper-4's obstacles shifted 0.5 m down stalls in front of them; the stall
+    detector's rigid path (`formation_path`) brings it to the goals, still CBF-filtered."""
+    text = _chain3()
+    for old, new in (("[2, 0.7]", "[1.5, 0.2]"), ("[2, -0.5]", "[1.5, -1.0]"), ("[3, 0.1]", "[2.5, -0.4]"),
+                     ("[4, 1.3]", "[3.5, 0.8]")):
+        assert f"center = {old}" in text, old
+        text = text.replace(f"center = {old}", f"center = {new}")
+    f = formations.parse(tomllib.loads(text), "shifted")
+    resolved = formation.summary(formation.run(f, 120.0))
+    stuck = formation.summary(formation.run(f.with_planner(deadlock_resolution=False), 120.0))
+    assert not stuck["reached_goal"] and stuck["deadlocks_detected"] == 0
+    assert resolved["reached_goal"] and resolved["deadlocks_resolved"] >= 1 and resolved["clear"]
+    assert resolved["rods_in_band"]
+
+
+def test_the_rigid_shape_is_fitted_and_rebuilt_exactly():
+    from safecoop.runtime import formation_path
+
+    f = formations.load("triangle-3")
+    c, offsets = formation_path.shape_of(f.starts.ravel())
+    for theta in (0.3, -2.0, 3.0):
+        R = np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]])
+        assert formation_path.fitted_heading(offsets, offsets @ R.T) == pytest.approx(theta)
+        rebuilt = formation_path.positions(np.array(1.0), np.array(-2.0), np.array(theta), offsets)
+        np.testing.assert_allclose(rebuilt.reshape(-1, 2), np.array([1.0, -2.0]) + offsets @ R.T, atol=1e-15)
+    path = formation_path.plan(f.starts.ravel(), f.goals.ravel(), f.rods, f.obstacle_array(), 0.12)
+    np.testing.assert_array_equal(path[0], f.starts.ravel())
+    np.testing.assert_array_equal(path[-1], f.goals.ravel())
+    for rod in f.rods:  # every waypoint keeps every rod its length and clear of every obstacle
+        pair = f.rod_pair(rod, path)
+        np.testing.assert_allclose(np.linalg.norm(pair[:, :2] - pair[:, 2:], axis=1), rod.length, atol=1e-9)
+        for qx, qy, r in f.obstacle_array():
+            assert _segment_distance(np.array([qx, qy]), pair[:, :2], pair[:, 2:]).min() > r
