@@ -9,7 +9,7 @@ takes every joint from where it is measured, q₀ [rad], to a pose q₁ along th
 (zero velocity and acceleration at both ends), sent every 1 ms as joint targets
 (`A1UdpBackend.write_joints`): each motor applies τ = K_p (q − q_m) + K_d (q̇ − q̇_m) at its own
 rate, so the stiffness does not wait on the link or on Python. K_p = 80 N·m/rad and K_d = 3
-N·m·s/rad hold a standing A1 (≈ 5 N·m per knee) within ≈ 0.06 rad of the pose. The link clamps
+N·m·s/rad hold a standing A1 within 0.08 rad of the pose (0.077 rad measured in the twin). The link clamps
 every target to the joint's range and so that the motor's torque at the measured state stays
 within its limit.
 
