@@ -140,3 +140,26 @@ def test_the_backend_measures_what_an_a1_measures(rng):
     bias = gyro.mean(axis=0) - truth_w
     assert np.all(np.abs(bias) < 4 * noise.gyro_bias) and np.any(np.abs(bias) > 0.2 * noise.gyro_bias)
     np.testing.assert_allclose(gyro.std(axis=0), noise.gyro, rtol=0.1)
+
+
+@pytest.mark.parametrize("name", ["chain-3", "triangle-3"])
+def test_any_rod_graph_builds_and_holds_its_robots_together(name):
+    """N A1s on a formation's rods (a chain; a closed loop, whose third connect is redundant),
+    held up by a joint PD for 1 s: every rod's connect residual stays sub-millimetre and nobody falls."""
+    from safecoop.models import formation as formations
+
+    f = formations.load(name)
+    a1 = robot_models.load("a1")
+    bases = tuple((x, y, a1.start_height) for x, y in f.starts - np.array(a1.rod_mount[:2]))
+    scene = ms.SceneSpec(bases=bases, rods=tuple((*rod.agents, rod.length) for rod in f.rods))
+    plant = MujocoBackend.from_scene(scene)
+    plant.set_state([standing_state(b[:2]) for b in bases])
+    assert plant.n_robots == f.n_agents and len(plant.rod_residuals()) == len(f.rods)
+    assert max(plant.rod_residuals()) < 1e-9  # built where the rods fit
+    worst = 0.0
+    for _ in range(1000):
+        plant.write([standing_pd(s) for s in plant.truth()])
+        plant.step()
+        worst = max(worst, *plant.rod_residuals())
+    assert worst < 1e-3, worst
+    assert min(s.q[2] for s in plant.truth()) > 0.2

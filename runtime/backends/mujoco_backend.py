@@ -63,10 +63,16 @@ class MujocoBackend(Backend):
                       for _ in range(self.n_robots)]
         self._root_q, self._root_v, self._joint_q, self._joint_v, self._ctrl = [], [], [], [], []
         self._imu, self._touch, self._trunk = [], [], []
-        rod_ends = [i for i in range(model.nsite) if model.site(i).name == "rod_end"]
-        self._rod_end = rod_ends[0] if rod_ends else None
-        # the rod's mount on robot 1 (trunk frame): the connect equality's second anchor
-        self._rod_mount1 = np.array(model.eq_data[0][3:6]) if rod_ends else None
+        # per rod (connect equality k, in build order): its free end's site, the robot it is tied
+        # to and that robot's mount (trunk frame: the equality's second anchor)
+        self._rods = []
+        for k in range(model.neq):
+            rod = model.body(model.eq_obj1id[k]).name
+            if model.eq_type[k] != mujoco.mjtEq.mjEQ_CONNECT or not rod.startswith("rod"):
+                continue
+            end = model.site(f"{rod}_end").id
+            body = model.body(model.eq_obj2id[k]).name  # "r{j}_trunk"
+            self._rods.append((end, int(body[1:body.index("_")]), np.array(model.eq_data[k][3:6])))
         for r in range(self.n_robots):
             self._imu.append(tuple(model.sensor(f"r{r}_imu_{k}").adr[0] for k in ("quat", "gyro", "acc")))
             self._touch.append(np.array([model.sensor(f"r{r}_{leg}_touch").adr[0] for leg in robots.LEGS]))
@@ -162,10 +168,15 @@ class MujocoBackend(Backend):
         return self.data.xpos[b] + self.data.xmat[b].reshape(3, 3) @ np.asarray(point)
 
     def rod_residual(self) -> float:
-        """Distance between the rod's free end and robot 1's mount [m] (0 for a rigid rod)."""
-        if self._rod_end is None:
+        """Distance between the (first) rod's free end and its robot's mount [m] (0 for a rigid rod)."""
+        if not self._rods:
             raise ValueError("this scene has no rod")
-        return float(np.linalg.norm(self.data.site_xpos[self._rod_end] - self.trunk_point(1, self._rod_mount1)))
+        return self.rod_residuals()[0]
+
+    def rod_residuals(self) -> list[float]:
+        """Every rod's distance between its free end and the mount it is tied to [m]."""
+        return [float(np.linalg.norm(self.data.site_xpos[end] - self.trunk_point(j, mount)))
+                for end, j, mount in self._rods]
 
     def set_state(self, states: list[RobotState]) -> None:
         """Teleport (for initialization and tests), then recompute derived quantities."""

@@ -9,8 +9,10 @@ A1's foot force sensors: the normal force [N] inside a site 20 % larger than the
 URDF's imu_link sits at the trunk origin): a site `imu` with an orientation (framequat), a gyro
 and an accelerometer sensor (at the trunk origin for every robot, not the URDF's own IMU link), noise-free here (the backend adds the noise a real IMU has). The
 world: a ground plane, a 1 ms physics step (the 1 kHz control rate), optional obstacles as
-cylinders, and optionally the rod between robots 0 and 1: a capsule body on a ball joint at
-robot 0's mount, tied to robot 1's mount by a `connect` equality.
+cylinders, and optionally rods: each a capsule body on a ball joint at robot i's mount, tied to
+robot j's mount by a `connect` equality. The pair's rod (robots 0 and 1, `rod_length`) is named
+`rod`; any rod graph (`rods`: chains, trees, closed loops, whose extra equalities MuJoCo solves
+as redundant constraints) names rod k `rod{k}` (k ≥ 1) and keeps rod 0 as `rod`.
 """
 
 from __future__ import annotations
@@ -48,7 +50,15 @@ class SceneSpec:
     rod_length: float | None = None  # join robots 0 and 1
     obstacles: tuple = ()
     robots: tuple | None = None  # names of models/robots/ per base (default: all "a1")
-    rod_mounts: tuple | None = None  # the rod's mount on robots 0 and 1, trunk frames [m]
+    rod_mounts: tuple | None = None  # the rod's mount on each robot, trunk frames [m]
+    rods: tuple | None = None  # ((i, j, length [m]), ...) 0-based; None: `rod_length` between 0 and 1
+
+    @property
+    def rod_list(self) -> tuple:
+        """Every rod as (i, j, length)."""
+        if self.rods is not None:
+            return tuple(self.rods)
+        return ((0, 1, self.rod_length),) if self.rod_length is not None else ()
 
     def robot(self, i: int) -> robots.Robot:
         return robots.load(self.robots[i] if self.robots else "a1")
@@ -114,28 +124,32 @@ def build(scene: SceneSpec) -> mujoco.MjModel:
         world.worldbody.add_geom(name=f"obstacle{k}", type=mujoco.mjtGeom.mjGEOM_CYLINDER,
                                  pos=[x, y, OBSTACLE_HEIGHT / 2], size=[r, OBSTACLE_HEIGHT / 2, 0],
                                  rgba=[0.5, 0.5, 0.5, 0.8], contype=0, conaffinity=0)
-    if scene.rod_length is not None:
-        _add_rod(world, scene)
+    for k, (i, j, length) in enumerate(scene.rod_list):
+        _add_rod(world, scene, k, i, j, length)
     return world.compile()
 
 
-def _add_rod(world: mujoco.MjSpec, scene: SceneSpec) -> None:
-    mount0, mount1 = (np.array(scene.rod_mount(i)) for i in (0, 1))
-    p0 = np.array(scene.bases[0]) + mount0
-    p1 = np.array(scene.bases[1]) + mount1
-    d = p1 - p0
+def rod_name(k: int) -> str:
+    return "rod" if k == 0 else f"rod{k}"
+
+
+def _add_rod(world: mujoco.MjSpec, scene: SceneSpec, k: int, i: int, j: int, rod_length: float) -> None:
+    """Rod k from robot i's mount (a ball joint) to robot j's (a connect equality). Yaws are 0 at
+    the start of every multi-rod scene (`rods`), so mount offsets add to the bases directly."""
+    mount_i, mount_j = np.array(scene.rod_mount(i)), np.array(scene.rod_mount(j))
+    d = (np.array(scene.bases[j]) + mount_j) - (np.array(scene.bases[i]) + mount_i)
     length = float(np.linalg.norm(d))
-    if abs(length - scene.rod_length) > 1e-6:
-        raise ValueError(f"robots 0 and 1 are {length:.6f} m apart at the mounts, rod is {scene.rod_length} m")
-    trunk = world.body("r0_trunk")
-    rod = trunk.add_body(name="rod", pos=list(mount0))
-    rod.add_joint(name="rod_ball", type=mujoco.mjtJoint.mjJNT_BALL, damping=0.0)
-    rod.add_geom(name="rod_geom", type=mujoco.mjtGeom.mjGEOM_CAPSULE, fromto=[0, 0, 0, *d],
+    if abs(length - rod_length) > 1e-6:
+        raise ValueError(f"robots {i} and {j} are {length:.6f} m apart at the mounts, rod is {rod_length} m")
+    name = rod_name(k)
+    rod = world.body(f"r{i}_trunk").add_body(name=name, pos=list(mount_i))
+    rod.add_joint(name=f"{name}_ball", type=mujoco.mjtJoint.mjJNT_BALL, damping=0.0)
+    rod.add_geom(name=f"{name}_geom", type=mujoco.mjtGeom.mjGEOM_CAPSULE, fromto=[0, 0, 0, *d],
                  size=[ROD_RADIUS, 0, 0], mass=ROD_MASS, contype=0, conaffinity=0,
                  rgba=[0.1, 0.1, 0.1, 1])
-    rod.add_site(name="rod_end", pos=list(d))
-    eq = world.add_equality(type=mujoco.mjtEq.mjEQ_CONNECT, name1="rod", name2="r1_trunk",
-                            objtype=mujoco.mjtObj.mjOBJ_BODY, data=[*d, *mount1, *([0.0] * 6)])
+    rod.add_site(name=f"{name}_end", pos=list(d))
+    eq = world.add_equality(type=mujoco.mjtEq.mjEQ_CONNECT, name1=name, name2=f"r{j}_trunk",
+                            objtype=mujoco.mjtObj.mjOBJ_BODY, data=[*d, *mount_j, *([0.0] * 6)])
     # MuJoCo's constraints are soft; the default (0.02 s time constant) lets the rod stretch by
     # ~1 cm under walking loads. A 4 ms time constant (≥ 2 physics steps) keeps it near rigid.
     eq.solref = ROD_SOLREF
