@@ -27,7 +27,6 @@ the field and what is allowed.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -75,15 +74,7 @@ class CampaignSpec:
 
 
 def load(path: str | Path) -> CampaignSpec:
-    path = Path(path)
-    src = str(path)
-    if not path.is_file():
-        raise InputError(src, None, "no such campaign file")
-    try:
-        data = tomllib.loads(path.read_text())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(src, None, f"not valid TOML: {exc}") from None
-    return parse(data, src)
+    return parse(*scenarios.read_toml(Path(path), missing="no such campaign file"))
 
 
 def parse(data: dict, src: str = "<memory>") -> CampaignSpec:

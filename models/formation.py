@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import tomllib
 from dataclasses import dataclass, replace
-from pathlib import Path
 
 import numpy as np
 
@@ -90,14 +89,7 @@ def is_formation(name_or_path: str) -> bool:
 
 
 def load(name_or_path: str) -> Formation:
-    path = scenarios.resolve(name_or_path)
-    src = str(path)
-    if not path.is_file():
-        raise InputError(src, None, f"no such scenario file (known names: {', '.join(scenarios.available())})")
-    try:
-        data = tomllib.loads(path.read_text())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(src, None, f"not valid TOML: {exc}") from None
+    data, src = scenarios.read_toml(scenarios.resolve(name_or_path))
     if "rods" not in data:  # a pair scenario: one rod between agents 1 and 2
         return of_pair(scenarios.parse(data, src))
     return parse(data, src)

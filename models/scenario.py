@@ -117,15 +117,19 @@ def available() -> list[str]:
 
 
 def load(name_or_path: str) -> Scenario:
-    path = resolve(name_or_path)
+    return parse(*read_toml(resolve(name_or_path)))
+
+
+def read_toml(path: Path, missing: str | None = None) -> tuple[dict, str]:
+    """(data, the path as errors name it) of a TOML file; one-line InputError if it is missing
+    (`missing`: what to say, default the bundled scenarios' names) or not TOML."""
     src = str(path)
     if not path.is_file():
-        raise InputError(src, None, f"no such scenario file (known names: {', '.join(available())})")
+        raise InputError(src, None, missing or f"no such scenario file (known names: {', '.join(available())})")
     try:
-        data = tomllib.loads(path.read_text())
+        return tomllib.loads(path.read_text()), src
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise InputError(src, None, f"not valid TOML: {exc}") from None
-    return parse(data, src)
 
 
 def parse(data: dict, src: str = "<memory>") -> Scenario:
