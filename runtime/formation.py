@@ -175,6 +175,35 @@ class FormationPlanner:
                                                     f"({took:.2f} s to plan)"))
 
 
+def project_on_rods(phi: np.ndarray, formation: Formation, tolerance: float = 1e-12, iterations: int = 20) -> np.ndarray:
+    """Φ on the rods' manifold from measured agent positions: every ‖p_i − p_j‖ = L_r, moved as
+    little as first order allows. The N-agent form of `planner.project_on_rod` (the same point
+    for a pair: the centre and heading kept), so that measured mounts, which disagree with the
+    rods by millimetres, can feed the planner without the length rows reading estimation error as
+    a rod leaving its band. Gauss–Newton on c_r(Φ) = ‖p_i − p_j‖² − L_r² = 0 with the
+    minimum-norm step Φ ← Φ − J⁺ c (J⁺ the pseudo-inverse, so a closed loop's redundant rows
+    are harmless), until max |‖p_i − p_j‖ − L_r| ≤ `tolerance` [m]; ValueError if it does not
+    converge (measurements no rigid formation fits, e.g. a triangle's sides that cannot close)."""
+    x = np.array(phi, dtype=float)
+    n = len(x)
+    J = np.zeros((len(formation.rods), n))
+    for _ in range(iterations):
+        c = np.empty(len(formation.rods))
+        J[:] = 0.0
+        worst = 0.0
+        for k, rod in enumerate(formation.rods):
+            i, j = rod.agents
+            d = x[2 * i:2 * i + 2] - x[2 * j:2 * j + 2]
+            c[k] = d @ d - rod.psi
+            worst = max(worst, abs(np.sqrt(d @ d) - rod.length))
+            J[k, 2 * i:2 * i + 2], J[k, 2 * j:2 * j + 2] = 2 * d, -2 * d
+        if worst <= tolerance:
+            return x
+        x -= np.linalg.pinv(J) @ c
+    raise ValueError(f"project_on_rods: no rigid formation within {tolerance} m after {iterations} steps "
+                     f"(worst rod off by {worst:.3g} m)")
+
+
 class FormationStack:
     """The planner alone on the planar plant: every tick the measured φ in, φ̇_s out."""
 

@@ -199,3 +199,27 @@ def test_the_rigid_shape_is_fitted_and_rebuilt_exactly():
         np.testing.assert_allclose(np.linalg.norm(pair[:, :2] - pair[:, 2:], axis=1), rod.length, atol=1e-9)
         for qx, qy, r in f.obstacle_array():
             assert _segment_distance(np.array([qx, qy]), pair[:, :2], pair[:, 2:]).min() > r
+
+
+def test_measured_positions_are_projected_onto_every_rod():
+    """`project_on_rods`: the pair's projection for one rod; chains and a closed loop end on every
+    rod's length to 1e-12 m, moved by about the measurement error, not more."""
+    from safecoop.runtime.planner import project_on_rod
+
+    rng = np.random.default_rng(4)
+    pair = formations.load("paper-4")
+    for _ in range(20):
+        m = pair.starts.ravel() + rng.normal(0, 0.003, 4)
+        np.testing.assert_allclose(formation.project_on_rods(m, pair), project_on_rod(m[:2], m[2:], 1.0), atol=1e-9)
+    for name in ("chain-3", "chain-4", "triangle-3"):
+        f = formations.load(name)
+        for _ in range(20):
+            noise = rng.normal(0, 0.003, 2 * f.n_agents)
+            x = formation.project_on_rods(f.starts.ravel() + noise, f)
+            for rod in f.rods:
+                pair_xy = f.rod_pair(rod, x)
+                assert abs(np.linalg.norm(pair_xy[:2] - pair_xy[2:]) - rod.length) <= 1e-12
+            assert np.abs(x - f.starts.ravel() - noise).max() < 4 * np.abs(noise).max()
+    with pytest.raises(ValueError, match="no rigid formation"):
+        f = formations.load("triangle-3")
+        formation.project_on_rods(np.array([0.0, 0.0, 0.0, 0.0, 5.0, 5.0]), f)
