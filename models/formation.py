@@ -29,9 +29,8 @@ import numpy as np
 
 from . import scenario as scenarios
 from .errors import InputError
-from .robot import available as robot_names
-from .scenario import (ROD_LENGTH_TOLERANCE, Obstacle, PlannerConfig, _known, _number, _planner, _point,
-                       _string, _table, toml_number, toml_obstacles_and_planner)
+from .scenario import (ROD_LENGTH_TOLERANCE, Obstacle, PlannerConfig, _known, _number, _planner, _string, _table,
+                       read_agents, read_obstacles, toml_number, toml_obstacles_and_planner)
 
 
 @dataclass(frozen=True)
@@ -118,16 +117,7 @@ def parse(data: dict, src: str = "<memory>") -> Formation:
     agents = data.get("agents")
     if not isinstance(agents, list) or len(agents) < 2 or not all(isinstance(a, dict) for a in agents):
         raise InputError(src, "agents", "must be two or more [[agents]] tables")
-    starts, goals, robots = [], [], []
-    for k, agent in enumerate(agents):
-        prefix = f"agents[{k}]."
-        _known(agent, {"start", "goal", "robot"}, src, prefix)
-        starts.append(_point(agent, "start", src, prefix))
-        goals.append(_point(agent, "goal", src, prefix))
-        robot = agent.get("robot", "a1")
-        if robot not in robot_names():
-            raise InputError(src, f"{prefix}robot", f"{robot!r} is not allowed: one of {', '.join(robot_names())}")
-        robots.append(robot)
+    starts, goals, robots = read_agents(agents, src)
     n = len(agents)
     rods_data = data.get("rods")
     if not isinstance(rods_data, list) or not rods_data or not all(isinstance(r, dict) for r in rods_data):
@@ -148,14 +138,7 @@ def parse(data: dict, src: str = "<memory>") -> Formation:
     lonely = sorted(set(range(n)) - {a for r in rods for a in r.agents})
     if lonely:
         raise InputError(src, "rods", f"agent {lonely[0] + 1} is on no rod: every agent carries one")
-    obstacles_data = data.get("obstacles", [])
-    if not isinstance(obstacles_data, list) or not all(isinstance(o, dict) for o in obstacles_data):
-        raise InputError(src, "obstacles", "must be a list of [[obstacles]] tables")
-    obstacles = []
-    for k, ob in enumerate(obstacles_data):
-        prefix = f"obstacles[{k}]."
-        _known(ob, {"center", "radius"}, src, prefix)
-        obstacles.append(Obstacle(_point(ob, "center", src, prefix), _number(ob, "radius", src, prefix, positive=True)))
+    obstacles = read_obstacles(data, src)
     planner = _planner(_table(data, "planner", src, "", required=False), src)
     f = Formation(name, np.array(starts), np.array(goals), tuple(rods), tuple(obstacles), planner, src, tuple(robots))
     _check_geometry(f, src)

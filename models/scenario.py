@@ -143,28 +143,8 @@ def parse(data: dict, src: str = "<memory>") -> Scenario:
     agents = data.get("agents")
     if not isinstance(agents, list) or len(agents) != 2 or not all(isinstance(a, dict) for a in agents):
         raise InputError(src, "agents", "must be exactly two [[agents]] tables (agent 1, agent 2)")
-    starts, goals, robots = [], [], []
-    known_robots = robot_names()
-    for k, agent in enumerate(agents):
-        prefix = f"agents[{k}]."
-        _known(agent, {"start", "goal", "robot"}, src, prefix)
-        starts.append(_point(agent, "start", src, prefix))
-        goals.append(_point(agent, "goal", src, prefix))
-        robot = agent.get("robot", "a1")
-        if robot not in known_robots:
-            raise InputError(src, f"{prefix}robot", f"{robot!r} is not allowed: one of {', '.join(known_robots)}")
-        robots.append(robot)
-
-    obstacles_data = data.get("obstacles", [])
-    if not isinstance(obstacles_data, list) or not all(isinstance(o, dict) for o in obstacles_data):
-        raise InputError(src, "obstacles", "must be a list of [[obstacles]] tables")
-    obstacles = []
-    for k, ob in enumerate(obstacles_data):
-        prefix = f"obstacles[{k}]."
-        _known(ob, {"center", "radius"}, src, prefix)
-        obstacles.append(Obstacle(_point(ob, "center", src, prefix),
-                                  _number(ob, "radius", src, prefix, positive=True)))
-
+    starts, goals, robots = read_agents(agents, src)
+    obstacles = read_obstacles(data, src)
     planner = _planner(_table(data, "planner", src, "", required=False), src)
     scenario = Scenario(name=name, rod_length=length, starts=np.array(starts[0] + starts[1]),
                         goals=np.array(goals[0] + goals[1]), obstacles=tuple(obstacles),
@@ -203,6 +183,36 @@ def toml_obstacles_and_planner(obstacles, planner: PlannerConfig) -> list[str]:
                 f'"{value}"' if isinstance(value, str) else toml_number(value)
             lines.append(f"{key} = {text}")
     return lines
+
+
+def read_agents(agents: list, src: str) -> tuple[list, list, list]:
+    """(starts, goals, robot names) of a list of [[agents]] tables, each checked."""
+    starts, goals, robots = [], [], []
+    known_robots = robot_names()
+    for k, agent in enumerate(agents):
+        prefix = f"agents[{k}]."
+        _known(agent, {"start", "goal", "robot"}, src, prefix)
+        starts.append(_point(agent, "start", src, prefix))
+        goals.append(_point(agent, "goal", src, prefix))
+        robot = agent.get("robot", "a1")
+        if robot not in known_robots:
+            raise InputError(src, f"{prefix}robot", f"{robot!r} is not allowed: one of {', '.join(known_robots)}")
+        robots.append(robot)
+    return starts, goals, robots
+
+
+def read_obstacles(data: dict, src: str) -> list[Obstacle]:
+    """The file's [[obstacles]] tables (none: []), each checked."""
+    obstacles_data = data.get("obstacles", [])
+    if not isinstance(obstacles_data, list) or not all(isinstance(o, dict) for o in obstacles_data):
+        raise InputError(src, "obstacles", "must be a list of [[obstacles]] tables")
+    obstacles = []
+    for k, ob in enumerate(obstacles_data):
+        prefix = f"obstacles[{k}]."
+        _known(ob, {"center", "radius"}, src, prefix)
+        obstacles.append(Obstacle(_point(ob, "center", src, prefix),
+                                  _number(ob, "radius", src, prefix, positive=True)))
+    return obstacles
 
 
 def _planner(table: dict, src: str) -> PlannerConfig:

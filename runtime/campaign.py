@@ -81,10 +81,8 @@ def run_row(spec: campaigns.CampaignSpec, index: int, formulation: str, code: st
     """One (run, formulation): draw its field, run it, judge it (module doc). Never raises: an
     exception becomes the row's `error` (and a failure)."""
     start = time.perf_counter()
-    key = row_key(spec, index, formulation, code)
-    seed = spec.run_seed(index)
-    row = {name: None for name in FIELDS}
-    row.update(key=key, index=index, seed=seed, formulation=formulation, layers=spec.layers, commit=code)
+    row = _blank_row(spec, index, formulation, code)
+    seed = row["seed"]
     try:
         scenario = campaigns.draw(spec, index).with_planner(**scenarios.FORMULATIONS[formulation])
         row["obstacles"] = len(scenario.obstacles)
@@ -99,9 +97,14 @@ def run_row(spec: campaigns.CampaignSpec, index: int, formulation: str, code: st
 
 def failed_row(spec, index: int, formulation: str, code: str, error: str) -> dict:
     """The row of a task that did not return one."""
+    return {**_blank_row(spec, index, formulation, code), "success": False, "error": error[:300]}
+
+
+def _blank_row(spec, index: int, formulation: str, code: str) -> dict:
+    """A row with its identity filled in and every result None."""
     row = {name: None for name in FIELDS}
     row.update(key=row_key(spec, index, formulation, code), index=index, seed=spec.run_seed(index),
-               formulation=formulation, layers=spec.layers, commit=code, success=False, error=error[:300])
+               formulation=formulation, layers=spec.layers, commit=code)
     return row
 
 
@@ -249,16 +252,15 @@ def run(spec: campaigns.CampaignSpec, out: Path, workers: int = 2, scheduler: st
     """Every (run, formulation) of `spec` not yet in out/runs.csv, on Dask; then the report.
     Returns {"rows": all of this spec's rows, "ran": how many ran now, "wall_s": …}."""
     code = commit()
-    tasks = [(i, f) for i in range(spec.runs) for f in spec.compare]
-    keys = {row_key(spec, i, f, code): (i, f) for i, f in tasks}
+    keys = {row_key(spec, i, f, code): (i, f) for i in range(spec.runs) for f in spec.compare}
     # a row that raised is tried again: its error may have been the machine's (a killed worker)
     done = {r["key"]: r for r in read_rows(out / ROWS) if r["key"] in keys and r["error"] is None}
-    todo = [(i, f) for i, f in tasks if row_key(spec, i, f, code) not in done]
+    todo = [task for key, task in keys.items() if key not in done]
     # the longest first, so that no worker is left with a long run at the end: a run costs more
     # the more obstacles it has (0.64 s with 4, 1.12 s with 7, measured)
     size = {i: len(campaigns.draw(spec, i).obstacles) for i in {i for i, _ in todo}}
     todo.sort(key=lambda task: -size[task[0]])
-    log(f"campaign: {len(tasks)} rows ({spec.runs} runs × {', '.join(spec.compare)}), "
+    log(f"campaign: {len(keys)} rows ({spec.runs} runs × {', '.join(spec.compare)}), "
         f"{len(done)} done before, {len(todo)} to run")
     start = time.perf_counter()
     if todo:

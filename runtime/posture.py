@@ -78,8 +78,7 @@ def _check(links) -> None:
             raise PostureError(f"posture stopped: {who}'s link latched: {robot.latch_reason}")
 
 
-def move(link, targets, seconds: float, gains: PostureGains = PostureGains(), hold: float = 0.0,
-         progress=None) -> float:
+def move(link, targets, seconds: float, gains: PostureGains = PostureGains(), hold: float = 0.0) -> float:
     """Every robot from its measured joints to its `targets` (one (12,) pose per robot) in
     `seconds`, then held `hold` s; returns the largest joint error at the end [rad]."""
     links = links_of(link)
@@ -96,8 +95,6 @@ def move(link, targets, seconds: float, gains: PostureGains = PostureGains(), ho
             robot.write_joints(q[i], gains.kp, gains.kd, dq=dq[i] if k < n_move else 0.0)
         for robot in links:
             robot.step()
-        if progress is not None and k % 50 == 0:
-            progress(k, n_move + n_hold)
     _check(links)
     return max(float(np.abs(robot.read()[0].joint_q - np.asarray(q1)).max()) for robot, q1 in zip(links, targets))
 

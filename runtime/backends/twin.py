@@ -228,16 +228,17 @@ class _Twin:
 
     def _lie_down(self, seconds: float = 1.5) -> None:
         """Each robot folded (`posture.LYING_JOINTS`) and dropped from 0.15 m, its joints held by PD
-        while the physics settles: at rest on the ground before the first state goes out."""
-        from ..posture import LYING_JOINTS
+        (the stand-up's gains) while the physics settles: at rest on the ground before the first
+        state goes out."""
+        from ..posture import LYING_JOINTS, PostureGains
 
-        b = self.backend
+        gains, b = PostureGains(), self.backend
         for r in range(self.n):
             b.data.qpos[b._joint_q[r]] = LYING_JOINTS
             b.data.qpos[b._root_q[r] + 2] = 0.15
         b.data.qvel[:] = 0.0
         for _ in range(int(round(seconds / PERIOD))):
-            b.write([80.0 * (LYING_JOINTS - b.data.qpos[b._joint_q[r]]) - 3.0 * b.data.qvel[b._joint_v[r]]
+            b.write([gains.kp * (LYING_JOINTS - b.data.qpos[b._joint_q[r]]) - gains.kd * b.data.qvel[b._joint_v[r]]
                      for r in range(self.n)])
             b.step()
 
