@@ -34,7 +34,12 @@ step Δt (paper eqs. for the LTV model and the linearized constraint):
                                            e = Δt (Γ̄ − Γ_x x̄ − Γ_f f̄ − Γ_λ λ̄)     (= ε_op)
     L_x x_k + L_f f_k + L_λ λ_k + β = 0,   L_• = ∂Λ̈/∂•, β = Λ̈̄ − L_x x̄ − L_f f̄ − L_λ λ̄   (= β_op)
 
-A single-agent variant (one robot, no rod, no λ) serves single-robot work.
+A single-agent variant (one robot, no rod, no λ) serves single-robot work. For N agents on any
+rod graph (`formation_dynamics`: agent i pushed by Σ_r ±d_r λ_r, one Λ̈_r = 0 per rod) nothing
+is generated per topology: `srb_agent_terms` (one agent's rates under a force at its mount) and
+`srb_rod_terms` (one rod's Λ̈ given its ends' rates), with their Jacobians, are chained by
+the runtime (`runtime/formation_srb.py`), and the tests check the chain against
+`formation_dynamics` differentiated here.
 """
 
 from __future__ import annotations
@@ -85,6 +90,23 @@ def agent_rates(x_i, f_i, feet_i, contact_i, R_op_flat, params, extra_force, ext
     return ca.vertcat(v, v_dot, xi_dot, w_dot)
 
 
+def rod_acceleration(d, x_i, x_j, rates_i, rates_j, R_op_i, R_op_j, params_i, params_j):
+    """(Λ, Λ̇, Λ̈) of the rod d = p_i^m − p_j^m between agents i and j, given their rates ẋ."""
+    # Mount velocities and accelerations from the rigid-body kinematics, Ṙ = R[ω]×, not from
+    # differentiating the first-order R_op(I + [ξ]×) (that loses the centripetal R[ω]×²b).
+    d_dot, d_ddot = ca.SX.zeros(3), ca.SX.zeros(3)
+    for x, R_flat, rates, params, sign in ((x_i, R_op_i, rates_i, params_i, 1.0),
+                                           (x_j, R_op_j, rates_j, params_j, -1.0)):
+        R, b = _rotation(R_flat, x[6:9]), params[8:11]
+        w, v_dot, w_dot = x[9:12], rates[3:6], rates[9:12]
+        d_dot = d_dot + sign * (x[3:6] + R @ ca.cross(w, b))
+        d_ddot = d_ddot + sign * (v_dot + R @ (ca.cross(w_dot, b) + ca.cross(w, ca.cross(w, b))))
+    Lam = ca.norm_2(d)
+    Lam_dot = ca.dot(d, d_dot) / Lam
+    Lam_ddot = (ca.dot(d_dot, d_dot) + ca.dot(d, d_ddot)) / Lam - Lam_dot**2 / Lam
+    return Lam, Lam_dot, Lam_ddot
+
+
 def pair_dynamics(x, f, lam, feet, contact, R_op, params):
     """Γ(x, f, λ) ∈ R²⁴ and (Λ, Λ̇, Λ̈) of the interconnected pair."""
     x1, x2 = x[0:12], x[12:24]
@@ -95,19 +117,31 @@ def pair_dynamics(x, f, lam, feet, contact, R_op, params):
     gamma = ca.vertcat(
         agent_rates(x1, f[0:12], feet[0:12], contact[0:4], R_op[0:9], params1, d * lam, m1),
         agent_rates(x2, f[12:24], feet[12:24], contact[4:8], R_op[9:18], params2, -d * lam, m2))
-    # Mount velocities and accelerations from the rigid-body kinematics, Ṙ = R[ω]×, not from
-    # differentiating the first-order R_op(I + [ξ]×) (that loses the centripetal R[ω]×²b).
-    d_dot, d_ddot = ca.SX.zeros(3), ca.SX.zeros(3)
-    agents = ((x1, R_op[0:9], gamma[0:12], params1, 1.0), (x2, R_op[9:18], gamma[12:24], params2, -1.0))
-    for x_i, R_flat, rates, params_i, sign in agents:
-        R, b = _rotation(R_flat, x_i[6:9]), params_i[8:11]
-        w, v_dot, w_dot = x_i[9:12], rates[3:6], rates[9:12]
-        d_dot = d_dot + sign * (x_i[3:6] + R @ ca.cross(w, b))
-        d_ddot = d_ddot + sign * (v_dot + R @ (ca.cross(w_dot, b) + ca.cross(w, ca.cross(w, b))))
-    Lam = ca.norm_2(d)
-    Lam_dot = ca.dot(d, d_dot) / Lam
-    Lam_ddot = (ca.dot(d_dot, d_dot) + ca.dot(d, d_ddot)) / Lam - Lam_dot**2 / Lam
+    Lam, Lam_dot, Lam_ddot = rod_acceleration(d, x1, x2, gamma[0:12], gamma[12:24], R_op[0:9], R_op[9:18],
+                                              params1, params2)
     return gamma, Lam, Lam_dot, Lam_ddot
+
+
+def formation_dynamics(x, f, lam, feet, contact, R_op, params, rods):
+    """Γ(x, f, λ) ∈ R¹²ᴺ and Λ̈ ∈ Rᴹ of N agents on the rods `rods` ((i, j), 0-based): agent i
+    is pushed by Σ_r σ_ir d_r λ_r at its mount (σ_ir = +1 at the rod's first end, −1 at its
+    second), the pair's force rod by rod. For verification (tests, the notebook): the runtime
+    assembles the same model from the per-agent and per-rod terms below (`runtime.formation_mpc`)."""
+    n = x.shape[0] // 12
+    xs = [x[12 * i:12 * i + 12] for i in range(n)]
+    Rs = [R_op[9 * i:9 * i + 9] for i in range(n)]
+    ps = [params[N_PARAMS * i:N_PARAMS * (i + 1)] for i in range(n)]
+    mounts = [mount_point(xs[i], Rs[i], ps[i]) for i in range(n)]
+    force = [ca.SX.zeros(3) for _ in range(n)]
+    for r, (i, j) in enumerate(rods):
+        d = mounts[i] - mounts[j]
+        force[i] = force[i] + d * lam[r]
+        force[j] = force[j] - d * lam[r]
+    rates = [agent_rates(xs[i], f[12 * i:12 * i + 12], feet[12 * i:12 * i + 12], contact[4 * i:4 * i + 4], Rs[i],
+                         ps[i], force[i], mounts[i]) for i in range(n)]
+    Lam_ddot = [rod_acceleration(mounts[i] - mounts[j], xs[i], xs[j], rates[i], rates[j], Rs[i], Rs[j], ps[i],
+                                 ps[j])[2] for i, j in rods]
+    return ca.vertcat(*rates), ca.vertcat(*Lam_ddot)
 
 
 def single_dynamics(x, f, feet, contact, R_op, params):
@@ -116,6 +150,36 @@ def single_dynamics(x, f, feet, contact, R_op, params):
 
 
 def build_functions() -> list[ca.Function]:
+    return [*_pair_functions(), *_single_functions(), *_formation_terms()]
+
+
+def _formation_terms() -> list[ca.Function]:
+    """One agent's rates under a force at its mount, and one rod's Λ̈ given the two agents'
+    rates, with their Jacobians: the runtime chains them into the model of any rod graph
+    (`formation_dynamics` is what they must equal)."""
+    x, f, feet, contact = ca.SX.sym("x", 12), ca.SX.sym("f", 12), ca.SX.sym("feet", 12), ca.SX.sym("contact", 4)
+    R_op, params, force = ca.SX.sym("R_op", 9), ca.SX.sym("params", N_PARAMS), ca.SX.sym("force", 3)
+    mount = mount_point(x, R_op, params)
+    rates = agent_rates(x, f, feet, contact, R_op, params, force, mount)
+    agent = ca.Function(
+        "srb_agent_terms", [x, f, feet, contact, R_op, params, force],
+        [rates, ca.jacobian(rates, x), ca.jacobian(rates, f), ca.jacobian(rates, force), mount, ca.jacobian(mount, x)],
+        ["x", "f", "feet", "contact", "R_op", "params", "force"],
+        ["xdot", "dxdot_dx", "dxdot_df", "dxdot_dforce", "mount", "dmount_dx"])
+    ends = [(ca.SX.sym(f"x_{e}", 12), ca.SX.sym(f"xdot_{e}", 12), ca.SX.sym(f"R_op_{e}", 9),
+             ca.SX.sym(f"params_{e}", N_PARAMS)) for e in "ij"]
+    (xi, ri, Ri, pi), (xj, rj, Rj, pj) = ends
+    d = mount_point(xi, Ri, pi) - mount_point(xj, Rj, pj)
+    Lam_ddot = rod_acceleration(d, xi, xj, ri, rj, Ri, Rj, pi, pj)[2]
+    rod = ca.Function(
+        "srb_rod_terms", [xi, xj, ri, rj, Ri, Rj, pi, pj],
+        [Lam_ddot, *(ca.jacobian(Lam_ddot, v) for v in (xi, xj, ri, rj))],
+        ["x_i", "x_j", "xdot_i", "xdot_j", "R_op_i", "R_op_j", "params_i", "params_j"],
+        ["Lambda_ddot", "dLddot_dx_i", "dLddot_dx_j", "dLddot_dxdot_i", "dLddot_dxdot_j"])
+    return [agent, rod]
+
+
+def _pair_functions() -> list[ca.Function]:
     x, f, lam = ca.SX.sym("x", 24), ca.SX.sym("f", 24), ca.SX.sym("lam", 1)
     feet, contact = ca.SX.sym("feet", 24), ca.SX.sym("contact", 8)
     R_op, params, dt = ca.SX.sym("R_op", 18), ca.SX.sym("params", 2 * N_PARAMS), ca.SX.sym("dt", 1)
@@ -127,14 +191,6 @@ def build_functions() -> list[ca.Function]:
     e = dt * (gamma - Gx @ x - Gf @ f - Gl @ lam)
     beta = Lam_ddot - Lx @ x - Lf @ f - Ll @ lam
     args, names = [x, f, lam, feet, contact, R_op, params], ["x", "f", "lam", "feet", "contact", "R_op", "params"]
-
-    xs, fs = ca.SX.sym("x", 12), ca.SX.sym("f", 12)
-    feet_s, contact_s, R_op_s = ca.SX.sym("feet", 12), ca.SX.sym("contact", 4), ca.SX.sym("R_op", 9)
-    params_s = ca.SX.sym("params", N_PARAMS)
-    gamma_s = single_dynamics(xs, fs, feet_s, contact_s, R_op_s, params_s)
-    Gx_s, Gf_s = ca.jacobian(gamma_s, xs), ca.jacobian(gamma_s, fs)
-    args_s = [xs, fs, feet_s, contact_s, R_op_s, params_s]
-    names_s = ["x", "f", "feet", "contact", "R_op", "params"]
     return [
         ca.Function("srb_pair_dynamics", args, [gamma, Lam, Lam_dot, Lam_ddot, Gl, Ll], names,
                     ["xdot", "Lambda", "Lambda_dot", "Lambda_ddot", "dxdot_dlam", "dLddot_dlam"]),
@@ -143,6 +199,19 @@ def build_functions() -> list[ca.Function]:
         # The MPC's discrete LTV step; sparse outputs (structural pattern in manifest.json).
         ca.Function("srb_pair_discrete", args + [dt], [A, B, C, e, Lx, Lf, Ll, beta], names + ["dt"],
                     ["A", "B", "C", "e", "Lx", "Lf", "Llam", "beta"]),
+    ]
+
+
+def _single_functions() -> list[ca.Function]:
+    dt = ca.SX.sym("dt", 1)
+    xs, fs = ca.SX.sym("x", 12), ca.SX.sym("f", 12)
+    feet_s, contact_s, R_op_s = ca.SX.sym("feet", 12), ca.SX.sym("contact", 4), ca.SX.sym("R_op", 9)
+    params_s = ca.SX.sym("params", N_PARAMS)
+    gamma_s = single_dynamics(xs, fs, feet_s, contact_s, R_op_s, params_s)
+    Gx_s, Gf_s = ca.jacobian(gamma_s, xs), ca.jacobian(gamma_s, fs)
+    args_s = [xs, fs, feet_s, contact_s, R_op_s, params_s]
+    names_s = ["x", "f", "feet", "contact", "R_op", "params"]
+    return [
         ca.Function("srb_single_dynamics", args_s, [gamma_s], names_s, ["xdot"]),
         ca.Function("srb_single_discrete", args_s + [dt],
                     [ca.SX.eye(12) + dt * Gx_s, dt * Gf_s, dt * (gamma_s - Gx_s @ xs - Gf_s @ fs)],

@@ -107,6 +107,42 @@ int srb_single_discrete_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casad
 #define srb_single_discrete_SZ_RES 3
 #define srb_single_discrete_SZ_IW 0
 #define srb_single_discrete_SZ_W 0
+int srb_agent_terms(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int srb_agent_terms_checkout(void);
+void srb_agent_terms_release(int mem);
+void srb_agent_terms_incref(void);
+void srb_agent_terms_decref(void);
+casadi_int srb_agent_terms_n_in(void);
+casadi_int srb_agent_terms_n_out(void);
+casadi_real srb_agent_terms_default_in(casadi_int i);
+const char* srb_agent_terms_name_in(casadi_int i);
+const char* srb_agent_terms_name_out(casadi_int i);
+const casadi_int* srb_agent_terms_sparsity_in(casadi_int i);
+const casadi_int* srb_agent_terms_sparsity_out(casadi_int i);
+int srb_agent_terms_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+int srb_agent_terms_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+#define srb_agent_terms_SZ_ARG 7
+#define srb_agent_terms_SZ_RES 6
+#define srb_agent_terms_SZ_IW 0
+#define srb_agent_terms_SZ_W 0
+int srb_rod_terms(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int srb_rod_terms_checkout(void);
+void srb_rod_terms_release(int mem);
+void srb_rod_terms_incref(void);
+void srb_rod_terms_decref(void);
+casadi_int srb_rod_terms_n_in(void);
+casadi_int srb_rod_terms_n_out(void);
+casadi_real srb_rod_terms_default_in(casadi_int i);
+const char* srb_rod_terms_name_in(casadi_int i);
+const char* srb_rod_terms_name_out(casadi_int i);
+const casadi_int* srb_rod_terms_sparsity_in(casadi_int i);
+const casadi_int* srb_rod_terms_sparsity_out(casadi_int i);
+int srb_rod_terms_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+int srb_rod_terms_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+#define srb_rod_terms_SZ_ARG 8
+#define srb_rod_terms_SZ_RES 5
+#define srb_rod_terms_SZ_IW 0
+#define srb_rod_terms_SZ_W 0
 void srb_dynamics__casadi_version(int* major, int* minor, int* patch);
 int srb_dynamics__casadi_int_size(void);
 int srb_dynamics__casadi_real_size(void);

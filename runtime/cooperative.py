@@ -1,6 +1,6 @@
 """Two quadrupeds on the rod (A1s by default; any of `models/robots/`, mixed) in MuJoCo under all three layers: the run, its summary, mujoco.csv.
 
-The one loop (`runtime.loop`) at 1 kHz with `stacks.pair.PairStack` (estimators → planner →
+The one loop (`runtime.loop`) at 1 kHz with `stacks.team.TeamStack` (estimators → planner →
 pair MPC → two WBCs; its docstring has the references and the planner feed) against
 `MujocoBackend` (`backend="mujoco"`), or against the UDP twin (`backend="twin"`: MuJoCo in its
 own process behind two A1 endpoints, `backends/twin.py`, driven through `A1PairBackend` in real
@@ -31,7 +31,7 @@ from .loop import Rates, Recorder
 from .planner import Planner
 from .srb import cross3
 from .stacks import estimators
-from .stacks.pair import PairStack
+from .stacks.team import TeamStack
 
 
 @dataclass
@@ -95,7 +95,7 @@ def run(scenario: Scenario, duration: float = 60.0, gait: Gait = Gait(), progres
     backend.set_state([standing_state(p, robot=r) for p, r in zip(starts, team)])
     ests = [estimators.make(estimator, backend, i, rates.dt, bases[i], robots[i]) for i in range(2)]
     planner = planner or Planner(scenario)
-    stack = PairStack(planner, ests, rates, gait, open_loop=open_loop, robots=robots)
+    stack = TeamStack(planner, ests, rates, gait, open_loop=open_loop, robots=robots)
     log = CooperativeLog(planner_stats=planner.stats, eta=planner.library.eta, estimator=estimator,
                          open_loop=open_loop, model=backend.model, dt=rates.dt, robots=robots,
                          fall_heights=tuple(r.fall_height for r in team))
@@ -144,7 +144,7 @@ def _clearances(mounts: np.ndarray, obstacles: np.ndarray, eta: int) -> dict:
             "h_rod": clearance.whole_rod_h(phi, obstacles)[0]}
 
 
-def _controller_sample(stack: PairStack, planner: Planner, t: float) -> dict:
+def _controller_sample(stack: TeamStack, planner: Planner, t: float) -> dict:
     """What the controllers estimated, planned and did at t."""
     return {"t": t, "est_mounts": stack.mounts.copy(), "planned": stack.phi.copy(),
             "measured_phi": stack.measured_phi.copy(), "u": stack.u.copy(),
@@ -223,7 +223,7 @@ def _realtime_parts(planner, rates, bases, gait, open_loop, robots, team, backen
     """The stack (Kalman filters, no plant), its log, a recorder of what the controllers knew,
     the robots' state ticks (to join the twin's truth) and a list for every tick's controller time."""
     ests = [estimators.make("kf", None, i, rates.dt, bases[i], robots[i]) for i in range(2)]
-    stack = PairStack(planner, ests, rates, gait, open_loop=open_loop, robots=robots)
+    stack = TeamStack(planner, ests, rates, gait, open_loop=open_loop, robots=robots)
     log = CooperativeLog(planner_stats=planner.stats, eta=planner.library.eta, estimator="kf",
                          open_loop=open_loop, dt=rates.dt, robots=robots,
                          fall_heights=tuple(r.fall_height for r in team), backend=backend)

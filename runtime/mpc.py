@@ -1,13 +1,13 @@
 """The MPC layer (paper Sec. III-B): LTV MPC over the interconnected SRB dynamics, 200 Hz.
 
 Decision variables, per step k = 0 … N−1 (N = 6): the foot forces f_k [N] (12 per agent), the
-rod multiplier λ_k [N/m] (pair only) and the next state x_{k+1} (12 per agent); for the pair
-49 · 6 = 294. With the operating point (x̄, f̄, λ̄) = (x_t, f*_{t−1}, λ*_{t−1}) (ξ̄ = 0 because
+rod multipliers λ_k [N/m] (one per rod) and the next state x_{k+1} (12 per agent); for the pair
+49 · 6 = 294, for three robots on two rods 74 · 6 = 444. With the operating point (x̄, f̄, λ̄) = (x_t, f*_{t−1}, λ*_{t−1}) (ξ̄ = 0 because
 R_op = R_t) and the generated discrete model (codegen/srb_model.py):
 
     min  Σ_{k=1}^{N−1} ‖x_k − x_k^des‖²_Q + ‖x_N − x_N^des‖²_P + Σ_{k=0}^{N−1} ‖f_k‖²_{R_f} + R_λ λ_k²
     s.t. x_{k+1} = A_k x_k + B_k f_k + C_k λ_k + e_k                 (x_0 = x_t)
-         L_{x,k} x_k + L_{f,k} f_k + L_{λ,k} λ_k + β_k = 0           (linearized Λ̈ = 0)
+         L_{x,k} x_k + L_{f,k} f_k + L_{λ,k} λ_k + β_k = 0           (linearized Λ̈ = 0, per rod)
          |f_x|, |f_y| ≤ μ f_z,  0 ≤ f_z ≤ f_max on stance feet,  f = 0 on swing feet
 
 with Q = diag(Q_p, Q_v, Q_ξ, Q_ω) per agent, P = 0.1 Q (paper Sec. V-B). Each step's model
@@ -21,7 +21,8 @@ Two solvers, one QP (`solver`):
   away, solves the QP over the stance forces alone (72 variables in a trot of the pair) by a
   dual active set, accepts it at a KKT point and rolls it out through the original equations
   into z. The friction rows then touch two variables each.
-* "piqp" (the reference): the full QP above. It keeps one sparsity pattern: the equality
+* "piqp" (the reference, and the solver of N robots on any other rod graph, whose steps
+  `formation_srb.FormationModel` chains from generated per-agent and per-rod terms): the full QP above. It keeps one sparsity pattern: the equality
   matrix is assembled once and its values are rewritten in place each tick (one generated call
   linearizes the whole horizon, one `take` scatters the nonzeros); the friction pyramid is
   constant; contacts only change bounds. PIQP (sparse) is set up once and updated.
@@ -41,6 +42,7 @@ import scipy.sparse as sp
 from safecoop.models.world import GROUND_FRICTION
 
 from .library import GeneratedLibrary, LibraryError
+from .formation_srb import FormationModel
 from .srb import SrbParams, per_agent, stacked_vector
 
 EQ_TOLERANCE = 1e-6  # accepted ‖A z − b‖∞ [state units]
@@ -117,7 +119,7 @@ class GeneratedMpcTick:
 class MpcSolution:
     status: str  # "solved" or why not (then the values are the shifted fallback)
     f: np.ndarray  # forces to apply now [N], (12·n,)
-    lam: float  # rod multiplier now [N/m] (0 for one agent)
+    lam: np.ndarray  # rod multipliers now [N/m], one per rod (none for one agent)
     x_next: np.ndarray  # predicted x_{t+1}
     z: np.ndarray | None  # the whole solution vector when solved
 
@@ -127,13 +129,19 @@ class MpcSolution:
 
 
 class SrbMpc:
+    """`rods` ((i, j), 0-based) joins the agents; by default one agent has none and two share one
+    rod. Any other graph (N agents, `formation_srb.FormationModel`) is solved by "piqp"."""
+
     def __init__(self, library: GeneratedLibrary, params: SrbParams | tuple, n_agents: int,
                  horizon: int = 6, dt: float = 0.005, mu: float = GROUND_FRICTION, f_max: float = 250.0,
-                 weights: MpcWeights = MpcWeights(), solver: str = "generated"):
-        if n_agents not in (1, 2):
-            raise ValueError("the MPC handles one agent or the pair")
+                 weights: MpcWeights = MpcWeights(), solver: str = "generated", rods: tuple | None = None):
+        rods = tuple(map(tuple, rods)) if rods is not None else (((0, 1),) if n_agents == 2 else ())
+        kind = {(1, ()): "single", (2, ((0, 1),)): "pair"}.get((n_agents, rods), "formation")
         if solver not in ("generated", "piqp"):
             raise ValueError(f"MPC solver must be 'generated' or 'piqp', not {solver!r}")
+        if kind == "formation" and solver != "piqp":
+            raise ValueError(f"the generated MPC tick is for one robot or the pair; {n_agents} agents on rods "
+                             f"{rods} need solver='piqp'")
         if not 1 <= horizon <= library.entry["horizon_max"]:
             raise ValueError(f"horizon must be in 1..{library.entry['horizon_max']}")
         self.library, self.n = library, n_agents
@@ -141,19 +149,24 @@ class SrbMpc:
         self.params = self.agent_params[0]
         self.N, self.dt, self.mu, self.f_max = horizon, dt, mu, f_max
         self.nx = self.nf = 12 * n_agents
-        self.nl = 1 if n_agents == 2 else 0
+        self.nl = len(rods)  # one multiplier per rod
         self.nb = self.nf + self.nl + self.nx  # variables per step
         self.nr = self.nx + self.nl  # equality rows per step
         self.nz = self.N * self.nb
-        kind = "pair" if n_agents == 2 else "single"
-        layouts = library.layouts
-        self._segments = {s["name"]: s for s in layouts[f"{kind}_step_values"]}
-        self._rhs_segments = {s["name"]: s for s in layouts[f"{kind}_step_rhs"]}
+        if kind == "formation":
+            self.model = FormationModel(library, self.agent_params, rods)
+            self._segments, self._rhs_segments = self.model.segments, self.model.rhs_segments
+            self._patterns = self.model.patterns
+        else:
+            self.model = None
+            layouts = library.layouts
+            self._segments = {s["name"]: s for s in layouts[f"{kind}_step_values"]}
+            self._rhs_segments = {s["name"]: s for s in layouts[f"{kind}_step_rhs"]}
+            self._patterns = {name: library.entry["sparsity"][f"srb_{kind}_discrete.{name}"]
+                              for name in self._segments}
+            self._horizon_fn = getattr(library.lib, f"safecoop_srb_{kind}_horizon")
         self._step_values = sum(s["nnz"] for s in self._segments.values())
         self._step_rhs = sum(s["nnz"] for s in self._rhs_segments.values())
-        self._patterns = {name: library.entry["sparsity"][f"srb_{kind}_discrete.{name}"]
-                          for name in self._segments}
-        self._horizon_fn = getattr(library.lib, f"safecoop_srb_{kind}_horizon")
 
         # Buffers the generated call writes into; one trailing 1.0 for the identity blocks.
         self._vals = np.zeros(self.N * self._step_values + 1)
@@ -161,7 +174,7 @@ class SrbMpc:
         self._rhs = np.zeros(self.N * self._step_rhs)
         self._x_op = np.zeros(self.nx)
         self._f_op = np.zeros(self.nf)
-        self._lam_op = np.zeros(1)
+        self._lam_op = np.zeros(max(1, self.nl))
         self._feet = np.zeros((self.N, self.nf))
         self._contact = np.zeros((self.N, 4 * n_agents))
         self._R_op = np.zeros(9 * n_agents)
@@ -240,8 +253,7 @@ class SrbMpc:
         w = np.zeros(self.nz)
         for k in range(self.N):
             w[self._f(k):self._f(k) + self.nf] = weights.force
-            if self.nl:
-                w[self._lam(k)] = weights.multiplier
+            w[self._lam(k):self._lam(k) + self.nl] = weights.multiplier
             scale = weights.terminal if k == self.N - 1 else 1.0
             w[self._x(k + 1):self._x(k + 1) + self.nx] = scale * w_state
         self._w = w
@@ -293,13 +305,7 @@ class SrbMpc:
         if self._tick is not None:
             status, z = self._tick(x_des)
             return self._accept(z) if status == "solved" else self._fallback(status, contact[0])
-        status = self._horizon_fn(self._x_op.ctypes.data, self._f_op.ctypes.data,
-                                  *([self._lam_op.ctypes.data] if self.nl else []),
-                                  self._feet.ctypes.data, self._contact.ctypes.data,
-                                  self._R_op.ctypes.data, self._params.ctypes.data, self.dt, N,
-                                  self._vals.ctypes.data, self._rhs.ctypes.data)
-        if status != 0:
-            raise LibraryError(f"safecoop_srb horizon linearization failed with status {status}")
+        self._linearize()
 
         # equality values and right-hand side
         np.take(self._vals, self._A_src, out=self._A.data)
@@ -310,9 +316,9 @@ class SrbMpc:
         b[:, :nx] = rhs[:, e_off:e_off + nx]
         b[0, :nx] += self._A0 @ x0
         if self.nl:
-            beta = rhs[:, self._rhs_segments["beta"]["offset"]]
-            b[:, nx] = -beta
-            b[0, nx] -= (self._Lx0 @ x0)[0]
+            beta_off = self._rhs_segments["beta"]["offset"]
+            b[:, nx:] = -rhs[:, beta_off:beta_off + self.nl]
+            b[0, nx:] -= self._Lx0 @ x0
 
         # cost and contact bounds
         z_des = self._z_des
@@ -334,10 +340,24 @@ class SrbMpc:
         """z solves the QP: apply its first step, and linearize around it next tick."""
         self._previous = z
         f0 = z[self._f(0):self._f(0) + self.nf]
-        lam0 = float(z[self._lam(0)]) if self.nl else 0.0
+        lam0 = z[self._lam(0):self._lam(0) + self.nl].copy()
         self._f_op[:] = f0
-        self._lam_op[:] = lam0
+        self._lam_op[:self.nl] = lam0
         return MpcSolution("solved", f0.copy(), lam0, z[self._x(1):self._x(1) + self.nx].copy(), z)
+
+    def _linearize(self) -> None:
+        """The horizon's LTV steps at the operating point into `_vals`, `_rhs`."""
+        if self.model is not None:
+            self.model.horizon(self._x_op, self._f_op, self._lam_op[:self.nl], self._feet, self._contact,
+                               self._R_op, self.dt, self.N, self._vals, self._rhs)
+            return
+        status = self._horizon_fn(self._x_op.ctypes.data, self._f_op.ctypes.data,
+                                  *([self._lam_op.ctypes.data] if self.nl else []),
+                                  self._feet.ctypes.data, self._contact.ctypes.data,
+                                  self._R_op.ctypes.data, self._params.ctypes.data, self.dt, self.N,
+                                  self._vals.ctypes.data, self._rhs.ctypes.data)
+        if status != 0:
+            raise LibraryError(f"safecoop_srb horizon linearization failed with status {status}")
 
     def _solve_qp(self):
         import piqp
@@ -371,12 +391,12 @@ class SrbMpc:
         self.failures += 1
         if self._previous is None or self.N < 2:
             f = self.gravity_forces(contact_now)
-            lam = float(self._lam_op[0])
+            lam = self._lam_op[:self.nl].copy()
             x_next = self._x_op.copy()
         else:
             z = self._previous
             f = z[self._f(1):self._f(1) + self.nf].copy()
-            lam = float(z[self._lam(1)]) if self.nl else 0.0
+            lam = z[self._lam(1):self._lam(1) + self.nl].copy()
             x_next = z[self._x(2):self._x(2) + self.nx].copy()
         f *= np.repeat(contact_now, 3)
         return MpcSolution(status, f, lam, x_next, None)

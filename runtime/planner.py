@@ -95,46 +95,45 @@ LEASH = 0.1  # δ: the reference the robots track stays this close to the measur
 
 
 class LeashedReference:
-    """The rod configuration the robots are asked to track: the plan, leashed to the measurement.
+    """The configuration the robots are asked to track: the plan, leashed to the measurement.
 
     Between planner ticks the reference advances with the safe velocity, φ_ref ← φ_ref + T u
-    (T the planner period [s]); at each tick it is pulled to within δ [m] of the measured rod,
+    (T the planner period [s]); at each tick it is pulled to within δ [m] of the measured
+    configuration φ_m (on the rods' manifold) as a rigid motion of the measurement,
 
-        c_ref ← c_m + sat_δ(c_ref − c_m),   θ_ref ← θ_m + sat_{δ/L}(θ_ref − θ_m),
+        φ_ref,i ← c_m + sat_δ(c_ref − c_m) + Rot(sat_{δ/(2ρ)}(θ)) (φ_m,i − c_m),
 
-    in the rod's centre c and heading θ (so it stays on the rod manifold, length L). The planner
-    itself is fed the measured rod: its CBFs judge where the robots are. The leash gives the
-    MPC the position error it needs to resist a push (its position weights are 30–3000× its
-    velocity weight, and a reference re-anchored on the measurement every tick would leave it
-    none), while a reference at most δ from a state the planner's rows hold at cannot lead the
-    robots far into what the planner would forbid.
+    with c the agents' centroid, θ the rotation that best carries φ_m onto φ_ref about it
+    (2-D Procrustes: θ = atan2(Σ (m_i − c_m) × (r_i − c_ref), Σ (m_i − c_m)·(r_i − c_ref))) and
+    ρ the largest distance of an agent from c_m, so no agent is moved more than δ by the turn.
+    For the pair this is the rod's centre and heading, saturated at δ and δ/L, on a rod of the
+    measured (projected) length L. The planner itself is fed the measurement: its CBFs judge
+    where the robots are. The leash gives the MPC the position error it needs to resist a push
+    (its position weights are 30–3000× its velocity weight, and a reference re-anchored on the
+    measurement every tick would leave it none), while a reference at most δ from a state the
+    planner's rows hold at cannot lead the robots far into what the planner would forbid.
     """
 
-    def __init__(self, phi0: np.ndarray, length: float, delta: float):
+    def __init__(self, phi0: np.ndarray, delta: float):
         self.phi = np.asarray(phi0, dtype=float).copy()
-        self.length, self.delta = length, delta
+        self.delta = delta
 
     def leash(self, measured: np.ndarray) -> np.ndarray:
-        c_r, th_r = _centre_heading(self.phi)
-        c_m, th_m = _centre_heading(measured)
+        ref, m = self.phi.reshape(-1, 2), np.asarray(measured, dtype=float).reshape(-1, 2)
+        c_r, c_m = ref.mean(axis=0), m.mean(axis=0)
+        a, b = m - c_m, ref - c_r
+        th = float(np.arctan2(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]), np.sum(a * b)))
+        lim = self.delta / (2.0 * float(np.sqrt((a * a).sum(axis=1).max())))
+        th = min(max(th, -lim), lim)
         d = c_r - c_m
         n = float(np.hypot(d[0], d[1]))
-        if n > self.delta:
-            c_r = c_m + d * (self.delta / n)
-        dth = (th_r - th_m + np.pi) % (2 * np.pi) - np.pi
-        lim = self.delta / self.length
-        th_r = th_m + min(max(dth, -lim), lim)
-        e = 0.5 * self.length * np.array([np.cos(th_r), np.sin(th_r)])
-        self.phi = np.concatenate([c_r - e, c_r + e])
+        centre = c_m + (d * (self.delta / n) if n > self.delta else d)
+        c, s = np.cos(th), np.sin(th)
+        self.phi = (centre + a @ np.array([[c, s], [-s, c]])).ravel()
         return self.phi
 
     def advance(self, u: np.ndarray, period: float) -> None:
         self.phi = self.phi + period * u
-
-
-def _centre_heading(phi: np.ndarray) -> tuple[np.ndarray, float]:
-    d = phi[2:4] - phi[0:2]
-    return 0.5 * (phi[0:2] + phi[2:4]), float(np.arctan2(d[1], d[0]))
 
 
 def _pin(cpu: int) -> None:

@@ -141,11 +141,46 @@ def test_plan_brings_every_formation_to_its_goals_safely(tmp_path, name):
     assert s["reached_goal"] and s["clear"] and s["rods_in_band"] and s["agents"] == n
 
 
-def test_formations_run_the_planner_only_and_say_so(tmp_path):
-    r = subprocess.run([*CLI, "plan", "chain-3", "--layers", "planner,mpc,wbc", "--out", str(tmp_path / "o")],
-                       capture_output=True, text=True)
-    assert r.returncode == 2 and "--layers: 'planner,mpc,wbc' is not allowed for chain-3" in r.stderr
+@pytest.mark.parametrize("flags, message", [
+    (("--layers", "planner,mpc"), "--layers: 'planner,mpc' is not allowed for chain-3: planner, or planner,mpc,wbc"),
+    (("--layers", "planner,mpc,wbc", "--backend", "twin"), "--backend: is for the pair"),
+    (("--push", "1,1,0.2,20,0"), "--push: needs robots: use --layers planner,mpc,wbc"),
+    (("--layers", "planner,mpc,wbc", "--robots", "a1,a1"), "--robots: 'a1,a1' is not allowed: 3 of"),
+])
+def test_formation_runs_refuse_what_they_do_not_have_in_one_line(tmp_path, flags, message):
+    r = subprocess.run([*CLI, "plan", "chain-3", *flags, "--out", str(tmp_path / "o")], capture_output=True, text=True)
+    assert r.returncode == 2 and message in r.stderr, r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "o").exists()
+
+
+def test_three_a1s_on_a_closed_loop_walk_in_mujoco(tmp_path):
+    """`plan triangle-3 --layers planner,mpc,wbc` for 2.5 s, judged from mujoco.csv (the true
+    mounts) and the scenario file: every robot standing and on its way to its goal, every rod
+    tied, every agent and rod clear of every obstacle, every QP solved."""
+    out = tmp_path / "tri"
+    r = subprocess.run([*CLI, "plan", "triangle-3", "--layers", "planner,mpc,wbc", "--duration", "2.5",
+                        "--out", str(out)], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    spec = tomllib.loads((SCENARIOS / "triangle-3.toml").read_text())
+    with open(out / "mujoco.csv") as fh:
+        header = next(csv.reader(fh))
+    assert header[:7] == ["t", "x1", "y1", "x2", "y2", "x3", "y3"]
+    d = np.genfromtxt(out / "mujoco.csv", delimiter=",", names=True)
+    xy = np.stack([np.column_stack([d[f"x{i}"], d[f"y{i}"]]) for i in (1, 2, 3)], axis=1)
+    for i, agent in enumerate(spec["agents"]):
+        start, goal = np.array(agent["start"]), np.array(agent["goal"])
+        assert np.linalg.norm(xy[-1, i] - goal) < np.linalg.norm(start - goal) - 0.15  # walked ≥ 15 cm goalward
+        assert d[f"base_z{i + 1}"].min() > 0.2  # standing (an A1 stands at 0.25–0.30 m)
+    for rod in spec["rods"]:
+        i, j = (a - 1 for a in rod["agents"])
+        planar = np.linalg.norm(xy[:, i] - xy[:, j], axis=1)
+        assert np.abs(planar - rod["length"]).max() < 0.01  # 3-D mounts: a rod apart to 1 cm in the plane
+        for ob in spec["obstacles"]:
+            assert _segment_distance(np.array(ob["center"]), xy[:, i], xy[:, j]).min() > ob["radius"]
+    assert max(d[f"rod_residual{r}"].max() for r in (1, 2, 3)) < 1e-3
+    assert d["mpc_ok"].all() and all(d[f"wbc{i}_solved"].all() for i in (1, 2, 3))
+    s = json.loads((out / "summary.json").read_text())["mujoco"]
+    assert not s["fell"] and s["clear_by_truth"] and s["mpc_failures"] == 0
 
 
 def test_an_agent_on_rods_of_two_lengths_keeps_the_longer_rods_inflation():
@@ -223,3 +258,25 @@ def test_measured_positions_are_projected_onto_every_rod():
     with pytest.raises(ValueError, match="no rigid formation"):
         f = formations.load("triangle-3")
         formation.project_on_rods(np.array([0.0, 0.0, 0.0, 0.0, 5.0, 5.0]), f)
+
+
+def _rigid(points, angle, shift):
+    c = points.mean(axis=0)
+    R = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
+    return (points - c) @ R.T + c + shift
+
+
+def test_the_leash_is_a_saturated_rigid_motion_of_the_measurement():
+    """`LeashedReference.leash` on a triangle: a reference within δ of the measurement is kept;
+    one beyond it comes back as the measured shape moved δ towards it and turned by δ/(2ρ)."""
+    from safecoop.runtime.planner import LeashedReference
+
+    measured = np.array([[0.0, 0.0], [0.0, -1.0], [-np.sqrt(3) / 2, -0.5]])
+    rho = np.linalg.norm(measured - measured.mean(axis=0), axis=1).max()
+    near = _rigid(measured, 0.02, np.array([0.03, -0.04]))
+    leash = LeashedReference(near.ravel(), 0.1)
+    np.testing.assert_allclose(leash.leash(measured.ravel()), near.ravel(), atol=1e-12)
+    far = _rigid(measured, 0.6, np.array([1.0, 0.0]))
+    got = LeashedReference(far.ravel(), 0.1).leash(measured.ravel()).reshape(3, 2)
+    expected = _rigid(measured, 0.1 / (2 * rho), np.array([0.1, 0.0]))
+    np.testing.assert_allclose(got, expected, atol=1e-12)

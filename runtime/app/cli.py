@@ -70,13 +70,19 @@ def _load_scenario(args) -> scenarios.Scenario:
         overrides["solver"] = args.solver
     s = s.with_planner(**overrides) if overrides else s
     if getattr(args, "robots", None):
-        names = [name.strip() for name in args.robots.split(",")]
-        known = robot_models.available()
-        if len(names) != 2 or any(name not in known for name in names):
-            raise InputError("--robots", None, f"{args.robots!r} is not allowed: two of {', '.join(known)}, "
-                             "agent 1 first (e.g. a1,go2)")
-        s = dataclasses.replace(s, robots=tuple(names))
+        s = dataclasses.replace(s, robots=_robot_names(args, 2))
     return s
+
+
+def _robot_names(args, n: int) -> tuple:
+    """--robots: one robot of models/robots/ per agent, agent 1 first."""
+    names = [name.strip() for name in args.robots.split(",")]
+    known = robot_models.available()
+    if len(names) != n or any(name not in known for name in names):
+        count = "two" if n == 2 else str(n)
+        raise InputError("--robots", None, f"{args.robots!r} is not allowed: {count} of {', '.join(known)}, "
+                         "agent 1 first (e.g. " + ",".join(["a1", "go2", "a1", "go1"][:n] + ["a1"] * (n - 4)) + ")")
+    return tuple(names)
 
 
 def _robot(name: str) -> str:
@@ -124,26 +130,33 @@ def _pushes(args, n_robots: int = 2) -> tuple:
 
 
 def cmd_plan_formation(args) -> int:
-    """`plan` of a formation file (N agents, `[[rods]]`): the planner on its planar plant."""
+    """`plan` of a formation file (N agents, `[[rods]]`): the planner on its planar plant, or
+    with `--layers planner,mpc,wbc` the N robots in MuJoCo."""
     from safecoop.models import formation as formations
 
     from .. import formation
     from . import plots
 
-    if args.layers.replace(" ", "") != "planner":
-        raise InputError("--layers", None, f"{args.layers!r} is not allowed for {args.scenario}: N-robot "
-                                           "formations run the planner only for now (no N-body MPC or MuJoCo yet)")
-    for flag, given in (("--robots", args.robots), ("--open-loop-planner", args.open_loop_planner),
-                        ("--push", args.push), ("--video", args.video), ("--backend", args.backend != "mujoco"),
-                        ("--faults", args.faults), ("--link", args.link), ("--power-budget", args.power_budget),
-                        ("--estimator", args.estimator != "kf")):
+    layers = args.layers.replace(" ", "")
+    if layers not in ("planner", "planner,mpc,wbc"):
+        raise InputError("--layers", None, f"{args.layers!r} is not allowed for {args.scenario}: planner, or "
+                                           "planner,mpc,wbc (an N-robot formation has no SRB-plant run)")
+    robots_only = (("--push", args.push), ("--robots", args.robots))
+    unsupported = (("--open-loop-planner", args.open_loop_planner), ("--video", args.video),
+                   ("--backend", args.backend != "mujoco"), ("--faults", args.faults), ("--link", args.link),
+                   ("--power-budget", args.power_budget), ("--estimator", args.estimator != "kf"))
+    for flag, given in robots_only + unsupported if layers == "planner" else unsupported:
         if given:
-            raise InputError(flag, None, "needs robots: a formation runs the planner only")
+            raise InputError(flag, None, "needs robots: use --layers planner,mpc,wbc" if layers == "planner"
+                             else "is for the pair: an N-robot formation runs in MuJoCo in process, "
+                                  "with Kalman filters and its planner fed by them")
     f = formations.load(args.scenario)
     overrides = dict(scenarios.FORMULATIONS["paper-plain"]) if args.paper_plain else {}
     if args.solver:
         overrides["solver"] = args.solver
     f = f.with_planner(**overrides)
+    if layers == "planner,mpc,wbc":
+        return _plan_formation_mujoco(args, f)
     out = _prepare_out(Path(args.out), args.force)
     run = formation.run(f, args.duration, noise_db=args.noise_db, seed=args.seed,
                         progress=_progress_bar(f.name))
@@ -154,6 +167,24 @@ def cmd_plan_formation(args) -> int:
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(formation.one_line(summary))
     print(f"wrote {out}/summary.json, trajectory.csv, trajectory.png")
+    return 0
+
+
+def _plan_formation_mujoco(args, f) -> int:
+    from .. import formation_mujoco
+    from . import plots
+
+    robots = _robot_names(args, f.n_agents) if args.robots else None
+    pushes = _pushes(args, f.n_agents)
+    out = _prepare_out(Path(args.out), args.force)
+    log = formation_mujoco.run(f, args.duration, progress=_progress_bar(f"MuJoCo {f.name}"), robots=robots,
+                               pushes=pushes)
+    summary = {"scenario": f.name, "layers": "planner,mpc,wbc", "mujoco": formation_mujoco.summary(log)}
+    formation_mujoco.write_csv(out / "mujoco.csv", log)
+    plots.save_team(out / "trajectory.png", log)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(formation_mujoco.one_line(summary["mujoco"]))
+    print(f"wrote {out}/summary.json, mujoco.csv, trajectory.png")
     return 0
 
 

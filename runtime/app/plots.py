@@ -306,16 +306,13 @@ def save_campaign(out: Path, rows: list, stats: dict, formulations) -> list[str]
     return ["success_rate.png", "distributions.png"]
 
 
-def save_formation(path: Path, run) -> None:
-    """N agents on their rods: obstacles, each agent's path, every rod every ROD_EVERY_S (left);
-    each rod's length against its band (right)."""
-    f = run.formation
-    fig, (ax, bx) = plt.subplots(1, 2, figsize=(12, 4.2), gridspec_kw={"width_ratios": [1.5, 1]})
+def _formation_paths(ax, f, t: np.ndarray, phi: np.ndarray, title: str) -> None:
+    """Obstacles, each agent's path and every rod every ROD_EVERY_S, from φ (T, 2N) [m]."""
     for ob in f.obstacles:
         ax.add_patch(plt.Circle(ob.center, ob.radius, color="0.6", alpha=0.6, lw=0))
-    xy = run.phi.reshape(len(run.t), f.n_agents, 2)
-    every = max(1, int(round(ROD_EVERY_S / (run.t[1] - run.t[0]))))
-    for k in range(0, len(run.t), every):
+    xy = phi.reshape(len(t), f.n_agents, 2)
+    every = max(1, int(round(ROD_EVERY_S / (t[1] - t[0]))))
+    for k in range(0, len(t), every):
         for rod in f.rods:
             i, j = rod.agents
             ax.plot(xy[k, [i, j], 0], xy[k, [i, j], 1], "k-", lw=0.8, alpha=0.6)
@@ -328,7 +325,15 @@ def save_formation(path: Path, run) -> None:
     ax.set_ylabel("y [m]")
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize=7)
-    ax.set_title(f"{f.name}: {f.n_agents} agents, {len(f.rods)} rods ({f.topology})")
+    ax.set_title(title)
+
+
+def save_formation(path: Path, run) -> None:
+    """N agents on their rods: obstacles, each agent's path, every rod every ROD_EVERY_S (left);
+    each rod's length against its band (right)."""
+    f = run.formation
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(12, 4.2), gridspec_kw={"width_ratios": [1.5, 1]})
+    _formation_paths(ax, f, run.t, run.phi, f"{f.name}: {f.n_agents} agents, {len(f.rods)} rods ({f.topology})")
     eps = f.planner.epsilon
     for k, rod in enumerate(f.rods):
         pair = f.rod_pair(rod, run.phi)
@@ -341,6 +346,25 @@ def save_formation(path: Path, run) -> None:
     bx.set_xlabel("t [s]")
     bx.set_ylabel("rod length − L [m] (band dashed)")
     bx.ticklabel_format(axis="y", useOffset=False, style="sci", scilimits=(-3, 3))
+    bx.grid(alpha=0.3)
+    bx.legend(loc="best", fontsize=7)
+    _save(fig, path, 120)
+
+
+def save_team(path: Path, log) -> None:
+    """N robots on rods in MuJoCo: the true mounts' paths and rods (left); each robot's true base
+    height against its fall height (right)."""
+    from safecoop.models import robot as robot_models
+
+    f, a = log.formation, log.columns
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(12, 4.2), gridspec_kw={"width_ratios": [1.5, 1]})
+    _formation_paths(ax, f, a["t"], a["mounts"][:, :, :2].reshape(len(a["t"]), -1),
+                     f"{f.name}: {' + '.join(log.robots)} in MuJoCo (true mounts)")
+    for i, name in enumerate(log.robots):
+        bx.plot(a["t"], a["base"][:, i, 2], color=f"C{i}", lw=1, label=f"robot {i + 1}")
+        bx.axhline(robot_models.load(name).fall_height, color=f"C{i}", ls="--", lw=0.8)
+    bx.set_xlabel("t [s]")
+    bx.set_ylabel("true base height [m] (fall height dashed)")
     bx.grid(alpha=0.3)
     bx.legend(loc="best", fontsize=7)
     _save(fig, path, 120)

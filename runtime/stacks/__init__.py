@@ -7,5 +7,5 @@ the commands. Stacks never import a backend; `TruthEstimator` (debug) is handed 
   planar.PlannerStack     the planner alone on the planar pair
   srb_pair.SrbPairStack   planner → pair MPC on the interconnected SRB plant
   single.SingleRobotStack one robot: estimator → MPC → whole-body QP, velocity commands
-  pair.PairStack          two robots on the rod: estimators → planner → pair MPC → two WBCs
+  team.TeamStack          robots on rods (the pair, or N): estimators → planner → MPC → WBCs
 """

@@ -35,7 +35,7 @@ class SrbPairStack:
         self.rod_length = planner.scenario.rod_length
         self.mount_xy = np.asarray(mpc.params.mount)[:2]
         self.z0 = robot_models.load("a1").nominal_height  # the SRB pair is two A1s
-        self.reference = LeashedReference(planner.scenario.starts, self.rod_length, LEASH)
+        self.reference = LeashedReference(planner.scenario.starts, LEASH)
         self.phi = self.reference.phi
         self.u = np.zeros(4)
         self.feet = [FootPlan(gait, mpc.params.nominal_feet, starts[i]) for i in range(2)]

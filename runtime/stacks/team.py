@@ -1,10 +1,16 @@
-"""Two quadrupeds on the rod (two A1s, or any two robots of `models/robots/`): estimators →
-planner → pair MPC → two whole-body QPs.
+"""Quadrupeds on rods — the paper's pair on one rod, or N on any rod graph (A1s, or any robots
+of `models/robots/`): estimators → planner → interconnected-SRB MPC → one whole-body QP each.
+
+The pair runs the paper's planner (`planner.Planner`) and the generated pair MPC tick; N robots
+run the formation planner (`formation.FormationPlanner`: the pair's rows rod by rod) and the
+N-body MPC (`formation_srb.FormationModel`, PIQP), with every rod's force (m_i − m_j)λ_r at
+its robots' mounts. What follows is said of the pair and holds rod by rod.
 
 Rates (`loop.Rates`): estimators and WBCs every base tick (1 kHz), the planner at the scenario's
 rate, the interconnected-SRB MPC at 200 Hz. Each planner tick takes the estimated rod mounts
 m_i = p_i + R_i b_i (p_i the base, b_i the robot's `rod_mount`), projects them on the
-rod (`planner.project_on_rod`: why, in its docstring) and plans from there, so a push or a
+rod (`planner.project_on_rod`: why, in its docstring; `formation.project_on_rods` for
+N) and plans from there, so a push or a
 tracking error is seen by the CBFs — the paper's ISSf setting, in which the robots' tracking
 error is the planner's input disturbance. The robots track the plan leashed to the
 measurement (`planner.LeashedReference`, δ = LEASH). The two Kalman filters share the rod as
@@ -48,7 +54,8 @@ from ..library import RobotTerms, load_robot_library, load_srb_library
 from ..locomotion import Legs, com_acceleration, horizon_reference
 from ..loop import Every
 from ..mpc import MpcWeights, SrbMpc
-from ..planner import LEASH, LeashedReference, Planner, project_on_rod
+from ..formation import project_on_rods
+from ..planner import LEASH, LeashedReference, project_on_rod
 from ..srb import SrbParams
 from ..wbc import WbcTargets, WholeBodyController
 
@@ -56,10 +63,22 @@ ROD_MULTIPLIER_WEIGHT = 1e-2  # R_λ for the MuJoCo pair (paper: 1e4; see the mo
 POSITION_WEIGHTS = (3e5, 3e6, 3e6)  # Q_φCOM for the MuJoCo pair (paper: 10⁵·diag(3, 300, 30); docstring)
 
 
-class PairStack:
-    def __init__(self, planner: Planner, estimators: list, rates, gait: Gait = Gait(),
+class TeamStack:
+    """`planner` is a pair `Planner` (two robots, one rod) or a `FormationPlanner` (its
+    formation's agents and rods); `robots` names one robot model per agent."""
+
+    def __init__(self, planner, estimators: list, rates, gait: Gait = Gait(),
                  open_loop: bool = False, robots: tuple = ("a1", "a1")):
         srb = load_srb_library()
+        self.formation = getattr(planner, "formation", None)  # None: the paper's pair
+        if self.formation is None:
+            self.rods, starts = ((0, 1, planner.scenario.rod_length),), planner.scenario.starts
+        else:
+            self.rods = tuple((*rod.agents, rod.length) for rod in self.formation.rods)
+            starts = self.formation.starts.ravel()
+        self.n = n = len(starts) // 2
+        if len(robots) != n or len(estimators) != n:
+            raise ValueError(f"{n} agents need {n} robots and estimators, got {len(robots)} and {len(estimators)}")
         self.robots = [robot_models.load(name) for name in robots]
         full_order = [load_robot_library(name) for name in robots]
         com_in_base = np.array([lib.entry["robot"]["com_in_base"] for lib in full_order])
@@ -70,32 +89,33 @@ class PairStack:
         self.every_planner, self.every_mpc = rates.every("planner"), rates.every("mpc")
         self._planner_due, self._mpc_due = Every(self.every_planner), Every(self.every_mpc)
         self.planner_period = rates.period("planner")
-        self.mpc = SrbMpc(srb, self.params, 2, dt=rates.period("mpc"),
-                          weights=MpcWeights(position=POSITION_WEIGHTS, multiplier=ROD_MULTIPLIER_WEIGHT))
+        self.mpc = SrbMpc(srb, self.params, n, dt=rates.period("mpc"),
+                          weights=MpcWeights(position=POSITION_WEIGHTS, multiplier=ROD_MULTIPLIER_WEIGHT),
+                          rods=tuple((i, j) for i, j, _ in self.rods),
+                          solver="generated" if self.formation is None else "piqp")
         self.terms = [RobotTerms(lib) for lib in full_order]
         self.wbc = [WholeBodyController(t, robot=r) for t, r in zip(self.terms, self.robots)]
         self.legs = [Legs(gait, p.nominal_feet, r.foot_radius, library=lib)
                      for p, r, lib in zip(self.params, self.robots, full_order)]
-        self._applied = [np.zeros(12), np.zeros(12)]  # last tick's ground forces per robot [N]
+        self._applied = [np.zeros(12) for _ in range(n)]  # last tick's ground forces per robot [N]
         self.gait = gait
         self.open_loop = open_loop
         self._fuse_rod = all(isinstance(e, LegKalmanFilter) for e in estimators)
-        self.rod_length = planner.scenario.rod_length
-        self.reference = LeashedReference(planner.scenario.starts, self.rod_length, LEASH)
+        self.reference = LeashedReference(starts, LEASH)
         self.phi = self.reference.phi  # what the robots track
-        self.measured_phi = planner.scenario.starts.astype(float).copy()  # the planner's input
-        self.u = np.zeros(4)  # its safe velocity [m/s]
+        self.measured_phi = np.array(starts, dtype=float)  # the planner's input
+        self.u = np.zeros(2 * n)  # its safe velocity [m/s]
         self.com_height = np.array([r.nominal_height for r in self.robots]) + com_in_base[:, 2]
         self.observers = [disturbance.ExternalForceObserver(p.mass, rates.dt, h, p.gravity)
                           for p, h in zip(self.params, self.com_height)]
-        self._x_des = np.zeros((self.mpc.N, 24))
-        self._f_des = np.zeros(24)
-        self._lam = 0.0
-        self.states = [None, None]  # the estimates of the last tick
-        self.mounts = np.zeros((2, 3))  # estimated mounts [m]
-        self.wbc_status = ["solved", "solved"]
+        self._x_des = np.zeros((self.mpc.N, 12 * n))
+        self._f_des = np.zeros(12 * n)
+        self._lam = np.zeros(len(self.rods))
+        self.states = [None] * n  # the estimates of the last tick
+        self.mounts = np.zeros((n, 3))  # estimated mounts [m]
+        self.wbc_status = ["solved"] * n
         self.mpc_ok = True
-        self.torques = [np.zeros(12), np.zeros(12)]
+        self.torques = [np.zeros(12) for _ in range(n)]
         self._identity, self._zero = np.eye(3), np.zeros(3)
         self.control_us = 0.0
 
@@ -104,14 +124,29 @@ class PairStack:
         return self.states, self.wbc_status, self.mpc_ok
 
     def com_reference(self, phi: np.ndarray) -> np.ndarray:
-        ref = np.array([[phi[0], phi[1], 0.0], [phi[2], phi[3], 0.0]]) - self.mount
+        ref = np.column_stack([phi.reshape(self.n, 2), np.zeros(self.n)]) - self.mount
         ref[:, 2] = self.com_height
         return ref
+
+    def rod_forces(self) -> list:
+        """Each robot's force from the rods at its mount, Σ_r ±(m_i − m_j)λ_r [N], with the
+        estimated mounts and the MPC's planned multipliers."""
+        force = [np.zeros(3) for _ in range(self.n)]
+        for (i, j, _), lam in zip(self.rods, self._lam):
+            d = self.mounts[i] - self.mounts[j]
+            force[i] += d * lam
+            force[j] -= d * lam
+        return force
+
+    def _project(self) -> np.ndarray:
+        if self.formation is None:
+            return project_on_rod(self.mounts[0], self.mounts[1], self.rods[0][2])
+        return project_on_rods(self.mounts[:, :2].ravel(), self.formation)
 
     def _plan(self, k: int) -> None:
         if k:
             self.reference.advance(self.u, self.planner_period)
-        self.measured_phi = project_on_rod(self.mounts[0], self.mounts[1], self.rod_length)
+        self.measured_phi = self._project()
         if not self.open_loop:
             self.reference.leash(self.measured_phi)
         self.phi = self.reference.phi
@@ -122,20 +157,20 @@ class PairStack:
         contacts_now = [legs.sense(t, m.foot_force) for legs, m in zip(self.legs, measurements)]
         self.states = [est.update(m, c) for est, m, c in zip(self.estimators, measurements, contacts_now)]
         if self._fuse_rod:
-            fuse_rod_length(*self.estimators, self._rod_mount, self.rod_length)
+            for i, j, length in self.rods:
+                fuse_rod_length(self.estimators[i], self.estimators[j], self._rod_mount[[i, j]], length)
             self.states = [est.state(m) for est, m in zip(self.estimators, measurements)]
         T = [terms(s.q, s.v) for terms, s in zip(self.terms, self.states)]
         com = [Ti.c.copy() for Ti in T]
         com_vel = [Ti.J_c @ s.v for Ti, s in zip(T, self.states)]
-        for i in range(2):  # from the base (exact), not the COM (it moves with the legs)
+        for i in range(self.n):  # from the base (exact), not the COM (it moves with the legs)
             self.mounts[i] = self.states[i].q[0:3] + T[i].R @ self._rod_mount[i]
         if self._planner_due(k):
             self._plan(k)
-        u = self.u
-        v_des = [np.array([u[0], u[1], 0.0]), np.array([u[2], u[3], 0.0])]
+        v_des = [np.array([ux, uy, 0.0]) for ux, uy in self.u.reshape(self.n, 2)]
         ref = self.com_reference(self.phi)
         feet_now = [Ti.p_feet.reshape(4, 3).copy() for Ti in T]
-        for i in range(2):
+        for i in range(self.n):
             yaw = float(np.arctan2(T[i].R[1, 0], T[i].R[0, 0]))
             self.observers[i].update(measurements[i].accelerometer, T[i].R, self._applied[i])
             self.legs[i].update(t, feet_now[i], com[i], com_vel[i], v_des[i], yaw, com[i] - ref[i],
@@ -143,21 +178,19 @@ class PairStack:
         if self._mpc_due(k):
             N, dt = self.mpc.N, self.mpc.dt
             horizon = [legs.horizon(t, dt, N, f) for legs, f in zip(self.legs, feet_now)]
-            for i in range(2):
+            for i in range(self.n):
                 horizon_reference(self._x_des, i, ref[i], v_des[i], T[i].R, dt)
             x0 = np.concatenate([np.concatenate([com[i], com_vel[i], np.zeros(3), self.states[i].v[3:6]])
-                                 for i in range(2)])
+                                 for i in range(self.n)])
             R_op = np.concatenate([Ti.R.ravel(order="F") for Ti in T])
             sol = self.mpc.solve(x0, R_op, np.hstack([h[0] for h in horizon]),
                                  np.hstack([h[1] for h in horizon]), self._x_des)
             self.mpc_ok = sol.ok
             self._f_des = sol.f
             self._lam = sol.lam
-        # the rod force the MPC planned, at each robot's mount
-        d = self.mounts[0] - self.mounts[1]
-        rod = [d * self._lam, -d * self._lam]
+        rod = self.rod_forces()  # the rods' forces the MPC planned, at each robot's mount
         torques = []
-        for i in range(2):
+        for i in range(self.n):
             f_i = self._f_des[12 * i:12 * i + 12]
             pos, vel, acc = self.legs[i].swing_targets(t)
             targets = WbcTargets(c=ref[i], c_dot=v_des[i],
