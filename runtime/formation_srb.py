@@ -146,10 +146,16 @@ class FormationModel:
                 "beta": c["Lddot"] - c["Lx"] @ x - c["Lf"] @ f - c["Ll"] @ lam}
 
     def horizon(self, x, f, lam, feet, contact, R_op, dt: float, N: int, vals: np.ndarray, rhs: np.ndarray) -> None:
-        """N steps at one operating point, step k with feet[k], contact[k], into `vals`, `rhs`."""
+        """N steps at one operating point, step k with feet[k], contact[k], into `vals`, `rhs`.
+        A step whose feet and contacts are the previous step's is that step (most of a 30 ms
+        horizon: feet move only at touchdown), so it is copied, not evaluated again."""
         for k in range(N):
-            step = self.discrete(x, f, lam, feet[k], contact[k], R_op, dt)
             v0, r0 = k * self.step_values, k * self.step_rhs
+            if k and np.array_equal(feet[k], feet[k - 1]) and np.array_equal(contact[k], contact[k - 1]):
+                vals[v0:v0 + self.step_values] = vals[v0 - self.step_values:v0]
+                rhs[r0:r0 + self.step_rhs] = rhs[r0 - self.step_rhs:r0]
+                continue
+            step = self.discrete(x, f, lam, feet[k], contact[k], R_op, dt)
             for name in OUTPUTS:
                 seg = self.segments[name]
                 vals[v0 + seg["offset"]:v0 + seg["offset"] + seg["nnz"]] = step[name].ravel(order="F")[self._flat[name]]

@@ -148,3 +148,40 @@ def test_n_body_mpc_solves_a_qp_that_holds_its_constraints(srb, params, topology
 def test_generated_tick_is_refused_for_other_graphs(srb, params):
     with pytest.raises(ValueError, match="solver='piqp'"):
         SrbMpc(srb, params[:3], 3, rods=[(0, 1), (1, 2)])
+
+
+def test_a_rank_deficient_graph_is_solved(srb, params):
+    """A braced square (four robots, six rods, every mount at one height) has five independent
+    lengths, not six: L_λ has rank 5. The redundant linearized rows are consistent, R_λ makes
+    the multipliers unique, and the QP is solved with its constraints met."""
+    rods = [(0, 1), (1, 2), (2, 3), (3, 0), (0, 2), (1, 3)]
+    a1 = params[0]
+    mpc = SrbMpc(srb, [a1] * 4, 4, solver="piqp", rods=rods, weights=MpcWeights(multiplier=1e-2))
+    com = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, -1.0], [0.0, -1.0]]) - np.array(a1.mount[:2])
+    x0 = np.concatenate([np.concatenate([[*c, 0.3], [0.2, 0.0, 0.0], np.zeros(6)]) for c in com])
+    feet = np.concatenate([(np.array([*c, 0.3]) + a1.nominal_feet).ravel() for c in com])
+    contact = np.tile([1.0, 0.0, 0.0, 1.0], 4)
+    R_op = np.tile(np.eye(3).ravel(order="F"), 4)
+    L = mpc.model.continuous(x0, np.zeros(48), np.zeros(6), feet, contact, R_op)["Ll"]
+    assert np.linalg.matrix_rank(L) == 5
+    sol = mpc.solve(x0, R_op, np.tile(feet, (mpc.N, 1)), np.tile(contact, (mpc.N, 1)), np.tile(x0, (mpc.N, 1)))
+    assert sol.ok, sol.status
+    assert np.abs(mpc._A @ sol.z - mpc._b).max() <= 1e-6
+
+
+def test_horizon_copies_only_steps_that_repeat(srb, params):
+    """`horizon` fills every step as `discrete` would, whether it evaluated or copied the step."""
+    n, rods = TOPOLOGIES["chain-3"]
+    model = FormationModel(srb, params[:n], rods)
+    x, f, lam, feet, contact, R_op = _point(n, 2, 11)
+    other_feet, other_contact = feet + 0.05, 1.0 - contact
+    feet_k = np.array([feet, feet, other_feet, other_feet, feet, feet])
+    contact_k = np.array([contact, contact, contact, other_contact, other_contact, contact])
+    vals, rhs = np.zeros(6 * model.step_values), np.zeros(6 * model.step_rhs)
+    model.horizon(x, f, lam, feet_k, contact_k, R_op, 0.005, 6, vals, rhs)
+    for k in range(6):
+        step = model.discrete(x, f, lam, feet_k[k], contact_k[k], R_op, 0.005)
+        seg = model.segments["B"]
+        got = vals[k * model.step_values + seg["offset"]:][:seg["nnz"]]
+        np.testing.assert_array_equal(got, step["B"].ravel(order="F")[model._flat["B"]])
+        np.testing.assert_array_equal(rhs[k * model.step_rhs:][:model.step_rhs], np.concatenate([step["e"], step["beta"]]))
