@@ -9,7 +9,7 @@
                                             # under each planner formulation
     [field]
     base = "paper-4"             # a scenario (name or path): starts, goals, rod(s), planner; a
-                                 # formation (chain-3, …) runs layers = "planner" only
+                                 # formation (chain-3, …) runs "planner" or "planner,mpc,wbc"
     obstacles = [4, 7]           # count range, inclusive
     radius = [0.2, 0.45]         # [m] uniform
     region = [[1.2, 3.8], [-1.4, 0.9]]      # [m] centres uniform in x ∈ [1.2, 3.8], y ∈ [-1.4, 0.9]
@@ -50,7 +50,7 @@ class CampaignSpec:
     layers: str
     duration: float  # [s]
     compare: tuple[str, ...]
-    base: scenarios.Scenario | formations.Formation  # a formation ([[rods]]) runs the planner only
+    base: scenarios.Scenario | formations.Formation  # a formation ([[rods]]): planner or planner,mpc,wbc
     base_name: str
     obstacles: tuple[int, int]
     radius: tuple[float, float]  # [m]
@@ -103,9 +103,10 @@ def parse(data: dict, src: str = "<memory>") -> CampaignSpec:
         base = formations.load(where) if formations.is_formation(where) else scenarios.load(where)
     except InputError as exc:
         raise InputError(src, "field.base", f"{base_name!r}: {exc}") from None
-    if isinstance(base, formations.Formation) and layers != "planner":
+    if isinstance(base, formations.Formation) and layers == "planner,mpc":
         raise InputError(src, "campaign.layers", f"{layers!r} is not allowed with the formation {base_name!r}: "
-                                                 "N-robot formations run the planner only for now")
+                                                 "planner or planner,mpc,wbc (an N-robot formation has no "
+                                                 "SRB-plant run)")
     obstacles = _range(f, "obstacles", src, integer=True, low=0)
     radius = _range(f, "radius", src, low=0.0, strict=True)
     region = f.get("region")
@@ -167,11 +168,12 @@ def draw_pushes(spec: CampaignSpec, index: int) -> list[str]:
     """Run `index`'s pushes as the CLI spells them (`plan --push AGENT,T,DURATION,FX,FY`, AGENT
     1-based, [s], [N]), from its own seed (a stream apart from the field's)."""
     rng = np.random.default_rng([spec.run_seed(index), 1])
+    n_agents = spec.base.n_agents if isinstance(spec.base, formations.Formation) else 2
     out = []
     for _ in range(int(rng.integers(spec.pushes[0], spec.pushes[1] + 1))):
         angle, magnitude = rng.uniform(0, 2 * np.pi), rng.uniform(*PUSH_FORCE_N)
         start = rng.uniform(2.0, max(2.0, spec.duration - 2.0))
-        out.append(f"{int(rng.integers(1, 3))},{start:.3f},{PUSH_DURATION_S:g},"
+        out.append(f"{int(rng.integers(1, n_agents + 1))},{start:.3f},{PUSH_DURATION_S:g},"
                    f"{magnitude * np.cos(angle):.2f},{magnitude * np.sin(angle):.2f}")
     return out
 

@@ -116,7 +116,7 @@ def _judged(spec, scenario, index: int, seed: int) -> dict:
     from .planner import Planner
 
     if isinstance(scenario, Formation):
-        return _judged_formation(spec, scenario, seed)
+        return _judged_formation(spec, scenario, index, seed)
 
     planner = Planner(scenario, library=_planner_library())
     obstacles, eta = scenario.obstacle_array(), planner.library.eta
@@ -155,10 +155,27 @@ def _judged(spec, scenario, index: int, seed: int) -> dict:
             **_planner_counts(planner)}
 
 
-def _judged_formation(spec, f, seed: int) -> dict:
-    """A formation's planner run (`runtime/formation.py`): every rod's band and clearance."""
+def _judged_formation(spec, f, index: int, seed: int) -> dict:
+    """A formation's planner run (`runtime/formation.py`): every rod's band and clearance; or its
+    robots in MuJoCo (`runtime/formation_mujoco.py`), judged on their true mounts and bases."""
     from . import formation
 
+    if spec.layers == "planner,mpc,wbc":
+        from . import formation_mujoco
+        from .loop import Push
+        from .simulate import time_to_goal
+
+        pushes = tuple(Push.parse(text, f.n_agents) for text in campaigns.draw_pushes(spec, index))
+        log = formation_mujoco.run(f, spec.duration, pushes=pushes)
+        s = formation_mujoco.summary(log)
+        xy = log.columns["mounts"][:, :, :2]
+        error = np.linalg.norm(xy - f.goals, axis=2).max(axis=1)
+        return {"reached_goal": s["reached_goal"], "goal_error_m": s["goal_error_m"],
+                "time_to_goal_s": time_to_goal(log.columns["t"], error, ROBOT_GOAL_TOLERANCE),
+                "rod_in_band": None, "fell": s["fell"], "min_agent_h_m": s["min_agent_h"],
+                "min_whole_rod_h_m": s["min_whole_rod_h"], "min_coordination_h_m": s["min_coordination_h"],
+                "qp_failures": s["qp_failures"], "deadlocks_detected": s["deadlocks_detected"],
+                "deadlocks_resolved": s["deadlocks_resolved"]}
     run = formation.run(f, spec.duration, noise_db=spec.noise_db, seed=seed % 2**32,
                         planner=formation.FormationPlanner(f, library=_planner_library()))
     s = formation.summary(run)

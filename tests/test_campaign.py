@@ -228,8 +228,23 @@ def test_a_formation_campaign_judges_every_rod_and_the_paper_rows_leave_the_band
                                   and row["min_whole_rod_h_m"] > 0)
     assert rows["safecoop"]["rod_in_band"] and rows["safecoop"]["min_whole_rod_h_m"] > 0
     assert rows["paper-plain"]["rod_band_excess_m"] > 1e-5  # the paper's rows drift out of the band
-    with pytest.raises(InputError, match="formations run the planner only"):
-        _spec(SPEC.replace('base = "paper-4"', 'base = "chain-3"').replace('layers = "planner"', 'layers = "planner,mpc,wbc"'))
+    with pytest.raises(InputError, match="an N-robot formation has no SRB-plant run"):
+        _spec(SPEC.replace('base = "paper-4"', 'base = "chain-3"').replace('layers = "planner"', 'layers = "planner,mpc"'))
+
+
+def test_a_formation_row_in_mujoco_is_judged_on_the_robots():
+    """A triangle-3 field under all three layers (2 s, one push): the row comes from
+    the N robots in MuJoCo, pushes drawn among its three agents, judged on the true mounts."""
+    spec = _spec(SPEC.replace('base = "paper-4"', 'base = "triangle-3"')
+                 .replace('layers = "planner"', 'layers = "planner,mpc,wbc"').replace("duration = 60.0", "duration = 2.0")
+                 .replace('compare = ["safecoop", "paper-plain"]', 'compare = ["safecoop"]')
+                 + "[disturbance]\npushes = [1, 1]\n")
+    assert all(1 <= int(p.split(",")[0]) <= 3 for i in range(40) for p in campaigns.draw_pushes(spec, i))
+    assert any(p.startswith("3,") for i in range(40) for p in campaigns.draw_pushes(spec, i))
+    row = campaign.run_row(spec, 0, "safecoop", "test")
+    assert row["error"] is None, row["error"]
+    assert row["fell"] is False and row["rod_in_band"] is None and not row["reached_goal"]  # 2 s: on its way
+    assert row["min_whole_rod_h_m"] > 0 and row["success"] is False
 
 
 def test_more_runs_keep_the_rows_there_are(tmp_path):
