@@ -8,6 +8,7 @@ import socket
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -254,3 +255,11 @@ def test_more_runs_keep_the_rows_there_are(tmp_path):
     more = campaign.run(_spec(short.replace("runs = 4", "runs = 3")), tmp_path, workers=1, log=lambda *a: None)
     assert first["ran"] == 2 and more["ran"] == 1 and len(more["rows"]) == 3
     assert {r["key"] for r in first["rows"]} <= {r["key"] for r in more["rows"]}
+
+
+def test_every_bundled_campaign_parses():
+    bundled = sorted((Path(campaigns.__file__).parent / "campaigns").glob("*.toml"))
+    assert len(bundled) >= 4
+    for path in bundled:
+        spec = campaigns.load(str(path))
+        assert spec.runs >= 1 and campaigns.draw(spec, 0).obstacles
