@@ -79,9 +79,9 @@ def _robot_names(args, n: int) -> tuple:
     names = [name.strip() for name in args.robots.split(",")]
     known = robot_models.available()
     if len(names) != n or any(name not in known for name in names):
-        count = "two" if n == 2 else str(n)
+        count, example = ("two", "a1,go2") if n == 2 else (str(n), ",".join(["a1"] * n))
         raise InputError("--robots", None, f"{args.robots!r} is not allowed: {count} of {', '.join(known)}, "
-                         "agent 1 first (e.g. " + ",".join(["a1", "go2", "a1", "go1"][:n] + ["a1"] * (n - 4)) + ")")
+                         f"agent 1 first (e.g. {example})")
     return tuple(names)
 
 

@@ -49,12 +49,12 @@ from safecoop.models import robot as robot_models
 
 from .. import disturbance
 from ..estimation import LegKalmanFilter, fuse_rod_length
+from ..formation import project_on_rods
 from ..gait import Gait
 from ..library import RobotTerms, load_robot_library, load_srb_library
 from ..locomotion import Legs, com_acceleration, horizon_reference
 from ..loop import Every
 from ..mpc import MpcWeights, SrbMpc
-from ..formation import project_on_rods
 from ..planner import LEASH, LeashedReference, project_on_rod
 from ..srb import SrbParams
 from ..wbc import WbcTargets, WholeBodyController
