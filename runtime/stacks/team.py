@@ -37,6 +37,13 @@ Q_y = 3·10⁷, ten times the height (Q_z = 3·10⁶). Under a 60 N sideways pus
 lateral friction with normal force — 340 N on a diagonal pair (2.8 m g) for 200 N sideways —
 and throws the trunk 10 cm up into a flight phase; pushed at t = 16 s the pair fell. With
 Q_y = Q_z = 3·10⁶ the same push at t = 15, 16, 17 or 18 s is survived, clear by truth.
+
+A third, measured under delay (every measurement n ticks old, in process): with the paper's
+Q_ξ = 10⁸ (10¹⁰ times the force weight) the MPC corrects any trunk tilt within its 30 ms
+horizon, a near-deadbeat loop that the 5 ms hold of its forces already strains. 2 ticks of delay
+walk, 3 fall (both robots, within 3 s). With Q_ξ = 10⁶, 6 ticks walk and 8 fall; undelayed, paper-4
+ends as before (goal 0.050 m, min h 0.255 m), and the push at 16 s is survived. A real link adds
+1–2 ms to the loop, the twin's `latency=0.002` 2 ms more.
 """
 
 from __future__ import annotations
@@ -61,6 +68,7 @@ from ..wbc import WbcTargets, WholeBodyController
 
 ROD_MULTIPLIER_WEIGHT = 1e-2  # R_λ for the MuJoCo pair (paper: 1e4; see the module docstring)
 POSITION_WEIGHTS = (3e5, 3e6, 3e6)  # Q_φCOM for the MuJoCo pair (paper: 10⁵·diag(3, 300, 30); docstring)
+ROTATION_WEIGHT = 1e6  # Q_ξ (paper: 1e8; the module docstring: delay)
 
 
 class TeamStack:
@@ -90,7 +98,8 @@ class TeamStack:
         self._planner_due, self._mpc_due = Every(self.every_planner), Every(self.every_mpc)
         self.planner_period = rates.period("planner")
         self.mpc = SrbMpc(srb, self.params, n, dt=rates.period("mpc"),
-                          weights=MpcWeights(position=POSITION_WEIGHTS, multiplier=ROD_MULTIPLIER_WEIGHT),
+                          weights=MpcWeights(position=POSITION_WEIGHTS, rotation=ROTATION_WEIGHT,
+                                            multiplier=ROD_MULTIPLIER_WEIGHT),
                           rods=tuple((i, j) for i, j, _ in self.rods),
                           solver="generated" if self.formation is None else "piqp")
         self.terms = [RobotTerms(lib) for lib in full_order]
