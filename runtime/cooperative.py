@@ -63,13 +63,15 @@ def run(scenario: Scenario, duration: float = 60.0, gait: Gait = Gait(), progres
         estimator: str = "kf", pushes: tuple = (), open_loop: bool = False,
         noise: SensorNoise = SensorNoise(), record_every: int = 0,
         planner: Planner | None = None, on_tick=None, robots: tuple | None = None,
-        backend: str = "mujoco", faults=None, link_options=None, addresses=None) -> CooperativeLog:
+        backend: str = "mujoco", faults=None, link_options=None, addresses=None,
+        async_mpc: bool = False) -> CooperativeLog:
     """`robots` (names of `models/robots/`, default the scenario's agents' `robot`) say who
     carries the rod. `on_tick(backend, stack)`, if given, is called before the first tick and
     after every tick (benchmarks time the loop with it). `backend`: "mujoco", "twin"
     (`faults`: the twin's `TwinFaults`, `link_options` each `A1UdpBackend`'s limits; A1s, the
     Kalman filter, no video) or "a1": real A1s at `addresses` (two `a1_pair.RobotAddress`es),
-    stood up first and sat down after (`realtime.drive`)."""
+    stood up first and sat down after (`realtime.drive`). `async_mpc` (twin, a1): the MPC on its
+    own thread (`async_mpc.AsyncMpc`)."""
     rates = Rates.for_scenario(scenario)
     robots = tuple(robots or scenario.robots)
     for name in robots:
@@ -87,10 +89,10 @@ def run(scenario: Scenario, duration: float = 60.0, gait: Gait = Gait(), progres
         raise ValueError("on_tick needs the in-process backend")
     if backend == "twin":
         return _run_twin(scenario, duration, gait, progress, noise, faults, pushes, open_loop, planner, robots,
-                         rates, scene, starts, bases, team, link_options or {})
+                         rates, scene, starts, bases, team, link_options or {}, async_mpc=async_mpc)
     if backend == "a1":
         return _run_a1(scenario, duration, gait, progress, open_loop, planner, robots, rates, bases, team,
-                       addresses, link_options or {})
+                       addresses, link_options or {}, async_mpc=async_mpc)
     backend = MujocoBackend.from_scene(scene, noise)
     backend.set_state([standing_state(p, robot=r) for p, r in zip(starts, team)])
     ests = [estimators.make(estimator, backend, i, rates.dt, bases[i], robots[i]) for i in range(2)]
@@ -157,7 +159,7 @@ def _controller_sample(stack: TeamStack, planner: Planner, t: float) -> dict:
 
 
 def _run_twin(scenario, duration, gait, progress, noise, faults, pushes, open_loop, planner, robots, rates,
-              scene, starts, bases, team, link_options) -> CooperativeLog:
+              scene, starts, bases, team, link_options, async_mpc: bool = False) -> CooperativeLog:
     """The pair against the UDP twin, in real time; the truth joined from the twin's log."""
     import tempfile
 
@@ -169,7 +171,7 @@ def _run_twin(scenario, duration, gait, progress, noise, faults, pushes, open_lo
         try:
             planner.plan_paths_in_background(twin_cpu)  # real time: a path search must not stall the tick
             stack, log, recorder, ticks, control_us = _realtime_parts(planner, rates, bases, gait, open_loop,
-                                                                      robots, team, "twin")
+                                                                      robots, team, "twin", async_mpc)
             with tempfile.TemporaryDirectory() as tmp:
                 states = tuple(standing_state(p, robot=r) for p, r in zip(starts, team))
                 spec = TwinSpec(scene=scene, states=states, noise=noise, faults=faults or TwinFaults(),
@@ -193,7 +195,7 @@ def _run_twin(scenario, duration, gait, progress, noise, faults, pushes, open_lo
 
 
 def _run_a1(scenario, duration, gait, progress, open_loop, planner, robots, rates, bases, team, addresses,
-            link_options) -> CooperativeLog:
+            link_options, async_mpc: bool = False) -> CooperativeLog:
     """The pair on real A1s at `addresses` (two `RobotAddress`es): stand up, plan, sit down
     (`realtime.drive`). There is no truth: the log's true columns are the estimated mounts and
     bases (the base's velocity stands in for the mount's), and the summary says so (`judged_on`)."""
@@ -203,7 +205,7 @@ def _run_a1(scenario, duration, gait, progress, open_loop, planner, robots, rate
     try:
         planner.plan_paths_in_background(None)  # off the control thread; the CPU is the kernel's choice
         stack, log, recorder, _, control_us = _realtime_parts(planner, rates, bases, gait, open_loop, robots,
-                                                              team, "a1")
+                                                              team, "a1", async_mpc)
         with A1PairBackend(addresses, dt=rates.dt, **link_options) as link:
             report = realtime.drive(link, stack, rates, duration, recorder, progress, stand=tuple(team),
                                     after_tick=lambda k: control_us.append(stack.control_us))
@@ -219,11 +221,11 @@ def _run_a1(scenario, duration, gait, progress, open_loop, planner, robots, rate
     return log
 
 
-def _realtime_parts(planner, rates, bases, gait, open_loop, robots, team, backend: str):
+def _realtime_parts(planner, rates, bases, gait, open_loop, robots, team, backend: str, async_mpc: bool):
     """The stack (Kalman filters, no plant), its log, a recorder of what the controllers knew,
     the robots' state ticks (to join the twin's truth) and a list for every tick's controller time."""
     ests = [estimators.make("kf", None, i, rates.dt, bases[i], robots[i]) for i in range(2)]
-    stack = TeamStack(planner, ests, rates, gait, open_loop=open_loop, robots=robots)
+    stack = TeamStack(planner, ests, rates, gait, open_loop=open_loop, robots=robots, async_mpc=async_mpc)
     log = CooperativeLog(planner_stats=planner.stats, eta=planner.library.eta, estimator="kf",
                          open_loop=open_loop, dt=rates.dt, robots=robots,
                          fall_heights=tuple(r.fall_height for r in team), backend=backend)
@@ -237,6 +239,9 @@ def _realtime_parts(planner, rates, bases, gait, open_loop, robots, team, backen
 
 
 def _finish(log, report, recorder, control_us, stack) -> None:
+    stack.close()
+    log.link["mpc"] = ({"runs": "in the control tick"} if stack.async_mpc is None
+                       else {"runs": "on its own thread", **stack.async_mpc.stats()})
     log.wall_s, log.controller_error = report.wall_s, report.controller_error
     log.ticks = len(control_us)
     log.control_us = np.array(control_us)
@@ -330,8 +335,8 @@ def summary(log: CooperativeLog, scenario: Scenario) -> dict:
         "real_time_factor": float(a["t"][-1] + log.dt * loop.Rates.for_scenario(scenario).every("record"))
         / log.wall_s if log.backend != "mujoco" else log.ticks * log.dt / log.wall_s,
         "backend": log.backend,
-        **({"deadlines": deadlines(log.link["loop_period_ms"], log.link["period_ms"], log.link["overruns"],
-                                   log.control_us),
+        **({"deadlines": {**deadlines(log.link["loop_period_ms"], log.link["period_ms"], log.link["overruns"],
+                                      log.control_us), "mpc": log.link.get("mpc")},
             "safety": log.link["safety"], "link": log.link} if log.link else {}),
     }
 

@@ -211,3 +211,47 @@ def test_planner_mpc_srb_closed_loop(closed_loop, name):
     # forces really were applied by stance feet only, and the pair really walked
     assert np.all(run.f.reshape(len(run.t), 8, 3)[run.contact == 0] == 0)
     assert np.linalg.norm(run.com[-1, 0, :2] - run.com[0, 0, :2]) > 3.5
+
+
+def _polled(worker, timeout=5.0):
+    import time
+
+    deadline = time.perf_counter() + timeout
+    while time.perf_counter() < deadline:
+        sol = worker.poll()
+        if sol is not None:
+            return sol
+    raise AssertionError("the MPC worker gave nothing")
+
+
+def test_async_mpc_gives_the_synchronous_solution_and_never_queues(srb, params):
+    """`AsyncMpc` on a second MPC object: the same inputs give the same forces as the
+    synchronous solve; a submit while it solves is skipped, not queued; a bad input comes back
+    as a failed solution; an exception in the worker is raised in the caller's thread."""
+    import threading
+
+    from safecoop.runtime.async_mpc import AsyncMpc
+
+    plant, feet, pos = _pair(srb, params)
+    inputs = _standing_problem(SrbMpc(srb, params, 2), plant, feet, 0.0, np.array([0.2, 0.0, 0.0]), pos)
+    reference = SrbMpc(srb, params, 2).solve(*inputs)
+    worker = AsyncMpc(SrbMpc(srb, params, 2))
+    gate, solve = threading.Event(), worker.mpc.solve
+    worker.mpc.solve = lambda *a: (gate.wait(), solve(*a))[1]  # hold the worker mid-solve
+    try:
+        assert worker.submit(*inputs)
+        assert not worker.submit(*inputs) and worker.skipped == 1 and worker.poll() is None
+        gate.set()
+        sol = _polled(worker)
+        assert sol.ok and worker.poll() is None  # each solution is handed out once
+        np.testing.assert_array_equal(sol.f, reference.f)
+        assert worker.stats()["solved"] == 1 and worker.stats()["latency_ms"]["max"] > 0
+        assert worker.submit(np.full(24, np.nan), *inputs[1:])
+        assert not _polled(worker).ok
+        worker.mpc.solve = lambda *a: (_ for _ in ()).throw(RuntimeError("boom"))
+        assert worker.submit(*inputs)
+        with pytest.raises(RuntimeError, match="boom"):
+            _polled(worker)
+    finally:
+        worker.close()
+    assert not worker._thread.is_alive()

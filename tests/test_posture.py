@@ -151,6 +151,8 @@ def test_walk_backend_a1_errors_are_one_line(tmp_path, args, message):
     (["--layers", "planner", "--link", "1=10.0.0.1:8007@8080"], "--link: needs the robots"),
     (["--backend", "a1", "--link", "1=10.0.0.1:8007@8080", "--link", "2=10.0.0.1:8007@8081"],
      "both use address 10.0.0.1:8007"),
+    (["--async-mpc"], "--async-mpc: needs --backend twin or a1"),
+    (["--layers", "planner", "--async-mpc"], "--async-mpc: needs the robots"),
 ])
 def test_plan_backend_a1_errors_are_one_line(tmp_path, args, message):
     out = tmp_path / "out"

@@ -144,7 +144,8 @@ def cmd_plan_formation(args) -> int:
     robots_only = (("--push", args.push), ("--robots", args.robots))
     unsupported = (("--open-loop-planner", args.open_loop_planner), ("--video", args.video),
                    ("--backend", args.backend != "mujoco"), ("--faults", args.faults), ("--link", args.link),
-                   ("--power-budget", args.power_budget), ("--estimator", args.estimator != "kf"))
+                   ("--power-budget", args.power_budget), ("--estimator", args.estimator != "kf"),
+                   ("--async-mpc", args.async_mpc))
     for flag, given in robots_only + unsupported if layers == "planner" else unsupported:
         if given:
             raise InputError(flag, None, "needs robots: use --layers planner,mpc,wbc" if layers == "planner"
@@ -199,13 +200,15 @@ def cmd_plan(args) -> int:
                          f"{args.layers!r} is not allowed: planner, planner,mpc or planner,mpc,wbc")
     for flag, given in (("--push", args.push), ("--video", args.video), ("--robots", args.robots),
                         ("--backend", args.backend != "mujoco"), ("--faults", args.faults), ("--link", args.link),
-                        ("--power-budget", args.power_budget)):
+                        ("--power-budget", args.power_budget), ("--async-mpc", args.async_mpc)):
         if given and "wbc" not in layers:
             raise InputError(flag, None, "needs the robots: use --layers planner,mpc,wbc")
     pushes = _pushes(args)
     faults = _faults(args)
     addresses = _addresses(args, 2) if "wbc" in layers else None
     link_options = _link_options(args)
+    if args.async_mpc and args.backend == "mujoco":
+        raise InputError("--async-mpc", None, "needs --backend twin or a1 (in process, time is the simulator's)")
     if args.video and args.backend == "mujoco":
         from . import video
 
@@ -234,7 +237,7 @@ def cmd_plan(args) -> int:
                                                  estimator=args.estimator, pushes=pushes,
                                                  open_loop=args.open_loop_planner, video=args.video,
                                                  backend=args.backend, faults=faults, addresses=addresses,
-                                                 link_options=link_options)}
+                                                 link_options=link_options, async_mpc=args.async_mpc)}
         print(f"{s.name} mujoco: {outputs.one_line_mujoco(summary['mujoco'])}")
         written = ["summary.json", *summary["mujoco"]["files"]]
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -580,6 +583,9 @@ def parser() -> argparse.ArgumentParser:
                     help="who carries the rod in MuJoCo, agent 1 first (default: the scenario's "
                          f"agents' robot, else a1; known: {', '.join(robot_models.available())})")
     _backend_options(pl)
+    pl.add_argument("--async-mpc", action="store_true",
+                    help="twin and a1: the MPC on its own thread, the 1 kHz loop never waits for it (on this "
+                         "2-core machine with the twin it is worse; README, \"The UDP twin\")")
     pl.add_argument("--open-loop-planner", action="store_true",
                     help="the planner integrates its own plan instead of reading the robots (MuJoCo runs)")
     pl.add_argument("--force", action="store_true", help="write into a non-empty foreign --out")

@@ -55,6 +55,7 @@ import numpy as np
 from safecoop.models import robot as robot_models
 
 from .. import disturbance
+from ..async_mpc import AsyncMpc
 from ..estimation import LegKalmanFilter, fuse_rod_length
 from ..formation import project_on_rods
 from ..gait import Gait
@@ -69,6 +70,7 @@ from ..wbc import WbcTargets, WholeBodyController
 ROD_MULTIPLIER_WEIGHT = 1e-2  # R_λ for the MuJoCo pair (paper: 1e4; see the module docstring)
 POSITION_WEIGHTS = (3e5, 3e6, 3e6)  # Q_φCOM for the MuJoCo pair (paper: 10⁵·diag(3, 300, 30); docstring)
 ROTATION_WEIGHT = 1e6  # Q_ξ (paper: 1e8; the module docstring: delay)
+MPC_STALE_TICKS = 25  # forces older than this [base ticks] count as a failed MPC (`async_mpc`)
 
 
 class TeamStack:
@@ -76,7 +78,7 @@ class TeamStack:
     formation's agents and rods); `robots` names one robot model per agent."""
 
     def __init__(self, planner, estimators: list, rates, gait: Gait = Gait(),
-                 open_loop: bool = False, robots: tuple = ("a1", "a1")):
+                 open_loop: bool = False, robots: tuple = ("a1", "a1"), async_mpc: bool = False):
         srb = load_srb_library()
         self.formation = getattr(planner, "formation", None)  # None: the paper's pair
         if self.formation is None:
@@ -102,6 +104,9 @@ class TeamStack:
                                             multiplier=ROD_MULTIPLIER_WEIGHT),
                           rods=tuple((i, j) for i, j, _ in self.rods),
                           solver="generated" if self.formation is None else "piqp")
+        # real time: the MPC on its own thread (`async_mpc`), the loop never waits for it
+        self.async_mpc = AsyncMpc(self.mpc) if async_mpc else None
+        self._submitted_tick = self._adopted_tick = 0
         self.terms = [RobotTerms(lib) for lib in full_order]
         self.wbc = [WholeBodyController(t, robot=r) for t, r in zip(self.terms, self.robots)]
         self.legs = [Legs(gait, p.nominal_feet, r.foot_radius, library=lib)
@@ -127,6 +132,18 @@ class TeamStack:
         self.torques = [np.zeros(12) for _ in range(n)]
         self._identity, self._zero = np.eye(3), np.zeros(3)
         self.control_us = 0.0
+
+    def _adopt(self, sol, tick: int) -> None:
+        """Apply an MPC solution from inputs taken at base tick `tick`."""
+        self.mpc_ok = sol.ok
+        self._f_des = sol.f
+        self._lam = sol.lam
+        self._adopted_tick = tick
+
+    def close(self) -> None:
+        """Stop the MPC's worker thread, if it has one."""
+        if self.async_mpc is not None:
+            self.async_mpc.close()
 
     def health(self) -> tuple:
         """(estimates, WBC statuses, MPC ok) of the last tick, for `fault_policy`."""
@@ -192,11 +209,17 @@ class TeamStack:
             x0 = np.concatenate([np.concatenate([com[i], com_vel[i], np.zeros(3), self.states[i].v[3:6]])
                                  for i in range(self.n)])
             R_op = np.concatenate([Ti.R.ravel(order="F") for Ti in T])
-            sol = self.mpc.solve(x0, R_op, np.hstack([h[0] for h in horizon]),
-                                 np.hstack([h[1] for h in horizon]), self._x_des)
-            self.mpc_ok = sol.ok
-            self._f_des = sol.f
-            self._lam = sol.lam
+            inputs = (x0, R_op, np.hstack([h[0] for h in horizon]), np.hstack([h[1] for h in horizon]), self._x_des)
+            if self.async_mpc is None:
+                self._adopt(self.mpc.solve(*inputs), k)
+            elif self.async_mpc.submit(*inputs):
+                self._submitted_tick = k
+        if self.async_mpc is not None:
+            sol = self.async_mpc.poll()
+            if sol is not None:
+                self._adopt(sol, self._submitted_tick)
+            if k - self._adopted_tick > MPC_STALE_TICKS:  # the worker is late: count it as failed
+                self.mpc_ok = False
         rod = self.rod_forces()  # the rods' forces the MPC planned, at each robot's mount
         torques = []
         for i in range(self.n):
