@@ -17,7 +17,9 @@ MPC. Measured on paper-4 through the twin: 8307 missed deadlines in 45 s, agains
 synchronous; the controller's median was 464 µs against 273. The worker has no core of its
 own, and it takes the GIL from the loop for its Python part; the hand-over to adoption was
 1.7 ms median. With a spare core, the solve (≈120 µs of C without the GIL) would overlap the
-loop instead, but that is not measured here.
+loop instead, but that is not measured here. Pinning the worker to the twin's CPU is worse
+still: the worker, descheduled there while it held the GIL, stalled the loop for 14 ms, and
+the link latched after 14 s (a calf above its speed limit).
 """
 
 from __future__ import annotations
