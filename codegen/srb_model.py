@@ -126,7 +126,7 @@ def formation_dynamics(x, f, lam, feet, contact, R_op, params, rods):
     """Γ(x, f, λ) ∈ R¹²ᴺ and Λ̈ ∈ Rᴹ of N agents on the rods `rods` ((i, j), 0-based): agent i
     is pushed by Σ_r σ_ir d_r λ_r at its mount (σ_ir = +1 at the rod's first end, −1 at its
     second), the pair's force rod by rod. For verification (tests, the notebook): the runtime
-    assembles the same model from the per-agent and per-rod terms below (`runtime.formation_mpc`)."""
+    assembles the same model from the per-agent and per-rod terms below (`runtime.formation_srb`)."""
     n = x.shape[0] // 12
     xs = [x[12 * i:12 * i + 12] for i in range(n)]
     Rs = [R_op[9 * i:9 * i + 9] for i in range(n)]

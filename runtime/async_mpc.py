@@ -5,10 +5,12 @@ horizon, contacts, reference) to a worker thread and goes on with the last force
 when a solution is ready, the next control tick adopts it. The solve itself is one call of the
 generated tick, during which ctypes releases the GIL, and the loop's own wait for its grid
 point is C too, so the worker runs in what was the loop's idle time: the loop never waits for
-the MPC. A tick at which the worker is still busy is skipped (counted), never queued, so a slow
-solve cannot build a backlog. What is reported (`stats`): the latency from hand-over to
-adoption [ms], and the age of the forces in use at each control tick [ms]. An exception in the
-worker is raised again in the control thread at the next `poll` (the fault policy latches).
+the MPC (except for the very first forces, which `TeamStack` waits for). A tick at which the
+worker is still busy is skipped (counted), never queued, so a slow solve cannot build a backlog.
+`stats` reports the latency from hand-over to poll [ms] and the ticks skipped. The control loop
+tracks the age of the forces it uses: older than `stacks.team.MPC_STALE_TICKS`, they count as
+a failed MPC for the fault policy. An exception in the worker is raised again in the control
+thread at the next `poll` (the fault policy latches).
 
 The in-process MuJoCo runs keep the synchronous MPC: there, time is the simulator's and a
 thread would only make runs irreproducible. In real time it is opt-in (`plan --async-mpc`),

@@ -166,7 +166,8 @@ def _judged_formation(spec, f, index: int, seed: int) -> dict:
         from .simulate import time_to_goal
 
         pushes = tuple(Push.parse(text, f.n_agents) for text in campaigns.draw_pushes(spec, index))
-        log = formation_mujoco.run(f, spec.duration, pushes=pushes)
+        log = formation_mujoco.run(f, spec.duration, pushes=pushes,
+                                   planner=formation.FormationPlanner(f, library=_planner_library()))
         s = formation_mujoco.summary(log)
         xy = log.columns["mounts"][:, :, :2]
         error = np.linalg.norm(xy - f.goals, axis=2).max(axis=1)

@@ -46,7 +46,8 @@ class TeamLog:
 
 
 def run(f: Formation, duration: float = 60.0, gait: Gait = Gait(), progress=None, robots: tuple | None = None,
-        pushes: tuple = (), noise: SensorNoise = SensorNoise()) -> TeamLog:
+        pushes: tuple = (), noise: SensorNoise = SensorNoise(),
+        planner: formation.FormationPlanner | None = None) -> TeamLog:
     """`duration` seconds of the formation's robots (`robots`, default its agents' or A1s) in MuJoCo."""
     n = f.n_agents
     robots = tuple(robots or f.robots or ("a1",) * n)
@@ -60,7 +61,7 @@ def run(f: Formation, duration: float = 60.0, gait: Gait = Gait(), progress=None
     backend.set_state([standing_state(p, robot=r) for p, r in zip(f.starts, team)])
     rates = Rates.for_scenario(f)
     ests = [estimators.make("kf", backend, i, rates.dt, bases[i], robots[i]) for i in range(n)]
-    planner = formation.FormationPlanner(f)
+    planner = planner or formation.FormationPlanner(f)
     stack = TeamStack(planner, ests, rates, gait, robots=robots)
     log = TeamLog(f, robots, dt=rates.dt, planner_stats=planner.stats, eta=planner.library.eta)
 
@@ -150,7 +151,9 @@ def write_csv(path, log: TeamLog) -> None:
 
 
 def one_line(s: dict) -> str:
+    h = ("no obstacles" if s["min_agent_h"] is None else
+         f"min h agent/rod {s['min_agent_h']:.3f}/{s['min_whole_rod_h']:.3f} m")
     return (f"{s['scenario']} ({s['agents']} robots, {len(s['rods'])} rods) in MuJoCo: reached_goal={s['reached_goal']} "
             f"goal_error={s['goal_error_m']:.3f} m fell={s['fell']} clear_by_truth={s['clear_by_truth']} "
-            f"(min h agent/rod {s['min_agent_h']:.3f}/{s['min_whole_rod_h']:.3f} m) MPC failures={s['mpc_failures']} "
+            f"({h}) MPC failures={s['mpc_failures']} "
             f"WBC {100 * s['wbc_success_rate']:.2f} % solved; real-time factor {s['real_time_factor']:.2f}")

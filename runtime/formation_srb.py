@@ -39,6 +39,16 @@ OUTPUTS = ("A", "B", "C", "Lx", "Lf", "Llam")  # one step's matrices, in `vals` 
 RHS = ("e", "beta")
 
 
+def rod_forces(mounts: np.ndarray, rods, lam) -> np.ndarray:
+    """F_i = Σ_r σ_ir (m_i − m_j) λ_r [N] on every agent (n, 3), at its mount: the rods' pull."""
+    force = np.zeros((len(mounts), 3))
+    for (i, j), lam_r in zip(rods, lam):
+        d = mounts[i] - mounts[j]
+        force[i] += d * lam_r
+        force[j] -= d * lam_r
+    return force
+
+
 class FormationModel:
     """N agents (`params`, one SrbParams each) on `rods` ((i, j) pairs, 0-based)."""
 
@@ -82,7 +92,7 @@ class FormationModel:
         n, m = self.n, self.m
         mounts = self.mounts(x, R_op)
         d = np.array([mounts[i] - mounts[j] for i, j in self.rods]).reshape(m, 3)
-        force = self.sigma @ (d * np.asarray(lam, dtype=float).reshape(m, 1))  # F_i (n, 3)
+        force = rod_forces(mounts, self.rods, np.asarray(lam, dtype=float).reshape(m))
         out = {"xdot": np.empty((n, 12)), "Gx": np.empty((n, 12, 12)), "Gf": np.empty((n, 12, 12)),
                "GF": np.empty((n, 12, 3)), "dm": np.empty((n, 3, 12)), "d": d,
                "Lddot": np.empty(m), "gx": np.empty((m, 2, 12)), "gr": np.empty((m, 2, 12))}

@@ -49,6 +49,12 @@ EQ_TOLERANCE = 1e-6  # accepted ‖A z − b‖∞ [state units]
 INEQ_TOLERANCE = 1e-6  # accepted friction-cone / bound violation [N]
 
 
+# Q_ξ of the robot stacks (`stacks/team.py`, `stacks/single.py`; the SRB-plant loop keeps the
+# paper's 1e8, MpcWeights' default): at 1e8 the MPC's tilt loop is near-deadbeat and the robots
+# fall with 3 ms of delay, at 1e6 they walk with 6 (the measurements: `stacks/team.py`).
+ROBOT_ROTATION_WEIGHT = 1e6
+
+
 @dataclass(frozen=True)
 class MpcWeights:
     """Paper Sec. V-B."""
@@ -140,8 +146,8 @@ class SrbMpc:
         if solver not in ("generated", "piqp"):
             raise ValueError(f"MPC solver must be 'generated' or 'piqp', not {solver!r}")
         if kind == "formation" and solver != "piqp":
-            raise ValueError(f"the generated MPC tick is for one robot or the pair; {n_agents} agents on rods "
-                             f"{rods} need solver='piqp'")
+            raise ValueError(f"the generated MPC tick is for one robot (no rods) or the pair on rods ((0, 1),); "
+                             f"{n_agents} agents on rods {rods} need solver='piqp'")
         if not 1 <= horizon <= library.entry["horizon_max"]:
             raise ValueError(f"horizon must be in 1..{library.entry['horizon_max']}")
         self.library, self.n = library, n_agents

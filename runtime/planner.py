@@ -98,19 +98,20 @@ class LeashedReference:
     """The configuration the robots are asked to track: the plan, leashed to the measurement.
 
     Between planner ticks the reference advances with the safe velocity, φ_ref ← φ_ref + T u
-    (T the planner period [s]); at each tick it is pulled to within δ [m] of the measured
-    configuration φ_m (on the rods' manifold) as a rigid motion of the measurement,
+    (T the planner period [s]); at each tick it is pulled back to the measured configuration
+    φ_m (on the rods' manifold), moved by a rigid motion of at most δ [m] in its centroid and
+    δ/2 at the farthest agent in its turn (so no agent more than 1.5δ),
 
         φ_ref,i ← c_m + sat_δ(c_ref − c_m) + Rot(sat_{δ/(2ρ)}(θ)) (φ_m,i − c_m),
 
     with c the agents' centroid, θ the rotation that best carries φ_m onto φ_ref about it
     (2-D Procrustes: θ = atan2(Σ (m_i − c_m) × (r_i − c_ref), Σ (m_i − c_m)·(r_i − c_ref))) and
-    ρ the largest distance of an agent from c_m, so no agent is moved more than δ by the turn.
+    ρ the largest distance of an agent from c_m, so no agent is moved more than δ/2 by the turn.
     For the pair this is the rod's centre and heading, saturated at δ and δ/L, on a rod of the
     measured (projected) length L. The planner itself is fed the measurement: its CBFs judge
     where the robots are. The leash gives the MPC the position error it needs to resist a push
     (its position weights are 30–3000× its velocity weight, and a reference re-anchored on the
-    measurement every tick would leave it none), while a reference at most δ from a state the
+    measurement every tick would leave it none), while a reference at most 1.5δ from a state the
     planner's rows hold at cannot lead the robots far into what the planner would forbid.
     """
 

@@ -280,3 +280,25 @@ def test_the_leash_is_a_saturated_rigid_motion_of_the_measurement():
     got = LeashedReference(far.ravel(), 0.1).leash(measured.ravel()).reshape(3, 2)
     expected = _rigid(measured, 0.1 / (2 * rho), np.array([0.1, 0.0]))
     np.testing.assert_allclose(got, expected, atol=1e-12)
+
+
+def test_the_leash_of_a_pair_is_the_rods_centre_and_heading_formula():
+    """For two agents the rigid-motion leash is the pair's formula: centre within δ, heading
+    within δ/L, ends at ±L/2 along it (L the measured, projected length)."""
+    from safecoop.runtime.planner import LeashedReference, project_on_rod
+
+    rng = np.random.default_rng(5)
+    worst = 0.0
+    for _ in range(500):
+        measured = project_on_rod(rng.normal(size=3), rng.normal(size=3), 1.0)
+        reference = measured + rng.normal(size=4) * rng.choice([0.01, 0.1, 1.0])
+        got = LeashedReference(reference, 0.1).leash(measured)
+        c_m, c_r = 0.5 * (measured[:2] + measured[2:]), 0.5 * (reference[:2] + reference[2:])
+        th_m = np.arctan2(*(measured[2:] - measured[:2])[::-1])
+        th_r = np.arctan2(*(reference[2:] - reference[:2])[::-1])
+        d = c_r - c_m
+        centre = c_m + d * min(1.0, 0.1 / np.linalg.norm(d))
+        th = th_m + np.clip((th_r - th_m + np.pi) % (2 * np.pi) - np.pi, -0.1, 0.1)
+        e = 0.5 * np.array([np.cos(th), np.sin(th)])
+        worst = max(worst, np.abs(got - np.concatenate([centre - e, centre + e])).max())
+    assert worst < 1e-12

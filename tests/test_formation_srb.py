@@ -169,19 +169,24 @@ def test_a_rank_deficient_graph_is_solved(srb, params):
     assert np.abs(mpc._A @ sol.z - mpc._b).max() <= 1e-6
 
 
-def test_horizon_copies_only_steps_that_repeat(srb, params):
-    """`horizon` fills every step as `discrete` would, whether it evaluated or copied the step."""
+def test_horizon_copies_only_steps_that_repeat(srb, params, monkeypatch):
+    """`horizon` fills every step as `discrete` would, and evaluates only the steps whose feet or
+    contacts differ from the step before (here steps 0, 2, 3 and 4 of 6)."""
     n, rods = TOPOLOGIES["chain-3"]
     model = FormationModel(srb, params[:n], rods)
     x, f, lam, feet, contact, R_op = _point(n, 2, 11)
     other_feet, other_contact = feet + 0.05, 1.0 - contact
     feet_k = np.array([feet, feet, other_feet, other_feet, feet, feet])
-    contact_k = np.array([contact, contact, contact, other_contact, other_contact, contact])
+    contact_k = np.array([contact, contact, contact, other_contact, other_contact, other_contact])
+    expected = [model.discrete(x, f, lam, feet_k[k], contact_k[k], R_op, 0.005) for k in range(6)]
+    evaluated = []
+    discrete = model.discrete
+    monkeypatch.setattr(model, "discrete", lambda *a: evaluated.append(a) or discrete(*a))
     vals, rhs = np.zeros(6 * model.step_values), np.zeros(6 * model.step_rhs)
     model.horizon(x, f, lam, feet_k, contact_k, R_op, 0.005, 6, vals, rhs)
-    for k in range(6):
-        step = model.discrete(x, f, lam, feet_k[k], contact_k[k], R_op, 0.005)
-        seg = model.segments["B"]
-        got = vals[k * model.step_values + seg["offset"]:][:seg["nnz"]]
-        np.testing.assert_array_equal(got, step["B"].ravel(order="F")[model._flat["B"]])
+    assert len(evaluated) == 4
+    for k, step in enumerate(expected):
+        for name, seg in model.segments.items():
+            got = vals[k * model.step_values + seg["offset"]:][:seg["nnz"]]
+            np.testing.assert_array_equal(got, step[name].ravel(order="F")[model._flat[name]], err_msg=f"{name}, step {k}")
         np.testing.assert_array_equal(rhs[k * model.step_rhs:][:model.step_rhs], np.concatenate([step["e"], step["beta"]]))

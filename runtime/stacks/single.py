@@ -22,8 +22,7 @@ from ..gait import Gait
 from ..library import RobotTerms, load_robot_library, load_srb_library
 from ..locomotion import Legs, com_acceleration, horizon_reference
 from ..loop import Every
-from ..mpc import MpcWeights, SrbMpc
-from .team import ROTATION_WEIGHT
+from ..mpc import ROBOT_ROTATION_WEIGHT, MpcWeights, SrbMpc
 from ..srb import SrbParams, rot_z
 from ..wbc import WbcTargets, WholeBodyController
 
@@ -43,7 +42,8 @@ class SingleRobotStack:
         self.params = SrbParams.from_library(full_order)  # one robot: no rod, the mount unused
         self.every_mpc = rates.every("mpc")
         self._mpc_due = Every(self.every_mpc)
-        self.mpc = SrbMpc(srb, self.params, 1, dt=rates.period("mpc"), weights=MpcWeights(rotation=ROTATION_WEIGHT))
+        self.mpc = SrbMpc(srb, self.params, 1, dt=rates.period("mpc"),
+                          weights=MpcWeights(rotation=ROBOT_ROTATION_WEIGHT))  # delay margin: mpc.py
         self.terms = RobotTerms(full_order)
         self.wbc = WholeBodyController(self.terms, robot=self.robot)
         self.legs = Legs(gait, self.params.nominal_feet, self.robot.foot_radius, library=full_order)

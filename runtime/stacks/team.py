@@ -58,18 +58,18 @@ from .. import disturbance
 from ..async_mpc import AsyncMpc
 from ..estimation import LegKalmanFilter, fuse_rod_length
 from ..formation import project_on_rods
+from ..formation_srb import rod_forces
 from ..gait import Gait
 from ..library import RobotTerms, load_robot_library, load_srb_library
 from ..locomotion import Legs, com_acceleration, horizon_reference
 from ..loop import Every
-from ..mpc import MpcWeights, SrbMpc
+from ..mpc import ROBOT_ROTATION_WEIGHT, MpcWeights, SrbMpc
 from ..planner import LEASH, LeashedReference, project_on_rod
 from ..srb import SrbParams
 from ..wbc import WbcTargets, WholeBodyController
 
 ROD_MULTIPLIER_WEIGHT = 1e-2  # R_λ for the MuJoCo pair (paper: 1e4; see the module docstring)
 POSITION_WEIGHTS = (3e5, 3e6, 3e6)  # Q_φCOM for the MuJoCo pair (paper: 10⁵·diag(3, 300, 30); docstring)
-ROTATION_WEIGHT = 1e6  # Q_ξ (paper: 1e8; the module docstring: delay)
 MPC_STALE_TICKS = 25  # forces older than this [base ticks] count as a failed MPC (`async_mpc`)
 
 
@@ -100,13 +100,14 @@ class TeamStack:
         self._planner_due, self._mpc_due = Every(self.every_planner), Every(self.every_mpc)
         self.planner_period = rates.period("planner")
         self.mpc = SrbMpc(srb, self.params, n, dt=rates.period("mpc"),
-                          weights=MpcWeights(position=POSITION_WEIGHTS, rotation=ROTATION_WEIGHT,
+                          weights=MpcWeights(position=POSITION_WEIGHTS, rotation=ROBOT_ROTATION_WEIGHT,
                                             multiplier=ROD_MULTIPLIER_WEIGHT),
                           rods=tuple((i, j) for i, j, _ in self.rods),
                           solver="generated" if self.formation is None else "piqp")
         # real time: the MPC on its own thread (`async_mpc`), the loop never waits for it
         self.async_mpc = AsyncMpc(self.mpc) if async_mpc else None
         self._submitted_tick = self._adopted_tick = 0
+        self._adopted = False  # has any MPC solution been applied yet
         self.terms = [RobotTerms(lib) for lib in full_order]
         self.wbc = [WholeBodyController(t, robot=r) for t, r in zip(self.terms, self.robots)]
         self.legs = [Legs(gait, p.nominal_feet, r.foot_radius, library=lib)
@@ -139,6 +140,14 @@ class TeamStack:
         self._f_des = sol.f
         self._lam = sol.lam
         self._adopted_tick = tick
+        self._adopted = True
+
+    def _poll_mpc(self) -> bool:
+        """Adopt the worker's new solution, if there is one (`async_mpc`)."""
+        sol = self.async_mpc.poll()
+        if sol is not None:
+            self._adopt(sol, self._submitted_tick)
+        return sol is not None
 
     def close(self) -> None:
         """Stop the MPC's worker thread, if it has one."""
@@ -154,15 +163,10 @@ class TeamStack:
         ref[:, 2] = self.com_height
         return ref
 
-    def rod_forces(self) -> list:
-        """Each robot's force from the rods at its mount, Σ_r ±(m_i − m_j)λ_r [N], with the
-        estimated mounts and the MPC's planned multipliers."""
-        force = [np.zeros(3) for _ in range(self.n)]
-        for (i, j, _), lam in zip(self.rods, self._lam):
-            d = self.mounts[i] - self.mounts[j]
-            force[i] += d * lam
-            force[j] -= d * lam
-        return force
+    def rod_forces(self) -> np.ndarray:
+        """Each robot's force from the rods at its mount [N] (`formation_srb.rod_forces`), with
+        the estimated mounts and the MPC's planned multipliers."""
+        return rod_forces(self.mounts, [(i, j) for i, j, _ in self.rods], self._lam)
 
     def _project(self) -> np.ndarray:
         if self.formation is None:
@@ -212,12 +216,15 @@ class TeamStack:
             inputs = (x0, R_op, np.hstack([h[0] for h in horizon]), np.hstack([h[1] for h in horizon]), self._x_des)
             if self.async_mpc is None:
                 self._adopt(self.mpc.solve(*inputs), k)
-            elif self.async_mpc.submit(*inputs):
-                self._submitted_tick = k
+            else:
+                self._poll_mpc()  # a solution that came in since the last tick belongs to the last inputs
+                if self.async_mpc.submit(*inputs):
+                    self._submitted_tick = k
+                if not self._adopted:  # the first forces: wait for them rather than stand on none
+                    while not self._poll_mpc():
+                        time.sleep(0)
         if self.async_mpc is not None:
-            sol = self.async_mpc.poll()
-            if sol is not None:
-                self._adopt(sol, self._submitted_tick)
+            self._poll_mpc()
             if k - self._adopted_tick > MPC_STALE_TICKS:  # the worker is late: count it as failed
                 self.mpc_ok = False
         rod = self.rod_forces()  # the rods' forces the MPC planned, at each robot's mount
