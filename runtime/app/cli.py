@@ -519,7 +519,7 @@ def cmd_scenarios(args) -> int:
         if formations.is_formation(name):
             f = formations.load(name)
             print(f"{name:12s} {len(f.obstacles)} obstacles, {f.n_agents} agents on {len(f.rods)} rods "
-                  f"({f.topology}; planner only)  ({f.source})")
+                  f"({f.topology})  ({f.source})")
             continue
         s = scenarios.load(name)
         print(f"{name:12s} {len(s.obstacles)} obstacles, rod {s.rod_length} m  ({s.source})")
