@@ -294,3 +294,19 @@ def test_a_slow_start_is_left_once_the_twin_answers():
             assert not link.latched and link.resets == 1
     finally:
         link.close()
+
+
+def test_the_pair_through_the_twin_with_its_mpc_on_a_thread():
+    """`async_mpc`: the pair stands and trots 1.5 s through the twin with the MPC on a worker
+    thread; every MPC tick is handed over or counted as skipped, the worker's solutions are
+    adopted, and the summary's deadlines say how long the hand-over took."""
+    from safecoop.models import scenario as scenarios
+    from safecoop.runtime import cooperative
+
+    s = scenarios.load("paper-4")
+    log = cooperative.run(s, 1.5, backend="twin", link_options=PATIENT, async_mpc=True)
+    summary = cooperative.summary(log, s)
+    mpc = summary["deadlines"]["mpc"]
+    assert mpc["runs"] == "on its own thread" and mpc["solved"] > 0
+    assert mpc["solved"] + mpc["skipped"] >= log.ticks // 5 - 1  # every MPC tick accounted for
+    assert not summary["safety"]["latched"] and not summary["fell"] and summary["mpc_failures"] == 0

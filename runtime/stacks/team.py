@@ -71,6 +71,7 @@ from ..wbc import WbcTargets, WholeBodyController
 ROD_MULTIPLIER_WEIGHT = 1e-2  # R_λ for the MuJoCo pair (paper: 1e4; see the module docstring)
 POSITION_WEIGHTS = (3e5, 3e6, 3e6)  # Q_φCOM for the MuJoCo pair (paper: 10⁵·diag(3, 300, 30); docstring)
 MPC_STALE_TICKS = 25  # forces older than this [base ticks] count as a failed MPC (`async_mpc`)
+FIRST_MPC_WAIT_S = 0.02  # how long the first tick waits for the worker's first forces [s]
 
 
 class TeamStack:
@@ -86,6 +87,7 @@ class TeamStack:
         else:
             self.rods = tuple((*rod.agents, rod.length) for rod in self.formation.rods)
             starts = self.formation.starts.ravel()
+        self._rod_ends = tuple((i, j) for i, j, _ in self.rods)
         self.n = n = len(starts) // 2
         if len(robots) != n or len(estimators) != n:
             raise ValueError(f"{n} agents need {n} robots and estimators, got {len(robots)} and {len(estimators)}")
@@ -102,7 +104,7 @@ class TeamStack:
         self.mpc = SrbMpc(srb, self.params, n, dt=rates.period("mpc"),
                           weights=MpcWeights(position=POSITION_WEIGHTS, rotation=ROBOT_ROTATION_WEIGHT,
                                             multiplier=ROD_MULTIPLIER_WEIGHT),
-                          rods=tuple((i, j) for i, j, _ in self.rods),
+                          rods=self._rod_ends,
                           solver="generated" if self.formation is None else "piqp")
         # real time: the MPC on its own thread (`async_mpc`), the loop never waits for it
         self.async_mpc = AsyncMpc(self.mpc) if async_mpc else None
@@ -166,7 +168,7 @@ class TeamStack:
     def rod_forces(self) -> np.ndarray:
         """Each robot's force from the rods at its mount [N] (`formation_srb.rod_forces`), with
         the estimated mounts and the MPC's planned multipliers."""
-        return rod_forces(self.mounts, [(i, j) for i, j, _ in self.rods], self._lam)
+        return rod_forces(self.mounts, self._rod_ends, self._lam)
 
     def _project(self) -> np.ndarray:
         if self.formation is None:
@@ -220,9 +222,10 @@ class TeamStack:
                 self._poll_mpc()  # a solution that came in since the last tick belongs to the last inputs
                 if self.async_mpc.submit(*inputs):
                     self._submitted_tick = k
-                if not self._adopted:  # the first forces: wait for them rather than stand on none
-                    while not self._poll_mpc():
-                        time.sleep(0)
+                wait_until = time.perf_counter() + FIRST_MPC_WAIT_S
+                while not self._adopted and time.perf_counter() < wait_until:  # the first forces: wait
+                    self._poll_mpc()                                             # rather than stand on none
+                    time.sleep(0)
         if self.async_mpc is not None:
             self._poll_mpc()
             if k - self._adopted_tick > MPC_STALE_TICKS:  # the worker is late: count it as failed
