@@ -299,9 +299,15 @@ def write_csv(path, r: FormationRun) -> None:
     np.savetxt(path, np.column_stack([r.t, r.phi]), delimiter=",", fmt="%.17g", header=",".join(header), comments="")
 
 
+def clearance_text(s: dict, digits: int = 4) -> str:
+    """A summary's least h of the agents and the whole rods, for one-line reports."""
+    if s["min_agent_h"] is None:
+        return "no obstacles"
+    return f"min h agent/rod {s['min_agent_h']:.{digits}f}/{s['min_whole_rod_h']:.{digits}f} m"
+
+
 def one_line(s: dict) -> str:
-    h = ("no obstacles" if s["min_agent_h"] is None else
-         f"min h agent/rod {s['min_agent_h']:.4f}/{s['min_whole_rod_h']:.4f} m")
+    h = clearance_text(s)
     return (f"{s['scenario']} ({s['agents']} agents, {len(s['rods'])} rods, {s['topology']}): "
             f"reached_goal={s['reached_goal']} goal_error={s['goal_error_m']:.4f} m clear={s['clear']} "
             f"({h}) rods in band={s['rods_in_band']} "

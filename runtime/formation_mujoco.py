@@ -151,8 +151,7 @@ def write_csv(path, log: TeamLog) -> None:
 
 
 def one_line(s: dict) -> str:
-    h = ("no obstacles" if s["min_agent_h"] is None else
-         f"min h agent/rod {s['min_agent_h']:.3f}/{s['min_whole_rod_h']:.3f} m")
+    h = formation.clearance_text(s, 3)
     return (f"{s['scenario']} ({s['agents']} robots, {len(s['rods'])} rods) in MuJoCo: reached_goal={s['reached_goal']} "
             f"goal_error={s['goal_error_m']:.3f} m fell={s['fell']} clear_by_truth={s['clear_by_truth']} "
             f"({h}) MPC failures={s['mpc_failures']} "

@@ -302,3 +302,13 @@ def test_the_leash_of_a_pair_is_the_rods_centre_and_heading_formula():
         e = 0.5 * np.array([np.cos(th), np.sin(th)])
         worst = max(worst, np.abs(got - np.concatenate([centre - e, centre + e])).max())
     assert worst < 1e-12
+
+
+def test_one_line_reports_say_when_there_is_nothing_to_hit():
+    from safecoop.runtime import formation_mujoco
+
+    s = {"scenario": "free", "agents": 3, "rods": [{}, {}], "reached_goal": True, "goal_error_m": 0.05, "fell": False,
+         "clear_by_truth": True, "min_agent_h": None, "min_whole_rod_h": None, "mpc_failures": 0,
+         "wbc_success_rate": 1.0, "real_time_factor": 0.6}
+    assert "(no obstacles)" in formation_mujoco.one_line(s)
+    assert formation.clearance_text({"min_agent_h": 0.12345, "min_whole_rod_h": 0.1}) == "min h agent/rod 0.1235/0.1000 m"
