@@ -163,9 +163,9 @@ def _formation_terms() -> list[ca.Function]:
     rates = agent_rates(x, f, feet, contact, R_op, params, force, mount)
     agent = ca.Function(
         "srb_agent_terms", [x, f, feet, contact, R_op, params, force],
-        [rates, ca.jacobian(rates, x), ca.jacobian(rates, f), ca.jacobian(rates, force), mount, ca.jacobian(mount, x)],
+        [rates, ca.jacobian(rates, x), ca.jacobian(rates, f), ca.jacobian(rates, force), ca.jacobian(mount, x)],
         ["x", "f", "feet", "contact", "R_op", "params", "force"],
-        ["xdot", "dxdot_dx", "dxdot_df", "dxdot_dforce", "mount", "dmount_dx"])
+        ["xdot", "dxdot_dx", "dxdot_df", "dxdot_dforce", "dmount_dx"])
     ends = [(ca.SX.sym(f"x_{e}", 12), ca.SX.sym(f"xdot_{e}", 12), ca.SX.sym(f"R_op_{e}", 9),
              ca.SX.sym(f"params_{e}", N_PARAMS)) for e in "ij"]
     (xi, ri, Ri, pi), (xj, rj, Rj, pj) = ends

@@ -122,7 +122,7 @@ const casadi_int* srb_agent_terms_sparsity_out(casadi_int i);
 int srb_agent_terms_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
 int srb_agent_terms_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
 #define srb_agent_terms_SZ_ARG 7
-#define srb_agent_terms_SZ_RES 6
+#define srb_agent_terms_SZ_RES 5
 #define srb_agent_terms_SZ_IW 0
 #define srb_agent_terms_SZ_W 0
 int srb_rod_terms(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);

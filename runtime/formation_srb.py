@@ -79,7 +79,8 @@ class FormationModel:
 
     # -- the generated terms at one operating point ------------------------------------------
     def mounts(self, x: np.ndarray, R_op: np.ndarray) -> np.ndarray:
-        """m_i = p_i + R_i^op (I + [ξ_i]×) b_i [m], (n, 3)."""
+        """m_i = p_i + R_i^op (I + [ξ_i]×) b_i [m], (n, 3): needed before the agents' terms, whose
+        inputs are the forces the rods apply at them."""
         out = np.empty((self.n, 3))
         for i in range(self.n):
             xi, R = x[12 * i:12 * i + 12], R_op[9 * i:9 * i + 9].reshape(3, 3, order="F")
@@ -101,7 +102,7 @@ class FormationModel:
             xi, fi, ft, ct, Ri, pi, Fi = call.inputs
             xi[:], fi[:], ft[:] = x[12 * i:12 * i + 12], f[12 * i:12 * i + 12], feet[12 * i:12 * i + 12]
             ct[:], Ri[:], pi[:], Fi[:] = contact[4 * i:4 * i + 4], R_op[9 * i:9 * i + 9], self.params[i], force[i]
-            xdot, Gx, Gf, GF, _, dm = call()
+            xdot, Gx, Gf, GF, dm = call()
             out["xdot"][i], out["Gx"][i], out["Gf"][i], out["GF"][i], out["dm"][i] = xdot.ravel(), Gx, Gf, GF, dm
         call = self._rod
         for r, (i, j) in enumerate(self.rods):

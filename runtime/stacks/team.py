@@ -144,12 +144,11 @@ class TeamStack:
         self._adopted_tick = tick
         self._adopted = True
 
-    def _poll_mpc(self) -> bool:
+    def _poll_mpc(self) -> None:
         """Adopt the worker's new solution, if there is one (`async_mpc`)."""
         sol = self.async_mpc.poll()
         if sol is not None:
             self._adopt(sol, self._submitted_tick)
-        return sol is not None
 
     def close(self) -> None:
         """Stop the MPC's worker thread, if it has one."""
@@ -207,6 +206,8 @@ class TeamStack:
             self.observers[i].update(measurements[i].accelerometer, T[i].R, self._applied[i])
             self.legs[i].update(t, feet_now[i], com[i], com_vel[i], v_des[i], yaw, com[i] - ref[i],
                                 self.observers[i].lean())
+        if self.async_mpc is not None:
+            self._poll_mpc()  # before any new hand-over: a solution now is from the inputs last submitted
         if self._mpc_due(k):
             N, dt = self.mpc.N, self.mpc.dt
             horizon = [legs.horizon(t, dt, N, f) for legs, f in zip(self.legs, feet_now)]
@@ -218,18 +219,14 @@ class TeamStack:
             inputs = (x0, R_op, np.hstack([h[0] for h in horizon]), np.hstack([h[1] for h in horizon]), self._x_des)
             if self.async_mpc is None:
                 self._adopt(self.mpc.solve(*inputs), k)
-            else:
-                self._poll_mpc()  # a solution that came in since the last tick belongs to the last inputs
-                if self.async_mpc.submit(*inputs):
-                    self._submitted_tick = k
+            elif self.async_mpc.submit(*inputs):
+                self._submitted_tick = k
                 wait_until = time.perf_counter() + FIRST_MPC_WAIT_S
                 while not self._adopted and time.perf_counter() < wait_until:  # the first forces: wait
                     self._poll_mpc()                                             # rather than stand on none
                     time.sleep(0)
-        if self.async_mpc is not None:
-            self._poll_mpc()
-            if k - self._adopted_tick > MPC_STALE_TICKS:  # the worker is late: count it as failed
-                self.mpc_ok = False
+        if self.async_mpc is not None and k - self._adopted_tick > MPC_STALE_TICKS:
+            self.mpc_ok = False  # the worker is late: count it as failed
         rod = self.rod_forces()  # the rods' forces the MPC planned, at each robot's mount
         torques = []
         for i in range(self.n):
