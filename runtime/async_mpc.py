@@ -15,10 +15,10 @@ thread at the next `poll` (the fault policy latches).
 The in-process MuJoCo runs keep the synchronous MPC: there, time is the simulator's and a
 thread would only make runs irreproducible. In real time it is opt-in (`plan --async-mpc`),
 because on this 2-core machine, with the twin on one core, it is worse than the synchronous
-MPC. Measured on paper-4 through the twin: 8307 missed deadlines in 45 s, against 801–2980
-synchronous; the controller's median was 464 µs against 273. The worker has no core of its
-own, and it takes the GIL from the loop for its Python part; the hand-over to adoption was
-1.7 ms median. With a spare core, the solve (≈120 µs of C without the GIL) would overlap the
+MPC. Measured on paper-4 through the twin (2 % loss, 2 ms latency, 45 s): 4788 missed deadlines
+against 1295 synchronous; the controller's median was 380 µs against 238. The worker has no
+core of its own, and it takes the GIL from the loop for its Python part; the hand-over to
+adoption was 1.0 ms median (2.1 ms p99). With a spare core, the solve (≈120 µs of C without the GIL) would overlap the
 loop instead, but that is not measured here. Pinning the worker to the twin's CPU is worse
 still: the worker, descheduled there while it held the GIL, stalled the loop for 14 ms, and
 the link latched after 14 s (a calf above its speed limit).
