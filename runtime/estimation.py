@@ -454,8 +454,9 @@ class _GeneratedUpdate:
         xb, Pb, Rb = other._arrays
         return self._fuse(xa, Pa, Ra, mount_a.ctypes.data, xb, Pb, Rb, mount_b.ctypes.data, length, sigma)
 
-    def __call__(self, m: Measurement, contact) -> bool:
-        """One update; False (nothing done) for a state already integrated (same robot tick)."""
+    def interval(self, m: Measurement) -> bool:
+        """Set the update's dt from the robot's clock, if `m` carries it; False for a state
+        already integrated (the same robot tick): no update."""
         tick = getattr(m, "tick", None)
         if tick is not None:
             if self._tick is not None:
@@ -464,6 +465,12 @@ class _GeneratedUpdate:
                     return False
                 self.io.dt = elapsed if elapsed <= MAX_INTERVAL else self._dt
             self._tick = tick
+        return True
+
+    def __call__(self, m: Measurement, contact) -> bool:
+        """One update; False (nothing done) for a state already integrated (same robot tick)."""
+        if not self.interval(m):
+            return False
         np.concatenate((m.joint_q, m.joint_v, m.gyro, m.accelerometer, m.quaternion_xyzw, contact),
                        out=self._inputs)
         status = self._fn(self._io)

@@ -216,13 +216,11 @@ class WholeBodyController:
         """One tick; `evaluated` says self.terms already holds the terms at (q, v) (the
         generated tick evaluates them itself, in C)."""
         if self._tick is not None:
-            self.ticks += 1
             status = self._tick(q, v, contact, t, evaluated)
-            if status != "solved":
-                return self._failed(status)
+            fallback = self.record(status, self._tick.outputs[0:12])
+            if fallback is not None:
+                return WbcResult(status, fallback, None, None)
             result = self._tick.outputs.copy()  # τ, forces, v̇: one copy, then views
-            self.last_tau = result[0:12].copy()
-            self._failed_in_row = 0
             return WbcResult("solved", result[0:12], result[12:24], result[24:42])
         g = self.gains
         T = self.terms if evaluated else self.terms(q, v)
@@ -328,6 +326,17 @@ class WholeBodyController:
             self._failed_in_row = 0
             return WbcResult("solved", tau.copy(), z[IDX_F].copy(), z[IDX_VDOT].copy())
         return self._failed("inaccurate" if status == "solved" else status)
+
+    def record(self, status: str, tau: np.ndarray) -> np.ndarray | None:
+        """Count one generated tick that returned `status` and `tau` (the team's C tick solves
+        its robots' QPs itself, `stacks/team_tick.c`); None if solved, else the torques to send
+        instead (`_failed`)."""
+        self.ticks += 1
+        if status != "solved":
+            return self._failed(status).tau
+        self.last_tau = tau.copy()
+        self._failed_in_row = 0
+        return None
 
     def _failed(self, status: str) -> WbcResult:
         """A failed or inaccurate solve is never used: resend the last good torques, then decay

@@ -67,6 +67,8 @@ from ..mpc import ROBOT_ROTATION_WEIGHT, MpcWeights, SrbMpc
 from ..planner import LEASH, LeashedReference, project_on_rod
 from ..srb import SrbParams
 from ..wbc import WbcTargets, WholeBodyController
+from . import team_tick
+from .team_tick import TeamTick
 
 ROD_MULTIPLIER_WEIGHT = 1e-2  # R_λ for the MuJoCo pair (paper: 1e4; see the module docstring)
 POSITION_WEIGHTS = (3e5, 3e6, 3e6)  # Q_φCOM for the MuJoCo pair (paper: 10⁵·diag(3, 300, 30); docstring)
@@ -76,10 +78,13 @@ FIRST_MPC_WAIT_S = 0.02  # how long the first tick waits for the worker's first 
 
 class TeamStack:
     """`planner` is a pair `Planner` (two robots, one rod) or a `FormationPlanner` (its
-    formation's agents and rods); `robots` names one robot model per agent."""
+    formation's agents and rods); `robots` names one robot model per agent. `generated_tick`
+    (default): the 1 kHz part of every tick in C (`team_tick`), when the estimators, feet and
+    whole-body QPs are the generated ones; False: `step` in Python, the reference."""
 
     def __init__(self, planner, estimators: list, rates, gait: Gait = Gait(),
-                 open_loop: bool = False, robots: tuple = ("a1", "a1"), async_mpc: bool = False):
+                 open_loop: bool = False, robots: tuple = ("a1", "a1"), async_mpc: bool = False,
+                 generated_tick: bool = True):
         srb = load_srb_library()
         self.formation = getattr(planner, "formation", None)  # None: the paper's pair
         if self.formation is None:
@@ -135,12 +140,15 @@ class TeamStack:
         self.torques = [np.zeros(12) for _ in range(n)]
         self._identity, self._zero = np.eye(3), np.zeros(3)
         self.control_us = 0.0
+        self._tick = TeamTick(self) if generated_tick and team_tick.supported(self) else None
+        if self._tick is not None:
+            self.states = self._tick.states
 
     def _adopt(self, sol, tick: int) -> None:
         """Apply an MPC solution from inputs taken at base tick `tick`."""
         self.mpc_ok = sol.ok
-        self._f_des = sol.f
-        self._lam = sol.lam
+        self._f_des[:] = sol.f  # in place: the C tick reads these arrays
+        self._lam[:] = sol.lam
         self._adopted_tick = tick
         self._adopted = True
 
@@ -181,10 +189,64 @@ class TeamStack:
         if not self.open_loop:
             self.reference.leash(self.measured_phi)
         self.phi = self.reference.phi
-        self.u = self.planner.step(self.phi if self.open_loop else self.measured_phi).copy()
+        self.u[:] = self.planner.step(self.phi if self.open_loop else self.measured_phi)
+        if self._tick is not None:
+            self._tick.plan(self.phi)
 
     def step(self, k: int, t: float, measurements) -> list:
         t0 = time.perf_counter_ns()
+        torques = self._step_reference(k, t, measurements) if self._tick is None else \
+            self._step_generated(k, t, measurements)
+        self.torques = torques
+        self.control_us = (time.perf_counter_ns() - t0) / 1e3
+        return torques
+
+    def _step_generated(self, k: int, t: float, measurements) -> list:
+        """The tick of `_step_reference` with its 1 kHz part in C (`team_tick`)."""
+        tick = self._tick
+        tick.read(measurements)
+        planner_due, mpc_due = self._planner_due(k), self._mpc_due(k)
+        if planner_due or mpc_due or self.async_mpc is not None:
+            tick.estimate(t)
+            if planner_due:
+                self._plan(k)
+            tick.feet(t)
+            com = [terms.c for terms in self.terms]
+            self._run_mpc(k, t, mpc_due, com, tick.com_vel, [terms.R for terms in self.terms],
+                          [terms.p_feet.reshape(4, 3) for terms in self.terms], tick.ref, tick.v_des)
+            tick.control(t)
+        else:
+            tick.tick(t)
+        torques = [None] * self.n
+        tick.finish(self.wbc_status, torques)
+        return torques
+
+    def _run_mpc(self, k: int, t: float, due: bool, com, com_vel, R, feet_now, ref, v_des) -> None:
+        """Poll the async MPC, and solve (or hand over) the MPC when it is `due`."""
+        if self.async_mpc is not None:
+            self._poll_mpc()  # before any new hand-over: a solution now is from the inputs last submitted
+        if due:
+            N, dt = self.mpc.N, self.mpc.dt
+            horizon = [legs.horizon(t, dt, N, f) for legs, f in zip(self.legs, feet_now)]
+            for i in range(self.n):
+                horizon_reference(self._x_des, i, ref[i], v_des[i], R[i], dt)
+            x0 = np.concatenate([np.concatenate([com[i], com_vel[i], np.zeros(3), self.states[i].v[3:6]])
+                                 for i in range(self.n)])
+            R_op = np.concatenate([Ri.ravel(order="F") for Ri in R])
+            inputs = (x0, R_op, np.hstack([h[0] for h in horizon]), np.hstack([h[1] for h in horizon]), self._x_des)
+            if self.async_mpc is None:
+                self._adopt(self.mpc.solve(*inputs), k)
+            elif self.async_mpc.submit(*inputs):
+                self._submitted_tick = k
+                wait_until = time.perf_counter() + FIRST_MPC_WAIT_S
+                while not self._adopted and time.perf_counter() < wait_until:  # the first forces: wait
+                    self._poll_mpc()                                             # rather than stand on none
+                    time.sleep(0)
+        if self.async_mpc is not None and k - self._adopted_tick > MPC_STALE_TICKS:
+            self.mpc_ok = False  # the worker is late: count it as failed
+
+    def _step_reference(self, k: int, t: float, measurements) -> list:
+        """One tick in Python: estimators, the planner if due, the feet, the MPC if due, WBCs."""
         contacts_now = [legs.sense(t, m.foot_force) for legs, m in zip(self.legs, measurements)]
         self.states = [est.update(m, c) for est, m, c in zip(self.estimators, measurements, contacts_now)]
         if self._fuse_rod:
@@ -206,27 +268,7 @@ class TeamStack:
             self.observers[i].update(measurements[i].accelerometer, T[i].R, self._applied[i])
             self.legs[i].update(t, feet_now[i], com[i], com_vel[i], v_des[i], yaw, com[i] - ref[i],
                                 self.observers[i].lean())
-        if self.async_mpc is not None:
-            self._poll_mpc()  # before any new hand-over: a solution now is from the inputs last submitted
-        if self._mpc_due(k):
-            N, dt = self.mpc.N, self.mpc.dt
-            horizon = [legs.horizon(t, dt, N, f) for legs, f in zip(self.legs, feet_now)]
-            for i in range(self.n):
-                horizon_reference(self._x_des, i, ref[i], v_des[i], T[i].R, dt)
-            x0 = np.concatenate([np.concatenate([com[i], com_vel[i], np.zeros(3), self.states[i].v[3:6]])
-                                 for i in range(self.n)])
-            R_op = np.concatenate([Ti.R.ravel(order="F") for Ti in T])
-            inputs = (x0, R_op, np.hstack([h[0] for h in horizon]), np.hstack([h[1] for h in horizon]), self._x_des)
-            if self.async_mpc is None:
-                self._adopt(self.mpc.solve(*inputs), k)
-            elif self.async_mpc.submit(*inputs):
-                self._submitted_tick = k
-                wait_until = time.perf_counter() + FIRST_MPC_WAIT_S
-                while not self._adopted and time.perf_counter() < wait_until:  # the first forces: wait
-                    self._poll_mpc()                                             # rather than stand on none
-                    time.sleep(0)
-        if self.async_mpc is not None and k - self._adopted_tick > MPC_STALE_TICKS:
-            self.mpc_ok = False  # the worker is late: count it as failed
+        self._run_mpc(k, t, self._mpc_due(k), com, com_vel, [Ti.R for Ti in T], feet_now, ref, v_des)
         rod = self.rod_forces()  # the rods' forces the MPC planned, at each robot's mount
         torques = []
         for i in range(self.n):
@@ -239,8 +281,6 @@ class TeamStack:
             result = self.wbc[i].solve(self.states[i].q, self.states[i].v, contacts_now[i], targets,
                                        evaluated=True)
             self.wbc_status[i] = result.status
-            self._applied[i] = f_i if result.forces is None else result.forces  # failed: the MPC's plan
+            self._applied[i][:] = f_i if result.forces is None else result.forces  # failed: the MPC's plan
             torques.append(result.tau)
-        self.torques = torques
-        self.control_us = (time.perf_counter_ns() - t0) / 1e3
         return torques

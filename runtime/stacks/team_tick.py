@@ -1,0 +1,192 @@
+"""The team's 1 kHz tick as C calls (`team_tick.c`, built on first use, with the why).
+
+`TeamTick(stack)` points one C struct per robot at the arrays the `TeamStack`'s own parts
+already own (each filter's x, P, R and inputs, each `Legs`' state, each `RobotTerms`' outputs,
+the observer's force, the stack's mounts, plan and MPC solution), so the Python reference
+(`TeamStack.step` with `generated_tick=False`) and the C tick read and write the same state.
+Each whole-body QP gets a second `WbcIO`, pointed at the tick's arrays (the state, the
+references, the swing targets, the MPC's forces, the rods' force), so the WBC's own buffer
+and its Python call stay as they are.
+
+Per tick Python copies each measurement into its filter's inputs and calls `tick(t)` (or
+`estimate`, `feet`, `control` around the planner and the MPC when they are due); `finish`
+books the WBCs' statuses and returns the torques.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+from pathlib import Path
+
+import numpy as np
+
+from safecoop.codegen import build as c_build
+
+from .. import disturbance
+from ..backends.base import RobotState
+from ..estimation import ROD_LENGTH_SIGMA
+from ..wbc import GeneratedWbcTick, WbcIO
+
+_SOURCE = Path(__file__).with_name("team_tick.c")
+_p, _d, _i = ctypes.c_void_p, ctypes.c_double, ctypes.c_int
+
+
+class _Robot(ctypes.Structure):
+    """`sc_robot` of team_tick.c (field order and types as there)."""
+
+    _fields_ = [(name, _p) for name in (
+        "kf_update", "kf_io", "terms", "legs_sense", "legs_update", "legs_swing", "legs", "wbc", "wbc_io",
+        "kf_in", "x", "P", "R_kf", "quat", "foot_force")] + [("skip_update", _i)] + [(name, _p) for name in (
+        "q", "v", "D", "H", "p_feet", "J_feet", "Jdot_v_feet", "c", "J_c", "Jdot_v_c", "R", "com_vel", "contact",
+        "legs_in", "targets", "c_ddot", "tau", "forces_out", "applied", "observed", "rod_mount", "mount_com")] + [
+        (name, _d) for name in ("mass", "gravity", "com_height", "observer_gain")] + [("status", _i)]
+
+
+class _Team(ctypes.Structure):
+    """`sc_team` of team_tick.c."""
+
+    _fields_ = [("n", _i), ("robot", ctypes.POINTER(_Robot)), ("n_rods", _i), ("rod_ends", _p),
+                ("rod_length", _p), ("rod_sigma", _d), ("fuse", _p)] + [(name, _p) for name in (
+                    "mounts", "phi", "u", "ref", "v_des", "f_des", "lam", "rod_force")] + [
+                ("lean_max", _d), ("deadband", _d)]
+
+
+@functools.cache
+def _library() -> ctypes.CDLL:
+    lib = ctypes.CDLL(str(c_build.build_source(_SOURCE, "safecoop_team_tick")))
+    for name in ("sc_team_estimate", "sc_team_control", "sc_team_tick"):
+        fn = getattr(lib, name)
+        fn.restype, fn.argtypes = _i, [ctypes.POINTER(_Team), _d]
+    lib.sc_team_feet.restype, lib.sc_team_feet.argtypes = None, [ctypes.POINTER(_Team), _d]
+    return lib
+
+
+def _address(library, suffix: str) -> int:
+    return ctypes.cast(getattr(library.lib, f"{library.name}_{suffix}"), _p).value
+
+
+def supported(stack) -> bool:
+    """Can `stack`'s parts run in the C tick: generated filters, feet and whole-body QPs?"""
+    return (all(getattr(e, "_generated", None) is not None for e in stack.estimators)
+            and all(legs._generated is not None for legs in stack.legs)
+            and all(w._tick is not None for w in stack.wbc))
+
+
+class TeamTick:
+    """The C tick over `stack`'s own arrays (module docstring); `supported(stack)` must hold."""
+
+    STATUS = GeneratedWbcTick.STATUS
+
+    def __init__(self, stack):
+        n = stack.n
+        self.stack, self.lib = stack, _library()
+        self.q, self.v = np.zeros((n, 19)), np.zeros((n, 18))
+        self.states = [RobotState(self.q[i], self.v[i]) for i in range(n)]
+        self.com_vel = np.zeros((n, 3))
+        self.ref, self.v_des = np.zeros((n, 3)), np.zeros((n, 3))
+        self.rod_force = np.zeros((n, 3))
+        self.phi = np.array(stack.phi, dtype=float)
+        self._legs_in, self._targets = np.zeros((n, 27)), np.zeros((n, 3, 4, 3))
+        self._c_ddot = np.zeros((n, 3))
+        self.tau, self._forces_out, self._vdot = np.zeros((n, 12)), np.zeros((n, 12)), np.zeros((n, 18))
+        self._foot_force = np.zeros((n, 4))
+        self._identity, self._zero = np.eye(3), np.zeros(3)
+        self._rod_ends = np.array(stack._rod_ends, dtype=np.int32).reshape(-1)
+        self._rod_length = np.array([length for *_, length in stack.rods], dtype=float)
+        self._wbc_io = []
+        self._robots = (_Robot * n)()
+        for i in range(n):
+            self._robots[i] = self._robot(stack, i)
+        fuse = stack._fuse_rod and _address(stack.terms[0].library, "kf_fuse_rod")
+        ptr = lambda a: a.ctypes.data  # noqa: E731
+        self.team = _Team(n, self._robots, len(stack.rods), ptr(self._rod_ends), ptr(self._rod_length),
+                          ROD_LENGTH_SIGMA, fuse or None, ptr(stack.mounts), ptr(self.phi), ptr(stack.u),
+                          ptr(self.ref), ptr(self.v_des), ptr(stack._f_des), ptr(stack._lam),
+                          ptr(self.rod_force), disturbance.LEAN_MAX, disturbance.DEADBAND)
+        self._ref = ctypes.byref(self.team)
+        self._kf = [(e._generated, e._generated._inputs[0:34]) for e in stack.estimators]
+        self._has_force = [True] * n
+        self._tick, self._estimate, self._control = (self.lib.sc_team_tick, self.lib.sc_team_estimate,
+                                                      self.lib.sc_team_control)
+        self._feet = self.lib.sc_team_feet
+
+    def _robot(self, stack, i: int) -> _Robot:
+        est, legs, wbc, terms, obs = (stack.estimators[i], stack.legs[i], stack.wbc[i], stack.terms[i],
+                                      stack.observers[i])
+        kf, lib, ptr = est._generated, terms.library, (lambda a: a.ctypes.data)
+        io = WbcIO.from_buffer_copy(wbc._tick.io)  # the WBC's gains and terms, the tick's arrays
+        targets = self._targets[i]
+        for field, array in (("q", self.q[i]), ("v", self.v[i]), ("contact", legs.contact),
+                             ("c", self.ref[i]), ("c_dot", self.v_des[i]), ("c_ddot", self._c_ddot[i]),
+                             ("R", self._identity), ("omega", self._zero), ("feet", targets[0]),
+                             ("feet_dot", targets[1]), ("feet_ddot", targets[2]),
+                             ("forces", stack._f_des[12 * i:12 * i + 12]), ("external_force", self.rod_force[i]),
+                             ("external_point", stack._rod_mount[i]), ("tau", self.tau[i]),
+                             ("forces_out", self._forces_out[i]), ("vdot", self._vdot[i]),
+                             ("D", terms.D), ("H", terms.H), ("p_feet", terms.p_feet),
+                             ("J_feet", terms.J_feet), ("Jdot_v_feet", terms.Jdot_v_feet), ("com", terms.c),
+                             ("J_com", terms.J_c), ("Jdot_v_com", terms.Jdot_v_c), ("R_base", terms.R)):
+            setattr(io, field, ptr(array))
+        io.has_external, io.terms_given = 1, 1
+        self._wbc_io.append(io)
+        applied = stack._applied[i]
+        return _Robot(
+            kf_update=_address(lib, "kf_update"), kf_io=ctypes.addressof(kf.io), terms=_address(lib, "terms"),
+            legs_sense=_address(lib, "legs_sense"), legs_update=_address(lib, "legs_update"),
+            legs_swing=_address(lib, "legs_swing_targets"), legs=ctypes.addressof(legs._generated.state),
+            wbc=_address(lib, "wbc"), wbc_io=ctypes.addressof(io),
+            kf_in=ptr(kf._inputs), x=ptr(est.x), P=ptr(est.P), R_kf=ptr(est.R), quat=ptr(est._quat),
+            foot_force=ptr(self._foot_force[i]), skip_update=0, q=ptr(self.q[i]), v=ptr(self.v[i]),
+            D=ptr(terms.D), H=ptr(terms.H), p_feet=ptr(terms.p_feet), J_feet=ptr(terms.J_feet),
+            Jdot_v_feet=ptr(terms.Jdot_v_feet), c=ptr(terms.c), J_c=ptr(terms.J_c),
+            Jdot_v_c=ptr(terms.Jdot_v_c), R=ptr(terms.R), com_vel=ptr(self.com_vel[i]),
+            contact=ptr(legs.contact), legs_in=ptr(self._legs_in[i]), targets=ptr(self._targets[i]),
+            c_ddot=ptr(self._c_ddot[i]), tau=ptr(self.tau[i]), forces_out=ptr(self._forces_out[i]),
+            applied=ptr(applied), observed=ptr(obs.force), rod_mount=ptr(stack._rod_mount[i]),
+            mount_com=ptr(stack.mount[i]), mass=stack.params[i].mass, gravity=stack.params[i].gravity,
+            com_height=float(stack.com_height[i]), observer_gain=obs._gain, status=0)
+
+    # -- one tick --------------------------------------------------------------------------
+    def read(self, measurements) -> None:
+        """Each measurement into its filter's inputs (and its foot forces, if it has them)."""
+        for i, ((kf, inputs), m) in enumerate(zip(self._kf, measurements)):
+            self._robots[i].skip_update = not kf.interval(m)
+            np.concatenate((m.joint_q, m.joint_v, m.gyro, m.accelerometer, m.quaternion_xyzw), out=inputs)
+            has_force = m.foot_force is not None
+            if has_force:
+                self._foot_force[i] = m.foot_force
+            if has_force != self._has_force[i]:
+                self._robots[i].foot_force = self._foot_force[i].ctypes.data if has_force else None
+                self._has_force[i] = has_force
+
+    def tick(self, t: float) -> int:
+        return self._check(self._tick(self._ref, t))
+
+    def estimate(self, t: float) -> None:
+        self._check(self._estimate(self._ref, t))
+
+    def feet(self, t: float) -> None:
+        self._feet(self._ref, t)
+
+    def control(self, t: float) -> int:
+        return self._control(self._ref, t)
+
+    def plan(self, phi: np.ndarray) -> None:
+        """The plan the robots track (the stack's `phi`, rebound by the planner)."""
+        self.phi[:] = phi
+
+    def _check(self, code: int) -> int:
+        if code < 0:
+            raise np.linalg.LinAlgError(f"robot {-code - 1}: the generated Kalman update or terms failed")
+        return code
+
+    def finish(self, statuses: list, torques: list) -> None:
+        """Book each WBC's tick (`WholeBodyController.record`) into `statuses` and `torques`."""
+        for i, w in enumerate(self.stack.wbc):
+            status = self.STATUS[self._robots[i].status]
+            statuses[i] = status
+            fallback = w.record(status, self.tau[i])
+            torques[i] = self.tau[i] if fallback is None else fallback
+        for (kf, _), est, robot in zip(self._kf, self.stack.estimators, self._robots):
+            est.ticks += not robot.skip_update
