@@ -29,7 +29,6 @@ from .backends.twin import check_backend, deadlines
 from .gait import Gait
 from .loop import Rates, Recorder
 from .planner import Planner
-from .srb import cross3
 from .stacks import estimators
 from .stacks.team import TeamStack
 
@@ -104,18 +103,11 @@ def run(scenario: Scenario, duration: float = 60.0, gait: Gait = Gait(), progres
     obstacles = scenario.obstacle_array()
 
     def sample(k, t, y):
-        truth = backend.truth()
-        mounts = np.array([backend.trunk_point(i, rod_mounts[i]) for i in range(2)])
-        # mount velocity: v + ω × (R b), world frame
-        rotations = [st.rotation for st in truth]
-        mount_vel = np.array([R @ (st.v[0:3] + cross3(st.v[3:6], b))
-                              for R, st, b in zip(rotations, truth, rod_mounts)])
+        base, v_world, mounts, mount_vel = backend.trunks(rod_mounts)
         if record_every and k % (record_every) == 0:
             log.qpos.append(backend.data.qpos.copy())
-        return {"mounts": mounts, "mount_velocity": mount_vel, "base": np.array([st.q[0:3] for st in truth]),
-                "v_world": np.array([R @ st.v[0:3] for R, st in zip(rotations, truth)]),
-                **_clearances(mounts, obstacles, log.eta), "rod_error": backend.rod_residual(),
-                **_controller_sample(stack, planner, t)}
+        return {"mounts": mounts, "mount_velocity": mount_vel, "base": base, "v_world": v_world,
+                "rod_error": backend.rod_residual(), **_controller_sample(stack, planner, t)}
 
     recorder = Recorder(sample)
     wall = time.perf_counter()
@@ -135,15 +127,18 @@ def run(scenario: Scenario, duration: float = 60.0, gait: Gait = Gait(), progres
     log.control_us = control_us[:log.ticks]
     log.wall_s = time.perf_counter() - wall
     log.columns = recorder.arrays()
+    log.columns.update(_clearances(log.columns["mounts"], obstacles, log.eta))
     log.mpc_failures = stack.mpc.failures
     log.wbc_failures = tuple(w.failures for w in stack.wbc)
     return log
 
 
 def _clearances(mounts: np.ndarray, obstacles: np.ndarray, eta: int) -> dict:
-    phi = mounts[:, :2].ravel()
-    return {"h_points": clearance.paper_points_h(phi, obstacles, eta)[0],
-            "h_rod": clearance.whole_rod_h(phi, obstacles)[0]}
+    """h of the rod's points and of the whole rod at every sample of mounts (T, 2, 3), in one
+    pass after the run (per sample in the 200 Hz log it cost ≈ 50 µs a tick)."""
+    phi = np.asarray(mounts)[:, :, :2].reshape(-1, 4)
+    return {"h_points": clearance.paper_points_h(phi, obstacles, eta),
+            "h_rod": clearance.whole_rod_h(phi, obstacles)}
 
 
 def _controller_sample(stack: TeamStack, planner: Planner, t: float) -> dict:
@@ -217,7 +212,7 @@ def _run_a1(scenario, duration, gait, progress, open_loop, planner, robots, rate
     if c:
         c.update({"mounts": c["est_mounts"], "base": c["est_base"], "v_world": c["est_v_world"],
                   "mount_velocity": c["est_v_world"], "rod_error": np.full(len(c["t"]), np.nan),
-                  **_clearances_over_time(c["est_mounts"], scenario.obstacle_array(), log.eta)})
+                  **_clearances(c["est_mounts"], scenario.obstacle_array(), log.eta)})
     return log
 
 
@@ -250,12 +245,6 @@ def _finish(log, report, recorder, control_us, stack) -> None:
     log.wbc_failures = tuple(w.failures for w in stack.wbc)
 
 
-def _clearances_over_time(mounts: np.ndarray, obstacles, eta: int) -> dict:
-    """h of the rod's points and of the whole rod at every sample of mounts (T, 2, 3)."""
-    h = [_clearances(m, obstacles, eta) for m in mounts]
-    return {"h_points": np.array([x["h_points"] for x in h]), "h_rod": np.array([x["h_rod"] for x in h])}
-
-
 def _pair_truth_at(truth: dict, ticks: np.ndarray, rod_mounts: np.ndarray, obstacles, eta: int) -> dict:
     """The twin's truth at the given state ticks [µs], as the in-process sample records it."""
     from .backends.twin import truth_at_ticks
@@ -270,7 +259,7 @@ def _pair_truth_at(truth: dict, ticks: np.ndarray, rod_mounts: np.ndarray, obsta
         out["base"].append(base)
         out["v_world"].append(v_world)
     out = {k: np.stack(v, axis=1) for k, v in out.items()}
-    out.update(_clearances_over_time(out["mounts"], obstacles, eta))
+    out.update(_clearances(out["mounts"], obstacles, eta))
     out["rod_error"] = rows["rod_residual"]
     return out
 

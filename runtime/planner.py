@@ -38,6 +38,8 @@ its current nominal, still CBF-filtered, until the path arrives.
 
 from __future__ import annotations
 
+import math
+
 import multiprocessing
 import os
 import time
@@ -85,10 +87,11 @@ def project_on_rod(mount_1, mount_2, length: float) -> np.ndarray:
     rod is and which way it points — enters every obstacle CBF. The tracking error of the
     robots is then the planner's input disturbance (the paper's ISSf setting).
     """
-    m1, m2 = np.asarray(mount_1, dtype=float)[:2], np.asarray(mount_2, dtype=float)[:2]
-    c, d = 0.5 * (m1 + m2), m2 - m1
-    e = d / max(float(np.hypot(d[0], d[1])), 1e-9)
-    return np.concatenate([c - 0.5 * length * e, c + 0.5 * length * e])
+    # plain floats: numpy's calls cost µs each
+    x1, y1, x2, y2 = float(mount_1[0]), float(mount_1[1]), float(mount_2[0]), float(mount_2[1])
+    cx, cy, dx, dy = 0.5 * (x1 + x2), 0.5 * (y1 + y2), x2 - x1, y2 - y1
+    half = 0.5 * length / max(math.hypot(dx, dy), 1e-9)
+    return np.array([cx - half * dx, cy - half * dy, cx + half * dx, cy + half * dy])
 
 
 LEASH = 0.1  # δ: the reference the robots track stays this close to the measured rod [m]
@@ -120,17 +123,26 @@ class LeashedReference:
         self.delta = delta
 
     def leash(self, measured: np.ndarray) -> np.ndarray:
-        ref, m = self.phi.reshape(-1, 2), np.asarray(measured, dtype=float).reshape(-1, 2)
-        c_r, c_m = ref.mean(axis=0), m.mean(axis=0)
-        a, b = m - c_m, ref - c_r
-        th = float(np.arctan2(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]), np.sum(a * b)))
-        lim = self.delta / (2.0 * float(np.sqrt((a * a).sum(axis=1).max())))
+        # plain floats over the agents: a dozen numpy calls on (n, 2) arrays cost ≈ 65 µs
+        ref, m = self.phi.tolist(), np.asarray(measured, dtype=float).tolist()
+        n = len(m) // 2
+        rx, ry, mx, my = ref[0::2], ref[1::2], m[0::2], m[1::2]
+        crx, cry, cmx, cmy = sum(rx) / n, sum(ry) / n, sum(mx) / n, sum(my) / n
+        ax, ay = [x - cmx for x in mx], [y - cmy for y in my]
+        bx, by = [x - crx for x in rx], [y - cry for y in ry]
+        th = math.atan2(sum(a * d - b * c for a, b, c, d in zip(ax, ay, bx, by)),
+                        sum(a * c + b * d for a, b, c, d in zip(ax, ay, bx, by)))
+        lim = self.delta / (2.0 * math.sqrt(max(a * a + b * b for a, b in zip(ax, ay))))
         th = min(max(th, -lim), lim)
-        d = c_r - c_m
-        n = float(np.hypot(d[0], d[1]))
-        centre = c_m + (d * (self.delta / n) if n > self.delta else d)
-        c, s = np.cos(th), np.sin(th)
-        self.phi = (centre + a @ np.array([[c, s], [-s, c]])).ravel()
+        dx, dy = crx - cmx, cry - cmy
+        norm = math.hypot(dx, dy)
+        if norm > self.delta:
+            dx, dy = dx * (self.delta / norm), dy * (self.delta / norm)
+        c, s = math.cos(th), math.sin(th)
+        phi = np.empty(2 * n)
+        phi[0::2] = [cmx + dx + a * c - b * s for a, b in zip(ax, ay)]
+        phi[1::2] = [cmy + dy + a * s + b * c for a, b in zip(ax, ay)]
+        self.phi = phi
         return self.phi
 
     def advance(self, u: np.ndarray, period: float) -> None:

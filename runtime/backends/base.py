@@ -19,6 +19,7 @@ conventions in exactly one place.
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
@@ -45,7 +46,9 @@ class RobotState:
     @property
     def rotation(self) -> np.ndarray:
         """World ← base rotation matrix."""
-        x, y, z, w = self.q[3:7] / np.linalg.norm(self.q[3:7])
+        x, y, z, w = self.q[3:7].tolist()  # plain floats: a 3 x 3 from numpy scalars costs ≈ 10 µs
+        n = math.sqrt(x * x + y * y + z * z + w * w)
+        x, y, z, w = x / n, y / n, z / n, w / n
         return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
                          [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
                          [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])

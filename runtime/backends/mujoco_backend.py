@@ -8,21 +8,47 @@ and linear velocity are not measured. `truth()` is the simulator's state, for lo
 MuJoCo's free joint stores (position, quaternion w x y z) and velocity (world linear, body
 angular); the model uses (position, quaternion x y z w) and (body linear, body angular).
 `_to_model` / `_from_model` are the only place the two meet. Joint order is mapped by name.
+
+`read` and `write` gather and scatter in C (`mujoco_io.c`, built on first use, on mjData's own
+arrays); `read_reference` and `write_reference` are the same in numpy, and equal to the bit.
 """
 
 from __future__ import annotations
 
+import ctypes
+import functools
 import math
-
 from dataclasses import dataclass
+from pathlib import Path
 
 import mujoco
 import numpy as np
 
+from safecoop.codegen import build as c_build
 from safecoop.models import robot as robots
 
 from . import mujoco_scene
 from .base import Backend, Measurement, RobotState
+
+
+_IO_SOURCE = Path(__file__).with_name("mujoco_io.c")
+MEASUREMENT_ROW = 38  # mujoco_io.c: joint q, joint v, gyro, accelerometer, quaternion x y z w, feet
+
+
+class _MujocoIO(ctypes.Structure):
+    """`sc_mujoco_io` of mujoco_io.c (field order and types as there)."""
+
+    _fields_ = [("n", ctypes.c_int)] + [(name, ctypes.c_void_p) for name in (
+        "qpos", "qvel", "sensordata", "ctrl", "joint_q", "joint_v", "sensor_rows", "imu_quat", "ctrl_ids",
+        "offsets", "tau_max")] + [("orientation_noise", ctypes.c_int), ("per_robot", ctypes.c_int)]
+
+
+@functools.cache
+def _io_library() -> ctypes.CDLL:
+    lib = ctypes.CDLL(str(c_build.build_source(_IO_SOURCE, "safecoop_mujoco_io")))
+    lib.sc_mujoco_read.restype, lib.sc_mujoco_read.argtypes = None, [ctypes.c_void_p] * 3
+    lib.sc_mujoco_write.restype, lib.sc_mujoco_write.argtypes = ctypes.c_int, [ctypes.c_void_p] * 2
+    return lib
 
 
 @dataclass(frozen=True)
@@ -85,7 +111,7 @@ class MujocoBackend(Backend):
             self._joint_v.append(np.array([j.dofadr[0] for j in joints]))
             self._ctrl.append(np.array([model.actuator(f"r{r}_{name[:-6]}").id for name in JOINT_ORDER]))
         self._tau_max = [model.actuator_ctrlrange[ids, 1].copy() for ids in self._ctrl]  # the URDFs' limits
-        # every robot's white noise of a tick in one draw, in the order of `_measure`'s use:
+        # every robot's white noise of a tick in one draw, in the order of `read`'s use:
         # orientation (if any), joint q, joint v, gyro, accelerometer, foot forces
         scales = ([noise.orientation] * 3 if noise.orientation > 0 else []) + [noise.joint_q] * 12 \
             + [noise.joint_v] * 12 + [noise.gyro] * 3 + [noise.accelerometer] * 3 + [noise.foot_force] * 4
@@ -95,10 +121,28 @@ class MujocoBackend(Backend):
         # constant biases in the same layout (joints: none)
         self._sensor_rows = [np.concatenate([np.arange(imu[1], imu[1] + 3), np.arange(imu[2], imu[2] + 3), touch])
                              for imu, touch in zip(self._imu, self._touch)]
-        self._offsets = [np.concatenate([np.zeros(24), gb, ab, np.zeros(4)]) for gb, ab in self._bias]
+        self._offsets_all = np.array([np.concatenate([np.zeros(24), gb, ab, np.zeros(4)]) for gb, ab in self._bias])
+        self._joint_q_all, self._joint_v_all = np.array(self._joint_q), np.array(self._joint_v)  # (n, 12)
+        self._sensor_rows_all = np.array(self._sensor_rows)  # (n, 10)
+        self._trunk_ids = np.array(self._trunk)
+        self._root_q_all = np.array(self._root_q)[:, None] + np.arange(3)  # (n, 3) base position
+        self._root_v_all = np.array(self._root_v)[:, None] + np.arange(3)  # (n, 3) base linear velocity
         self._ctrl_all = np.concatenate(self._ctrl)
         self._tau_max_all = np.concatenate(self._tau_max)
         self._ctrl_buffer = np.zeros(len(self._ctrl_all))
+        self._io_setup()
+
+    def _io_setup(self) -> None:
+        """The C gather and scatter (`mujoco_io.c`) on mjData's arrays (allocated once per MjData)."""
+        index = lambda a: np.ascontiguousarray(a, dtype=np.int32)  # noqa: E731
+        self._io_arrays = (index(self._joint_q_all), index(self._joint_v_all), index(self._sensor_rows_all),
+                           index([imu[0] for imu in self._imu]), index(self._ctrl_all),
+                           np.ascontiguousarray(self._offsets_all), np.ascontiguousarray(self._tau_max_all))
+        d = self.data
+        self._io = _MujocoIO(self.n_robots, *(a.ctypes.data for a in (d.qpos, d.qvel, d.sensordata, d.ctrl)),
+                             *(a.ctypes.data for a in self._io_arrays), int(self.noise.orientation > 0),
+                             self._noise_per_robot)
+        self._io_ref, self._io_lib = ctypes.byref(self._io), _io_library()
 
     @classmethod
     def from_scene(cls, scene: mujoco_scene.SceneSpec, noise: SensorNoise = SensorNoise()) -> "MujocoBackend":
@@ -127,33 +171,46 @@ class MujocoBackend(Backend):
         self.data.qvel[b + 3:b + 6] = v[3:6]
         self.data.qvel[self._joint_v[r]] = v[6:18]
 
-    def _measure(self, r: int, white: np.ndarray) -> Measurement:
-        """Robot r's sensors with this tick's white noise `white` (its slice of one draw)."""
-        s = self.data.sensordata
+    def _quaternion(self, r: int, white: np.ndarray) -> np.ndarray:
+        """Robot r's IMU quaternion (x, y, z, w), with this tick's orientation noise `white` (3,)."""
         iq = self._imu[r][0]
-        w, x, y, z = s[iq:iq + 4].tolist()
+        w, x, y, z = self.data.sensordata[iq:iq + 4].tolist()
         if self.noise.orientation > 0:  # q ⊗ exp(δ/2), δ ~ N(0, σ²I) in the trunk frame
-            dx, dy, dz = (white[0:3] / 2).tolist()
-            white = white[3:]
+            dx, dy, dz = (white / 2).tolist()
             x, y, z, w = (w * dx + x + y * dz - z * dy, w * dy - x * dz + y + z * dx,
                           w * dz + x * dy - y * dx + z, w - x * dx - y * dy - z * dz)
             norm = math.sqrt(x * x + y * y + z * z + w * w)
             x, y, z, w = x / norm, y / norm, z / norm, w / norm
-        # joint q, joint v, gyro, accelerometer, foot forces: one array, the noise and biases added
-        raw = np.concatenate((self.data.qpos[self._joint_q[r]], self.data.qvel[self._joint_v[r]],
-                              s[self._sensor_rows[r]]))
-        raw += self._offsets[r]
-        raw += white
-        return Measurement(joint_q=raw[0:12], joint_v=raw[12:24], quaternion_xyzw=np.array([x, y, z, w]),
-                           gyro=raw[24:27], accelerometer=raw[27:30], foot_force=raw[30:34])
+        return np.array([x, y, z, w])
+
+    def _draw_white(self) -> np.ndarray:
+        """This tick's white noise of every robot, in one draw (the layout of `__init__`)."""
+        white = self._rng.standard_normal(len(self._noise_scale))
+        white *= self._noise_scale
+        return white
 
     # -- Backend ---------------------------------------------------------------------------------
     def read(self) -> list[Measurement]:
-        """What the robots measure (no base position or linear velocity)."""
-        white = self._rng.standard_normal(len(self._noise_scale))
-        white *= self._noise_scale
-        k = self._noise_per_robot
-        return [self._measure(r, white[r * k:(r + 1) * k]) for r in range(self.n_robots)]
+        """What the robots measure (no base position or linear velocity): every robot's joint q,
+        joint v, gyro, accelerometer, IMU quaternion and foot forces, biases and noise added,
+        gathered in one C call (`mujoco_io.c`; `read_reference` is the same in numpy)."""
+        rows = np.empty((self.n_robots, MEASUREMENT_ROW))
+        self._io_lib.sc_mujoco_read(self._io_ref, self._draw_white().ctypes.data, rows.ctypes.data)
+        return [Measurement(joint_q=m[0:12], joint_v=m[12:24], gyro=m[24:27], accelerometer=m[27:30],
+                            quaternion_xyzw=m[30:34], foot_force=m[34:38]) for m in rows]
+
+    def read_reference(self) -> list[Measurement]:
+        """`read` in numpy (the reference the tests hold the C gather to)."""
+        white = self._draw_white().reshape(self.n_robots, self._noise_per_robot)
+        raw = np.empty((self.n_robots, 34))
+        raw[:, 0:12] = self.data.qpos[self._joint_q_all]
+        raw[:, 12:24] = self.data.qvel[self._joint_v_all]
+        raw[:, 24:34] = self.data.sensordata[self._sensor_rows_all]
+        raw += self._offsets_all
+        raw += white[:, -34:]  # after the orientation's 3, if any
+        return [Measurement(joint_q=m[0:12], joint_v=m[12:24], quaternion_xyzw=self._quaternion(r, white[r, :-34]),
+                            gyro=m[24:27], accelerometer=m[27:30], foot_force=m[30:34])
+                for r, m in enumerate(raw)]
 
     def truth(self) -> list[RobotState]:
         """The simulator's state in the model's conventions (logs and debugging only)."""
@@ -166,6 +223,20 @@ class MujocoBackend(Backend):
         """A point given in robot's trunk frame, in the world [m] (for logs)."""
         b = self._trunk[robot]
         return self.data.xpos[b] + self.data.xmat[b].reshape(3, 3) @ np.asarray(point)
+
+    def trunks(self, points: np.ndarray) -> tuple:
+        """Every robot's base position (n, 3) [m] and velocity (n, 3) [m/s], and the trunk-frame
+        `points` (n, 3) [m] in the world with their velocities, world frame, from MuJoCo's state
+        and kinematics in one pass (logs: `truth` per robot costs ≈ 10× more)."""
+        qpos, qvel, b = self.data.qpos, self.data.qvel, self._trunk_ids
+        R = self.data.xmat[b].reshape(-1, 3, 3)
+        base = qpos[self._root_q_all]
+        v_world, w = qvel[self._root_v_all], qvel[self._root_v_all + 3]  # world linear, trunk angular
+        world_points = self.data.xpos[b] + (R @ points[:, :, None])[:, :, 0]
+        w_cross_p = np.column_stack([w[:, 1] * points[:, 2] - w[:, 2] * points[:, 1],
+                                     w[:, 2] * points[:, 0] - w[:, 0] * points[:, 2],
+                                     w[:, 0] * points[:, 1] - w[:, 1] * points[:, 0]])
+        return base, v_world, world_points, v_world + (R @ w_cross_p[:, :, None])[:, :, 0]
 
     def rod_residual(self) -> float:
         """Distance between the (first) rod's free end and its robot's mount [m] (0 for a rigid rod)."""
@@ -185,15 +256,26 @@ class MujocoBackend(Backend):
         mujoco.mj_forward(self.model, self.data)
 
     def write(self, torques: list[np.ndarray]) -> None:
-        """Every robot's torques, clipped to its model's limits, in one assignment."""
-        if len(torques) != self.n_robots or any(np.shape(tau) != (12,) for tau in torques):
-            raise ValueError(f"expected one (12,) torque vector per robot ({self.n_robots}), got {torques!r}")
-        tau = np.concatenate(torques, out=self._ctrl_buffer)
+        """Every robot's torques, clipped to its model's limits, into the actuators (one C call,
+        `mujoco_io.c`; `write_reference` is the same in numpy)."""
+        tau = self._torques(torques)
+        robot = self._io_lib.sc_mujoco_write(self._io_ref, tau.ctypes.data)
+        if robot >= 0:
+            raise ValueError(f"robot {robot}: torques must be 12 finite numbers, got {torques[robot]!r}")
+
+    def write_reference(self, torques: list[np.ndarray]) -> None:
+        """`write` in numpy."""
+        tau = self._torques(torques)
         if not np.isfinite(tau).all():
             r = int(np.flatnonzero(~np.isfinite(tau))[0]) // 12
             raise ValueError(f"robot {r}: torques must be 12 finite numbers, got {torques[r]!r}")
         np.clip(tau, -self._tau_max_all, self._tau_max_all, out=tau)
         self.data.ctrl[self._ctrl_all] = tau
+
+    def _torques(self, torques: list[np.ndarray]) -> np.ndarray:
+        if len(torques) != self.n_robots or any(np.shape(tau) != (12,) for tau in torques):
+            raise ValueError(f"expected one (12,) torque vector per robot ({self.n_robots}), got {torques!r}")
+        return np.concatenate(torques, out=self._ctrl_buffer)
 
     def step(self) -> None:
         # mj_step2 finishes this step (accelerations, integration), mj_step1 evaluates the new

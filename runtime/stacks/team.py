@@ -211,9 +211,7 @@ class TeamStack:
             if planner_due:
                 self._plan(k)
             tick.feet(t)
-            com = [terms.c for terms in self.terms]
-            self._run_mpc(k, t, mpc_due, com, tick.com_vel, [terms.R for terms in self.terms],
-                          [terms.p_feet.reshape(4, 3) for terms in self.terms], tick.ref, tick.v_des)
+            self._run_mpc(k, mpc_due, lambda: tick.mpc_inputs(t))
             tick.control(t)
         else:
             tick.tick(t)
@@ -221,22 +219,15 @@ class TeamStack:
         tick.finish(self.wbc_status, torques)
         return torques
 
-    def _run_mpc(self, k: int, t: float, due: bool, com, com_vel, R, feet_now, ref, v_des) -> None:
-        """Poll the async MPC, and solve (or hand over) the MPC when it is `due`."""
+    def _run_mpc(self, k: int, due: bool, inputs) -> None:
+        """Poll the async MPC, and when it is `due` solve (or hand over) the MPC on `inputs()`:
+        (x0, R_op, feet, contacts, x_des)."""
         if self.async_mpc is not None:
             self._poll_mpc()  # before any new hand-over: a solution now is from the inputs last submitted
         if due:
-            N, dt = self.mpc.N, self.mpc.dt
-            horizon = [legs.horizon(t, dt, N, f) for legs, f in zip(self.legs, feet_now)]
-            for i in range(self.n):
-                horizon_reference(self._x_des, i, ref[i], v_des[i], R[i], dt)
-            x0 = np.concatenate([np.concatenate([com[i], com_vel[i], np.zeros(3), self.states[i].v[3:6]])
-                                 for i in range(self.n)])
-            R_op = np.concatenate([Ri.ravel(order="F") for Ri in R])
-            inputs = (x0, R_op, np.hstack([h[0] for h in horizon]), np.hstack([h[1] for h in horizon]), self._x_des)
             if self.async_mpc is None:
-                self._adopt(self.mpc.solve(*inputs), k)
-            elif self.async_mpc.submit(*inputs):
+                self._adopt(self.mpc.solve(*inputs()), k)
+            elif self.async_mpc.submit(*inputs()):
                 self._submitted_tick = k
                 wait_until = time.perf_counter() + FIRST_MPC_WAIT_S
                 while not self._adopted and time.perf_counter() < wait_until:  # the first forces: wait
@@ -244,6 +235,17 @@ class TeamStack:
                     time.sleep(0)
         if self.async_mpc is not None and k - self._adopted_tick > MPC_STALE_TICKS:
             self.mpc_ok = False  # the worker is late: count it as failed
+
+    def _mpc_inputs(self, t: float, com, com_vel, R, feet_now, ref, v_des) -> tuple:
+        """The MPC's (x0, R_op, feet, contacts, x_des) from this tick's estimates and references."""
+        N, dt = self.mpc.N, self.mpc.dt
+        horizon = [legs.horizon(t, dt, N, f) for legs, f in zip(self.legs, feet_now)]
+        for i in range(self.n):
+            horizon_reference(self._x_des, i, ref[i], v_des[i], R[i], dt)
+        x0 = np.concatenate([np.concatenate([com[i], com_vel[i], np.zeros(3), self.states[i].v[3:6]])
+                             for i in range(self.n)])
+        R_op = np.concatenate([Ri.ravel(order="F") for Ri in R])
+        return x0, R_op, np.hstack([h[0] for h in horizon]), np.hstack([h[1] for h in horizon]), self._x_des
 
     def _step_reference(self, k: int, t: float, measurements) -> list:
         """One tick in Python: estimators, the planner if due, the feet, the MPC if due, WBCs."""
@@ -268,7 +270,8 @@ class TeamStack:
             self.observers[i].update(measurements[i].accelerometer, T[i].R, self._applied[i])
             self.legs[i].update(t, feet_now[i], com[i], com_vel[i], v_des[i], yaw, com[i] - ref[i],
                                 self.observers[i].lean())
-        self._run_mpc(k, t, self._mpc_due(k), com, com_vel, [Ti.R for Ti in T], feet_now, ref, v_des)
+        self._run_mpc(k, self._mpc_due(k),
+                      lambda: self._mpc_inputs(t, com, com_vel, [Ti.R for Ti in T], feet_now, ref, v_des))
         rod = self.rod_forces()  # the rods' forces the MPC planned, at each robot's mount
         torques = []
         for i in range(self.n):

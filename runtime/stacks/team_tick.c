@@ -14,6 +14,8 @@
  *                     the states, their terms, COM velocities and rod mounts;
  *   sc_team_feet:     velocity and COM references from the plan, the force observer and its
  *                     lean, the feet's footholds;
+ *   sc_team_mpc_inputs: the MPC's initial state, rotations, foot horizon and reference (on
+ *                     the MPC's ticks, after sc_team_feet);
  *   sc_team_control:  the rods' forces from the MPC's multipliers, swing targets, the COM
  *                     acceleration the MPC's forces imply, and each whole-body QP.
  * sc_team_tick runs all three (a tick on which neither the planner nor the MPC is due).
@@ -32,6 +34,8 @@ typedef double (*sc_fuse_fn)(double *xa, double *Pa, const double *Ra, const dou
 typedef void (*sc_sense_fn)(void *legs, double t, const double *foot_force);
 typedef void (*sc_feet_fn)(void *legs, double t, const double *in, double yaw);
 typedef void (*sc_swing_fn)(const void *legs, double t, double *pos, double *vel, double *acc);
+typedef void (*sc_horizon_fn)(const void *legs, double t, double dt, int n, const double *feet_now,
+                              double *feet, double *contacts);
 
 typedef struct {
   /* the robot's generated functions and the state they work on */
@@ -41,6 +45,7 @@ typedef struct {
   sc_sense_fn legs_sense;
   sc_feet_fn legs_update;
   sc_swing_fn legs_swing;
+  sc_horizon_fn legs_horizon;
   void *legs;
   sc_call_fn wbc;
   void *wbc_io;
@@ -56,6 +61,7 @@ typedef struct {
   const double *contact;    /* [4] the feet's sensed contact (legs_sense writes it) */
   double *legs_in;          /* [27] feet, COM, COM velocity, v_ref, COM error, lean */
   double *targets;          /* [36] swing feet position, velocity, acceleration */
+  double *horizon;          /* [16 N] the feet's MPC horizon: feet [N x 12], contacts [N x 4] */
   double *c_ddot;           /* [3] the WBC's COM acceleration target [m/s^2] */
   const double *tau, *forces_out; /* [12] the WBC's outputs */
   double *applied;          /* [12] the ground forces of the last tick [N] (the observer's) */
@@ -155,6 +161,53 @@ void sc_team_feet(sc_team *T, double t) {
       in[25] = F[1] * (length / magnitude);
     }
     r->legs_update(r->legs, t, in, atan2(R[1], R[0]));
+  }
+}
+
+/* The MPC's inputs (TeamStack._mpc_inputs, the reference): x0 [12n] = per robot (c, c_dot, 0,
+ * omega body) with rotations R_op [9n] (column-major); feet [N x 12n] and contacts [N x 4n] of
+ * the feet's horizon over N steps of dt [s]; the reference x_des [N x 12n] = per robot
+ * (ref + t_k v_des, v_des, log(R^T), 0) at t_k = (k + 1) dt (locomotion.horizon_reference at
+ * yaw 0: the team keeps its heading). */
+void sc_team_mpc_inputs(sc_team *T, double t, double dt, int N, double *x0, double *R_op, double *feet,
+                        double *contact, double *x_des) {
+  const int n = T->n;
+  int i, k, j;
+  for (i = 0; i < n; ++i) {
+    sc_robot *r = &T->robot[i];
+    const double *M = r->R; /* column-major R: its memory is R^T row-major */
+    const double *ref = T->ref + 3 * i, *v_des = T->v_des + 3 * i;
+    double *h_feet = r->horizon, *h_contact = r->horizon + 12 * N, rot[3], c, th;
+    r->legs_horizon(r->legs, t, dt, N, r->p_feet, h_feet, h_contact);
+    for (k = 0; k < N; ++k) {
+      for (j = 0; j < 12; ++j) feet[12 * n * k + 12 * i + j] = h_feet[12 * k + j];
+      for (j = 0; j < 4; ++j) contact[4 * n * k + 4 * i + j] = h_contact[4 * k + j];
+    }
+    c = 0.5 * (M[0] + M[4] + M[8] - 1.0); /* log(R^T) (srb.log_so3) */
+    c = c < -1.0 ? -1.0 : (c > 1.0 ? 1.0 : c);
+    th = acos(c);
+    rot[0] = 0.5 * (M[7] - M[5]);
+    rot[1] = 0.5 * (M[2] - M[6]);
+    rot[2] = 0.5 * (M[3] - M[1]);
+    if (!(th < 1e-9))
+      for (j = 0; j < 3; ++j) rot[j] = rot[j] * th / sin(th);
+    for (k = 0; k < N; ++k) {
+      double *x = x_des + 12 * n * k + 12 * i;
+      const double tk = dt * (k + 1);
+      for (j = 0; j < 3; ++j) {
+        x[j] = ref[j] + tk * v_des[j];
+        x[3 + j] = v_des[j];
+        x[6 + j] = rot[j];
+        x[9 + j] = 0.0;
+      }
+    }
+    for (j = 0; j < 3; ++j) {
+      x0[12 * i + j] = r->c[j];
+      x0[12 * i + 3 + j] = r->com_vel[j];
+      x0[12 * i + 6 + j] = 0.0;
+      x0[12 * i + 9 + j] = r->v[3 + j];
+    }
+    for (j = 0; j < 9; ++j) R_op[9 * i + j] = r->R[j];
   }
 }
 

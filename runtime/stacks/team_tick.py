@@ -36,10 +36,11 @@ class _Robot(ctypes.Structure):
     """`sc_robot` of team_tick.c (field order and types as there)."""
 
     _fields_ = [(name, _p) for name in (
-        "kf_update", "kf_io", "terms", "legs_sense", "legs_update", "legs_swing", "legs", "wbc", "wbc_io",
+        "kf_update", "kf_io", "terms", "legs_sense", "legs_update", "legs_swing", "legs_horizon", "legs", "wbc",
+        "wbc_io",
         "kf_in", "x", "P", "R_kf", "quat", "foot_force")] + [("skip_update", _i)] + [(name, _p) for name in (
         "q", "v", "D", "H", "p_feet", "J_feet", "Jdot_v_feet", "c", "J_c", "Jdot_v_c", "R", "com_vel", "contact",
-        "legs_in", "targets", "c_ddot", "tau", "forces_out", "applied", "observed", "rod_mount", "mount_com")] + [
+        "legs_in", "targets", "horizon", "c_ddot", "tau", "forces_out", "applied", "observed", "rod_mount", "mount_com")] + [
         (name, _d) for name in ("mass", "gravity", "com_height", "observer_gain")] + [("status", _i)]
 
 
@@ -59,6 +60,8 @@ def _library() -> ctypes.CDLL:
         fn = getattr(lib, name)
         fn.restype, fn.argtypes = _i, [ctypes.POINTER(_Team), _d]
     lib.sc_team_feet.restype, lib.sc_team_feet.argtypes = None, [ctypes.POINTER(_Team), _d]
+    lib.sc_team_mpc_inputs.restype = None
+    lib.sc_team_mpc_inputs.argtypes = [ctypes.POINTER(_Team), _d, _d, _i] + [_p] * 5
     return lib
 
 
@@ -91,6 +94,11 @@ class TeamTick:
         self._c_ddot = np.zeros((n, 3))
         self.tau, self._forces_out, self._vdot = np.zeros((n, 12)), np.zeros((n, 12)), np.zeros((n, 18))
         self._foot_force = np.zeros((n, 4))
+        N = stack.mpc.N
+        self._horizon = np.zeros((n, 16 * N))
+        # the MPC's inputs (`mpc_inputs`): x0, R_op, feet, contacts; x_des is the stack's
+        self._mpc_in = (np.zeros(12 * n), np.zeros(9 * n), np.zeros((N, 12 * n)), np.zeros((N, 4 * n)))
+        self._mpc_args = (stack.mpc.dt, N, *(a.ctypes.data for a in self._mpc_in), stack._x_des.ctypes.data)
         self._identity, self._zero = np.eye(3), np.zeros(3)
         self._rod_ends = np.array(stack._rod_ends, dtype=np.int32).reshape(-1)
         self._rod_length = np.array([length for *_, length in stack.rods], dtype=float)
@@ -109,7 +117,7 @@ class TeamTick:
         self._has_force = [True] * n
         self._tick, self._estimate, self._control = (self.lib.sc_team_tick, self.lib.sc_team_estimate,
                                                       self.lib.sc_team_control)
-        self._feet = self.lib.sc_team_feet
+        self._feet, self._inputs = self.lib.sc_team_feet, self.lib.sc_team_mpc_inputs
 
     def _robot(self, stack, i: int) -> _Robot:
         est, legs, wbc, terms, obs = (stack.estimators[i], stack.legs[i], stack.wbc[i], stack.terms[i],
@@ -134,7 +142,8 @@ class TeamTick:
         return _Robot(
             kf_update=_address(lib, "kf_update"), kf_io=ctypes.addressof(kf.io), terms=_address(lib, "terms"),
             legs_sense=_address(lib, "legs_sense"), legs_update=_address(lib, "legs_update"),
-            legs_swing=_address(lib, "legs_swing_targets"), legs=ctypes.addressof(legs._generated.state),
+            legs_swing=_address(lib, "legs_swing_targets"), legs_horizon=_address(lib, "legs_horizon"),
+            legs=ctypes.addressof(legs._generated.state),
             wbc=_address(lib, "wbc"), wbc_io=ctypes.addressof(io),
             kf_in=ptr(kf._inputs), x=ptr(est.x), P=ptr(est.P), R_kf=ptr(est.R), quat=ptr(est._quat),
             foot_force=ptr(self._foot_force[i]), skip_update=0, q=ptr(self.q[i]), v=ptr(self.v[i]),
@@ -142,7 +151,7 @@ class TeamTick:
             Jdot_v_feet=ptr(terms.Jdot_v_feet), c=ptr(terms.c), J_c=ptr(terms.J_c),
             Jdot_v_c=ptr(terms.Jdot_v_c), R=ptr(terms.R), com_vel=ptr(self.com_vel[i]),
             contact=ptr(legs.contact), legs_in=ptr(self._legs_in[i]), targets=ptr(self._targets[i]),
-            c_ddot=ptr(self._c_ddot[i]), tau=ptr(self.tau[i]), forces_out=ptr(self._forces_out[i]),
+            horizon=ptr(self._horizon[i]),            c_ddot=ptr(self._c_ddot[i]), tau=ptr(self.tau[i]), forces_out=ptr(self._forces_out[i]),
             applied=ptr(applied), observed=ptr(obs.force), rod_mount=ptr(stack._rod_mount[i]),
             mount_com=ptr(stack.mount[i]), mass=stack.params[i].mass, gravity=stack.params[i].gravity,
             com_height=float(stack.com_height[i]), observer_gain=obs._gain, status=0)
@@ -168,6 +177,11 @@ class TeamTick:
 
     def feet(self, t: float) -> None:
         self._feet(self._ref, t)
+
+    def mpc_inputs(self, t: float) -> tuple:
+        """(x0, R_op, feet, contacts, x_des) for `SrbMpc.solve`, after `feet` (arrays reused)."""
+        self._inputs(self._ref, t, *self._mpc_args)
+        return (*self._mpc_in, self.stack._x_des)
 
     def control(self, t: float) -> int:
         return self._control(self._ref, t)

@@ -1,0 +1,146 @@
+"""The team's 1 kHz tick in C (`stacks/team_tick.c`) against the Python reference
+(`TeamStack(generated_tick=False)`), and the MuJoCo backend's C gather and scatter
+(`backends/mujoco_io.c`) against its numpy reference.
+
+Both stacks see the same measurements of one MuJoCo run, driven by the C stack's torques, so
+they agree only if every estimate, reference, MPC input and whole-body QP does."""
+
+import numpy as np
+import pytest
+
+from safecoop.models import robot as robot_models
+from safecoop.models import scenario as scenarios
+from safecoop.runtime.backends import mujoco_scene
+from safecoop.runtime.backends.mujoco_backend import MujocoBackend, SensorNoise, standing_state
+from safecoop.runtime.formation import FormationPlanner
+from safecoop.runtime.loop import Rates
+from safecoop.runtime.planner import Planner
+from safecoop.runtime.stacks import estimators
+from safecoop.runtime.stacks.team import TeamStack
+
+
+def _scene(starts, robots, rods, obstacles=(), noise=SensorNoise()):
+    """A MuJoCo scene of `robots` standing at `starts` on `rods` ((i, j, length [m]), ...)."""
+    team = [robot_models.load(r) for r in robots]
+    bases = [(*p, r.start_height) for p, r in zip(starts, team)]
+    scene = mujoco_scene.SceneSpec(bases=tuple(bases), obstacles=obstacles, robots=robots,
+                                   rod_mounts=tuple(map(tuple, robot_models.rod_mounts(team))), rods=tuple(rods))
+    backend = MujocoBackend.from_scene(scene, noise)
+    backend.set_state([standing_state(p, robot=r) for p, r in zip(starts, team)])
+    return backend, bases
+
+
+def _lockstep(backend, make_stack, ticks):
+    """Run the C stack in MuJoCo and the reference beside it on the same measurements;
+    the largest torque difference [N m] and both stacks."""
+    c_stack, reference = make_stack(True), make_stack(False)
+    assert c_stack._tick is not None and reference._tick is None
+    worst = 0.0
+    for k in range(ticks):
+        t = k * backend.dt
+        y = backend.read()
+        tau = c_stack.step(k, t, y)
+        tau_ref = reference.step(k, t, y)
+        worst = max(worst, max(float(np.abs(a - b).max()) for a, b in zip(tau, tau_ref)))
+        backend.write(tau)
+        backend.step()
+    return worst, c_stack, reference
+
+
+def _compare(c_stack, reference):
+    assert c_stack.wbc_status == reference.wbc_status
+    assert [w.ticks for w in c_stack.wbc] == [w.ticks for w in reference.wbc]
+    assert [e.ticks for e in c_stack.estimators] == [e.ticks for e in reference.estimators]
+    for name in ("mounts", "u", "phi", "_f_des", "_lam"):
+        np.testing.assert_allclose(getattr(c_stack, name), getattr(reference, name), rtol=0, atol=1e-9,
+                                   err_msg=name)
+    for a, b in zip(c_stack.states, reference.states):
+        np.testing.assert_allclose(a.q, b.q, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(a.v, b.v, rtol=0, atol=1e-11)
+
+
+@pytest.mark.parametrize("robots", [("a1", "a1"), ("a1", "go1")])
+def test_the_c_tick_gives_the_reference_torques_on_the_pair(robots):
+    s = scenarios.load("paper-4")
+    rates = Rates.for_scenario(s)
+    starts = [(s.starts[0], s.starts[1]), (s.starts[2], s.starts[3])]
+    backend, bases = _scene(starts, robots, [(0, 1, s.rod_length)], tuple((*o.center, o.radius) for o in s.obstacles))
+
+    def make(generated):
+        ests = [estimators.make("kf", backend, i, rates.dt, bases[i], robots[i]) for i in range(2)]
+        return TeamStack(Planner(s), ests, rates, robots=robots, generated_tick=generated)
+
+    worst, c_stack, reference = _lockstep(backend, make, 1200)  # 240 planner and MPC ticks, a trot
+    assert worst < 1e-9
+    _compare(c_stack, reference)
+    assert c_stack.mpc.failures == 0 and all(w.failures == 0 for w in c_stack.wbc)
+    assert np.abs(c_stack.u).max() > 0.05  # the pair walks: the comparison covers a moving plan
+
+
+def _recording_mpc_inputs(stack) -> list:
+    """Every (x0, R_op, feet, contacts, x_des) `stack` hands its MPC, copied."""
+    inputs, solve = [], stack.mpc.solve
+
+    def recorded(*args):
+        inputs.append([np.array(a, copy=True) for a in args])
+        return solve(*args)
+
+    stack.mpc.solve = recorded
+    return inputs
+
+
+def test_the_c_tick_gives_the_reference_mpc_inputs_and_torques_on_a_chain_of_three():
+    """N robots: the MPC is PIQP's, which stops at its tolerance, so inputs equal to round-off
+    (x0 to ~1e-17 m) give forces equal to ~1e-6 N; the inputs are held to round-off."""
+    from safecoop.models import formation as formations
+
+    f = formations.load("chain-3")
+    rates = Rates.for_scenario(f)
+    robots = ("a1",) * 3
+    backend, bases = _scene([tuple(p) for p in f.starts], robots, [(*rod.agents, rod.length) for rod in f.rods])
+    recorded = []
+
+    def make(generated):
+        ests = [estimators.make("kf", backend, i, rates.dt, bases[i], robots[i]) for i in range(3)]
+        stack = TeamStack(FormationPlanner(f), ests, rates, robots=robots, generated_tick=generated)
+        recorded.append(_recording_mpc_inputs(stack))
+        return stack
+
+    worst, c_stack, reference = _lockstep(backend, make, 300)
+    assert len(recorded[0]) == len(recorded[1]) == 60
+    for c_inputs, ref_inputs in zip(*recorded):
+        for a, b in zip(c_inputs, ref_inputs):
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
+    assert worst < 1e-4
+    assert c_stack.wbc_status == reference.wbc_status
+    np.testing.assert_allclose(c_stack._f_des, reference._f_des, rtol=0, atol=1e-4)
+
+
+def test_the_truth_estimator_runs_the_reference_path():
+    s = scenarios.load("paper-4")
+    rates = Rates.for_scenario(s)
+    starts = [(s.starts[0], s.starts[1]), (s.starts[2], s.starts[3])]
+    backend, bases = _scene(starts, ("a1", "a1"), [(0, 1, s.rod_length)])
+    ests = [estimators.make("truth", backend, i, rates.dt, bases[i]) for i in range(2)]
+    assert TeamStack(Planner(s), ests, rates)._tick is None
+
+
+@pytest.mark.parametrize("noise", [SensorNoise(), SensorNoise.none()])
+def test_the_c_gather_and_scatter_equal_numpy_to_the_bit(noise):
+    starts = [(0.0, 0.0), (1.0, 0.0)]
+    c, _ = _scene(starts, ("a1", "a1"), [(0, 1, 1.0)], noise=noise)
+    numpy_path, _ = _scene(starts, ("a1", "a1"), [(0, 1, 1.0)], noise=noise)
+    rng = np.random.default_rng(1)
+    for _ in range(200):
+        for m, r in zip(c.read(), numpy_path.read_reference()):
+            for field in ("joint_q", "joint_v", "gyro", "accelerometer", "quaternion_xyzw", "foot_force"):
+                assert np.array_equal(getattr(m, field), getattr(r, field)), field
+        tau = [rng.normal(0.0, 40.0, 12) for _ in range(2)]  # beyond the limits: clipped alike
+        c.write(tau)
+        numpy_path.write_reference(tau)
+        assert np.array_equal(c.data.ctrl, numpy_path.data.ctrl)
+        c.step()
+        numpy_path.step()
+    assert np.abs(c.data.ctrl).max() < 40.0  # some were clipped
+    with pytest.raises(ValueError, match="robot 1: torques must be 12 finite numbers"):
+        c.write([np.zeros(12), np.full(12, np.nan)])
