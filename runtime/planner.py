@@ -126,23 +126,20 @@ class LeashedReference:
         # plain floats over the agents: a dozen numpy calls on (n, 2) arrays cost ≈ 65 µs
         ref, m = self.phi.tolist(), np.asarray(measured, dtype=float).tolist()
         n = len(m) // 2
-        rx, ry, mx, my = ref[0::2], ref[1::2], m[0::2], m[1::2]
-        crx, cry, cmx, cmy = sum(rx) / n, sum(ry) / n, sum(mx) / n, sum(my) / n
-        ax, ay = [x - cmx for x in mx], [y - cmy for y in my]
-        bx, by = [x - crx for x in rx], [y - cry for y in ry]
-        th = math.atan2(sum(a * d - b * c for a, b, c, d in zip(ax, ay, bx, by)),
-                        sum(a * c + b * d for a, b, c, d in zip(ax, ay, bx, by)))
-        lim = self.delta / (2.0 * math.sqrt(max(a * a + b * b for a, b in zip(ax, ay))))
-        th = min(max(th, -lim), lim)
+        crx, cry, cmx, cmy = sum(ref[0::2]) / n, sum(ref[1::2]) / n, sum(m[0::2]) / n, sum(m[1::2]) / n
+        a = [(m[2 * i] - cmx, m[2 * i + 1] - cmy) for i in range(n)]
+        cross = dot = reach = 0.0
+        for (ax, ay), bx, by in zip(a, ref[0::2], ref[1::2]):
+            bx, by = bx - crx, by - cry
+            cross, dot, reach = cross + (ax * by - ay * bx), dot + (ax * bx + ay * by), max(reach, ax * ax + ay * ay)
+        lim = self.delta / (2.0 * math.sqrt(reach))
+        th = min(max(math.atan2(cross, dot), -lim), lim)
         dx, dy = crx - cmx, cry - cmy
         norm = math.hypot(dx, dy)
         if norm > self.delta:
             dx, dy = dx * (self.delta / norm), dy * (self.delta / norm)
         c, s = math.cos(th), math.sin(th)
-        phi = np.empty(2 * n)
-        phi[0::2] = [cmx + dx + a * c - b * s for a, b in zip(ax, ay)]
-        phi[1::2] = [cmy + dy + a * s + b * c for a, b in zip(ax, ay)]
-        self.phi = phi
+        self.phi = np.array([v for ax, ay in a for v in (cmx + dx + ax * c - ay * s, cmy + dy + ax * s + ay * c)])
         return self.phi
 
     def advance(self, u: np.ndarray, period: float) -> None:

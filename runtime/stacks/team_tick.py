@@ -96,8 +96,12 @@ class TeamTick:
         self._foot_force = np.zeros((n, 4))
         N = stack.mpc.N
         self._horizon = np.zeros((n, 16 * N))
-        # the MPC's inputs (`mpc_inputs`): x0, R_op, feet, contacts; x_des is the stack's
-        self._mpc_in = (np.zeros(12 * n), np.zeros(9 * n), np.zeros((N, 12 * n)), np.zeros((N, 4 * n)))
+        # the MPC's inputs (`mpc_inputs`): x0, R_op, feet, contacts (x_des is the stack's), into
+        # the MPC's own buffers (its copy onto itself is then a no-op), or for the async MPC's
+        # hand-over into the tick's (the worker may be reading the MPC's)
+        mpc = stack.mpc
+        self._mpc_in = ((mpc._x_op, mpc._R_op, mpc._feet, mpc._contact) if stack.async_mpc is None else
+                        (np.zeros(12 * n), np.zeros(9 * n), np.zeros((N, 12 * n)), np.zeros((N, 4 * n))))
         self._mpc_args = (stack.mpc.dt, N, *(a.ctypes.data for a in self._mpc_in), stack._x_des.ctypes.data)
         self._identity, self._zero = np.eye(3), np.zeros(3)
         self._rod_ends = np.array(stack._rod_ends, dtype=np.int32).reshape(-1)
@@ -113,8 +117,10 @@ class TeamTick:
                           ptr(self.ref), ptr(self.v_des), ptr(stack._f_des), ptr(stack._lam),
                           ptr(self.rod_force), disturbance.LEAN_MAX, disturbance.DEADBAND)
         self._ref = ctypes.byref(self.team)
-        self._kf = [(e._generated, e._generated._inputs[0:34]) for e in stack.estimators]
-        self._has_force = [True] * n
+        self._robot_views = [self._robots[i] for i in range(n)]  # views of the C array, kept
+        self._tau_rows = list(self.tau)
+        self._per_robot = [(e._generated, e._generated._inputs[0:34], robot, force) for e, robot, force
+                           in zip(stack.estimators, self._robot_views, self._foot_force)]
         self._tick, self._estimate, self._control = (self.lib.sc_team_tick, self.lib.sc_team_estimate,
                                                       self.lib.sc_team_control)
         self._feet, self._inputs = self.lib.sc_team_feet, self.lib.sc_team_mpc_inputs
@@ -159,15 +165,15 @@ class TeamTick:
     # -- one tick --------------------------------------------------------------------------
     def read(self, measurements) -> None:
         """Each measurement into its filter's inputs (and its foot forces, if it has them)."""
-        for i, ((kf, inputs), m) in enumerate(zip(self._kf, measurements)):
-            self._robots[i].skip_update = not kf.interval(m)
+        for (kf, inputs, robot, force), m in zip(self._per_robot, measurements):
+            robot.skip_update = getattr(m, "tick", None) is not None and not kf.interval(m)
             np.concatenate((m.joint_q, m.joint_v, m.gyro, m.accelerometer, m.quaternion_xyzw), out=inputs)
-            has_force = m.foot_force is not None
-            if has_force:
-                self._foot_force[i] = m.foot_force
-            if has_force != self._has_force[i]:
-                self._robots[i].foot_force = self._foot_force[i].ctypes.data if has_force else None
-                self._has_force[i] = has_force
+            if m.foot_force is not None:
+                force[:] = m.foot_force
+                if not robot.foot_force:
+                    robot.foot_force = force.ctypes.data
+            elif robot.foot_force:
+                robot.foot_force = None
 
     def tick(self, t: float) -> int:
         return self._check(self._tick(self._ref, t))
@@ -197,10 +203,10 @@ class TeamTick:
 
     def finish(self, statuses: list, torques: list) -> None:
         """Book each WBC's tick (`WholeBodyController.record`) into `statuses` and `torques`."""
-        for i, w in enumerate(self.stack.wbc):
-            status = self.STATUS[self._robots[i].status]
+        for i, (w, robot, tau) in enumerate(zip(self.stack.wbc, self._robot_views, self._tau_rows)):
+            status = self.STATUS[robot.status]
             statuses[i] = status
-            fallback = w.record(status, self.tau[i])
-            torques[i] = self.tau[i] if fallback is None else fallback
-        for (kf, _), est, robot in zip(self._kf, self.stack.estimators, self._robots):
+            fallback = w.record(status, tau)
+            torques[i] = tau if fallback is None else fallback
+        for est, robot in zip(self.stack.estimators, self._robot_views):
             est.ticks += not robot.skip_update
