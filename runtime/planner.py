@@ -125,6 +125,8 @@ class LeashedReference:
     def leash(self, measured: np.ndarray) -> np.ndarray:
         # plain floats over the agents: a dozen numpy calls on (n, 2) arrays cost ≈ 65 µs
         ref, m = self.phi.tolist(), np.asarray(measured, dtype=float).tolist()
+        if len(m) != len(ref):
+            raise ValueError(f"measured has {len(m)} coordinates, the reference {len(ref)}")
         n = len(m) // 2
         crx, cry, cmx, cmy = sum(ref[0::2]) / n, sum(ref[1::2]) / n, sum(m[0::2]) / n, sum(m[1::2]) / n
         a = [(m[2 * i] - cmx, m[2 * i + 1] - cmy) for i in range(n)]

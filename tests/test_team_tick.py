@@ -125,22 +125,27 @@ def test_the_truth_estimator_runs_the_reference_path():
     assert TeamStack(Planner(s), ests, rates)._tick is None
 
 
-@pytest.mark.parametrize("noise", [SensorNoise(), SensorNoise.none()])
-def test_the_c_gather_and_scatter_equal_numpy_to_the_bit(noise):
-    starts = [(0.0, 0.0), (1.0, 0.0)]
-    c, _ = _scene(starts, ("a1", "a1"), [(0, 1, 1.0)], noise=noise)
-    numpy_path, _ = _scene(starts, ("a1", "a1"), [(0, 1, 1.0)], noise=noise)
+@pytest.mark.parametrize("n, noise", [(2, SensorNoise()), (2, SensorNoise.none()), (4, SensorNoise())])
+def test_the_c_gather_and_scatter_equal_numpy_to_the_bit(n, noise):
+    """Four robots: the white noise (148 values) is past numpy's small-array cache, where a
+    temporary handed to C would be freed and overwritten."""
+    starts = [(float(i), 0.0) for i in range(n)]
+    robots, rods = ("a1",) * n, [(i, i + 1, 1.0) for i in range(n - 1)]
+    c, _ = _scene(starts, robots, rods, noise=noise)
+    numpy_path, _ = _scene(starts, robots, rods, noise=noise)
     rng = np.random.default_rng(1)
     for _ in range(200):
         for m, r in zip(c.read(), numpy_path.read_reference()):
             for field in ("joint_q", "joint_v", "gyro", "accelerometer", "quaternion_xyzw", "foot_force"):
                 assert np.array_equal(getattr(m, field), getattr(r, field)), field
-        tau = [rng.normal(0.0, 40.0, 12) for _ in range(2)]  # beyond the limits: clipped alike
+        tau = [rng.normal(0.0, 40.0, 12) for _ in range(n)]  # beyond the limits: clipped alike
         c.write(tau)
         numpy_path.write_reference(tau)
         assert np.array_equal(c.data.ctrl, numpy_path.data.ctrl)
         c.step()
         numpy_path.step()
     assert np.abs(c.data.ctrl).max() < 40.0  # some were clipped
+    before = c.data.ctrl.copy()
     with pytest.raises(ValueError, match="robot 1: torques must be 12 finite numbers"):
-        c.write([np.zeros(12), np.full(12, np.nan)])
+        c.write([np.zeros(12), np.full(12, np.nan)] + [np.zeros(12)] * (n - 2))
+    assert np.array_equal(c.data.ctrl, before)  # nothing written

@@ -195,7 +195,8 @@ class MujocoBackend(Backend):
         joint v, gyro, accelerometer, IMU quaternion and foot forces, biases and noise added,
         gathered in one C call (`mujoco_io.c`; `read_reference` is the same in numpy)."""
         rows = np.empty((self.n_robots, MEASUREMENT_ROW))
-        self._io_lib.sc_mujoco_read(self._io_ref, self._draw_white().ctypes.data, rows.ctypes.data)
+        white = self._draw_white()  # held: C reads it during the call
+        self._io_lib.sc_mujoco_read(self._io_ref, white.ctypes.data, rows.ctypes.data)
         return [Measurement(joint_q=m[0:12], joint_v=m[12:24], gyro=m[24:27], accelerometer=m[27:30],
                             quaternion_xyzw=m[30:34], foot_force=m[34:38]) for m in rows]
 

@@ -88,14 +88,14 @@ typedef struct {
   double lean_max, deadband; /* disturbance.LEAN_MAX [m], DEADBAND [N] */
 } sc_team;
 
-/* Returns 0, or -(1 + i) if robot i's filter update or terms failed. */
+/* Returns 0, or -(1 + 2i) if robot i's filter update failed, -(2 + 2i) if its terms did. */
 int sc_team_estimate(sc_team *T, double t) {
   int i, j, k;
   for (i = 0; i < T->n; ++i) {
     sc_robot *r = &T->robot[i];
     r->legs_sense(r->legs, t, r->foot_force);
     for (k = 0; k < 4; ++k) r->kf_in[34 + k] = r->contact[k];
-    if (!r->skip_update && r->kf_update(r->kf_io) != 0) return -(1 + i);
+    if (!r->skip_update && r->kf_update(r->kf_io) != 0) return -(1 + 2 * i);
   }
   if (T->fuse)
     for (k = 0; k < T->n_rods; ++k) {
@@ -116,7 +116,7 @@ int sc_team_estimate(sc_team *T, double t) {
     }
     if (r->terms(q, v, r->D, r->H, r->p_feet, r->J_feet, r->Jdot_v_feet, r->c, r->J_c, r->Jdot_v_c,
                  r->R) != 0)
-      return -(1 + i);
+      return -(2 + 2 * i);
     for (k = 0; k < 3; ++k) {
       double s = 0.0;
       for (j = 0; j < 18; ++j) s += r->J_c[k + 3 * j] * v[j];

@@ -26,6 +26,7 @@ from safecoop.codegen import build as c_build
 from .. import disturbance
 from ..backends.base import RobotState
 from ..estimation import ROD_LENGTH_SIGMA
+from ..library import LibraryError
 from ..wbc import GeneratedWbcTick, WbcIO
 
 _SOURCE = Path(__file__).with_name("team_tick.c")
@@ -37,8 +38,7 @@ class _Robot(ctypes.Structure):
 
     _fields_ = [(name, _p) for name in (
         "kf_update", "kf_io", "terms", "legs_sense", "legs_update", "legs_swing", "legs_horizon", "legs", "wbc",
-        "wbc_io",
-        "kf_in", "x", "P", "R_kf", "quat", "foot_force")] + [("skip_update", _i)] + [(name, _p) for name in (
+        "wbc_io", "kf_in", "x", "P", "R_kf", "quat", "foot_force")] + [("skip_update", _i)] + [(name, _p) for name in (
         "q", "v", "D", "H", "p_feet", "J_feet", "Jdot_v_feet", "c", "J_c", "Jdot_v_c", "R", "com_vel", "contact",
         "legs_in", "targets", "horizon", "c_ddot", "tau", "forces_out", "applied", "observed", "rod_mount", "mount_com")] + [
         (name, _d) for name in ("mass", "gravity", "com_height", "observer_gain")] + [("status", _i)]
@@ -157,7 +157,8 @@ class TeamTick:
             Jdot_v_feet=ptr(terms.Jdot_v_feet), c=ptr(terms.c), J_c=ptr(terms.J_c),
             Jdot_v_c=ptr(terms.Jdot_v_c), R=ptr(terms.R), com_vel=ptr(self.com_vel[i]),
             contact=ptr(legs.contact), legs_in=ptr(self._legs_in[i]), targets=ptr(self._targets[i]),
-            horizon=ptr(self._horizon[i]),            c_ddot=ptr(self._c_ddot[i]), tau=ptr(self.tau[i]), forces_out=ptr(self._forces_out[i]),
+            horizon=ptr(self._horizon[i]), c_ddot=ptr(self._c_ddot[i]), tau=ptr(self.tau[i]),
+            forces_out=ptr(self._forces_out[i]),
             applied=ptr(applied), observed=ptr(obs.force), rod_mount=ptr(stack._rod_mount[i]),
             mount_com=ptr(stack.mount[i]), mass=stack.params[i].mass, gravity=stack.params[i].gravity,
             com_height=float(stack.com_height[i]), observer_gain=obs._gain, status=0)
@@ -197,8 +198,12 @@ class TeamTick:
         self.phi[:] = phi
 
     def _check(self, code: int) -> int:
+        """team_tick.c's codes: -(1 + 2i) robot i's filter update failed, -(2 + 2i) its terms."""
         if code < 0:
-            raise np.linalg.LinAlgError(f"robot {-code - 1}: the generated Kalman update or terms failed")
+            robot, terms = divmod(-code - 1, 2)
+            if terms:
+                raise LibraryError(f"robot {robot}: the generated terms failed")
+            raise np.linalg.LinAlgError(f"robot {robot}: the generated Kalman update failed")
         return code
 
     def finish(self, statuses: list, torques: list) -> None:
@@ -207,6 +212,6 @@ class TeamTick:
             status = self.STATUS[robot.status]
             statuses[i] = status
             fallback = w.record(status, tau)
-            torques[i] = tau if fallback is None else fallback
+            torques[i] = tau.copy() if fallback is None else fallback  # the caller's: C reuses tau
         for est, robot in zip(self.stack.estimators, self._robot_views):
             est.ticks += not robot.skip_update
