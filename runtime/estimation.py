@@ -425,6 +425,7 @@ class _GeneratedUpdate:
         library, n = kf.terms.library, kf.noise
         self._inputs = np.zeros(12 + 12 + 3 + 3 + 4 + 4)
         views = np.split(self._inputs, np.cumsum([12, 12, 3, 3, 4]))
+        self._measured = self._inputs[0:34]  # all but the contacts
         self._params = [kf._var_gate, kf._q_base, kf._inv_sigma]  # kept alive: C reads them
         for name, array in (("x", kf.x), ("P", kf.P), ("_quat", kf._quat), ("_since", kf._since),
                             ("trust", kf.trust), ("R", kf.R)):
@@ -467,12 +468,16 @@ class _GeneratedUpdate:
             self._tick = tick
         return True
 
+    def load(self, m: Measurement) -> None:
+        """The measurement into the update's inputs (the contacts, the last 4, are the caller's)."""
+        np.concatenate((m.joint_q, m.joint_v, m.gyro, m.accelerometer, m.quaternion_xyzw), out=self._measured)
+
     def __call__(self, m: Measurement, contact) -> bool:
         """One update; False (nothing done) for a state already integrated (same robot tick)."""
         if not self.interval(m):
             return False
-        np.concatenate((m.joint_q, m.joint_v, m.gyro, m.accelerometer, m.quaternion_xyzw, contact),
-                       out=self._inputs)
+        self.load(m)
+        self._inputs[34:38] = contact
         status = self._fn(self._io)
         if status != 0:
             raise np.linalg.LinAlgError(f"generated Kalman update failed with status {status}")

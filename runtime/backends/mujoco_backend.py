@@ -122,8 +122,9 @@ class MujocoBackend(Backend):
         self._sensor_rows = [np.concatenate([np.arange(imu[1], imu[1] + 3), np.arange(imu[2], imu[2] + 3), touch])
                              for imu, touch in zip(self._imu, self._touch)]
         self._offsets_all = np.array([np.concatenate([np.zeros(24), gb, ab, np.zeros(4)]) for gb, ab in self._bias])
-        self._joint_q_all, self._joint_v_all = np.array(self._joint_q), np.array(self._joint_v)  # (n, 12)
-        self._sensor_rows_all = np.array(self._sensor_rows)  # (n, 10)
+        # one index table per kind, a row per robot: (n, 12), (n, 12), (n, 10)
+        self._joint_q, self._joint_v = np.array(self._joint_q), np.array(self._joint_v)
+        self._sensor_rows = np.array(self._sensor_rows)
         self._trunk_ids = np.array(self._trunk)
         self._root_q_all = np.array(self._root_q)[:, None] + np.arange(3)  # (n, 3) base position
         self._root_v_all = np.array(self._root_v)[:, None] + np.arange(3)  # (n, 3) base linear velocity
@@ -135,7 +136,7 @@ class MujocoBackend(Backend):
     def _io_setup(self) -> None:
         """The C gather and scatter (`mujoco_io.c`) on mjData's arrays (allocated once per MjData)."""
         index = lambda a: np.ascontiguousarray(a, dtype=np.int32)  # noqa: E731
-        self._io_arrays = (index(self._joint_q_all), index(self._joint_v_all), index(self._sensor_rows_all),
+        self._io_arrays = (index(self._joint_q), index(self._joint_v), index(self._sensor_rows),
                            index([imu[0] for imu in self._imu]), index(self._ctrl_all),
                            np.ascontiguousarray(self._offsets_all), np.ascontiguousarray(self._tau_max_all))
         d = self.data
@@ -204,9 +205,9 @@ class MujocoBackend(Backend):
         """`read` in numpy (the reference the tests hold the C gather to)."""
         white = self._draw_white().reshape(self.n_robots, self._noise_per_robot)
         raw = np.empty((self.n_robots, 34))
-        raw[:, 0:12] = self.data.qpos[self._joint_q_all]
-        raw[:, 12:24] = self.data.qvel[self._joint_v_all]
-        raw[:, 24:34] = self.data.sensordata[self._sensor_rows_all]
+        raw[:, 0:12] = self.data.qpos[self._joint_q]
+        raw[:, 12:24] = self.data.qvel[self._joint_v]
+        raw[:, 24:34] = self.data.sensordata[self._sensor_rows]
         raw += self._offsets_all
         raw += white[:, -34:]  # after the orientation's 3, if any
         return [Measurement(joint_q=m[0:12], joint_v=m[12:24], quaternion_xyzw=self._quaternion(r, white[r, :-34]),

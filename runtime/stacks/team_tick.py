@@ -103,7 +103,6 @@ class TeamTick:
         self._mpc_in = ((mpc._x_op, mpc._R_op, mpc._feet, mpc._contact) if stack.async_mpc is None else
                         (np.zeros(12 * n), np.zeros(9 * n), np.zeros((N, 12 * n)), np.zeros((N, 4 * n))))
         self._mpc_args = (stack.mpc.dt, N, *(a.ctypes.data for a in self._mpc_in), stack._x_des.ctypes.data)
-        self._identity, self._zero = np.eye(3), np.zeros(3)
         self._rod_ends = np.array(stack._rod_ends, dtype=np.int32).reshape(-1)
         self._rod_length = np.array([length for *_, length in stack.rods], dtype=float)
         self._wbc_io = []
@@ -119,8 +118,7 @@ class TeamTick:
         self._ref = ctypes.byref(self.team)
         self._robot_views = [self._robots[i] for i in range(n)]  # views of the C array, kept
         self._tau_rows = list(self.tau)
-        self._per_robot = [(e._generated, e._generated._inputs[0:34], robot, force) for e, robot, force
-                           in zip(stack.estimators, self._robot_views, self._foot_force)]
+        self._per_robot = list(zip((e._generated for e in stack.estimators), self._robot_views, self._foot_force))
         self._tick, self._estimate, self._control = (self.lib.sc_team_tick, self.lib.sc_team_estimate,
                                                       self.lib.sc_team_control)
         self._feet, self._inputs = self.lib.sc_team_feet, self.lib.sc_team_mpc_inputs
@@ -133,7 +131,7 @@ class TeamTick:
         targets = self._targets[i]
         for field, array in (("q", self.q[i]), ("v", self.v[i]), ("contact", legs.contact),
                              ("c", self.ref[i]), ("c_dot", self.v_des[i]), ("c_ddot", self._c_ddot[i]),
-                             ("R", self._identity), ("omega", self._zero), ("feet", targets[0]),
+                             ("R", stack._identity), ("omega", stack._zero), ("feet", targets[0]),
                              ("feet_dot", targets[1]), ("feet_ddot", targets[2]),
                              ("forces", stack._f_des[12 * i:12 * i + 12]), ("external_force", self.rod_force[i]),
                              ("external_point", stack._rod_mount[i]), ("tau", self.tau[i]),
@@ -166,9 +164,9 @@ class TeamTick:
     # -- one tick --------------------------------------------------------------------------
     def read(self, measurements) -> None:
         """Each measurement into its filter's inputs (and its foot forces, if it has them)."""
-        for (kf, inputs, robot, force), m in zip(self._per_robot, measurements):
+        for (kf, robot, force), m in zip(self._per_robot, measurements):
             robot.skip_update = getattr(m, "tick", None) is not None and not kf.interval(m)
-            np.concatenate((m.joint_q, m.joint_v, m.gyro, m.accelerometer, m.quaternion_xyzw), out=inputs)
+            kf.load(m)
             if m.foot_force is not None:
                 force[:] = m.foot_force
                 if not robot.foot_force:
