@@ -55,7 +55,13 @@ def test_the_twin_is_an_a1_on_the_wire_and_logs_its_truth(tmp_path):
     link, summary, truth, states = _stand(tmp_path, 400)
     assert not link.latched, link.latch_reason
     assert link.bad_crc == link.bad_length == 0 and summary["bad_commands"] == 0
-    assert summary["steps"] >= 400 and len(truth["tick"]) == summary["ticks"] >= summary["steps"]
+    assert len(truth["tick"]) == summary["ticks"] >= summary["steps"]
+    # once the first command is in, every twin tick steps the physics by 1 ms; the two 1 ms clocks
+    # are not phase-locked, so the controller's 400 ticks span 399 or 400 of the twin's
+    stepped = np.diff(truth["t"])
+    first = int(np.argmax(stepped > 0))
+    assert np.allclose(stepped[:first], 0.0) and np.allclose(stepped[first:], 1e-3)
+    assert summary["steps"] >= 399
     assert np.all(np.diff(truth["tick"]) == 1000)  # one state per 1 ms step, its time in µs
     ticks = np.array([s.tick for s in states])
     # never backwards; the two 1 ms clocks are not phase-locked, so a tick can see the same state
