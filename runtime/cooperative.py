@@ -24,6 +24,7 @@ from safecoop.models.world import ROBOT_GOAL_TOLERANCE
 
 from . import clearance, loop, realtime
 from .backends import mujoco_scene
+from .backends.base import rotation_matrices
 from .backends.mujoco_backend import MujocoBackend, SensorNoise, standing_state
 from .backends.twin import check_backend, deadlines
 from .gait import Gait
@@ -103,11 +104,9 @@ def run(scenario: Scenario, duration: float = 60.0, gait: Gait = Gait(), progres
     obstacles = scenario.obstacle_array()
 
     def sample(k, t, y):
-        base, v_world, mounts, mount_vel = backend.trunks(rod_mounts)
         if record_every and k % (record_every) == 0:
             log.qpos.append(backend.data.qpos.copy())
-        return {"mounts": mounts, "mount_velocity": mount_vel, "base": base, "v_world": v_world,
-                "rod_error": backend.rod_residual(), **_controller_sample(stack, planner, t)}
+        return {"plant": backend.snapshot(), **_controller_sample(stack, planner, t)}
 
     recorder = Recorder(sample)
     wall = time.perf_counter()
@@ -127,6 +126,9 @@ def run(scenario: Scenario, duration: float = 60.0, gait: Gait = Gait(), progres
     log.control_us = control_us[:log.ticks]
     log.wall_s = time.perf_counter() - wall
     log.columns = recorder.arrays()
+    _controller_columns(log.columns)
+    trunks = backend.trunks(log.columns.pop("plant"), rod_mounts)  # the plant's truth, derived after the run
+    log.columns.update(rod_error=trunks.pop("rod_residuals")[:, 0], **trunks)
     log.columns.update(_clearances(log.columns["mounts"], obstacles, log.eta))
     log.mpc_failures = stack.mpc.failures
     log.wbc_failures = tuple(w.failures for w in stack.wbc)
@@ -142,15 +144,27 @@ def _clearances(mounts: np.ndarray, obstacles: np.ndarray, eta: int) -> dict:
 
 
 def _controller_sample(stack: TeamStack, planner: Planner, t: float) -> dict:
-    """What the controllers estimated, planned and did at t."""
+    """What the controllers estimated, planned and did at t: copies only (a sample is taken in
+    the tick); `_controller_columns` derives the rest after the run."""
     return {"t": t, "est_mounts": stack.mounts.copy(), "planned": stack.phi.copy(),
             "measured_phi": stack.measured_phi.copy(), "u": stack.u.copy(),
-            "est_base": np.array([e.q[0:3] for e in stack.states]),
-            "est_v_world": np.array([e.world_velocity for e in stack.states]),
+            "est_pose": np.array([e.q[0:7] for e in stack.states]),
+            "est_v_body": np.array([e.v[0:3] for e in stack.states]),
             "contact": np.concatenate([legs.contact for legs in stack.legs]),
             "planner_status": planner.status, "mpc_ok": stack.mpc_ok,
             "wbc_status": list(stack.wbc_status), "control_us": stack.control_us,
-            "tau_max": max(float(np.abs(tq).max()) for tq in stack.torques)}
+            "torques": np.concatenate(stack.torques)}
+
+
+def _controller_columns(columns: dict) -> None:
+    """The estimated bases and world velocities, and the largest torque of each sample [N·m],
+    from `_controller_sample`'s raw columns (in place)."""
+    if not columns:
+        return
+    pose, v_body = columns.pop("est_pose"), columns.pop("est_v_body")
+    columns["est_base"] = pose[..., 0:3]
+    columns["est_v_world"] = np.einsum("snij,snj->sni", rotation_matrices(pose[..., 3:7]), v_body)
+    columns["tau_max"] = np.abs(columns.pop("torques")).max(axis=1)
 
 
 def _run_twin(scenario, duration, gait, progress, noise, faults, pushes, open_loop, planner, robots, rates,
@@ -241,6 +255,7 @@ def _finish(log, report, recorder, control_us, stack) -> None:
     log.ticks = len(control_us)
     log.control_us = np.array(control_us)
     log.columns = recorder.arrays()
+    _controller_columns(log.columns)
     log.mpc_failures = stack.mpc.failures
     log.wbc_failures = tuple(w.failures for w in stack.wbc)
 

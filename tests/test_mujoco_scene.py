@@ -163,3 +163,36 @@ def test_any_rod_graph_builds_and_holds_its_robots_together(name):
         worst = max(worst, *plant.rod_residuals())
     assert worst < 1e-3, worst
     assert min(s.q[2] for s in plant.truth()) > 0.2
+
+
+def test_trunks_from_snapshots_agree_with_mujocos_kinematics(pair_scene, rng):
+    """The log's trunks, derived after the run from `snapshot`s, against mjData on the same
+    states: xpos + xmat b for the mounts, mj_jac's point Jacobian times qvel for their
+    velocities, `rod_residuals` for the rod."""
+    backend = MujocoBackend.from_scene(pair_scene)
+    backend.set_state([standing_state((0.0, 0.0)), standing_state((0.0, -1.0))])
+    points = np.array([[0.1, 0.05, 0.02], [-0.2, 0.1, 0.03]])
+    snapshots, expected = [], []
+    for _ in range(3):
+        backend.write([rng.uniform(-10, 10, 12) for _ in range(2)])
+        for _ in range(40):  # wobble into a tilted, turning state
+            backend.step()
+        d = backend.data
+        snapshots.append(backend.snapshot())
+        mounts, velocities, bases = [], [], []
+        for r, p in enumerate(points):
+            body = backend.model.body(f"r{r}_trunk").id
+            world = d.xpos[body] + d.xmat[body].reshape(3, 3) @ p
+            jacp = np.zeros((3, backend.model.nv))
+            mujoco.mj_jac(backend.model, d, jacp, None, world, body)
+            mounts.append(world)
+            velocities.append(jacp @ d.qvel)
+            bases.append(d.xpos[body].copy())
+        expected.append((np.array(mounts), np.array(velocities), backend.rod_residuals(), np.array(bases)))
+    trunks = backend.trunks(np.array(snapshots), points)
+    assert np.abs(np.array([v for _, v, _, _ in expected])).max() > 0.05  # the trunks do move
+    for s, (mounts, velocities, residuals, bases) in enumerate(expected):
+        np.testing.assert_allclose(trunks["mounts"][s], mounts, atol=1e-12)
+        np.testing.assert_allclose(trunks["mount_velocity"][s], velocities, atol=1e-12)
+        np.testing.assert_allclose(trunks["rod_residuals"][s], residuals, atol=1e-12)
+        np.testing.assert_allclose(trunks["base"][s], bases, atol=1e-12)

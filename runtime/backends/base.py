@@ -26,6 +26,15 @@ from dataclasses import dataclass
 import numpy as np
 
 
+def rotation_matrices(quat_xyzw: np.ndarray) -> np.ndarray:
+    """World ← body rotations (..., 3, 3) of quaternions (..., 4) in (x, y, z, w) order,
+    normalized first (for logs: many at once)."""
+    x, y, z, w = np.moveaxis(quat_xyzw / np.linalg.norm(quat_xyzw, axis=-1, keepdims=True), -1, 0)
+    return np.stack([np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+                     np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+                     np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1)], -2)
+
+
 @dataclass
 class RobotState:
     q: np.ndarray  # (19,)

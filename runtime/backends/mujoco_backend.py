@@ -28,7 +28,7 @@ from safecoop.codegen import build as c_build
 from safecoop.models import robot as robots
 
 from . import mujoco_scene
-from .base import Backend, Measurement, RobotState
+from .base import Backend, Measurement, RobotState, rotation_matrices
 
 
 _IO_SOURCE = Path(__file__).with_name("mujoco_io.c")
@@ -125,7 +125,7 @@ class MujocoBackend(Backend):
         # one index table per kind, a row per robot: (n, 12), (n, 12), (n, 10)
         self._joint_q, self._joint_v = np.array(self._joint_q), np.array(self._joint_v)
         self._sensor_rows = np.array(self._sensor_rows)
-        self._trunk_ids = np.array(self._trunk)
+        self._rod_ends = np.array([end for end, _, _ in self._rods], dtype=int)
         self._root_q_all = np.array(self._root_q)[:, None] + np.arange(3)  # (n, 3) base position
         self._root_v_all = np.array(self._root_v)[:, None] + np.arange(3)  # (n, 3) base linear velocity
         self._ctrl_all = np.concatenate(self._ctrl)
@@ -226,19 +226,35 @@ class MujocoBackend(Backend):
         b = self._trunk[robot]
         return self.data.xpos[b] + self.data.xmat[b].reshape(3, 3) @ np.asarray(point)
 
-    def trunks(self, points: np.ndarray) -> tuple:
-        """Every robot's base position (n, 3) [m] and velocity (n, 3) [m/s], and the trunk-frame
-        `points` (n, 3) [m] in the world with their velocities, world frame, from MuJoCo's state
-        and kinematics in one pass (logs: `truth` per robot costs ≈ 10× more)."""
-        qpos, qvel, b = self.data.qpos, self.data.qvel, self._trunk_ids
-        R = self.data.xmat[b].reshape(-1, 3, 3)
-        base = qpos[self._root_q_all]
-        v_world, w = qvel[self._root_v_all], qvel[self._root_v_all + 3]  # world linear, trunk angular
-        world_points = self.data.xpos[b] + (R @ points[:, :, None])[:, :, 0]
-        w_cross_p = np.column_stack([w[:, 1] * points[:, 2] - w[:, 2] * points[:, 1],
-                                     w[:, 2] * points[:, 0] - w[:, 0] * points[:, 2],
-                                     w[:, 0] * points[:, 1] - w[:, 1] * points[:, 0]])
-        return base, v_world, world_points, v_world + (R @ w_cross_p[:, :, None])[:, :, 0]
+    def snapshot(self) -> np.ndarray:
+        """What a log sample keeps of the plant: qpos, qvel and every rod's free end in the
+        world [m], one flat copy (≈ 1 µs); `trunks` derives the rest after the run."""
+        data = self.data
+        return np.concatenate((data.qpos, data.qvel, data.site_xpos[self._rod_ends].ravel()))
+
+    def trunks(self, snapshots: np.ndarray, points: np.ndarray) -> dict:
+        """From `snapshot`s (S, ·): every robot's base position and world velocity (S, n, 3)
+        [m, m/s], the trunk-frame `points` (n, 3) [m] in the world with their world velocities
+        (S, n, 3), and every rod's residual (S, n_rods) [m]: |rod end - its robot's mount|.
+        The base is the free joint's body, so its pose is qpos's (quaternion normalized as
+        MuJoCo's kinematics does) and its angular velocity qvel's, in the trunk frame:
+        p_w = p + R b, v_w = v + R (ω × b)."""
+        snapshots = np.atleast_2d(snapshots)
+        nq, nv = self.model.nq, self.model.nv
+        qpos, qvel, ends = snapshots[:, :nq], snapshots[:, nq:nq + nv], snapshots[:, nq + nv:]
+        base = qpos[:, self._root_q_all]
+        quat = qpos[:, self._root_q_all[:, :1] + np.arange(3, 7)]
+        v_world, w = qvel[:, self._root_v_all], qvel[:, self._root_v_all + 3]
+        R = rotation_matrices(quat[..., [1, 2, 3, 0]])  # MuJoCo's (w, x, y, z)
+        world = lambda p: np.einsum("snij,snj->sni", R, p)  # noqa: E731
+        mounts = base + world(np.broadcast_to(points, base.shape))
+        mount_velocity = v_world + world(np.cross(w, points))
+        residuals = np.zeros((len(snapshots), len(self._rods)))
+        for k, (_, j, mount) in enumerate(self._rods):
+            tied = base[:, j] + np.einsum("sij,j->si", R[:, j], mount)
+            residuals[:, k] = np.linalg.norm(ends[:, 3 * k:3 * k + 3] - tied, axis=1)
+        return {"base": base, "v_world": v_world, "mounts": mounts, "mount_velocity": mount_velocity,
+                "rod_residuals": residuals}
 
     def rod_residual(self) -> float:
         """Distance between the (first) rod's free end and its robot's mount [m] (0 for a rigid rod)."""
