@@ -89,6 +89,24 @@ int a1_rnea_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw
 #define a1_rnea_SZ_RES 1
 #define a1_rnea_SZ_IW 0
 #define a1_rnea_SZ_W 0
+int a1_all_terms(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int a1_all_terms_checkout(void);
+void a1_all_terms_release(int mem);
+void a1_all_terms_incref(void);
+void a1_all_terms_decref(void);
+casadi_int a1_all_terms_n_in(void);
+casadi_int a1_all_terms_n_out(void);
+casadi_real a1_all_terms_default_in(casadi_int i);
+const char* a1_all_terms_name_in(casadi_int i);
+const char* a1_all_terms_name_out(casadi_int i);
+const casadi_int* a1_all_terms_sparsity_in(casadi_int i);
+const casadi_int* a1_all_terms_sparsity_out(casadi_int i);
+int a1_all_terms_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+int a1_all_terms_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+#define a1_all_terms_SZ_ARG 2
+#define a1_all_terms_SZ_RES 9
+#define a1_all_terms_SZ_IW 0
+#define a1_all_terms_SZ_W 0
 void a1_terms__casadi_version(int* major, int* minor, int* patch);
 int a1_terms__casadi_int_size(void);
 int a1_terms__casadi_real_size(void);

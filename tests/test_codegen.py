@@ -188,4 +188,4 @@ def test_generation_options_choose_the_robot_libraries():
     assert manifest["options"]["robots"] == ["a1", "go1", "go2"]
     go2 = manifest["libraries"]["safecoop_go2"]
     assert go2["robot"]["mass"] == pytest.approx(16.085, abs=1e-6)
-    assert [f["name"] for f in go2["functions"]] == ["go2_dynamics", "go2_feet", "go2_com", "go2_rnea"]
+    assert [f["name"] for f in go2["functions"]] == ["go2_dynamics", "go2_feet", "go2_com", "go2_rnea", "go2_all_terms"]
