@@ -154,8 +154,9 @@ class GeneratedWbcTick:
         """Copy the state and targets in (one concatenation), call, return the status;
         `evaluated`: the `terms` given at construction already hold the terms at (q, v)."""
         self.io.terms_given = evaluated and self._has_terms
-        np.concatenate((q, v, contact, t.c, t.c_dot, t.c_ddot, np.ravel(t.R), t.omega, np.ravel(t.feet),
-                        np.ravel(t.feet_dot), np.ravel(t.feet_ddot), t.forces), out=self._inputs)
+        # the .ravel() method: 0.08 µs a call against np.ravel's 0.4
+        np.concatenate((q, v, contact, t.c, t.c_dot, t.c_ddot, t.R.ravel(), t.omega, t.feet.ravel(),
+                        t.feet_dot.ravel(), t.feet_ddot.ravel(), t.forces), out=self._inputs)
         if t.external_force is None:
             self.io.has_external = 0
         else:
