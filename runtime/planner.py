@@ -134,6 +134,8 @@ class LeashedReference:
         for (ax, ay), bx, by in zip(a, ref[0::2], ref[1::2]):
             bx, by = bx - crx, by - cry
             cross, dot, reach = cross + (ax * by - ay * bx), dot + (ax * bx + ay * by), max(reach, ax * ax + ay * ay)
+        if not reach > 0.0:  # NaN, or every agent at the centroid
+            raise ValueError(f"leash: the measured positions {m} are not finite or coincide")
         lim = self.delta / (2.0 * math.sqrt(reach))
         th = min(max(math.atan2(cross, dot), -lim), lim)
         dx, dy = crx - cmx, cry - cmy

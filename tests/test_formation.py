@@ -304,6 +304,16 @@ def test_the_leash_of_a_pair_is_the_rods_centre_and_heading_formula():
     assert worst < 1e-12
 
 
+def test_the_leash_refuses_a_measurement_it_cannot_turn():
+    from safecoop.runtime.planner import LeashedReference
+
+    leash = LeashedReference(np.array([0.0, 0.0, 1.0, 0.0]), 0.1)
+    for bad in ([np.nan, 0.0, 1.0, 0.0], [0.5, 0.5, 0.5, 0.5], [0.0, 0.0]):
+        with pytest.raises(ValueError, match="not finite or coincide|coordinates"):
+            leash.leash(np.array(bad))
+    np.testing.assert_allclose(leash.phi, [0.0, 0.0, 1.0, 0.0])  # unchanged
+
+
 def test_one_line_reports_say_when_there_is_nothing_to_hit():
     from safecoop.runtime import formation_mujoco
 

@@ -149,3 +149,83 @@ def test_the_c_gather_and_scatter_equal_numpy_to_the_bit(n, noise):
     with pytest.raises(ValueError, match="robot 1: torques must be 12 finite numbers"):
         c.write([np.zeros(12), np.full(12, np.nan)] + [np.zeros(12)] * (n - 2))
     assert np.array_equal(c.data.ctrl, before)  # nothing written
+
+
+def test_the_c_tick_follows_the_robots_clocks_like_the_reference():
+    """The A1s' own states (`A1Measurement`): each carries its robot's µs clock and no foot
+    forces (contact from the schedule). A state seen twice (the link's last one again) skips
+    its filter update, a lost one integrates 2 ms, and robot 1's clock wraps at 2³²: the C
+    tick's `skip_update` and its no-force path against the reference's."""
+    from safecoop.runtime.backends.a1_udp import A1Measurement
+
+    s = scenarios.load("paper-4")
+    rates = Rates.for_scenario(s)
+    starts = [(s.starts[0], s.starts[1]), (s.starts[2], s.starts[3])]
+    backend, bases = _scene(starts, ("a1", "a1"), [(0, 1, s.rod_length)], tuple((*o.center, o.radius) for o in s.obstacles))
+    clocks, last = [0, 2**32 - 300_000], [None, None]
+
+    def as_a1(k, measurements):
+        out = []
+        for r, m in enumerate(measurements):
+            if k % 7 == 3 and last[r] is not None:  # the same state again
+                out.append(last[r])
+                continue
+            clocks[r] = (clocks[r] + (2000 if k % 13 == 5 else 1000)) % 2**32
+            fields = {f: getattr(m, f) for f in ("joint_q", "joint_v", "gyro", "accelerometer", "quaternion_xyzw")}
+            last[r] = A1Measurement(**fields, foot_force=None, tick=clocks[r])
+            out.append(last[r])
+        return out
+
+    c_stack, reference = (TeamStack(Planner(s), [estimators.make("kf", backend, i, rates.dt, bases[i]) for i in range(2)],
+                                    rates, generated_tick=g) for g in (True, False))
+    assert c_stack._tick is not None
+    worst = 0.0
+    for k in range(600):
+        y = as_a1(k, backend.read())
+        tau, tau_ref = c_stack.step(k, k * backend.dt, y), reference.step(k, k * backend.dt, y)
+        worst = max(worst, max(float(np.abs(a - b).max()) for a, b in zip(tau, tau_ref)))
+        backend.write(tau)
+        backend.step()
+    assert clocks[1] < 300_000  # wrapped
+    ticks = [e.ticks for e in c_stack.estimators]
+    assert ticks == [e.ticks for e in reference.estimators] and 480 < ticks[0] < 530  # 1 in 7 skipped
+    assert worst < 1e-9
+    _compare(c_stack, reference)
+
+
+def test_a_failed_filter_update_in_the_c_tick_names_its_robot():
+    """A covariance gone NaN makes the update fail in both paths: the reference's LAPACK
+    factorization, the C tick's scalar updates (its code −(1 + 2i) becomes the robot's error)."""
+    s = scenarios.load("paper-4")
+    rates = Rates.for_scenario(s)
+    starts = [(s.starts[0], s.starts[1]), (s.starts[2], s.starts[3])]
+    backend, bases = _scene(starts, ("a1", "a1"), [(0, 1, s.rod_length)])
+    for generated, match in ((True, "robot 1: the generated Kalman update failed"), (False, "Kalman update")):
+        stack = TeamStack(Planner(s), [estimators.make("kf", backend, i, rates.dt, bases[i]) for i in range(2)],
+                          rates, generated_tick=generated)
+        y = backend.read()
+        stack.step(0, 0.0, y)
+        stack.estimators[1].P[:] = np.nan
+        with pytest.raises(np.linalg.LinAlgError, match=match):
+            stack.step(1, backend.dt, y)
+
+
+def test_a_nan_force_estimate_fails_the_whole_body_qp_in_both_paths():
+    """A NaN external-force estimate leans the footholds NaN in C as in Python, so robot 0's
+    whole-body QP fails alike (and resends its last torques) rather than walking on a zero lean."""
+    s = scenarios.load("paper-4")
+    rates = Rates.for_scenario(s)
+    starts = [(s.starts[0], s.starts[1]), (s.starts[2], s.starts[3])]
+    backend, bases = _scene(starts, ("a1", "a1"), [(0, 1, s.rod_length)])
+    outcomes, y = [], backend.read()
+    for generated in (True, False):
+        stack = TeamStack(Planner(s), [estimators.make("kf", backend, i, rates.dt, bases[i]) for i in range(2)],
+                          rates, generated_tick=generated)
+        good = stack.step(0, 0.0, y)
+        stack.observers[0].force[:] = np.nan
+        tau = stack.step(1, backend.dt, y)
+        outcomes.append((list(stack.wbc_status), [w.failures for w in stack.wbc], good, tau))
+    (status, failures, good, tau), (status_ref, failures_ref, _, tau_ref) = outcomes
+    assert status == status_ref and failures == failures_ref == [1, 0] and status[0] != "solved"
+    np.testing.assert_array_equal(tau[0], good[0])  # the last good torques again
+    np.testing.assert_allclose(tau[1], tau_ref[1], atol=1e-9)

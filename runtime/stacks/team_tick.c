@@ -153,8 +153,8 @@ void sc_team_feet(sc_team *T, double t) {
       in[21 + k] = r->c[k] - ref[k];
       in[24 + k] = 0.0;
     }
-    magnitude = hypot(F[0], F[1]); /* the lean (disturbance.lean) */
-    if (magnitude > T->deadband) {
+    magnitude = hypot(F[0], F[1]); /* the lean (disturbance.lean; a NaN force leans NaN, as there) */
+    if (!(magnitude <= T->deadband)) {
       length = (magnitude - T->deadband) * r->com_height / (r->mass * r->gravity);
       if (length > T->lean_max) length = T->lean_max;
       in[24] = F[0] * (length / magnitude);
