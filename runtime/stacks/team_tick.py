@@ -127,7 +127,9 @@ class TeamTick:
         est, legs, wbc, terms, obs = (stack.estimators[i], stack.legs[i], stack.wbc[i], stack.terms[i],
                                       stack.observers[i])
         kf, lib, ptr = est._generated, terms.library, (lambda a: a.ctypes.data)
-        io = WbcIO.from_buffer_copy(wbc._tick.io)  # the WBC's gains and terms, the tick's arrays
+        # the WBC's gains and terms (its terms are the stack's terms[i]), the tick's arrays
+        assert wbc.terms is terms
+        io = WbcIO.from_buffer_copy(wbc._tick.io)
         targets = self._targets[i]
         for field, array in (("q", self.q[i]), ("v", self.v[i]), ("contact", legs.contact),
                              ("c", self.ref[i]), ("c_dot", self.v_des[i]), ("c_ddot", self._c_ddot[i]),
@@ -135,10 +137,7 @@ class TeamTick:
                              ("feet_dot", targets[1]), ("feet_ddot", targets[2]),
                              ("forces", stack._f_des[12 * i:12 * i + 12]), ("external_force", self.rod_force[i]),
                              ("external_point", stack._rod_mount[i]), ("tau", self.tau[i]),
-                             ("forces_out", self._forces_out[i]), ("vdot", self._vdot[i]),
-                             ("D", terms.D), ("H", terms.H), ("p_feet", terms.p_feet),
-                             ("J_feet", terms.J_feet), ("Jdot_v_feet", terms.Jdot_v_feet), ("com", terms.c),
-                             ("J_com", terms.J_c), ("Jdot_v_com", terms.Jdot_v_c), ("R_base", terms.R)):
+                             ("forces_out", self._forces_out[i]), ("vdot", self._vdot[i])):
             setattr(io, field, ptr(array))
         io.has_external, io.terms_given = 1, 1
         self._wbc_io.append(io)
