@@ -30,6 +30,15 @@ def _scene(starts, robots, rods, obstacles=(), noise=SensorNoise()):
     return backend, bases
 
 
+def _paper4(robots=("a1", "a1"), obstacles=True):
+    """paper-4's pair standing at its starts: (scenario, rates, backend, bases)."""
+    s = scenarios.load("paper-4")
+    starts = [(s.starts[0], s.starts[1]), (s.starts[2], s.starts[3])]
+    backend, bases = _scene(starts, robots, [(0, 1, s.rod_length)],
+                            tuple((*o.center, o.radius) for o in s.obstacles) if obstacles else ())
+    return s, Rates.for_scenario(s), backend, bases
+
+
 def _lockstep(backend, make_stack, ticks):
     """Run the C stack in MuJoCo and the reference beside it on the same measurements;
     the largest torque difference [N m] and both stacks."""
@@ -61,10 +70,7 @@ def _compare(c_stack, reference):
 
 @pytest.mark.parametrize("robots", [("a1", "a1"), ("a1", "go1")])
 def test_the_c_tick_gives_the_reference_torques_on_the_pair(robots):
-    s = scenarios.load("paper-4")
-    rates = Rates.for_scenario(s)
-    starts = [(s.starts[0], s.starts[1]), (s.starts[2], s.starts[3])]
-    backend, bases = _scene(starts, robots, [(0, 1, s.rod_length)], tuple((*o.center, o.radius) for o in s.obstacles))
+    s, rates, backend, bases = _paper4(robots)
 
     def make(generated):
         ests = [estimators.make("kf", backend, i, rates.dt, bases[i], robots[i]) for i in range(2)]
@@ -117,10 +123,7 @@ def test_the_c_tick_gives_the_reference_mpc_inputs_and_torques_on_a_chain_of_thr
 
 
 def test_the_truth_estimator_runs_the_reference_path():
-    s = scenarios.load("paper-4")
-    rates = Rates.for_scenario(s)
-    starts = [(s.starts[0], s.starts[1]), (s.starts[2], s.starts[3])]
-    backend, bases = _scene(starts, ("a1", "a1"), [(0, 1, s.rod_length)])
+    s, rates, backend, bases = _paper4(obstacles=False)
     ests = [estimators.make("truth", backend, i, rates.dt, bases[i]) for i in range(2)]
     assert TeamStack(Planner(s), ests, rates)._tick is None
 
@@ -158,10 +161,7 @@ def test_the_c_tick_follows_the_robots_clocks_like_the_reference():
     tick's `skip_update` and its no-force path against the reference's."""
     from safecoop.runtime.backends.a1_udp import A1Measurement
 
-    s = scenarios.load("paper-4")
-    rates = Rates.for_scenario(s)
-    starts = [(s.starts[0], s.starts[1]), (s.starts[2], s.starts[3])]
-    backend, bases = _scene(starts, ("a1", "a1"), [(0, 1, s.rod_length)], tuple((*o.center, o.radius) for o in s.obstacles))
+    s, rates, backend, bases = _paper4()
     clocks, last = [0, 2**32 - 300_000], [None, None]
 
     def as_a1(k, measurements):
@@ -196,10 +196,7 @@ def test_the_c_tick_follows_the_robots_clocks_like_the_reference():
 def test_a_failed_filter_update_in_the_c_tick_names_its_robot():
     """A covariance gone NaN makes the update fail in both paths: the reference's LAPACK
     factorization, the C tick's scalar updates (its code −(1 + 2i) becomes the robot's error)."""
-    s = scenarios.load("paper-4")
-    rates = Rates.for_scenario(s)
-    starts = [(s.starts[0], s.starts[1]), (s.starts[2], s.starts[3])]
-    backend, bases = _scene(starts, ("a1", "a1"), [(0, 1, s.rod_length)])
+    s, rates, backend, bases = _paper4(obstacles=False)
     for generated, match in ((True, "robot 1: the generated Kalman update failed"), (False, "Kalman update")):
         stack = TeamStack(Planner(s), [estimators.make("kf", backend, i, rates.dt, bases[i]) for i in range(2)],
                           rates, generated_tick=generated)
@@ -213,10 +210,7 @@ def test_a_failed_filter_update_in_the_c_tick_names_its_robot():
 def test_a_nan_force_estimate_fails_the_whole_body_qp_in_both_paths():
     """A NaN external-force estimate leans the footholds NaN in C as in Python, so robot 0's
     whole-body QP fails alike (and resends its last torques) rather than walking on a zero lean."""
-    s = scenarios.load("paper-4")
-    rates = Rates.for_scenario(s)
-    starts = [(s.starts[0], s.starts[1]), (s.starts[2], s.starts[3])]
-    backend, bases = _scene(starts, ("a1", "a1"), [(0, 1, s.rod_length)])
+    s, rates, backend, bases = _paper4(obstacles=False)
     outcomes, y = [], backend.read()
     for generated in (True, False):
         stack = TeamStack(Planner(s), [estimators.make("kf", backend, i, rates.dt, bases[i]) for i in range(2)],
