@@ -180,9 +180,10 @@ class QuadrupedSymbolic:
         columns under the composite inertia gives D[i, i] = Sᵢᵀ F; carried up the tree as a
         force (`_act_force`), D[j, i] = Sⱼᵀ F at every ancestor j. S is I₆ for the free flyer
         (v local, ω local: Pinocchio's), the axis' angular column for a revolute joint.
-        About half the instructions of ∂RNEA/∂a, the same matrix (tests: Pinocchio's crba)."""
+        A third of the instructions of ∂RNEA/∂a (1.5 k against 4.6 k for the A1), the same matrix
+        (tests: Pinocchio's crba)."""
         _, _, _, local = self._passes(q, ca.SX.zeros(NV), ca.SX.zeros(NV), gravity=False)
-        skew = lambda x: ca.skew(x)  # noqa: E731
+        skew = ca.skew
         composite = {}
         for j in self.joints:
             m, c, Ic = j["mass"], ca.DM(j["com"]), ca.DM(j["I_com"])
