@@ -15,7 +15,7 @@ Recursive Newton–Euler (Featherstone), with liMi = placement_i · X_J(q_i):
 with a_0 = −g. Then, for  D(q) v̇ + H(q, v) = Bτ + Σ Jᵀ f  (paper eq. for the full-order model):
 
     H(q, v) = RNEA(q, v, 0)   (Coriolis, centrifugal and gravity [N, N m])
-    D(q)    = ∂RNEA(q, v, a)/∂a   (exact: RNEA is affine in a) [kg, kg m, kg m²]
+    D(q)    = ∂RNEA(q, v, a)/∂a   (RNEA is affine in a), computed by the CRBA (`crba`) [kg, kg m, kg m²]
 
 Feet: p_ℓ(q) [m] in the world; J_ℓ with ṗ_ℓ = J_ℓ v (world-aligned); J̇_ℓ v the classical
 acceleration of the foot point at v̇ = 0 without gravity [m/s²]. COM: c(q), J_c, J̇_c v alike.

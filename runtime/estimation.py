@@ -65,9 +65,11 @@ at fixed sizes:
 
     M = G P⁻ Gᵀ + I,   x⁺ = x⁻ + (G P⁻)ᵀ M⁻¹ e,   P⁺ = P⁻ − (G P⁻)ᵀ M⁻¹ (G P⁻)
 
-(M ⪰ I is always well conditioned: one 28 × 28 Cholesky solve per tick). The whole update runs
-in the robot's generated C by default (`_GeneratedUpdate`: ≈20–30 µs against ≈120–145 µs for the
-numpy reference below, the same state to 3e-14 m).
+(M ⪰ I is always well conditioned: one 28 × 28 Cholesky solve per tick, here in numpy). The whole
+update runs in the robot's generated C by default (`_GeneratedUpdate`), which applies the
+whitened rows one at a time, each a scalar update of the running (x, P) — the same update, as
+the rows' noises are independent: ≈ 4 µs in C, 17 µs through Python, against ≈ 140 µs for the
+numpy reference below, the same state to 2.3e-14 m.
 
 Noise (`KfNoise`): σ per sample for measurements, densities for the process. They start from
 the sensors (backends.mujoco_backend.SensorNoise: gyro 0.005 rad/s, accelerometer 0.04 m/s²

@@ -127,6 +127,8 @@ class LeashedReference:
         ref, m = self.phi.tolist(), np.asarray(measured, dtype=float).tolist()
         if len(m) != len(ref):
             raise ValueError(f"measured has {len(m)} coordinates, the reference {len(ref)}")
+        if not all(map(math.isfinite, m)):
+            raise ValueError(f"leash: the measured positions {m} are not finite")
         n = len(m) // 2
         crx, cry, cmx, cmy = sum(ref[0::2]) / n, sum(ref[1::2]) / n, sum(m[0::2]) / n, sum(m[1::2]) / n
         a = [(m[2 * i] - cmx, m[2 * i + 1] - cmy) for i in range(n)]
@@ -134,8 +136,8 @@ class LeashedReference:
         for (ax, ay), bx, by in zip(a, ref[0::2], ref[1::2]):
             bx, by = bx - crx, by - cry
             cross, dot, reach = cross + (ax * by - ay * bx), dot + (ax * bx + ay * by), max(reach, ax * ax + ay * ay)
-        if not reach > 0.0:  # NaN, or every agent at the centroid
-            raise ValueError(f"leash: the measured positions {m} are not finite or coincide")
+        if not reach > 0.0:
+            raise ValueError(f"leash: the measured positions {m} coincide")
         lim = self.delta / (2.0 * math.sqrt(reach))
         th = min(max(math.atan2(cross, dot), -lim), lim)
         dx, dy = crx - cmx, cry - cmy

@@ -308,8 +308,8 @@ def test_the_leash_refuses_a_measurement_it_cannot_turn():
     from safecoop.runtime.planner import LeashedReference
 
     leash = LeashedReference(np.array([0.0, 0.0, 1.0, 0.0]), 0.1)
-    for bad in ([np.nan, 0.0, 1.0, 0.0], [0.5, 0.5, 0.5, 0.5], [0.0, 0.0]):
-        with pytest.raises(ValueError, match="not finite or coincide|coordinates"):
+    for bad in ([np.nan, 0.0, 1.0, 0.0], [np.inf, 0.0, 1.0, 0.0], [0.5, 0.5, 0.5, 0.5], [0.0, 0.0]):
+        with pytest.raises(ValueError, match="not finite|coincide|coordinates"):
             leash.leash(np.array(bad))
     np.testing.assert_allclose(leash.phi, [0.0, 0.0, 1.0, 0.0])  # unchanged
 

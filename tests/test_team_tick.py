@@ -156,13 +156,14 @@ def test_the_c_gather_and_scatter_equal_numpy_to_the_bit(n, noise):
 
 def test_the_c_tick_follows_the_robots_clocks_like_the_reference():
     """The A1s' own states (`A1Measurement`): each carries its robot's µs clock and no foot
-    forces (contact from the schedule). A state seen twice (the link's last one again) skips
-    its filter update, a lost one integrates 2 ms, and robot 1's clock wraps at 2³²: the C
-    tick's `skip_update` and its no-force path against the reference's."""
+    forces (contact from the schedule). A state seen twice (the link's last one again), a lost
+    one (the filter integrates 2 ms) and robot 1's clock wrapping at 2³²: the C tick's
+    `skip_update` and its no-force path against the reference's, and each update's interval
+    against the clocks."""
     from safecoop.runtime.backends.a1_udp import A1Measurement
 
     s, rates, backend, bases = _paper4()
-    clocks, last = [0, 2**32 - 300_000], [None, None]
+    clocks, last, expected_dt = [0, 2**32 - 300_000], [None, None], [None, None]
 
     def as_a1(k, measurements):
         out = []
@@ -170,7 +171,9 @@ def test_the_c_tick_follows_the_robots_clocks_like_the_reference():
             if k % 7 == 3 and last[r] is not None:  # the same state again
                 out.append(last[r])
                 continue
-            clocks[r] = (clocks[r] + (2000 if k % 13 == 5 else 1000)) % 2**32
+            step = 2000 if k % 13 == 5 else 1000
+            clocks[r] = (clocks[r] + step) % 2**32
+            expected_dt[r] = step * 1e-6
             fields = {f: getattr(m, f) for f in ("joint_q", "joint_v", "gyro", "accelerometer", "quaternion_xyzw")}
             last[r] = A1Measurement(**fields, foot_force=None, tick=clocks[r])
             out.append(last[r])
@@ -179,14 +182,19 @@ def test_the_c_tick_follows_the_robots_clocks_like_the_reference():
     c_stack, reference = (TeamStack(Planner(s), [estimators.make("kf", backend, i, rates.dt, bases[i]) for i in range(2)],
                                     rates, generated_tick=g) for g in (True, False))
     assert c_stack._tick is not None
-    worst = 0.0
+    worst, intervals = 0.0, set()
     for k in range(600):
+        expected_dt[:] = [None, None]
         y = as_a1(k, backend.read())
         tau, tau_ref = c_stack.step(k, k * backend.dt, y), reference.step(k, k * backend.dt, y)
         worst = max(worst, max(float(np.abs(a - b).max()) for a, b in zip(tau, tau_ref)))
+        for e, dt in zip(c_stack.estimators, expected_dt):
+            if dt is not None and k > 0:
+                assert e._generated.io.dt == pytest.approx(dt, abs=1e-12), k
+                intervals.add(round(dt, 6))
         backend.write(tau)
         backend.step()
-    assert clocks[1] < 300_000  # wrapped
+    assert clocks[1] < 300_000 and intervals == {0.001, 0.002}  # wrapped; lost states seen
     ticks = [e.ticks for e in c_stack.estimators]
     assert ticks == [e.ticks for e in reference.estimators] and 480 < ticks[0] < 530  # 1 in 7 skipped
     assert worst < 1e-9

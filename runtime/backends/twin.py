@@ -60,6 +60,7 @@ from . import mujoco_scene
 from .a1_udp import (ESTOP_BUTTONS, POS_STOP_F, VEL_STOP_F, CommandReader, LinkError, LowState, StatePacker,
                      button_mask, spread)
 from .a1_wire import WireError
+from .base import rotation_matrices
 from ..loop import collector_paused
 from .mujoco_backend import MujocoBackend, SensorNoise
 
@@ -549,10 +550,7 @@ class TruthRows(dict):
 
     def pose(self, r: int):
         p = f"r{r}_"
-        w, x, y, z = (self[p + c] for c in ("qw", "qx", "qy", "qz"))
-        R = np.stack([np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-                      np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-                      np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], -2)
+        R = rotation_matrices(np.column_stack([self[p + c] for c in ("qx", "qy", "qz", "qw")]))
         cols = lambda *names: np.column_stack([self[p + n] for n in names])  # noqa: E731
         return cols("x", "y", "z"), R, cols("vx", "vy", "vz"), cols("wx", "wy", "wz")
 

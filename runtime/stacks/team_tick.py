@@ -128,7 +128,8 @@ class TeamTick:
                                       stack.observers[i])
         kf, lib, ptr = est._generated, terms.library, (lambda a: a.ctypes.data)
         # the WBC's gains and terms (its terms are the stack's terms[i]), the tick's arrays
-        assert wbc.terms is terms
+        if wbc.terms is not terms:
+            raise ValueError(f"robot {i}: its whole-body QP reads other terms than the stack evaluates")
         io = WbcIO.from_buffer_copy(wbc._tick.io)
         targets = self._targets[i]
         for field, array in (("q", self.q[i]), ("v", self.v[i]), ("contact", legs.contact),
