@@ -39,7 +39,6 @@ its current nominal, still CBF-filtered, until the path arrives.
 from __future__ import annotations
 
 import math
-
 import multiprocessing
 import os
 import time
