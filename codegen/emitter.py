@@ -28,7 +28,7 @@ from .paths import GENERATED_DIR, TEMPLATE_DIR
 
 GENERATOR_VERSION = 3
 MANIFEST = "manifest.json"
-PLANNER_GAINS = ["alpha_agent", "alpha_co", "alpha_hc", "psi", "eps", "dt", "w_max"]
+PLANNER_GAINS = ["alpha_agent", "alpha_co", "alpha_hc", "psi", "eps", "dt", "w_max", "obstacle_margin", "rod_gap"]
 MPC_HORIZON_MAX = 32  # the SRB glue linearizes at most this many steps per call
 DEFAULT_ROBOTS = ("a1", "go1", "go2")
 

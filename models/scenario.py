@@ -34,7 +34,9 @@ SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 ROD_ROWS = ("sampled-data", "paper")
 # The planner formulations compared in `reproduce` and campaigns: safecoop's (sampled-data rod
 # rows, deadlock resolution) and the paper's as written (`plan --paper-plain`).
-FORMULATIONS = {"safecoop": {}, "paper-plain": {"rod_rows": "paper", "deadlock_resolution": False}}
+FORMULATIONS = {"safecoop": {}, "paper-plain": {"rod_rows": "paper", "deadlock_resolution": False,
+                                                 "guard_whole_rod": False}}
+NON_NEGATIVE = {"estimate_confidence"}  # planner numbers that may be 0
 # Start/goal must satisfy | ||p1 - p2|| - L | <= this; the paper's band is ±ε/2·L ≈ 2.5e-5 m.
 ROD_LENGTH_TOLERANCE = 1e-6  # [m]
 
@@ -61,6 +63,12 @@ class PlannerConfig:
     deadlock_progress: float = 0.2  # stalled if moved < this fraction of the nominal [-]
     path_speed: float = 0.2  # nominal speed while following a waypoint path [m/s]
     path_clearance: float = 0.12  # preferred rod clearance of waypoint paths [m]
+    # the obstacle rows guard every point of the rod, not only the paper's η + 2 points: each
+    # radius r → √(r² + (s/2)²), s the points' spacing (safecoop; the paper's points only: false)
+    guard_whole_rod: bool = True
+    # k of the estimate margin δ = k·σ (runtime/margins.py) the obstacle rows keep on estimated
+    # state: the true clearance stays ≥ 0 while the estimate's error is within k σ (0: none)
+    estimate_confidence: float = 3.0
 
     @property
     def dt(self) -> float:
@@ -230,10 +238,12 @@ def _planner(table: dict, src: str) -> PlannerConfig:
                 raise InputError(src, where, f"{value!r} is not allowed: one of {', '.join(ROD_ROWS)}")
             if not isinstance(value, str) or not value:
                 raise InputError(src, where, f"{value!r} is not allowed: expected a non-empty string")
-        else:  # numbers, all strictly positive
+        else:  # numbers, strictly positive but for NON_NEGATIVE
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise InputError(src, where, f"{value!r} is not allowed: expected a number")
-            if value <= 0:
+            if key in NON_NEGATIVE and value < 0:
+                raise InputError(src, where, f"{value!r} is not allowed: must be ≥ 0")
+            if key not in NON_NEGATIVE and value <= 0:
                 raise InputError(src, where, f"{value!r} is not allowed: must be > 0")
             value = float(value)
         values[key] = value

@@ -13,8 +13,10 @@ it was at φ_c, g_z(φ) ≥ g_z(φ_c) − δ for every z.
 
 Each tick the planner solves the QP on the kept rows (and the rod's) and accepts u* if
 
-    ‖u*‖ < α (min_{dropped} g_z(φ_c) − δ)   ≤ α min_{dropped} g_z(φ):
+    ‖u*‖ < α (min_{dropped} g_z(φ_c) − δ − μ)   ≤ α (min_{dropped} g_z(φ) − μ):
 
+(μ ≥ 0 [m] the most any row's guarded radius exceeds its obstacle's, `RowsCall.guard`: the
+estimate's margin and the rod's gap between points; a row is then ∇hᵀu ≥ −α (h − μ_z), μ_z ≤ μ)
 then every dropped row holds at u*, so u* is feasible for the QP with every row and, being
 optimal for a relaxation of it, is its solution: the same velocity, the same CBF guarantee
 (and the sampled-data one: the obstacle CBFs are convex in φ). Otherwise the tick is solved
@@ -47,31 +49,33 @@ class ObstacleCulling:
         self._bound = 0.0  # U of the last choice [m/s]
         self._dropped_gap = math.inf  # min over the dropped obstacles of g_z(φ_c) [m]
 
-    def update(self, phi: np.ndarray, u_prev: np.ndarray) -> tuple[bool, float]:
-        """(whether `kept` changed, the speed [m/s] below which every dropped row holds at φ)."""
+    def update(self, phi: np.ndarray, u_prev: np.ndarray, guard: float = 0.0) -> tuple[bool, float]:
+        """(whether `kept` changed, the speed [m/s] below which every dropped row holds at φ),
+        for rows that guard radii at most `guard` [m] beyond the obstacles' (`RowsCall.guard`)."""
         bound = max(self.speed, 2.0 * math.sqrt(float(u_prev @ u_prev)))
         moved = math.inf if self._at is None else max(
             math.hypot(phi[0] - self._at[0], phi[1] - self._at[1]),
             math.hypot(phi[2] - self._at[2], phi[3] - self._at[3]))
         changed = moved > self.margin or bound > self._bound
         if changed:
-            self.choose(phi, bound)
+            self.choose(phi, bound, guard)
             moved = 0.0
-        return changed, self.alpha * (self.dropped_gap - moved)
+        return changed, self.alpha * (self.dropped_gap - moved - guard)
 
     @property
     def dropped_gap(self) -> float:
         """min over the dropped obstacles of g_z(φ_c) [m] (∞ if none is dropped)."""
         return self._dropped_gap
 
-    def choose(self, phi: np.ndarray, speed: float) -> float:
-        """Keep the obstacles that can matter at φ below U = max(SPEED, speed); returns U."""
+    def choose(self, phi: np.ndarray, speed: float, guard: float = 0.0) -> float:
+        """Keep the obstacles that can matter at φ below U = max(SPEED, speed), for rows that
+        guard radii at most `guard` [m] beyond the obstacles'; returns U."""
         bound = max(self.speed, speed)
         dx, dy = phi[0] - phi[2], phi[1] - phi[3]
         ex, ey = self.cx - phi[2], self.cy - phi[3]
         t = np.clip((ex * dx + ey * dy) / (dx * dx + dy * dy), 0.0, 1.0)
         gap = np.hypot(ex - t * dx, ey - t * dy) - self.radii  # g_z(φ_c)
-        keep = self.alpha * (gap - self.margin) <= bound
+        keep = self.alpha * (gap - self.margin - guard) <= bound
         self.kept = np.flatnonzero(keep)
         self._dropped_gap = float(gap[~keep].min(initial=math.inf))
         self._at, self._bound = phi.copy(), bound

@@ -81,7 +81,8 @@ class FormationPlanner:
         self.rows = []
         for rod in f.rods:
             gains = {"alpha_agent": cfg.alpha_agent, "alpha_co": cfg.alpha_co, "alpha_hc": cfg.alpha_hc_value,
-                     "psi": rod.psi, "eps": cfg.epsilon, "dt": cfg.dt, "w_max": cfg.tangential_speed_max}
+                     "psi": rod.psi, "eps": cfg.epsilon, "dt": cfg.dt, "w_max": cfg.tangential_speed_max,
+                     "obstacle_margin": 0.0, "rod_gap": 0.0}  # `inflated` below guards the rods
             self.rows.append(RowsCall(self.library, inflated(obstacles, rod.length, self.library.eta),
                                       np.array([gains[k] for k in self.library.gains_layout()]), sampled))
         n_obs, per = len(obstacles), self.library.rows_per_obstacle

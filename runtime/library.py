@@ -8,6 +8,7 @@ stdlib-only, so loading never pulls in CasADi.
 from __future__ import annotations
 
 import ctypes
+import math
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -69,7 +70,8 @@ class TickIO(ctypes.Structure):
                 ("kept_obstacles", _p), ("n_kept", ctypes.c_int), ("u_prev", _p), ("cull_at", _p),
                 ("cull_margin", ctypes.c_double), ("cull_alpha", ctypes.c_double),
                 ("cull_speed_min", ctypes.c_double), ("cull_bound", ctypes.c_double),
-                ("cull_dropped_gap", ctypes.c_double), ("culled", ctypes.c_int), ("retries", ctypes.c_int)]
+                ("cull_dropped_gap", ctypes.c_double), ("cull_guard", ctypes.c_double),
+                ("culled", ctypes.c_int), ("retries", ctypes.c_int)]
 
 
 def _declare_planner(lib: ctypes.CDLL) -> None:
@@ -159,6 +161,10 @@ class RowsCall:
         expected = len(library.gains_layout())
         if self.gains.shape != (expected,):
             raise ValueError(f"gains must have {expected} entries ({library.gains_layout()})")
+        layout = library.gains_layout()
+        self._margin_index, self._gap_index = layout.index("obstacle_margin"), layout.index("rod_gap")
+        self._smallest_radius = float(self.obstacles[:, 2].min(initial=math.inf))
+        self.guard_excess = 0.0  # max over the obstacles of R − r [m] (`guard`)
         self.sampled_data = int(sampled_data)
         self.m = library.n_rows(self.n_obstacles, sampled_data)
         self.phi = np.zeros(4)
@@ -181,6 +187,17 @@ class RowsCall:
         status = self._fn(*args)
         if status != 0:
             raise LibraryError(f"safecoop_planner_rows failed with status {status}")
+
+    def guard(self, margin: float, rod_gap: float) -> None:
+        """Every obstacle row from now on guards R = √((r + margin)² + rod_gap²) instead of r
+        (`safecoop_planner_rows`; h is still reported for r): `margin` μ [m] the estimate's
+        uncertainty (`margins.py`), `rod_gap` g [m] half the spacing of the rod's CBF points, so
+        the segment between two points ≥ R from q stays ≥ r + μ from it (0: the paper's points)."""
+        if not (math.isfinite(margin) and margin >= 0.0 and math.isfinite(rod_gap) and rod_gap >= 0.0):
+            raise ValueError(f"the obstacle margin and rod gap must be finite and ≥ 0 m, got {margin}, {rod_gap}")
+        self.gains[self._margin_index], self.gains[self._gap_index] = margin, rod_gap
+        r = self._smallest_radius  # R − r falls with r: the largest at the smallest obstacle
+        self.guard_excess = math.sqrt((r + margin) ** 2 + rod_gap**2) - r if self.n_obstacles else 0.0
 
     def rows(self, count: int) -> tuple[np.ndarray, np.ndarray]:
         """(G, b) views of a `count`-obstacle evaluation (see `__call__`)."""
@@ -216,7 +233,7 @@ class PlannerTick:
                          rows.sampled_data, weight, tolerance, rows.G.ctypes.data, rows.b.ctypes.data,
                          rows.h.ctypes.data, self.u.ctypes.data, self.multipliers.ctypes.data, 0,
                          self.kept_obstacles.ctypes.data, -1, self._u_prev.ctypes.data,
-                         self.cull_at.ctypes.data, 0.0, 0.0, 0.0, 0.0, 0.0, 0, 0)
+                         self.cull_at.ctypes.data, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0, 0)
         if culling is not None:
             io = self.io
             io.n_kept, io.cull_margin, io.cull_alpha = 0, culling.margin, culling.alpha
@@ -239,10 +256,11 @@ class PlannerTick:
         else:
             self.kd[:] = nominal
             io.goal = None
+        io.cull_guard = self.rows.guard_excess
         status = self._fn(self._io)
         if status == 5:  # choose the kept obstacles at φ, then solve
             u = self._u_prev
-            bound = self.culling.choose(phi, 2.0 * float(np.sqrt(u @ u)))
+            bound = self.culling.choose(phi, 2.0 * float(np.sqrt(u @ u)), self.rows.guard_excess)
             kept = self.culling.kept
             self.kept_obstacles[:len(kept)] = self._all_obstacles[kept]
             self.cull_at[:] = phi

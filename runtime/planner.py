@@ -170,10 +170,15 @@ class Planner:
         self.sampled_data = cfg.rod_rows == "sampled-data"
         gains = {"alpha_agent": cfg.alpha_agent, "alpha_co": cfg.alpha_co,
                  "alpha_hc": cfg.alpha_hc_value, "psi": scenario.psi, "eps": cfg.epsilon,
-                 "dt": cfg.dt, "w_max": cfg.tangential_speed_max}
+                 "dt": cfg.dt, "w_max": cfg.tangential_speed_max, "obstacle_margin": 0.0, "rod_gap": 0.0}
         self.rows = RowsCall(self.library, scenario.obstacle_array(),
                              np.array([gains[k] for k in self.library.gains_layout()]),
                              self.sampled_data)
+        # rod_gap: half the spacing of the rod's CBF points (agents included), so the rows guard
+        # the whole segment (`RowsCall.guard`); the estimate margin starts at 0 (`guard`)
+        self.rod_gap = 0.5 * scenario.rod_length / (self.library.eta + 1) if cfg.guard_whole_rod else 0.0
+        self.margin = 0.0
+        self.rows.guard(0.0, self.rod_gap)
         self._two_ps = 2.0 * cfg.weight
         self.goal = scenario.goals.copy()
         self.tick = self.solver = None
@@ -223,6 +228,13 @@ class Planner:
             self._workers.shutdown(wait=False, cancel_futures=True)
             self._workers = None
 
+    def guard(self, margin: float) -> None:
+        """From the next step on, every obstacle row keeps the estimated clearance ≥ `margin` δ
+        [m] (`margins.py`: the estimate's uncertainty), on top of the whole-rod guard."""
+        if margin != self.margin:
+            self.rows.guard(margin, self.rod_gap)
+            self.margin = margin
+
     # -- nominal ---------------------------------------------------------------------------
     def nominal(self, phi: np.ndarray) -> np.ndarray:
         """k_d(φ): the paper's gain·(goal − φ), or the waypoint follower after a deadlock."""
@@ -247,7 +259,7 @@ class Planner:
         self._phi[:] = phi
         sol = None
         if self._culling is not None:
-            changed, speed = self._culling.update(phi, self.u)
+            changed, speed = self._culling.update(phi, self.u, self.rows.guard_excess)
             kept = self._culling.kept
             if changed or self._rows_hold_all:
                 self.rows.obstacles[:len(kept)] = self._obstacles[kept]

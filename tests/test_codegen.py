@@ -67,15 +67,17 @@ def test_glue_rows_equal_casadi_assembly(library, rng, sampled):
         n_obs = int(rng.integers(0, 6))
         obstacles = np.column_stack([rng.uniform(-3, 3, (n_obs, 2)), rng.uniform(0.1, 0.8, n_obs)])
         gains = np.array([rng.uniform(0.01, 1), rng.uniform(0.01, 1), rng.uniform(10, 100), 1.0,
-                          5e-5, 0.005, rng.uniform(0.1, 1.0)])
+                          5e-5, 0.005, rng.uniform(0.1, 1.0), rng.uniform(0.0, 0.1), rng.uniform(0.0, 0.1)])
         call = RowsCall(library, obstacles, gains, sampled)
         phi = _random_phi(rng)
         call(phi)
         G, b, h = [], [], []
         for ob in obstacles:
-            hz, J = (np.asarray(v) for v in f_obs(phi, ob))
+            # the rows guard R = √((r + margin)² + rod_gap²); h is reported for r
+            guarded = [ob[0], ob[1], np.hypot(ob[2] + gains[7], gains[8])]
+            hz, J = (np.asarray(v) for v in f_obs(phi, guarded))
             alpha = np.r_[gains[0], gains[0], np.full(library.eta, gains[1])]
-            G.append(-J), b.append(alpha * hz.ravel()), h.append(hz.ravel())
+            G.append(-J), b.append(alpha * hz.ravel()), h.append(np.asarray(f_obs(phi, ob)[0]).ravel())
         hr, Jr = (np.asarray(v) for v in f_rod(phi, gains[3:5]))
         h.append(hr.ravel())
         if sampled:

@@ -84,15 +84,20 @@ def test_the_inflated_points_keep_the_whole_rod_clear():
 
 def test_one_rod_is_the_pair_planner_on_the_inflated_obstacles():
     """The composed QP of a two-agent formation is the pair planner's (rows, DAQP) when that
-    planner is given the inflated obstacles: the same velocity at every φ of a run."""
+    planner is given the inflated obstacles, and the pair planner's own whole-rod guard (in its
+    generated rows) is the same inflation: the same velocity at every φ of a run."""
     pair = scenarios.load("paper-3").with_planner(solver="daqp", deadlock_resolution=False)
     f = formations.of_pair(pair)
     planner = formation.FormationPlanner(f)
     grown = formation.inflated(pair.obstacle_array(), pair.rod_length, planner.library.eta)
-    reference = Planner(replace(pair, obstacles=tuple(scenarios.Obstacle((x, y), r) for x, y, r in grown)), cull=False)
+    points_only = replace(pair.with_planner(guard_whole_rod=False),
+                          obstacles=tuple(scenarios.Obstacle((x, y), r) for x, y, r in grown))
+    reference, guarded = Planner(points_only, cull=False), Planner(pair, cull=False)
     run = formation.run(f, 20.0)
     for phi in run.phi[::50]:
-        np.testing.assert_allclose(planner.step(phi), reference.step(phi), atol=1e-9)
+        u = planner.step(phi)
+        np.testing.assert_allclose(u, reference.step(phi), atol=1e-9)
+        np.testing.assert_allclose(u, guarded.step(phi), atol=1e-9)
 
 
 def test_rows_of_a_chain_sit_on_their_rods_and_an_agents_obstacle_rows_come_once():

@@ -18,7 +18,7 @@ import reference as ref
 
 def _gains(cfg, psi):
     return np.array([cfg.alpha_agent, cfg.alpha_co, cfg.alpha_hc_value, psi, cfg.epsilon, cfg.dt,
-                     cfg.tangential_speed_max])
+                     cfg.tangential_speed_max, 0.0, 0.0])
 
 
 def _phi_on_rod(center, theta, length=1.0):

@@ -148,7 +148,7 @@ def _naive_tick(functions, obstacles, gains, phi, P, kd_gain, goal, weight):
     import qpsolvers
 
     f_obs, _f_rod, f_sampled = functions
-    alpha_agent, alpha_co, alpha_hc, psi, eps, dt, w_max = gains
+    alpha_agent, alpha_co, alpha_hc, psi, eps, dt, w_max, _, _ = gains
     G_rows, b_rows = [], []
     for ob in obstacles:
         h, J = (np.asarray(v) for v in f_obs(phi, ob))
@@ -175,12 +175,12 @@ def planner(ticks: int = 4000, scenario_name: str = "paper-4") -> dict:
     # Spread the timed ticks over the whole run (approach, obstacle passage, arrival).
     picks = recorded[np.linspace(0, len(recorded) - 1, ticks).astype(int)]
 
-    fast = Planner(s.with_planner(deadlock_resolution=False))
-    daqp_path = Planner(s.with_planner(deadlock_resolution=False, solver="daqp"))
+    fast = Planner(s.with_planner(deadlock_resolution=False, guard_whole_rod=False))  # as the naive tick
+    daqp_path = Planner(s.with_planner(deadlock_resolution=False, guard_whole_rod=False, solver="daqp"))
     functions = planner_model.build_functions(fast.library.eta)
     obstacles = s.obstacle_array()
     gains = [cfg.alpha_agent, cfg.alpha_co, cfg.alpha_hc_value, s.psi, cfg.epsilon, cfg.dt,
-             cfg.tangential_speed_max]
+             cfg.tangential_speed_max, 0.0, 0.0]  # no guard: the naive tick has the paper's points
     P = 2.0 * cfg.weight * np.eye(4)
     clock = time.perf_counter_ns
     t_fast, t_naive, t_daqp = np.empty(ticks), np.empty(ticks), np.empty(ticks)
