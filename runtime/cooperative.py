@@ -22,7 +22,7 @@ from safecoop.models import robot as robot_models
 from safecoop.models.scenario import Scenario
 from safecoop.models.world import ROBOT_GOAL_TOLERANCE
 
-from . import clearance, loop, realtime
+from . import clearance, consistency, loop, realtime
 from .backends import mujoco_scene
 from .backends.base import rotation_matrices
 from .backends.mujoco_backend import MujocoBackend, SensorNoise, standing_state
@@ -149,6 +149,7 @@ def _controller_sample(stack: TeamStack, planner: Planner, t: float) -> dict:
     return {"t": t, "est_mounts": stack.mounts.copy(), "planned": stack.phi.copy(),
             "measured_phi": stack.measured_phi.copy(), "u": stack.u.copy(),
             "est_pose": np.array([e.q[0:7] for e in stack.states]),
+            "est_cov": stack.position_covariances(), "margin": stack.margin,
             "est_v_body": np.array([e.v[0:3] for e in stack.states]),
             "contact": np.concatenate([legs.contact for legs in stack.legs]),
             "planner_status": planner.status, "mpc_ok": stack.mpc_ok,
@@ -319,7 +320,9 @@ def summary(log: CooperativeLog, scenario: Scenario) -> dict:
             "position_max_m": float(np.linalg.norm(est_error, axis=2).max()),
             "velocity_rms_m_per_s": [float(v) for v in
                                      np.sqrt(np.mean((a["est_v_world"] - a["v_world"]) ** 2, axis=(0, 1)))],
-            "mount_error_max_m": float(np.linalg.norm(a["est_mounts"] - a["mounts"], axis=2).max())},
+            "mount_error_max_m": float(np.linalg.norm(a["est_mounts"] - a["mounts"], axis=2).max()),
+            **_consistency(a, log.estimator, scenario.planner.estimate_confidence)},
+        "estimate_margin_m": {"max": float(a["margin"].max()), "last": float(a["margin"][-1])},
         "rod_connect_error_max_m": float(a["rod_error"].max()) if truth else None,
         "mount_distance_m": [float(distance.min()), float(distance.max())],
         "wbc_failures": [int(f) for f in log.wbc_failures],
@@ -345,6 +348,19 @@ def summary(log: CooperativeLog, scenario: Scenario) -> dict:
     }
 
 
+def _consistency(a: dict, estimator: str, confidence: float) -> dict:
+    """The filters' horizontal NEES (mean over robots and samples; `consistency`: one run's
+    samples are correlated, the χ² band is for campaigns) and the share of samples whose error
+    lies in the k-σ disc the planner's margin assumes (k = the planner's confidence, else 3)."""
+    if estimator != "kf":
+        return {}
+    e = (a["base"] - a["est_base"])[..., :2]
+    P = a["est_cov"]
+    k = confidence or 3.0
+    return {"position_nees_mean": float(consistency.nees(e, P).mean()),
+            "within_k_sigma": {"k": k, "fraction": float(consistency.within_bound(e, P, k).mean())}}
+
+
 def write_csv(path, log: CooperativeLog, scenario: Scenario) -> None:
     """mujoco.csv at 200 Hz: true mounts first (t, x1, y1, x2, y2), then everything else."""
     a = log.arrays()
@@ -356,6 +372,9 @@ def write_csv(path, log: CooperativeLog, scenario: Scenario) -> None:
     for key, label in (("base", "base"), ("est_base", "est_base"), ("v_world", "v"), ("est_v_world", "est_v")):
         names += [f"{label}{i + 1}_{c}" for i in range(2) for c in "xyz"]
         cols.append(a[key].reshape(n, 6))
+    # the filters' horizontal position covariance [m²] and the planner's margin δ [m]
+    names += [f"est_P{i + 1}_{c}" for i in range(2) for c in ("xx", "xy", "yy")] + ["margin"]
+    cols += [a["est_cov"].reshape(n, 2, 4)[:, :, [0, 1, 3]].reshape(n, 6), a["margin"][:, None]]
     names += ["ref_x1", "ref_y1", "ref_x2", "ref_y2"]  # the leashed reference the robots track
     cols.append(a["planned"])
     names += ["u_x1", "u_y1", "u_x2", "u_y2", "mount_vx1", "mount_vy1", "mount_vx2", "mount_vy2"]

@@ -491,21 +491,26 @@ ROD_LENGTH_SIGMA = 0.002  # [m]: the rod's stretch (0.1 mm) and both legs' kinem
 
 def fuse_rod_length(a: LegKalmanFilter, b: LegKalmanFilter, mount, length: float,
                     sigma: float = ROD_LENGTH_SIGMA) -> float:
-    """Both filters corrected by the rod between them; returns the innovation [m].
+    """Both filters' means corrected by the rod between them; returns the innovation [m].
 
     The mounts m_a = p_a + R_a b_a, m_b = p_b + R_b b_b (b = `mount` [m], trunk frame, one for
     both or one per robot; R from each filter's last update) are a rigid rod's `length` L [m] apart: the scalar measurement
     L = ‖m_a − m_b‖ + ν, ν ~ N(0, σ²), with ∂‖m_a − m_b‖/∂p_a = dᵀ = −∂/∂p_b, d the unit
-    vector from m_b to m_a. The exact Kalman update of the stacked state (x_a, x_b) with the
+    vector from m_b to m_a. The Kalman gain of the stacked state (x_a, x_b) with the
     block-diagonal prior diag(P_a, P_b):
 
         S = dᵀP_a,pp d + dᵀP_b,pp d + σ²,   K_a = P_a,·p d / S,   K_b = −P_b,·p d / S,
-        x_a ⁺= K_a r,  x_b ⁺= K_b r  (r = L − ‖m_a − m_b‖),  P_a −= S K_a K_aᵀ,  P_b −= S K_b K_bᵀ,
+        x_a ⁺= K_a r,  x_b ⁺= K_b r  (r = L − ‖m_a − m_b‖),
 
-    after which the cross-covariance the update creates is dropped: each filter keeps its exact
-    marginal, so repeated updates are slightly overconfident in each base along the rod, only
-    in their difference truly so. The feet move with the base through P's correlations, so the
-    legs agree with the correction at the next update. Why: the two legs' odometry drifts
+    and P_a, P_b are left as they are (a Schmidt-style update of the means only). The rod
+    measures the bases' difference along it, never where the pair is: the joint update would
+    make (e_a − e_b)·d small and leave (e_a + e_b)·d as uncertain as before, while each filter
+    keeping only its marginal (P_a −= S K_a K_aᵀ), repeated at 1 kHz, drove each base's
+    variance along the rod to ≈ 0 — a 3σ disc held the true error in 53 % of paper-4's
+    samples, NEES 2300 against 2. The legs' own P is what the planner's margin needs: the
+    projection on the rod (`margins`) keeps the sum along the rod and each mount's normal
+    error, and the rod's update changes neither. The feet move with the base through P's
+    correlations, so the legs agree with the correction at the next update. Why: the two legs' odometry drifts
     independently (≈0.1–0.2 cm/s each), the rod does not; without this the measured mounts of
     paper-4 ended 5 cm longer than the rod after 60 s and the two MPCs pulled against each
     other instead of turning the rod (goal error 0.22 m by truth)."""
@@ -521,5 +526,4 @@ def fuse_rod_length(a: LegKalmanFilter, b: LegKalmanFilter, mount, length: float
     r = length - distance
     for f, Pd, sign in ((a, Pa_d, 1.0), (b, Pb_d, -1.0)):
         f.x += (sign * r / S) * Pd
-        f.P -= np.outer(Pd, Pd) / S
     return r

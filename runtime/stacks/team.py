@@ -54,7 +54,7 @@ import numpy as np
 
 from safecoop.models import robot as robot_models
 
-from .. import disturbance
+from .. import disturbance, margins
 from ..async_mpc import AsyncMpc
 from ..estimation import LegKalmanFilter, fuse_rod_length
 from ..formation import project_on_rods
@@ -127,6 +127,7 @@ class TeamStack:
         self.phi = self.reference.phi  # what the robots track
         self.measured_phi = np.array(starts, dtype=float)  # the planner's input
         self.u = np.zeros(2 * n)  # its safe velocity [m/s]
+        self.margin = 0.0  # δ the planner's obstacle rows keep on the estimate [m] (`margins`)
         self.com_height = np.array([r.nominal_height for r in self.robots]) + com_in_base[:, 2]
         self.observers = [disturbance.ExternalForceObserver(p.mass, rates.dt, h, p.gravity)
                           for p, h in zip(self.params, self.com_height)]
@@ -182,6 +183,21 @@ class TeamStack:
             return project_on_rod(self.mounts[0], self.mounts[1], self.rods[0][2])
         return project_on_rods(self.mounts[:, :2].ravel(), self.formation)
 
+    def position_covariances(self) -> np.ndarray:
+        """(n, 2, 2) each filter's horizontal base-position covariance [m²] (zeros on truth)."""
+        return np.array([e.P[0:2, 0:2] if isinstance(e, LegKalmanFilter) else np.zeros((2, 2))
+                         for e in self.estimators])
+
+    def _estimate_margin(self) -> float:
+        """δ [m] the obstacle rows keep on the estimated pair (`margins`); 0 on truth, open loop,
+        or for N robots (not derived yet: their projection is `formation.project_on_rods`)."""
+        k = self.planner.config.estimate_confidence
+        if self.formation is not None or self.open_loop or not self._fuse_rod or k == 0.0:
+            return 0.0
+        a, b = self.estimators
+        return margins.pair_margin(a.P[0:2, 0:2], b.P[0:2, 0:2], self.mounts[0], self.mounts[1],
+                                   self.rods[0][2], k)
+
     def _plan(self, k: int) -> None:
         if k:
             self.reference.advance(self.u, self.planner_period)
@@ -189,6 +205,9 @@ class TeamStack:
         if not self.open_loop:
             self.reference.leash(self.measured_phi)
         self.phi = self.reference.phi
+        self.margin = self._estimate_margin()
+        if self.formation is None:
+            self.planner.guard(self.margin)
         self.u[:] = self.planner.step(self.phi if self.open_loop else self.measured_phi)
         if self._tick is not None:
             self._tick.plan(self.phi)

@@ -28,8 +28,8 @@ typedef int (*sc_call_fn)(void *io);
 typedef int (*sc_terms_fn)(const double *q, const double *v, double *D, double *H, double *p_feet,
                            double *J_feet, double *Jdot_v_feet, double *c, double *J_c,
                            double *Jdot_v_c, double *R);
-typedef double (*sc_fuse_fn)(double *xa, double *Pa, const double *Ra, const double *ma, double *xb,
-                             double *Pb, const double *Rb, const double *mb, double length,
+typedef double (*sc_fuse_fn)(double *xa, const double *Pa, const double *Ra, const double *ma, double *xb,
+                             const double *Pb, const double *Rb, const double *mb, double length,
                              double sigma);
 typedef void (*sc_sense_fn)(void *legs, double t, const double *foot_force);
 typedef void (*sc_feet_fn)(void *legs, double t, const double *in, double yaw);
