@@ -152,7 +152,7 @@ def _controller_sample(stack: TeamStack, planner: Planner, t: float) -> dict:
             "est_cov": stack.position_covariances(), "margin": stack.margin,
             "est_v_body": np.array([e.v[0:3] for e in stack.states]),
             "contact": np.concatenate([legs.contact for legs in stack.legs]),
-            "planner_status": planner.status, "mpc_ok": stack.mpc_ok,
+            "planner_status": planner.status, "mpc_ok": stack.mpc_ok, "standing": stack.standing,
             "wbc_status": list(stack.wbc_status), "control_us": stack.control_us,
             "torques": np.concatenate(stack.torques)}
 
@@ -323,6 +323,7 @@ def summary(log: CooperativeLog, scenario: Scenario) -> dict:
             "mount_error_max_m": float(np.linalg.norm(a["est_mounts"] - a["mounts"], axis=2).max()),
             **_consistency(a, log.estimator, scenario.planner.estimate_confidence)},
         "estimate_margin_m": {"max": float(a["margin"].max()), "last": float(a["margin"][-1])},
+        "standing_fraction": float(np.mean(a["standing"])),
         "rod_connect_error_max_m": float(a["rod_error"].max()) if truth else None,
         "mount_distance_m": [float(distance.min()), float(distance.max())],
         "wbc_failures": [int(f) for f in log.wbc_failures],
@@ -391,8 +392,8 @@ def write_csv(path, log: CooperativeLog, scenario: Scenario) -> None:
     names += [f"contact{i + 1}_{leg}" for i in range(2) for leg in robot_models.LEGS]
     cols.append(a["contact"])
     # control_us at 200 Hz: the MPC's ticks (summary.json's control_tick_us is over every tick)
-    names += ["planner_solved", "planner_relaxed", "mpc_ok", "wbc1_solved", "wbc2_solved", "control_us"]
+    names += ["planner_solved", "planner_relaxed", "mpc_ok", "wbc1_solved", "wbc2_solved", "control_us", "standing"]
     cols += [(a["planner_status"] == "solved")[:, None], (a["planner_status"] == "relaxed")[:, None],
-             a["mpc_ok"][:, None], (a["wbc_status"] == "solved"), a["control_us"][:, None]]
+             a["mpc_ok"][:, None], (a["wbc_status"] == "solved"), a["control_us"][:, None], a["standing"][:, None]]
     table = np.column_stack([np.asarray(c, dtype=float) for c in cols])
     np.savetxt(path, table, delimiter=",", fmt="%.9g", header=",".join(names), comments="")

@@ -34,6 +34,7 @@ for k = 1 … N (positions [m], velocities [m/s], ξ the SRB's rotation-error co
 from __future__ import annotations
 
 import ctypes
+from dataclasses import replace
 
 import numpy as np
 
@@ -74,6 +75,7 @@ class Legs:
         # stance foot points stand at the ball's radius (default the A1's)
         foot_height = robot_models.load("a1").foot_radius if foot_height is None else foot_height
         self.gait, self.nominal, self.foot_height = gait, nominal, foot_height
+        self._trot = gait  # `set_standing` switches between it and standing
         self._lift = np.zeros((4, 3))
         self._landing = np.zeros((4, 3))  # the foothold each stance foot was sent to
         self._scheduled = np.ones(4)
@@ -82,6 +84,14 @@ class Legs:
         self.late = np.zeros(4, dtype=bool)  # scheduled stance, not touched yet
         self.footholds = np.zeros((4, 3))
         self._generated = _GeneratedLegs(self, library) if library is not None else None
+
+    def set_standing(self, standing: bool) -> None:
+        """Stand on four feet (every leg scheduled stance: the gait's duty factor 1) or trot
+        with the gait it was made with again; switch at a trot boundary (`rest.RestPolicy.due`),
+        so no leg is in the middle of a swing."""
+        self.gait = replace(self._trot, duty=1.0) if standing else self._trot
+        if self._generated is not None:
+            self._generated.state.duty = self.gait.duty
 
     def sense(self, t: float, foot_force=None) -> np.ndarray:
         """Contacts at t (module docstring), from the schedule and the foot force sensors [N];

@@ -65,6 +65,7 @@ from ..locomotion import Legs, com_acceleration, horizon_reference
 from ..loop import Every
 from ..mpc import ROBOT_ROTATION_WEIGHT, MpcWeights, SrbMpc
 from ..planner import LEASH, LeashedReference, project_on_rod
+from ..rest import RestPolicy
 from ..srb import SrbParams
 from ..wbc import WbcTargets, WholeBodyController
 from . import team_tick
@@ -80,11 +81,12 @@ class TeamStack:
     """`planner` is a pair `Planner` (two robots, one rod) or a `FormationPlanner` (its
     formation's agents and rods); `robots` names one robot model per agent. `generated_tick`
     (default): the 1 kHz part of every tick in C (`team_tick`), when the estimators, feet and
-    whole-body QPs are the generated ones; False: `step` in Python, the reference."""
+    whole-body QPs are the generated ones; False: `step` in Python, the reference. `rest`
+    (default): stand on four feet while the planner asks for no motion (`rest.RestPolicy`)."""
 
     def __init__(self, planner, estimators: list, rates, gait: Gait = Gait(),
                  open_loop: bool = False, robots: tuple = ("a1", "a1"), async_mpc: bool = False,
-                 generated_tick: bool = True):
+                 generated_tick: bool = True, rest: bool = True):
         srb = load_srb_library()
         self.formation = getattr(planner, "formation", None)  # None: the paper's pair
         if self.formation is None:
@@ -128,6 +130,9 @@ class TeamStack:
         self.measured_phi = np.array(starts, dtype=float)  # the planner's input
         self.u = np.zeros(2 * n)  # its safe velocity [m/s]
         self.margin = 0.0  # δ the planner's obstacle rows keep on the estimate [m] (`margins`)
+        # stand on four feet when asked not to move (`rest`); the leg filters then stop drifting
+        self.rest = RestPolicy(gait, rates.dt) if rest else None
+        self.standing, self.rest_switches, self.dt = False, 0, rates.dt
         self.com_height = np.array([r.nominal_height for r in self.robots]) + com_in_base[:, 2]
         self.observers = [disturbance.ExternalForceObserver(p.mass, rates.dt, h, p.gravity)
                           for p, h in zip(self.params, self.com_height)]
@@ -209,11 +214,33 @@ class TeamStack:
         if self.formation is None:
             self.planner.guard(self.margin)
         self.u[:] = self.planner.step(self.phi if self.open_loop else self.measured_phi)
+        if self.rest is not None:
+            self.rest.update(k * self.dt, self.u)
+            if self.standing:
+                self.u[:] = 0.0  # standing: no velocity, and the reference holds
+
+    def _switch_rest(self, t: float) -> None:
+        """Stand or trot as the rest policy wants, at a trot boundary (`rest`)."""
+        if self.rest.wanted != self.standing and self.rest.due(t):
+            self.standing = self.rest.wanted
+            self.rest_switches += 1
+            for legs in self.legs:
+                legs.set_standing(self.standing)
+            for est in self.estimators:
+                if isinstance(est, LegKalmanFilter):
+                    est.set_standing(self.standing)
+            if self.standing:  # hold where the robots are: a reference that led them would pull
+                self.reference.phi = self.measured_phi.copy()  # them on at 2 mm/s (measured)
+                self.phi = self.reference.phi
+                if self._tick is not None:
+                    self._tick.plan(self.phi)
         if self._tick is not None:
             self._tick.plan(self.phi)
 
     def step(self, k: int, t: float, measurements) -> list:
         t0 = time.perf_counter_ns()
+        if self.rest is not None:
+            self._switch_rest(t)
         torques = self._step_reference(k, t, measurements) if self._tick is None else \
             self._step_generated(k, t, measurements)
         self.torques = torques
