@@ -193,10 +193,11 @@ def test_reset_restarts_at_a_position(a1_library):
 
 
 @pytest.mark.parametrize("generated", [True, False], ids=["generated", "numpy"])
-def test_rod_fusion_is_the_joint_kalman_update(a1_library, generated):
+def test_rod_fusion_is_the_joint_kalman_update_of_the_means(a1_library, generated):
     """fuse_rod_length (in C for generated filters, numpy otherwise) against the textbook update
-    of the stacked (x_a, x_b) with a numerically differentiated rod-length measurement; then
-    repeated fusion holds two drifting filters a rod apart."""
+    of the stacked (x_a, x_b) with a numerically differentiated rod-length measurement: the
+    means as the joint update moves them, the covariances untouched (its docstring says why);
+    then repeated fusion holds two drifting filters a rod apart."""
     from safecoop.runtime.estimation import fuse_rod_length
 
     rng = np.random.default_rng(3)
@@ -225,12 +226,11 @@ def test_rod_fusion_is_the_joint_kalman_update(a1_library, generated):
     S = H @ P @ H + sigma**2
     K = P @ H / S
     x_ref = x + K * (L - h(a.x, b.x))
-    P_ref = P - S * np.outer(K, K)
+    Pa, Pb = a.P.copy(), b.P.copy()
     r = fuse_rod_length(a, b, mount, L, sigma)
     assert r == pytest.approx(L - h(*np.split(x, 2)), abs=1e-12)
     np.testing.assert_allclose(np.concatenate([a.x, b.x]), x_ref, atol=1e-9)
-    np.testing.assert_allclose(a.P, P_ref[:21, :21], atol=1e-12)
-    np.testing.assert_allclose(b.P, P_ref[21:, 21:], atol=1e-12)
+    assert np.array_equal(a.P, Pa) and np.array_equal(b.P, Pb)
     # a 5 cm disagreement along the rod is taken out within a few updates, split by the variances
     b.x[0:3] += 0.05 * (b.x[0:3] - a.x[0:3]) / np.linalg.norm(b.x[0:3] - a.x[0:3])
     for _ in range(5):

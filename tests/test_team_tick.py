@@ -5,6 +5,8 @@
 Both stacks see the same measurements of one MuJoCo run, driven by the C stack's torques, so
 they agree only if every estimate, reference, MPC input and whole-body QP does."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -81,6 +83,35 @@ def test_the_c_tick_gives_the_reference_torques_on_the_pair(robots):
     _compare(c_stack, reference)
     assert c_stack.mpc.failures == 0 and all(w.failures == 0 for w in c_stack.wbc)
     assert np.abs(c_stack.u).max() > 0.05  # the pair walks: the comparison covers a moving plan
+
+
+def test_standing_at_rest_in_c_is_the_reference_and_stops_the_filters_drift():
+    """A pair asked to stay where it is stands after the rest policy's hold, at a trot
+    boundary, in C as in Python; standing, every foot is down and loaded and the estimate
+    stays put (the zero-velocity update), and neither filter's covariance grows."""
+    s, rates, backend, bases = _paper4(obstacles=False)
+    s = replace(s, goals=s.starts.copy())  # nothing to do: stand
+
+    def make(generated):
+        ests = [estimators.make("kf", backend, i, rates.dt, bases[i], "a1") for i in range(2)]
+        return TeamStack(Planner(s), ests, rates, generated_tick=generated)
+
+    worst, c_stack, reference = _lockstep(backend, make, 1300)
+    assert worst < 1e-9
+    _compare(c_stack, reference)
+    assert c_stack.standing and reference.standing and c_stack.rest_switches == 1  # at 1.05 s
+    assert all(legs.contact.all() for legs in c_stack.legs)
+    before = [(e.position, e.P[0, 0]) for e in c_stack.estimators]
+    truth_before = [backend.data.xpos[b].copy() for b in backend._trunk]
+    for k in range(1300, 3300):  # two more seconds, standing
+        y = backend.read()
+        backend.write(c_stack.step(k, k * backend.dt, y))
+        backend.step()
+    assert c_stack.standing and np.abs(c_stack.u).max() == 0.0
+    for (p0, var0), e, b, x0 in zip(before, c_stack.estimators, backend._trunk, truth_before):
+        moved_est, moved_true = e.position - p0, backend.data.xpos[b] - x0
+        assert np.linalg.norm((moved_est - moved_true)[:2]) < 5e-4  # [m] in 2 s
+        assert e.P[0, 0] < var0 * 1.01  # trotting, it grew ≈ 3 %/s here
 
 
 def _recording_mpc_inputs(stack) -> list:

@@ -218,6 +218,8 @@ class TeamStack:
             self.rest.update(k * self.dt, self.u)
             if self.standing:
                 self.u[:] = 0.0  # standing: no velocity, and the reference holds
+        if self._tick is not None:
+            self._tick.plan(self.phi)
 
     def _switch_rest(self, t: float) -> None:
         """Stand or trot as the rest policy wants, at a trot boundary (`rest`)."""
@@ -234,8 +236,6 @@ class TeamStack:
                 self.phi = self.reference.phi
                 if self._tick is not None:
                     self._tick.plan(self.phi)
-        if self._tick is not None:
-            self._tick.plan(self.phi)
 
     def step(self, k: int, t: float, measurements) -> list:
         t0 = time.perf_counter_ns()
