@@ -30,6 +30,7 @@ from .backends.twin import check_backend, deadlines
 from .gait import Gait
 from .loop import Rates, Recorder
 from .planner import Planner
+from .pose_fix import MocapEmulator, UdpPoseFeed
 from .stacks import estimators
 from .stacks.team import TeamStack
 
@@ -54,6 +55,7 @@ class CooperativeLog:
     backend: str = "mujoco"
     link: dict = field(default_factory=dict)  # twin: the senders' periods, the links' and twin's counters
     controller_error: str | None = None  # what the controller raised in a real-time run (it latched)
+    pose_fixes: dict | None = None  # fixes used and rejected by reason, and their source's counts
 
     def arrays(self) -> dict:
         return self.columns
@@ -64,14 +66,16 @@ def run(scenario: Scenario, duration: float = 60.0, gait: Gait = Gait(), progres
         noise: SensorNoise = SensorNoise(), record_every: int = 0,
         planner: Planner | None = None, on_tick=None, robots: tuple | None = None,
         backend: str = "mujoco", faults=None, link_options=None, addresses=None,
-        async_mpc: bool = False) -> CooperativeLog:
+        async_mpc: bool = False, mocap: dict | None = None, pose_feed: tuple | None = None) -> CooperativeLog:
     """`robots` (names of `models/robots/`, default the scenario's agents' `robot`) say who
     carries the rod. `on_tick(backend, stack)`, if given, is called before the first tick and
     after every tick (benchmarks time the loop with it). `backend`: "mujoco", "twin"
     (`faults`: the twin's `TwinFaults`, `link_options` each `A1UdpBackend`'s limits; A1s, the
     Kalman filter, no video) or "a1": real A1s at `addresses` (two `a1_pair.RobotAddress`es),
     stood up first and sat down after (`realtime.drive`). `async_mpc` (twin, a1): the MPC on its
-    own thread (`async_mpc.AsyncMpc`)."""
+    own thread (`async_mpc.AsyncMpc`). `mocap` (MuJoCo): `pose_fix.MocapEmulator`'s keywords, pose
+    fixes emulated from the truth; `pose_feed` (host, port): fixes from UDP datagrams
+    (`pose_fix.UdpPoseFeed`); both fused into the filters (`pose_fix.PoseFixes`)."""
     rates = Rates.for_scenario(scenario)
     robots = tuple(robots or scenario.robots)
     for name in robots:
@@ -98,6 +102,7 @@ def run(scenario: Scenario, duration: float = 60.0, gait: Gait = Gait(), progres
     ests = [estimators.make(estimator, backend, i, rates.dt, bases[i], robots[i]) for i in range(2)]
     planner = planner or Planner(scenario)
     stack = TeamStack(planner, ests, rates, gait, open_loop=open_loop, robots=robots)
+    feed = _pose_source(stack, backend, mocap, pose_feed)
     log = CooperativeLog(planner_stats=planner.stats, eta=planner.library.eta, estimator=estimator,
                          open_loop=open_loop, model=backend.model, dt=rates.dt, robots=robots,
                          fall_heights=tuple(r.fall_height for r in team))
@@ -121,8 +126,14 @@ def run(scenario: Scenario, duration: float = 60.0, gait: Gait = Gait(), progres
 
     if on_tick is not None:
         on_tick(backend, stack)
-    log.ticks = loop.run(backend, stack, rates, duration, recorder, pushes=pushes, progress=progress,
-                         stop=after_tick)
+    try:
+        log.ticks = loop.run(backend, stack, rates, duration, recorder, pushes=pushes, progress=progress,
+                             stop=after_tick)
+    finally:
+        if isinstance(feed, UdpPoseFeed):
+            feed.close()
+    if feed is not None:
+        log.pose_fixes = {**stack.pose_fixes.counts.as_dict(), "source": feed.stats()}
     log.control_us = control_us[:log.ticks]
     log.wall_s = time.perf_counter() - wall
     log.columns = recorder.arrays()
@@ -133,6 +144,23 @@ def run(scenario: Scenario, duration: float = 60.0, gait: Gait = Gait(), progres
     log.mpc_failures = stack.mpc.failures
     log.wbc_failures = tuple(w.failures for w in stack.wbc)
     return log
+
+
+def _pose_source(stack: TeamStack, backend: MujocoBackend, mocap: dict | None, pose_feed: tuple | None):
+    """The stack's pose fixes: emulated motion capture, a UDP feed, or none."""
+    if mocap is not None and pose_feed is not None:
+        raise ValueError("--mocap and --pose-feed: choose one source of pose fixes")
+    if mocap is not None:
+        source = MocapEmulator(lambda i: backend.truth()[i].q[0:3], 2, **mocap)
+        stack.use_pose_fixes(source, source.sigma)
+        return source
+    if pose_feed is not None:
+        # simulated time runs faster than the wall clock: stamps are taken as sent at the
+        # run's start plus the simulated time, which holds for a feed sent in real time only
+        source = UdpPoseFeed(*pose_feed, start_wall=time.time())
+        stack.use_pose_fixes(source)
+        return source
+    return None
 
 
 def _clearances(mounts: np.ndarray, obstacles: np.ndarray, eta: int) -> dict:
@@ -324,6 +352,7 @@ def summary(log: CooperativeLog, scenario: Scenario) -> dict:
             **_consistency(a, log.estimator, scenario.planner.estimate_confidence)},
         "estimate_margin_m": {"max": float(a["margin"].max()), "last": float(a["margin"][-1])},
         "standing_fraction": float(np.mean(a["standing"])),
+        "pose_fixes": log.pose_fixes,
         "rod_connect_error_max_m": float(a["rod_error"].max()) if truth else None,
         "mount_distance_m": [float(distance.min()), float(distance.max())],
         "wbc_failures": [int(f) for f in log.wbc_failures],

@@ -14,7 +14,7 @@ pair touches down and the other would lift off: standing then keeps the lifting 
 and trotting resumes by lifting it, so no foot is ever caught mid-swing. While standing the
 robots are commanded zero velocity and their reference holds where it is.
 
-At the planner's gain 0.1 1/s, STOP_SPEED = 3 mm/s is a goal 3 cm away: a pair that has
+At the planner's gain 0.1 1/s, STOP_SPEED = 1.5 mm/s is a goal 1.5 cm away: a pair that has
 arrived stands; GO_SPEED = 1 cm/s is one pushed 10 cm from it, or a planner that must give way
 (a growing estimate margin, `margins`).
 """
@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 
-STOP_SPEED = 0.003  # [m/s]
+STOP_SPEED = 0.0015  # [m/s]
 GO_SPEED = 0.01  # [m/s]
 HOLD_S = 1.0  # [s]
 

@@ -237,12 +237,31 @@ def cmd_plan(args) -> int:
                                                  estimator=args.estimator, pushes=pushes,
                                                  open_loop=args.open_loop_planner, video=args.video,
                                                  backend=args.backend, faults=faults, addresses=addresses,
-                                                 link_options=link_options, async_mpc=args.async_mpc)}
+                                                 link_options=link_options, async_mpc=args.async_mpc,
+                                                 **_pose_fix_options(args))}
         print(f"{s.name} mujoco: {outputs.one_line_mujoco(summary['mujoco'])}")
         written = ["summary.json", *summary["mujoco"]["files"]]
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(f"wrote {out}/{', '.join(written)}")
     return _latched_exit(summary.get("mujoco", summary))
+
+
+def _pose_fix_options(args) -> dict:
+    """--mocap / --pose-feed as `cooperative.run`'s keywords, checked (MuJoCo pair, filters)."""
+    from ..pose_fix import parse_feed, parse_mocap
+
+    given = [name for name, value in (("--mocap", args.mocap), ("--pose-feed", args.pose_feed)) if value is not None]
+    if not given:
+        return {}
+    if len(given) == 2:
+        raise InputError("--mocap", None, "--mocap and --pose-feed are two sources of pose fixes: choose one")
+    if args.backend != "mujoco" or args.estimator != "kf":
+        raise InputError(given[0], None, "pose fixes are fused into the Kalman filters of an in-process MuJoCo "
+                                         "run: --backend mujoco --estimator kf")
+    try:
+        return {"mocap": parse_mocap(args.mocap)} if args.mocap is not None else {"pose_feed": parse_feed(args.pose_feed)}
+    except ValueError as exc:
+        raise InputError(given[0], None, str(exc)) from None
 
 
 LATCHED_EXIT = 3  # a real-time run whose link latched (the robots were damped)
@@ -586,6 +605,12 @@ def parser() -> argparse.ArgumentParser:
     pl.add_argument("--async-mpc", action="store_true",
                     help="twin and a1: the MPC on its own thread, the 1 kHz loop never waits for it (on this "
                          "2-core machine with the twin it is worse; README, \"The UDP twin\")")
+    pl.add_argument("--mocap", nargs="?", const="", default=None, metavar="rate=HZ,noise=M,latency=S,dropout=P",
+                    help="MuJoCo pair: motion capture emulated from the truth, fused into the filters "
+                         "(defaults rate=100,noise=0.002,latency=0.01,dropout=0.05; any subset, e.g. --mocap rate=50)")
+    pl.add_argument("--pose-feed", default=None, metavar="udp:HOST:PORT",
+                    help="MuJoCo pair: pose fixes from UDP datagrams (the layout: runtime/pose_fix.py, README "
+                         "\"Pose fixes\"), fused into the filters")
     pl.add_argument("--open-loop-planner", action="store_true",
                     help="the planner integrates its own plan instead of reading the robots (MuJoCo runs)")
     pl.add_argument("--force", action="store_true", help="write into a non-empty foreign --out")

@@ -79,7 +79,7 @@ VIDEO_FPS = 25.0  # [frames/s]
 def plan_mujoco(s: scenarios.Scenario, out: Path, duration: float, progress=None, estimator: str = "kf",
                 pushes: tuple = (), open_loop: bool = False, video: bool = False, prefix: str = "",
                 backend: str = "mujoco", faults=None, addresses=None, link_options=None,
-                async_mpc: bool = False) -> dict:
+                async_mpc: bool = False, mocap: dict | None = None, pose_feed: tuple | None = None) -> dict:
     """Two robots (the scenario's; A1s by default) on the rod in MuJoCo under all three layers,
     one run: mujoco.csv, Fig. 10/11/12, and with `video` pair.mp4 and snapshots.png; returns the summary's `mujoco` section."""
     from .. import cooperative
@@ -87,7 +87,8 @@ def plan_mujoco(s: scenarios.Scenario, out: Path, duration: float, progress=None
     every = int(round(1000 / VIDEO_FPS)) if video else 0
     log = cooperative.run(s, duration, progress=progress, estimator=estimator, pushes=pushes,
                           open_loop=open_loop, record_every=every, backend=backend, faults=faults,
-                          addresses=addresses, link_options=link_options, async_mpc=async_mpc)
+                          addresses=addresses, link_options=link_options, async_mpc=async_mpc,
+                          mocap=mocap, pose_feed=pose_feed)
     if len(log.arrays().get("t", ())) < 2:  # latched before it controlled (e.g. standing up)
         return {**cooperative.summary(log, s), "files": []}
     cooperative.write_csv(out / f"{prefix}mujoco.csv", log, s)
@@ -125,7 +126,11 @@ def one_line_mujoco(m: dict) -> str:
             f"{m[f'{named}_min_whole_rod_h_m']:.3f} m) velocity RMS {m['velocity_tracking_rms_m_per_s']:.3f} m/s "
             f"{estimator}; planner relaxed "
             f"{m['planner_relaxed_ticks']}/{m['planner_ticks']}; WBC {100 * m['wbc_success_rate']:.2f} % "
-            f"solved; real-time factor {m['real_time_factor']:.2f}")
+            f"solved; real-time factor {m['real_time_factor']:.2f}"
+            + (f"; estimate margin max {100 * m['estimate_margin_m']['max']:.1f} cm"
+               if m.get("estimate_margin_m") else "")
+            + (f"; pose fixes used {m['pose_fixes']['used']}, rejected {m['pose_fixes']['rejected_total']}"
+               if m.get("pose_fixes") else ""))
 
 
 def one_line(summary: dict) -> str:

@@ -65,6 +65,7 @@ from ..locomotion import Legs, com_acceleration, horizon_reference
 from ..loop import Every
 from ..mpc import ROBOT_ROTATION_WEIGHT, MpcWeights, SrbMpc
 from ..planner import LEASH, LeashedReference, project_on_rod
+from ..pose_fix import PoseFixes
 from ..rest import RestPolicy
 from ..srb import SrbParams
 from ..wbc import WbcTargets, WholeBodyController
@@ -133,6 +134,7 @@ class TeamStack:
         # stand on four feet when asked not to move (`rest`); the leg filters then stop drifting
         self.rest = RestPolicy(gait, rates.dt) if rest else None
         self.standing, self.rest_switches, self.dt = False, 0, rates.dt
+        self.pose_source = self.pose_fixes = None  # `use_pose_fixes`
         self.com_height = np.array([r.nominal_height for r in self.robots]) + com_in_base[:, 2]
         self.observers = [disturbance.ExternalForceObserver(p.mass, rates.dt, h, p.gravity)
                           for p, h in zip(self.params, self.com_height)]
@@ -237,12 +239,24 @@ class TeamStack:
                 if self._tick is not None:
                     self._tick.plan(self.phi)
 
+    def use_pose_fixes(self, source, sigma: float = 0.002) -> PoseFixes:
+        """Fuse external pose fixes from `source` (`pose_fix.MocapEmulator`, `UdpPoseFeed`:
+        `poll(t)` → the fixes that arrived by t) into the leg filters from now on."""
+        if not self._fuse_rod:
+            raise ValueError("pose fixes need the Kalman filters (--estimator kf)")
+        self.pose_source, self.pose_fixes = source, PoseFixes(self.estimators, self.dt, sigma)
+        return self.pose_fixes
+
     def step(self, k: int, t: float, measurements) -> list:
         t0 = time.perf_counter_ns()
         if self.rest is not None:
             self._switch_rest(t)
+        if self.pose_fixes is not None:  # into the filters' state of the last tick, before this one
+            self.pose_fixes.fuse(t, self.pose_source.poll(t))
         torques = self._step_reference(k, t, measurements) if self._tick is None else \
             self._step_generated(k, t, measurements)
+        if self.pose_fixes is not None:
+            self.pose_fixes.record(t)
         self.torques = torques
         self.control_us = (time.perf_counter_ns() - t0) / 1e3
         return torques
