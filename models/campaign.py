@@ -5,6 +5,8 @@
     seed = 1                     # per-run seeds: numpy SeedSequence(seed).spawn(runs)
     layers = "planner"           # or "planner,mpc" (SRB plant), "planner,mpc,wbc" (MuJoCo, slow)
     duration = 120.0             # [s] simulated
+    settle = 5.0                 # optional (planner,mpc,wbc with a pair): a run ends once the pair has
+                                 # stood at rest this long [s] with every push over (nothing moves after)
     compare = ["safecoop", "paper-plain"]   # optional (default ["safecoop"]): each run's field
                                             # under each planner formulation
     [field]
@@ -17,6 +19,24 @@
     [disturbance]                # optional
     noise_db = -43               # input noise [dB] (layers = "planner" only)
     pushes = [0, 2]              # random pushes a run (planner,mpc,wbc only)
+    [randomize]                  # optional, planner,mpc,wbc with a pair only: what real robots get
+                                 # wrong, drawn per run, [low, high] uniform; the controllers keep
+                                 # their nominal models (`draw_randomization`)
+    payload_kg = [0.0, 3.0]      # a mass on the rod [kg] …
+    payload_offset = [0.2, 0.8]  # … at this fraction of the rod from robot 1's mount [-]
+    mass_scale = [0.9, 1.1]      # each trunk's mass and inertia [-]
+    com_offset = [0.0, 0.02]     # each trunk's COM moved this far [m], horizontally, a random direction
+    friction = [0.5, 1.0]        # the feet's ground friction [-]
+    motor_strength = [0.9, 1.1]  # each robot's torque per commanded torque [-]
+    latency = [0.0, 0.003]       # the torques applied this late [s]
+    imu_bias = [0.0, 2.0]        # the IMU's constant biases, × SensorNoise's σ [-]
+    sensor_noise = [0.5, 2.0]    # every white sensor noise, × SensorNoise's σ [-]
+    pushes = [0, 2]              # count (integers) …
+    push_force = [0.0, 60.0]     # … each of this horizontal magnitude [N], a random direction …
+    push_duration = [0.1, 1.0]   # … for this long [s], at a time drawn in [2 s, duration − 2 s]
+
+Every key of [randomize] is optional (absent: not drawn, nominal); its pushes replace
+[disturbance]'s.
 
 `draw(spec, index)` builds run `index`'s scenario from its own seed, the same on every machine:
 the obstacle count, then each obstacle's radius and centre, redrawn (up to 1000 times) until it
@@ -27,7 +47,7 @@ the field and what is allowed.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -58,6 +78,8 @@ class CampaignSpec:
     clearance: float  # [m]
     noise_db: float | None = None
     pushes: tuple[int, int] = (0, 0)
+    randomize: dict = field(default_factory=dict)  # key → (low, high), [randomize]'s (module doc)
+    settle: float | None = None  # [s] (module doc)
 
     def run_seed(self, index: int) -> int:
         """Run `index`'s seed: the first word of the index-th child of SeedSequence(seed), i.e. of
@@ -70,7 +92,9 @@ class CampaignSpec:
         return {"seed": self.seed, "layers": self.layers, "duration": self.duration,
                 "base": to_toml(self.base), "obstacles": list(self.obstacles),
                 "radius": list(self.radius), "region": [list(r) for r in self.region],
-                "clearance": self.clearance, "noise_db": self.noise_db, "pushes": list(self.pushes)}
+                "clearance": self.clearance, "noise_db": self.noise_db, "pushes": list(self.pushes),
+                **({"randomize": {k: list(v) for k, v in sorted(self.randomize.items())}} if self.randomize else {}),
+                **({"settle": self.settle} if self.settle is not None else {})}
 
 
 def load(path: str | Path) -> CampaignSpec:
@@ -78,9 +102,9 @@ def load(path: str | Path) -> CampaignSpec:
 
 
 def parse(data: dict, src: str = "<memory>") -> CampaignSpec:
-    _known(data, {"campaign", "field", "disturbance"}, src, "")
+    _known(data, {"campaign", "field", "disturbance", "randomize"}, src, "")
     c = _table(data, "campaign", src, required=True)
-    _known(c, {"runs", "seed", "layers", "duration", "compare"}, src, "campaign.")
+    _known(c, {"runs", "seed", "layers", "duration", "compare", "settle"}, src, "campaign.")
     runs = _integer(c, "runs", src, "campaign.", low=1)
     seed = _integer(c, "seed", src, "campaign.", low=0)
     layers = c.get("layers", "planner")
@@ -128,8 +152,71 @@ def parse(data: dict, src: str = "<memory>") -> CampaignSpec:
     pushes = _range(d, "pushes", src, integer=True, low=0) if "pushes" in d else (0, 0)
     if pushes != (0, 0) and layers != "planner,mpc,wbc":
         raise InputError(src, "disturbance.pushes", "needs robots to push: layers = \"planner,mpc,wbc\"")
+    settle = None
+    if "settle" in c:
+        settle = _positive(c, "settle", src, "campaign.")
+        if layers != "planner,mpc,wbc" or isinstance(base, formations.Formation):
+            raise InputError(src, "campaign.settle", "ends a run of the pair standing at rest: "
+                                                     "layers = \"planner,mpc,wbc\" with a pair")
+    randomize = _randomize(_table(data, "randomize", src, required=False), src, layers, base)
+    if "pushes" in randomize:
+        pushes = randomize["pushes"]
     return CampaignSpec(src, runs, seed, layers, duration, tuple(compare), base, base_name, obstacles, radius,
-                        region, clearance, noise_db, pushes)
+                        region, clearance, noise_db, pushes, randomize, settle)
+
+
+# [randomize]: key → (lowest low, highest high, integer)
+RANDOMIZE = {"payload_kg": (0.0, 50.0, False), "payload_offset": (0.0, 1.0, False),
+             "mass_scale": (0.5, 2.0, False), "com_offset": (0.0, 0.1, False), "friction": (0.05, 2.0, False),
+             "motor_strength": (0.3, 2.0, False), "latency": (0.0, 0.02, False), "imu_bias": (0.0, 10.0, False),
+             "sensor_noise": (0.0, 10.0, False), "pushes": (0, 10, True), "push_force": (0.0, 500.0, False),
+             "push_duration": (0.001, 5.0, False)}
+
+
+def _randomize(table: dict, src: str, layers: str, base) -> dict:
+    if not table:
+        return {}
+    _known(table, set(RANDOMIZE), src, "randomize.")
+    if layers != "planner,mpc,wbc" or isinstance(base, formations.Formation):
+        raise InputError(src, "randomize", "draws what robots get wrong: layers = \"planner,mpc,wbc\" with a pair")
+    out = {}
+    for key, value in table.items():
+        low, high, integer = RANDOMIZE[key]
+        kind = "integers" if integer else "numbers"
+        ok = (isinstance(value, list) and len(value) == 2
+              and all(not isinstance(v, bool) and isinstance(v, int if integer else (int, float)) and math.isfinite(v)
+                      for v in value) and low <= value[0] <= value[1] <= high)
+        if not ok:
+            raise InputError(src, f"randomize.{key}", f"{value!r} is not allowed: [low, high] {kind} with "
+                                                      f"{low:g} ≤ low ≤ high ≤ {high:g}")
+        out[key] = (int(value[0]), int(value[1])) if integer else (float(value[0]), float(value[1]))
+    return out
+
+
+# what an absent [randomize] key leaves the plant at
+NOMINAL = {"payload_kg": 0.0, "payload_offset": 0.5, "mass_scale": 1.0, "com_offset": 0.0, "friction": 1.0,
+           "motor_strength": 1.0, "latency": 0.0, "imu_bias": 1.0, "sensor_noise": 1.0}
+
+
+def draw_randomization(spec: CampaignSpec, index: int) -> dict:
+    """Run `index`'s draw of [randomize] (module doc) from its own seed (a stream apart from the
+    field's and the pushes'): payload_kg, payload_offset, per robot mass_scale, com_offset (x, y)
+    [m] and motor_strength, friction, latency [s], imu_bias and sensor_noise (× SensorNoise);
+    the nominal value for every key not in [randomize]."""
+    rng = np.random.default_rng([spec.run_seed(index), 2])
+    r = spec.randomize
+
+    def one(key):
+        return float(rng.uniform(*r[key])) if key in r else NOMINAL[key]
+
+    out = {"payload_kg": one("payload_kg"), "payload_offset": one("payload_offset"),
+           "mass_scale": [one("mass_scale"), one("mass_scale")], "com_offset": [], "friction": one("friction"),
+           "motor_strength": [one("motor_strength"), one("motor_strength")], "latency": one("latency"),
+           "imu_bias": one("imu_bias"), "sensor_noise": one("sensor_noise")}
+    for _ in range(2):
+        distance, angle = one("com_offset"), float(rng.uniform(0.0, 2 * np.pi))
+        out["com_offset"].append([distance * math.cos(angle), distance * math.sin(angle)])
+    return out
 
 
 def path_beside(src: str, name: str) -> Path | str:
@@ -169,11 +256,14 @@ def draw_pushes(spec: CampaignSpec, index: int) -> list[str]:
     1-based, [s], [N]), from its own seed (a stream apart from the field's)."""
     rng = np.random.default_rng([spec.run_seed(index), 1])
     n_agents = spec.base.n_agents if isinstance(spec.base, formations.Formation) else 2
+    force = spec.randomize.get("push_force", PUSH_FORCE_N)
+    duration = spec.randomize.get("push_duration")
     out = []
     for _ in range(int(rng.integers(spec.pushes[0], spec.pushes[1] + 1))):
-        angle, magnitude = rng.uniform(0, 2 * np.pi), rng.uniform(*PUSH_FORCE_N)
+        angle, magnitude = rng.uniform(0, 2 * np.pi), rng.uniform(*force)
         start = rng.uniform(2.0, max(2.0, spec.duration - 2.0))
-        out.append(f"{int(rng.integers(1, n_agents + 1))},{start:.3f},{PUSH_DURATION_S:g},"
+        length = PUSH_DURATION_S if duration is None else float(rng.uniform(*duration))
+        out.append(f"{int(rng.integers(1, n_agents + 1))},{start:.3f},{length:.6g},"
                    f"{magnitude * np.cos(angle):.2f},{magnitude * np.sin(angle):.2f}")
     return out
 

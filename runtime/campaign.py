@@ -32,6 +32,7 @@ import csv
 import functools
 import hashlib
 import json
+import math
 import os
 import subprocess
 import time
@@ -44,10 +45,11 @@ from safecoop.models import scenario as scenarios
 from safecoop.models.errors import SafecoopError
 from safecoop.models.world import GOAL_TOLERANCE, ROBOT_GOAL_TOLERANCE
 
-FIELDS = ("key", "index", "seed", "formulation", "layers", "obstacles", "success", "reached_goal",
+FIELDS = ("key", "index", "seed", "formulation", "layers", "obstacles", "success", "violation", "reached_goal",
           "goal_error_m", "time_to_goal_s", "min_agent_h_m", "min_whole_rod_h_m", "min_coordination_h_m",
-          "rod_in_band", "rod_band_excess_m", "fell", "qp_failures", "deadlocks_detected", "deadlocks_resolved", "wall_s", "error",
-          "commit")
+          "est_min_h_m", "rod_in_band", "rod_band_excess_m", "fell", "qp_failures", "deadlocks_detected",
+          "deadlocks_resolved", "margin_max_m", "nees_mean", "within_3sigma", "push_max_n", "payload_kg",
+          "friction", "draw", "wall_s", "error", "commit")
 ROWS = "runs.csv"
 
 
@@ -87,8 +89,9 @@ def run_row(spec: campaigns.CampaignSpec, index: int, formulation: str, code: st
         scenario = campaigns.draw(spec, index).with_planner(**scenarios.FORMULATIONS[formulation])
         row["obstacles"] = len(scenario.obstacles)
         row.update(_judged(spec, scenario, index, seed))
-        row["success"] = bool(row["reached_goal"] and row["min_agent_h_m"] > 0 and row["min_whole_rod_h_m"] > 0
-                              and row["rod_in_band"] in (True, None) and not row["fell"])
+        row["violation"] = bool(row["min_agent_h_m"] <= 0 or row["min_whole_rod_h_m"] <= 0
+                                or row["rod_in_band"] is False or row["fell"])
+        row["success"] = bool(row["reached_goal"] and not row["violation"])
     except Exception as exc:  # noqa: BLE001 — one broken run must not end the campaign
         row.update(success=False, error=f"{type(exc).__name__}: {exc}"[:300])
     row["wall_s"] = time.perf_counter() - start
@@ -145,14 +148,49 @@ def _judged(spec, scenario, index: int, seed: int) -> dict:
     from .loop import Push
     from .simulate import time_to_goal
 
-    pushes = tuple(Push.parse(text, 2) for text in campaigns.draw_pushes(spec, index))
-    log = cooperative.run(scenario, spec.duration, pushes=pushes, planner=planner)
+    texts = campaigns.draw_pushes(spec, index)
+    pushes = tuple(Push.parse(text, 2) for text in texts)
+    drawn = campaigns.draw_randomization(spec, index) if spec.randomize else None
+    plant = {} if drawn is None else {"noise": sensor_noise(drawn, seed), "perturbation": perturbation(drawn)}
+    log = cooperative.run(scenario, spec.duration, pushes=pushes, planner=planner, settle_s=spec.settle, **plant)
     s = cooperative.summary(log, scenario)
-    mounts = log.arrays()["mounts"][:, :, :2].reshape(-1, 4)
+    a = log.arrays()
+    mounts = a["mounts"][:, :, :2].reshape(-1, 4)
+    estimated = a["est_mounts"][:, :, :2].reshape(-1, 4)
+    e = s["estimator_error"] or {}
     return {"reached_goal": s["reached_goal"], "goal_error_m": s["goal_error_m"],
-            "time_to_goal_s": time_to_goal(log.arrays()["t"], _goal_error(mounts, scenario.goals), ROBOT_GOAL_TOLERANCE),
+            "time_to_goal_s": time_to_goal(a["t"], _goal_error(mounts, scenario.goals), ROBOT_GOAL_TOLERANCE),
             "rod_in_band": None, "fell": s["fell"], **_h(clearance.minima(mounts, obstacles, eta)),
+            "est_min_h_m": min(clearance.minima(estimated, obstacles, eta).values()),
+            "margin_max_m": s["estimate_margin_m"]["max"], "nees_mean": e.get("position_nees_mean"),
+            "within_3sigma": e.get("within_k_sigma", {}).get("fraction"),
+            "push_max_n": max((float(np.hypot(p.force[0], p.force[1])) for p in pushes), default=0.0),
+            "payload_kg": None if drawn is None else drawn["payload_kg"],
+            "friction": None if drawn is None else drawn["friction"],
+            "draw": json.dumps({"pushes": texts, **(drawn or {})}, separators=(",", ":")),
             **_planner_counts(planner)}
+
+
+def perturbation(drawn: dict):
+    """The plant's `Perturbation` of a [randomize] draw (`campaign.draw_randomization`)."""
+    from .backends.perturbation import Perturbation
+
+    return Perturbation(payload_kg=drawn["payload_kg"], payload_offset=drawn["payload_offset"],
+                        mass_scale=tuple(drawn["mass_scale"]),
+                        com_offset=tuple((x, y, 0.0) for x, y in drawn["com_offset"]),
+                        friction=drawn["friction"], motor_strength=tuple(drawn["motor_strength"]),
+                        latency_s=drawn["latency"])
+
+
+def sensor_noise(drawn: dict, seed: int):
+    """The sensors of a [randomize] draw: SensorNoise's biases × imu_bias, its white noises ×
+    sensor_noise, drawn from the run's seed."""
+    from .backends.mujoco_backend import SensorNoise
+
+    n, b, w = SensorNoise(), drawn["imu_bias"], drawn["sensor_noise"]
+    return SensorNoise(gyro=w * n.gyro, gyro_bias=b * n.gyro_bias, accelerometer=w * n.accelerometer,
+                       accelerometer_bias=b * n.accelerometer_bias, orientation=w * n.orientation,
+                       joint_q=w * n.joint_q, joint_v=w * n.joint_v, foot_force=w * n.foot_force, seed=seed % 2**32)
 
 
 def _judged_formation(spec, f, index: int, seed: int) -> dict:
@@ -234,10 +272,11 @@ def _typed(r: dict) -> dict:
             out[k] = None
         elif k in ("index", "seed", "obstacles", "qp_failures", "deadlocks_detected", "deadlocks_resolved"):
             out[k] = int(v)
-        elif k in ("success", "reached_goal", "rod_in_band", "fell"):
+        elif k in ("success", "violation", "reached_goal", "rod_in_band", "fell"):
             out[k] = v == "True"
         elif k in ("goal_error_m", "time_to_goal_s", "min_agent_h_m", "min_whole_rod_h_m",
-                   "min_coordination_h_m", "rod_band_excess_m", "wall_s"):
+                   "min_coordination_h_m", "est_min_h_m", "rod_band_excess_m", "margin_max_m", "nees_mean",
+                   "within_3sigma", "push_max_n", "payload_kg", "friction", "wall_s"):
             out[k] = float(v)
         else:
             out[k] = v
@@ -337,6 +376,37 @@ def clopper_pearson(k: int, n: int, confidence: float = 0.95) -> tuple[float, fl
     return low, high
 
 
+def upper_bound(k: int, n: int, confidence: float = 0.95) -> float:
+    """The exact one-sided (Clopper–Pearson) upper bound of a rate with k events in n trials:
+    B⁻¹(confidence; k + 1, n − k); 0 in 1000 → 0.30 %."""
+    from scipy.stats import beta
+
+    return 1.0 if k == n else float(beta.ppf(confidence, k + 1, n - k))
+
+
+def certificate(rows: list[dict]) -> dict:
+    """Safety (by truth: an agent or the whole rod inside an obstacle, the rod out of its band,
+    a fall, or a run that raised) apart from liveness (not at the goal in time), with the
+    violation rate's 95 % upper bound, and the filters' consistency over the campaign: the mean
+    of the runs' NEES against the χ²(2) band of as many independent samples (each run's own
+    mean averages correlated samples; over runs they are independent), and the share of samples
+    inside the 3σ disc."""
+    from .consistency import nees_band
+
+    n = len(rows)
+    violations = [r for r in rows if r["violation"] or r["error"] is not None]
+    live = [r for r in rows if r["error"] is None and not r["violation"]]
+    nees = [r["nees_mean"] for r in rows if r["nees_mean"] is not None]
+    within = [r["within_3sigma"] for r in rows if r["within_3sigma"] is not None]
+    band = nees_band(len(nees)) if nees else (None, None)
+    return {"runs": n, "violations": len(violations), "violation_rate_upper_95": upper_bound(len(violations), n),
+            "at_goal": sum(bool(r["reached_goal"]) for r in live), "not_at_goal": sum(not r["reached_goal"] for r in live),
+            "nees_mean": float(np.mean(nees)) if nees else None, "nees_band_95": list(band),
+            "within_3sigma_mean": float(np.mean(within)) if within else None,
+            "within_3sigma_worst_run": float(np.min(within)) if within else None,
+            "margin_max_m": max((r["margin_max_m"] for r in rows if r["margin_max_m"] is not None), default=None)}
+
+
 def statistics(rows: list[dict], formulations) -> dict:
     """Per formulation: runs, successes, rate and its 95 % interval, min h and time to goal."""
     out = {}
@@ -359,6 +429,23 @@ def statistics(rows: list[dict], formulations) -> dict:
     return out
 
 
+def rerun(spec: campaigns.CampaignSpec, index: int, out: Path, formulation: str = "safecoop", progress=None) -> dict:
+    """Run `index` of a randomized campaign again, alone, with everything a single run writes
+    (mujoco.csv, the figures, summary.json): its field, its pushes and its plant's draw."""
+    from .app import outputs
+    from .loop import Push
+
+    scenario = campaigns.draw(spec, index).with_planner(**scenarios.FORMULATIONS[formulation])
+    texts = campaigns.draw_pushes(spec, index)
+    drawn = campaigns.draw_randomization(spec, index) if spec.randomize else None
+    plant = {} if drawn is None else {"noise": sensor_noise(drawn, spec.run_seed(index)),
+                                      "perturbation": perturbation(drawn)}
+    (out / f"run-{index:04d}.toml").write_text(campaigns.to_toml(scenario))
+    summary = outputs.plan_mujoco(scenario, out, spec.duration, progress=progress,
+                                  pushes=tuple(Push.parse(t, 2) for t in texts), settle_s=spec.settle, **plant)
+    return {"scenario": scenario.name, "index": index, "draw": {"pushes": texts, **(drawn or {})}, "mujoco": summary}
+
+
 def why_failed(r: dict) -> str:
     if r["error"]:
         return f"raised {r['error']}"
@@ -374,6 +461,19 @@ def why_failed(r: dict) -> str:
     return "; ".join(reasons) or "?"
 
 
+def _drawn(text: str) -> str:
+    """A row's draw in a few words (its runs.csv `draw` has all of it)."""
+    d = json.loads(text)
+    pushes = ", ".join(f"{math.hypot(*map(float, p.split(',')[3:5])):.0f} N for {float(p.split(',')[2]):.2f} s "
+                       f"at {float(p.split(',')[1]):.1f} s" for p in d["pushes"]) or "none"
+    return (f"payload {d['payload_kg']:.2f} kg, friction {d['friction']:.2f}, latency {1000 * d['latency']:.1f} ms, "
+            f"mass ×{d['mass_scale'][0]:.2f}/×{d['mass_scale'][1]:.2f}, pushes: {pushes}")
+
+
+def _fmt(x, digits: int = 3) -> str:
+    return "–" if x is None else f"{x:.{digits}f}"
+
+
 def reproduce_command(spec, r: dict, toml: Path) -> str:
     """The `safecoop plan` command that reruns row r's field, formulation and disturbance."""
     parts = ["safecoop plan", str(toml), "--duration", f"{spec.duration:g}", "--out", f"out/run-{r['index']:04d}"]
@@ -381,6 +481,9 @@ def reproduce_command(spec, r: dict, toml: Path) -> str:
         parts += ["--layers", spec.layers]
     if spec.layers == "planner" and spec.noise_db is not None:
         parts += ["--noise-db", f"{spec.noise_db:g}", "--seed", str(r["seed"] % 2**32)]
+    if spec.randomize:  # the draw of the plant is the campaign's: rerun it there
+        return (f"safecoop campaign {spec.source} --run {r['index']} --out out/run-{r['index']:04d}"
+                + (" --paper-plain" if r["formulation"] == "paper-plain" else ""))
     if r["formulation"] == "paper-plain":
         parts.append("--paper-plain")
     parts += [f"--push {p}" for p in (campaigns.draw_pushes(spec, r["index"]) if spec.layers.endswith("wbc") else [])]
@@ -402,9 +505,14 @@ def write_report(spec, out: Path, result: dict) -> list[str]:
         toml.write_text(campaigns.to_toml(campaigns.draw(spec, r["index"])))
         commands[(r["index"], r["formulation"])] = reproduce_command(spec, r, toml)
     figures = plots.save_campaign(out, rows, stats, spec.compare)
+    certified = {f: certificate([r for r in rows if r["formulation"] == f]) for f in spec.compare} \
+        if spec.randomize else {}
+    if spec.randomize:
+        figures += plots.save_certificate(out, rows)
     (out / "summary.json").write_text(json.dumps({"spec": spec.source, "commit": result["commit"],
                                                   "layers": spec.layers, "duration_s": spec.duration,
-                                                  "statistics": stats}, indent=2) + "\n")
+                                                  "statistics": stats, "certificate": certified,
+                                                  "wall_s": result["wall_s"]}, indent=2) + "\n")
     tolerance = GOAL_TOLERANCE if spec.layers == "planner" else ROBOT_GOAL_TOLERANCE
     shortest = min(rod.length for rod in spec.base.rods) if hasattr(spec.base, "rods") else spec.base.rod_length
     lines = [f"# Campaign {Path(spec.source).name}", "",
@@ -427,12 +535,25 @@ def write_report(spec, out: Path, result: dict) -> list[str]:
                      f"[{100 * s['ci95'][0]:.1f} %, {100 * s['ci95'][1]:.1f} %] | {s['collisions']} | "
                      f"{s['rod_out_of_band']} | {s['not_at_goal']} | "
                      f"{fmt(h['min'])} / {fmt(h['p05'])} / {fmt(h['median'])} | {fmt(t['median'], 1)} / {fmt(t['p95'], 1)} |")
+    for f, c in certified.items():
+        lines += ["", f"## Safety and liveness ({f})", "",
+                  f"- **Safety, by truth** (an agent or the whole rod inside an obstacle, a fall, a run that "
+                  f"raised): {c['violations']} violations in {c['runs']} runs: rate < "
+                  f"{100 * c['violation_rate_upper_95']:.2f} % (exact one-sided 95 % upper bound).",
+                  f"- **Liveness**: {c['at_goal']} of the {c['runs'] - c['violations']} safe runs at the goal "
+                  f"within {spec.duration:g} s ({c['not_at_goal']} not).",
+                  f"- **The filters' consistency**: mean NEES {_fmt(c['nees_mean'])} (95 % band for "
+                  f"{c['runs']} runs: [{_fmt(c['nees_band_95'][0])}, {_fmt(c['nees_band_95'][1])}]); "
+                  f"the true error inside the 3σ disc in {_fmt(100 * (c['within_3sigma_mean'] or 0), 2)} % of the "
+                  f"samples (worst run {_fmt(100 * (c['within_3sigma_worst_run'] or 0), 2)} %); the planner's "
+                  f"margin reached {_fmt(100 * (c['margin_max_m'] or 0), 1)} cm."]
     lines += ["", *[f"![{name}]({name})" for name in figures], ""]
     lines += [f"## Failures ({len(failures)})", ""]
     if not failures:
         lines.append("None.")
     for r in failures:
-        lines += [f"- run {r['index']} ({r['formulation']}, {r['obstacles']} obstacles): {why_failed(r)}",
+        lines += [f"- run {r['index']} ({r['formulation']}, {r['obstacles']} obstacles): {why_failed(r)}"
+                  + (f"; drawn: {_drawn(r['draw'])}" if r.get("draw") and spec.randomize else ""),
                   f"  `{commands[(r['index'], r['formulation'])]}`"]
     (out / "report.md").write_text("\n".join(lines) + "\n")
     return ["runs.csv", "report.md", "summary.json", *figures] + (["failures/"] if failures else [])

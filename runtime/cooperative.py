@@ -25,6 +25,7 @@ from safecoop.models.world import ROBOT_GOAL_TOLERANCE
 from . import clearance, consistency, loop, realtime
 from .backends import mujoco_scene
 from .backends.base import rotation_matrices
+from .backends.perturbation import Perturbation
 from .backends.mujoco_backend import MujocoBackend, SensorNoise, standing_state
 from .backends.twin import check_backend, deadlines
 from .gait import Gait
@@ -66,7 +67,8 @@ def run(scenario: Scenario, duration: float = 60.0, gait: Gait = Gait(), progres
         noise: SensorNoise = SensorNoise(), record_every: int = 0,
         planner: Planner | None = None, on_tick=None, robots: tuple | None = None,
         backend: str = "mujoco", faults=None, link_options=None, addresses=None,
-        async_mpc: bool = False, mocap: dict | None = None, pose_feed: tuple | None = None) -> CooperativeLog:
+        async_mpc: bool = False, mocap: dict | None = None, pose_feed: tuple | None = None,
+        perturbation: Perturbation = Perturbation(), settle_s: float | None = None) -> CooperativeLog:
     """`robots` (names of `models/robots/`, default the scenario's agents' `robot`) say who
     carries the rod. `on_tick(backend, stack)`, if given, is called before the first tick and
     after every tick (benchmarks time the loop with it). `backend`: "mujoco", "twin"
@@ -75,7 +77,10 @@ def run(scenario: Scenario, duration: float = 60.0, gait: Gait = Gait(), progres
     stood up first and sat down after (`realtime.drive`). `async_mpc` (twin, a1): the MPC on its
     own thread (`async_mpc.AsyncMpc`). `mocap` (MuJoCo): `pose_fix.MocapEmulator`'s keywords, pose
     fixes emulated from the truth; `pose_feed` (host, port): fixes from UDP datagrams
-    (`pose_fix.UdpPoseFeed`); both fused into the filters (`pose_fix.PoseFixes`)."""
+    (`pose_fix.UdpPoseFeed`); both fused into the filters (`pose_fix.PoseFixes`). `perturbation`
+    (MuJoCo): what the plant has that the controllers' models do not (`backends.perturbation`).
+    `settle_s` (MuJoCo): end the run early once the pair has stood at rest (`rest`) for this
+    long [s] with every push over (`_Settled`; campaigns: nothing moves after that)."""
     rates = Rates.for_scenario(scenario)
     robots = tuple(robots or scenario.robots)
     for name in robots:
@@ -88,7 +93,9 @@ def run(scenario: Scenario, duration: float = 60.0, gait: Gait = Gait(), progres
     scene = mujoco_scene.SceneSpec(
         bases=tuple(bases), rod_length=scenario.rod_length,
         obstacles=tuple((*o.center, o.radius) for o in scenario.obstacles), robots=robots,
-        rod_mounts=tuple(map(tuple, rod_mounts)))
+        rod_mounts=tuple(map(tuple, rod_mounts)), perturbation=perturbation)
+    if backend != "mujoco" and perturbation != Perturbation():
+        raise ValueError("a perturbation of the plant needs the in-process backend (mujoco)")
     if backend != "mujoco" and on_tick is not None:
         raise ValueError("on_tick needs the in-process backend")
     if backend == "twin":
@@ -118,11 +125,13 @@ def run(scenario: Scenario, duration: float = 60.0, gait: Gait = Gait(), progres
     # every tick's controller time: the 200 Hz log samples only the MPC's ticks
     control_us = np.zeros(int(round(duration / rates.dt)))
 
+    settled = _Settled(pushes, rates.dt, settle_s) if settle_s is not None else None
+
     def after_tick(k):
         control_us[k] = stack.control_us
         if on_tick is not None:
             on_tick(backend, stack)
-        return False
+        return settled is not None and settled(k, stack.standing)
 
     if on_tick is not None:
         on_tick(backend, stack)
@@ -144,6 +153,27 @@ def run(scenario: Scenario, duration: float = 60.0, gait: Gait = Gait(), progres
     log.mpc_failures = stack.mpc.failures
     log.wbc_failures = tuple(w.failures for w in stack.wbc)
     return log
+
+
+class _Settled:
+    """True once the team has stood at rest for `settle_s` [s] without a break and the last push
+    ended at least that long ago: standing robots that nothing pushes do not move (the filters
+    neither drift nor grow their covariance, `rest`), so a campaign's run can end there. The
+    decision reads the controller's own state, never the truth."""
+
+    def __init__(self, pushes, dt: float, settle_s: float):
+        self.ticks = int(round(settle_s / dt))
+        last = max((p.start + p.duration for p in pushes), default=0.0)
+        self.quiet_from = int(round(last / dt)) + self.ticks
+        self._standing_since = None
+
+    def __call__(self, k: int, standing: bool) -> bool:
+        if not standing:
+            self._standing_since = None
+            return False
+        if self._standing_since is None:
+            self._standing_since = k
+        return k - self._standing_since >= self.ticks and k >= self.quiet_from
 
 
 def _pose_source(stack: TeamStack, backend: MujocoBackend, mocap: dict | None, pose_feed: tuple | None):

@@ -511,6 +511,7 @@ def cmd_campaign(args) -> int:
     from safecoop.models import campaign as campaigns
 
     from .. import campaign
+    from . import outputs
 
     spec = campaigns.load(args.spec)
     if args.scheduler is not None and args.workers is not None:
@@ -520,6 +521,16 @@ def cmd_campaign(args) -> int:
         raise InputError("--workers", None, f"{workers} is not allowed: ≥ 1")
     campaigns.draw(spec, 0)  # an impossible field fails here, before anything runs
     out = _prepare_out(Path(args.out), args.force)
+    if args.run is not None:
+        if not 0 <= args.run < spec.runs or spec.layers != "planner,mpc,wbc" or hasattr(spec.base, "rods"):
+            raise InputError("--run", None, f"{args.run} is not allowed: a run 0..{spec.runs - 1} of a campaign "
+                                            "of the pair in MuJoCo (layers = \"planner,mpc,wbc\")")
+        summary = campaign.rerun(spec, args.run, out, "paper-plain" if args.paper_plain else "safecoop",
+                                 progress=_progress_bar(f"run {args.run}"))
+        (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        print(f"{summary['scenario']} mujoco: {outputs.one_line_mujoco(summary['mujoco'])}")
+        print(f"wrote {out}/summary.json, run-{args.run:04d}.toml, {', '.join(summary['mujoco']['files'])}")
+        return 0
     result = campaign.run(spec, out, workers=workers, scheduler=args.scheduler,
                           progress=_progress_bar("campaign", unit="run"), log=print)
     written = campaign.write_report(spec, out, result)
@@ -669,11 +680,16 @@ def parser() -> argparse.ArgumentParser:
     tw.set_defaults(fn=cmd_twin)
 
     ca = sub.add_parser("campaign", help="many randomized runs on Dask: success rates with exact intervals")
-    ca.add_argument("spec", help="a campaign TOML file ([campaign], [field], [disturbance]: models/campaign.py)")
+    ca.add_argument("spec", help="a campaign TOML file ([campaign], [field], [disturbance], [randomize]: "
+                                 "models/campaign.py)")
     ca.add_argument("--out", required=True, help="output directory; rerun into it to resume")
     ca.add_argument("--workers", type=int, default=None, help="local Dask worker processes (default 2)")
     ca.add_argument("--scheduler", default=None, metavar="ADDRESS",
                     help="an existing Dask scheduler, e.g. tcp://10.0.0.5:8786 (its workers run the rows)")
+    ca.add_argument("--run", type=int, default=None, metavar="N",
+                    help="run N alone (its field, pushes and plant draw), with every output of a single run "
+                         "(mujoco.csv, figures): what the report's failures list")
+    ca.add_argument("--paper-plain", action="store_true", help="with --run: under the paper's formulation")
     ca.add_argument("--force", action="store_true", help="write into a non-empty foreign --out")
     ca.set_defaults(fn=cmd_campaign)
 

@@ -79,16 +79,18 @@ VIDEO_FPS = 25.0  # [frames/s]
 def plan_mujoco(s: scenarios.Scenario, out: Path, duration: float, progress=None, estimator: str = "kf",
                 pushes: tuple = (), open_loop: bool = False, video: bool = False, prefix: str = "",
                 backend: str = "mujoco", faults=None, addresses=None, link_options=None,
-                async_mpc: bool = False, mocap: dict | None = None, pose_feed: tuple | None = None) -> dict:
+                async_mpc: bool = False, mocap: dict | None = None, pose_feed: tuple | None = None,
+                **plant) -> dict:
     """Two robots (the scenario's; A1s by default) on the rod in MuJoCo under all three layers,
-    one run: mujoco.csv, Fig. 10/11/12, and with `video` pair.mp4 and snapshots.png; returns the summary's `mujoco` section."""
+    one run: mujoco.csv, Fig. 10/11/12, and with `video` pair.mp4 and snapshots.png; returns the summary's `mujoco` section.
+    `plant`: `cooperative.run`'s `noise` and `perturbation` (a campaign's draw)."""
     from .. import cooperative
 
     every = int(round(1000 / VIDEO_FPS)) if video else 0
     log = cooperative.run(s, duration, progress=progress, estimator=estimator, pushes=pushes,
                           open_loop=open_loop, record_every=every, backend=backend, faults=faults,
                           addresses=addresses, link_options=link_options, async_mpc=async_mpc,
-                          mocap=mocap, pose_feed=pose_feed)
+                          mocap=mocap, pose_feed=pose_feed, **plant)
     if len(log.arrays().get("t", ())) < 2:  # latched before it controlled (e.g. standing up)
         return {**cooperative.summary(log, s), "files": []}
     cooperative.write_csv(out / f"{prefix}mujoco.csv", log, s)

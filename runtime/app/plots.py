@@ -306,6 +306,46 @@ def save_campaign(out: Path, rows: list, stats: dict, formulations) -> list[str]
     return ["success_rate.png", "distributions.png"]
 
 
+def save_certificate(out: Path, rows: list) -> list[str]:
+    """A randomized campaign's figures: the ECDF of each run's true minimum clearance beside the
+    one the robots estimated, and each run's outcome against its largest push and its payload
+    (and against friction: where safety ends)."""
+    rs = [r for r in rows if r["min_agent_h_m"] is not None]
+    fig, ax = plt.subplots(figsize=(5.6, 3.6))
+    for key, label, color in (("true", "by truth", "C0"), ("est", "as estimated", "C1")):
+        h = np.sort([min(r["min_agent_h_m"], r["min_whole_rod_h_m"]) if key == "true" else r["est_min_h_m"]
+                     for r in rs if key == "true" or r["est_min_h_m"] is not None])
+        if h.size:
+            ax.step(h, np.arange(1, h.size + 1) / h.size, where="post", color=color, label=label)
+    ax.axvline(0.0, color="k", lw=0.8, ls="--")
+    ax.set_xlabel("min clearance over the run (agents, whole rod) [m]")
+    ax.set_ylabel("fraction of runs")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right")
+    fig.tight_layout()
+    fig.savefig(out / "clearance_ecdf.png", dpi=120)
+    plt.close(fig)
+
+    def outcome(r):
+        return "violation" if r["violation"] else ("not at goal" if not r["reached_goal"] else "success")
+
+    colors = {"success": "C2", "not at goal": "C1", "violation": "C3"}
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    for ax, (x, xlabel) in zip(axes, (("push_max_n", "largest push [N]"), ("friction", "ground friction [-]"))):
+        for name, color in colors.items():
+            picked = [r for r in rows if r["error"] is None and outcome(r) == name and r[x] is not None]
+            ax.scatter([r[x] for r in picked], [r["payload_kg"] or 0.0 for r in picked], s=12, color=color,
+                       label=f"{name} ({len(picked)})", alpha=0.8)
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel("payload on the rod [kg]")
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "outcomes.png", dpi=120)
+    plt.close(fig)
+    return ["clearance_ecdf.png", "outcomes.png"]
+
+
 def _formation_paths(ax, f, t: np.ndarray, phi: np.ndarray, title: str) -> None:
     """Obstacles, each agent's path and every rod every ROD_EVERY_S, from φ (T, 2N) [m]."""
     for ob in f.obstacles:

@@ -11,6 +11,11 @@ angular); the model uses (position, quaternion x y z w) and (body linear, body a
 
 `read` and `write` gather and scatter in C (`mujoco_io.c`, built on first use, on mjData's own
 arrays); `read_reference` and `write_reference` are the same in numpy, and equal to the bit.
+
+A plant perturbation's torque side (`perturbation.Perturbation`): the motor strength is in the
+model (the actuators' gain, `mujoco_scene.build`); the latency is here, a FIFO of whole-tick
+commands (`perturbation.CommandDelay`) between `write` and `data.ctrl`, which then always holds
+the command acting now.
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ from safecoop.models import robot as robots
 
 from . import mujoco_scene
 from .base import Backend, Measurement, RobotState, rotation_matrices
+from .perturbation import CommandDelay, latency_ticks
 
 
 _IO_SOURCE = Path(__file__).with_name("mujoco_io.c")
@@ -79,9 +85,12 @@ def quat_wxyz_to_matrix(q: np.ndarray) -> np.ndarray:
 
 
 class MujocoBackend(Backend):
-    def __init__(self, model: mujoco.MjModel, noise: SensorNoise = SensorNoise()):
+    def __init__(self, model: mujoco.MjModel, noise: SensorNoise = SensorNoise(), latency_s: float = 0.0):
+        """`latency_s` [s]: the commanded torques act round(latency_s / dt) ticks after `write`
+        (`perturbation.CommandDelay`; 0: in the step that follows the write, as without it)."""
         self.model, self.data = model, mujoco.MjData(model)
         self.dt = model.opt.timestep
+        self.latency_ticks = latency_ticks(latency_s, self.dt)
         self.n_robots = sum(1 for i in range(model.njnt) if model.joint(i).name.endswith("root"))
         self.noise = noise
         self._rng = np.random.default_rng(noise.seed)
@@ -131,6 +140,9 @@ class MujocoBackend(Backend):
         self._ctrl_all = np.concatenate(self._ctrl)
         self._tau_max_all = np.concatenate(self._tau_max)
         self._ctrl_buffer = np.zeros(len(self._ctrl_all))
+        # delayed: `write` clamps into `_staged` (ctrl's layout), the FIFO moves it to data.ctrl
+        self._delay = CommandDelay(self.latency_ticks, model.nu) if self.latency_ticks else None
+        self._staged = np.zeros(model.nu)
         self._io_setup()
 
     def _io_setup(self) -> None:
@@ -140,14 +152,17 @@ class MujocoBackend(Backend):
                            index([imu[0] for imu in self._imu]), index(self._ctrl_all),
                            np.ascontiguousarray(self._offsets_all), np.ascontiguousarray(self._tau_max_all))
         d = self.data
-        self._io = _MujocoIO(self.n_robots, *(a.ctypes.data for a in (d.qpos, d.qvel, d.sensordata, d.ctrl)),
+        ctrl = d.ctrl if self._delay is None else self._staged
+        self._io = _MujocoIO(self.n_robots, *(a.ctypes.data for a in (d.qpos, d.qvel, d.sensordata, ctrl)),
                              *(a.ctypes.data for a in self._io_arrays), int(self.noise.orientation > 0),
                              self._noise_per_robot)
         self._io_ref, self._io_lib = ctypes.byref(self._io), _io_library()
 
     @classmethod
     def from_scene(cls, scene: mujoco_scene.SceneSpec, noise: SensorNoise = SensorNoise()) -> "MujocoBackend":
-        return cls(mujoco_scene.build(scene), noise)
+        """The scene's plant, its perturbation included (the model side in `build`, the
+        latency here)."""
+        return cls(mujoco_scene.build(scene), noise, latency_s=scene.perturbation.latency_s)
 
     # -- conventions ---------------------------------------------------------------------------
     def _to_model(self, r: int) -> RobotState:
@@ -275,11 +290,13 @@ class MujocoBackend(Backend):
 
     def write(self, torques: list[np.ndarray]) -> None:
         """Every robot's torques, clipped to its model's limits, into the actuators (one C call,
-        `mujoco_io.c`; `write_reference` is the same in numpy)."""
+        `mujoco_io.c`; `write_reference` is the same in numpy), or into the latency's FIFO."""
         tau = self._torques(torques)
         robot = self._io_lib.sc_mujoco_write(self._io_ref, tau.ctypes.data)
         if robot >= 0:
             raise ValueError(f"robot {robot}: torques must be 12 finite numbers, got {torques[robot]!r}")
+        if self._delay is not None:
+            self._apply(self._delay.push(self._staged))
 
     def write_reference(self, torques: list[np.ndarray]) -> None:
         """`write` in numpy."""
@@ -288,7 +305,16 @@ class MujocoBackend(Backend):
             r = int(np.flatnonzero(~np.isfinite(tau))[0]) // 12
             raise ValueError(f"robot {r}: torques must be 12 finite numbers, got {torques[r]!r}")
         np.clip(tau, -self._tau_max_all, self._tau_max_all, out=tau)
-        self.data.ctrl[self._ctrl_all] = tau
+        if self._delay is None:
+            self.data.ctrl[self._ctrl_all] = tau
+        else:
+            self._staged[self._ctrl_all] = tau
+            self._apply(self._delay.push(self._staged))
+
+    def _apply(self, command: np.ndarray | None) -> None:
+        """The delayed command (ctrl's layout) acting now into data.ctrl (None: none yet)."""
+        if command is not None:
+            self.data.ctrl[self._ctrl_all] = command[self._ctrl_all]
 
     def _torques(self, torques: list[np.ndarray]) -> np.ndarray:
         if len(torques) != self.n_robots or any(np.shape(tau) != (12,) for tau in torques):
@@ -302,6 +328,8 @@ class MujocoBackend(Backend):
         # leave them 1 ms old); the accelerometer is the last step's, as on a real robot.
         mujoco.mj_step2(self.model, self.data)
         mujoco.mj_step1(self.model, self.data)
+        if self._delay is not None:  # the next tick's command, written or not
+            self._apply(self._delay.tick())
 
     @property
     def time(self) -> float:

@@ -12,7 +12,9 @@ world: a ground plane, a 1 ms physics step (the 1 kHz control rate), optional ob
 cylinders, and optionally rods: each a capsule body on a ball joint at robot i's mount, tied to
 robot j's mount by a `connect` equality. The pair's rod (robots 0 and 1, `rod_length`) is named
 `rod`; any rod graph (`rods`: chains, trees, closed loops, whose extra equalities MuJoCo solves
-as redundant constraints) names rod k `rod{k}` (k ≥ 1) and keeps rod 0 as `rod`.
+as redundant constraints) names rod k `rod{k}` (k ≥ 1) and keeps rod 0 as `rod`. A scene's
+`perturbation` (`perturbation.Perturbation`: payload on the rod, trunk mass and COM, ground
+friction, motor strength) is applied last, to the plant only; the default changes nothing.
 """
 
 from __future__ import annotations
@@ -23,6 +25,8 @@ import mujoco
 import numpy as np
 
 from safecoop.models import robot as robots
+
+from .perturbation import Perturbation
 
 TIMESTEP = 0.001  # [s]
 FOOT_FRICTION = (1.0, 0.02, 0.01)  # sliding, torsional, rolling
@@ -52,6 +56,7 @@ class SceneSpec:
     robots: tuple | None = None  # names of models/robots/ per base (default: all "a1")
     rod_mounts: tuple | None = None  # the rod's mount on each robot, trunk frames [m]
     rods: tuple | None = None  # ((i, j, length [m]), ...) 0-based; None: `rod_length` between 0 and 1
+    perturbation: Perturbation = Perturbation()  # the plant's errors (default: none)
 
     @property
     def rod_list(self) -> tuple:
@@ -124,8 +129,12 @@ def build(scene: SceneSpec) -> mujoco.MjModel:
         world.worldbody.add_geom(name=f"obstacle{k}", type=mujoco.mjtGeom.mjGEOM_CYLINDER,
                                  pos=[x, y, OBSTACLE_HEIGHT / 2], size=[r, OBSTACLE_HEIGHT / 2, 0],
                                  rgba=[0.5, 0.5, 0.5, 0.8], contype=0, conaffinity=0)
-    for k, (i, j, length) in enumerate(scene.rod_list):
+    rods = scene.rod_list
+    for k, (i, j, length) in enumerate(rods):
         _add_rod(world, scene, k, i, j, length)
+    pair_rod = next((rod_name(k) for k, (i, j, _) in enumerate(rods) if (i, j) == (0, 1)), None)
+    scene.perturbation.apply(world, [f"r{i}_" for i in range(len(scene.bases))],
+                             None if pair_rod is None else (pair_rod, f"{pair_rod}_end"))
     return world.compile()
 
 
