@@ -9,6 +9,13 @@ q_IMU (world ← trunk) is taken as the orientation; it is only smoothed around 
 propagation, q ← q ⊗ (½ω Δt, 1), q ← normalize(q + k (q_IMU − q)), k = Δt/τ_att: the gyro
 carries the motion, q_IMU the level, and white quaternion noise falls by √(k/2) (MuJoCo's
 0.002 rad per axis → 0.3 mrad at τ_att = 20 ms; the lag is gyro bias · τ_att ≈ 0.06 mrad).
+The gyro's constant bias b_g is removed first, ω = ω_gyro − b̂_g, and estimated as the integral
+of the smoothed attitude's disagreement with q_IMU (a Mahony-style complementary filter):
+b̂_g ← b̂_g − Δt k_b e, e = 2 vec(q* ⊗ q_IMU) [rad], k_b = 1/(τ_att T_b). Without it, a roll or
+pitch bias b corrupts every stance foot's velocity row by b × r (≈ b · 0.25 m): MuJoCo's
+0.003 rad/s bias made 1.8 of the 2.6 cm of paper-4's estimate error after 40 s. With a bias of
+0.006 rad/s the error after 60 s was 2.9 cm at T_b = 20 s, 1.7 cm at 5 s and 1.3 cm at 2 s
+(the default; measured, paper-4).
 With R = R(q) given, the rest of the model is linear. The IMU sits at the trunk origin = the
 base origin, so the accelerometer reads the base's specific force f = Rᵀ(a − g) [m/s²].
 
@@ -137,6 +144,9 @@ class KfNoise:
     foot_height: float = 0.005  # [m]: sinkage varies 4–14 mm over a stance in MuJoCo
     # attitude smoothing (0: the IMU quaternion as is)
     attitude_time_constant: float = 0.02  # [s]
+    # the gyro's bias, the integral of the attitude's disagreement with the IMU quaternion, over
+    # this time constant [s] (0: not estimated): k_b = 1 / (τ_att · T_b)
+    gyro_bias_time_constant: float = 2.0
     # trust in a scheduled stance foot
     touchdown_delay: float = 0.0  # [s] after the contact flag rises before any trust (a landing
     # lag; 0 for sensed contact, ≈0.02 when the flag is the schedule: module docstring)
@@ -212,6 +222,9 @@ class LegKalmanFilter:
         self.trust = np.zeros(4)  # w_i of the last update
         self.R = np.eye(3)  # attitude of the last update, world ← trunk
         self._quat = np.array([0.0, 0.0, 0.0, 1.0])
+        self.gyro_bias = np.zeros(3)  # b_g, trunk frame [rad/s] (module docstring)
+        self._gyro_bias_gain = (1.0 / (n.attitude_time_constant * n.gyro_bias_time_constant)
+                                if n.attitude_time_constant > 0 and n.gyro_bias_time_constant > 0 else 0.0)
         self.ticks = 0
         self._generated = _GeneratedUpdate(self) if generated else None
         self.reset(position0)
@@ -236,6 +249,7 @@ class LegKalmanFilter:
         P[IDX_B, IDX_B] = n.initial_accelerometer_bias**2 * np.eye(3)
         self._since[:] = 0.0
         self.trust[:] = 0.0
+        self.gyro_bias[:] = 0.0
         self._placed = False
         self._attitude_ready = False
         if self._generated is not None:
@@ -280,14 +294,14 @@ class LegKalmanFilter:
         return T.p_feet.reshape(4, 3).copy(), (T.J_feet @ self._vk).reshape(4, 3)
 
     @staticmethod
-    def calf_angular_velocity(measurement: Measurement) -> np.ndarray:
+    def calf_angular_velocity(measurement: Measurement, gyro=None) -> np.ndarray:
         """(4, 3) each calf's angular velocity, trunk frame [rad/s]: ω + q̇_hip e_x +
-        (q̇_thigh + q̇_calf)(0, cos q_hip, sin q_hip)."""
+        (q̇_thigh + q̇_calf)(0, cos q_hip, sin q_hip), ω = `gyro` (default the measured)."""
         m = measurement
         W = np.empty((4, 3))
         q_hip = m.joint_q[0::3]
         rate_pitch = m.joint_v[1::3] + m.joint_v[2::3]  # thigh and calf turn about one axis
-        W[:] = m.gyro
+        W[:] = m.gyro if gyro is None else gyro
         W[:, 0] += m.joint_v[0::3]
         W[:, 1] += rate_pitch * np.cos(q_hip)
         W[:, 2] += rate_pitch * np.sin(q_hip)
@@ -303,14 +317,15 @@ class LegKalmanFilter:
         m, n, dt = measurement, self.noise, self.dt
         contact = np.asarray(contact, dtype=float)
         x, P = self.x, self.P
-        T = self._legs(m, self._attitude(m))
+        gyro = m.gyro - self.gyro_bias  # this tick's bias, before `_attitude` updates it (as C)
+        T = self._legs(m, self._attitude(m, gyro), gyro)
         R = self.R
         R[:] = T.R
         np.dot(T.J_feet, self._vk, out=self._u)
         if not self._placed:  # first update after a reset: the feet are where the legs say
             x[IDX_FEET] = np.tile(x[IDX_P], 4) + T.p_feet
             self._placed = True
-        self._rolling(m)
+        self._rolling(m, gyro)
         # predict the mean: a = R (f − b) + g
         a = self._a
         np.dot(R, m.accelerometer - x[IDX_B], out=a)
@@ -353,36 +368,42 @@ class LegKalmanFilter:
         return self.state(m)
 
     # -- internals ----------------------------------------------------------------------------
-    def _attitude(self, m: Measurement) -> np.ndarray:
-        """q ← normalize(q ⊗ (½ω Δt, 1) + k (q_IMU − q)), k = Δt/τ_att (x, y, z, w)."""
+    def _attitude(self, m: Measurement, gyro: np.ndarray) -> np.ndarray:
+        """q ← normalize(q ⊗ (½ω Δt, 1) + k (q_IMU − q)), k = Δt/τ_att (x, y, z, w), ω = `gyro`
+        (bias removed); and the bias's integral b_g ← b_g − Δt k_b e, e = 2 vec(q* ⊗ q_IMU)."""
         q = self._quat
         tau = self.noise.attitude_time_constant
         if tau <= 0 or not self._attitude_ready:
             q[:] = m.quaternion_xyzw
             self._attitude_ready = True
             return q
-        hx, hy, hz = 0.5 * self.dt * m.gyro
+        hx, hy, hz = 0.5 * self.dt * gyro
         x, y, z, w = q
         q[0], q[1], q[2], q[3] = (x + w * hx + y * hz - z * hy, y + w * hy + z * hx - x * hz,
                                   z + w * hz + x * hy - y * hx, w - x * hx - y * hy - z * hz)
         target = m.quaternion_xyzw
+        sign = 1.0 if np.dot(q, target) >= 0 else -1.0  # the same hemisphere
+        if self._gyro_bias_gain > 0:  # vec(q* ⊗ m), q = (v, w): w_q v_m − w_m v_q − v_q × v_m
+            e = q[3] * target[0:3] - target[3] * q[0:3] - np.cross(q[0:3], target[0:3])
+            self.gyro_bias -= 2.0 * sign * self.dt * self._gyro_bias_gain * e
         k = min(1.0, self.dt / tau)
-        q += k * (target - q) if np.dot(q, target) >= 0 else k * (-target - q)  # same hemisphere
+        q += k * (sign * target - q)
         q /= np.sqrt(np.dot(q, q))
         return q
 
-    def _legs(self, m: Measurement, quaternion_xyzw) -> RobotTerms:
-        """The terms at base position 0: p_feet = r_i, J_feet v = u_i for v = (0, ω_gyro, q̇)."""
+    def _legs(self, m: Measurement, quaternion_xyzw, gyro=None) -> RobotTerms:
+        """The terms at base position 0: p_feet = r_i, J_feet v = u_i for v = (0, ω, q̇), ω =
+        `gyro` (default the measured)."""
         qk, vk = self._qk, self._vk
         qk[3:7] = quaternion_xyzw
         qk[7:19] = m.joint_q
-        vk[3:6] = m.gyro
+        vk[3:6] = m.gyro if gyro is None else gyro
         vk[6:18] = m.joint_v
         return self.terms(qk, vk)
 
-    def _rolling(self, m: Measurement) -> None:
+    def _rolling(self, m: Measurement, gyro: np.ndarray) -> None:
         """u_roll,i = ω_calf,i × (0, 0, ρ_roll), world frame [m/s] (into self._roll)."""
-        world = self.calf_angular_velocity(m) @ self.R.T  # a row per leg
+        world = self.calf_angular_velocity(m, gyro) @ self.R.T  # a row per leg
         rho = self.rolling_radius
         self._roll[:, 0] = rho * world[:, 1]
         self._roll[:, 1] = -rho * world[:, 0]
@@ -428,7 +449,8 @@ class _KfIO(ctypes.Structure):
                 ("rolling_radius", _d), ("attitude_time_constant", _d), ("delay_ticks", _d),
                 ("ramp_ticks", _d), ("gate", _d), ("var_gate", _p), ("q_base", _p), ("q_stance", _d),
                 ("q_swing", _d), ("q_bias", _d), ("inv_sigma", _p), ("x", _p), ("P", _p), ("quat", _p),
-                ("since", _p), ("trust", _p), ("R", _p), ("placed", _i), ("attitude_ready", _i)]
+                ("since", _p), ("trust", _p), ("R", _p), ("placed", _i), ("attitude_ready", _i),
+                ("gyro_bias", _p), ("gyro_bias_gain", _d)]
 
 
 class _GeneratedUpdate:
@@ -443,7 +465,7 @@ class _GeneratedUpdate:
         self._measured = self._inputs[0:34]  # all but the contacts
         self._params = [kf._var_gate, kf._q_base, kf._inv_sigma]  # kept alive: C reads them
         for name, array in (("x", kf.x), ("P", kf.P), ("_quat", kf._quat), ("_since", kf._since),
-                            ("trust", kf.trust), ("R", kf.R)):
+                            ("trust", kf.trust), ("R", kf.R), ("gyro_bias", kf.gyro_bias)):
             if not (array.flags.c_contiguous and array.dtype == np.float64):
                 raise ValueError(f"the filter's {name} must be C-contiguous float64")
         self.io = _KfIO(*(v.ctypes.data for v in views), kf.dt, kf.stance_foot_height, kf.rolling_radius,
@@ -452,7 +474,7 @@ class _GeneratedUpdate:
                         kf._q_base.ctypes.data, kf._q_stance, kf._q_swing, kf._q_bias,
                         kf._inv_sigma.ctypes.data, kf.x.ctypes.data, kf.P.ctypes.data,
                         kf._quat.ctypes.data, kf._since.ctypes.data, kf.trust.ctypes.data,
-                        kf.R.ctypes.data, 0, 0)
+                        kf.R.ctypes.data, 0, 0, kf.gyro_bias.ctypes.data, kf._gyro_bias_gain)
         self._io = ctypes.byref(self.io)
         fn = getattr(library.lib, f"{library.name}_kf_update")
         fn.restype, fn.argtypes = ctypes.c_int, [ctypes.POINTER(_KfIO)]

@@ -14,6 +14,11 @@ pair touches down and the other would lift off: standing then keeps the lifting 
 and trotting resumes by lifting it, so no foot is ever caught mid-swing. While standing the
 robots are commanded zero velocity and their reference holds where it is.
 
+A standing robot that is pushed trots again at once: its observed external force
+(`disturbance.ExternalForceObserver`, horizontal) above PUSHED_FORCE means the feet may slip,
+which the zero-velocity update cannot see (a 44 N push on a standing pair, measured, left the
+filters 15 cm off with a covariance that said 2 cm), and only stepping recovers from a push.
+
 At the planner's gain 0.1 1/s, STOP_SPEED = 1.5 mm/s is a goal 1.5 cm away: a pair that has
 arrived stands; GO_SPEED = 1 cm/s is one pushed 10 cm from it, or a planner that must give way
 (a growing estimate margin, `margins`).
@@ -26,6 +31,7 @@ import math
 STOP_SPEED = 0.0015  # [m/s]
 GO_SPEED = 0.01  # [m/s]
 HOLD_S = 1.0  # [s]
+PUSHED_FORCE = 20.0  # [N] horizontal: twice the observer's dead band (walking and the rod read less)
 
 
 class RestPolicy:
@@ -41,10 +47,11 @@ class RestPolicy:
         self.wanted = False  # stand
         self._slow_since: float | None = None
 
-    def update(self, t: float, u) -> bool:
-        """The commanded velocities u = (u_x1, u_y1, …) [m/s] at time t [s] → stand?"""
+    def update(self, t: float, u, force: float = 0.0) -> bool:
+        """The commanded velocities u = (u_x1, u_y1, …) [m/s] at time t [s] and the largest
+        horizontal external force a robot observes [N] → stand?"""
         speed = max(math.hypot(u[2 * i], u[2 * i + 1]) for i in range(len(u) // 2))
-        if speed > self.go_speed:
+        if speed > self.go_speed or force > PUSHED_FORCE:
             self.wanted, self._slow_since = False, None
         elif speed < self.stop_speed:
             if self._slow_since is None:

@@ -112,6 +112,7 @@ def test_rest_policy_stands_after_the_hold_and_trots_above_the_go_speed():
     assert rest.update(2.0, middle)  # hysteresis: still standing
     assert not rest.update(2.1, fast)
     assert not rest.update(2.2, slow) and not rest.update(3.1, middle) and not rest.update(3.5, slow)
+    assert rest.update(5.0, slow) and not rest.update(5.1, slow, force=25.0)  # pushed: trot again
     # switches only where the trot's schedule changes: every half period (0.15 s)
     due = [k for k in range(1, 1000) if rest.due(k * dt)]
     assert np.allclose(np.diff(due), 150) and due[0] == 150

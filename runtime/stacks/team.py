@@ -217,7 +217,8 @@ class TeamStack:
             self.planner.guard(self.margin)
         self.u[:] = self.planner.step(self.phi if self.open_loop else self.measured_phi)
         if self.rest is not None:
-            self.rest.update(k * self.dt, self.u)
+            pushed = max(float(np.hypot(o.force[0], o.force[1])) for o in self.observers)
+            self.rest.update(k * self.dt, self.u, pushed)
             if self.standing:
                 self.u[:] = 0.0  # standing: no velocity, and the reference holds
         if self._tick is not None:
