@@ -48,7 +48,7 @@ from safecoop.models.world import GOAL_TOLERANCE, ROBOT_GOAL_TOLERANCE
 FIELDS = ("key", "index", "seed", "formulation", "layers", "obstacles", "success", "violation", "reached_goal",
           "goal_error_m", "time_to_goal_s", "min_agent_h_m", "min_whole_rod_h_m", "min_coordination_h_m",
           "est_min_h_m", "rod_in_band", "rod_band_excess_m", "fell", "qp_failures", "deadlocks_detected",
-          "deadlocks_resolved", "margin_max_m", "nees_mean", "within_3sigma", "push_max_n", "payload_kg",
+          "deadlocks_resolved", "margin_max_m", "nees_mean", "nees_at", "within_3sigma", "push_max_n", "payload_kg",
           "friction", "draw", "wall_s", "error", "commit")
 ROWS = "runs.csv"
 
@@ -89,7 +89,7 @@ def run_row(spec: campaigns.CampaignSpec, index: int, formulation: str, code: st
         scenario = campaigns.draw(spec, index).with_planner(**scenarios.FORMULATIONS[formulation])
         row["obstacles"] = len(scenario.obstacles)
         row.update(_judged(spec, scenario, index, seed))
-        row["violation"] = bool(row["min_agent_h_m"] <= 0 or row["min_whole_rod_h_m"] <= 0
+        row["violation"] = bool(not (row["min_agent_h_m"] > 0 and row["min_whole_rod_h_m"] > 0)  # NaN: a violation
                                 or row["rod_in_band"] is False or row["fell"])
         row["success"] = bool(row["reached_goal"] and not row["violation"])
     except Exception as exc:  # noqa: BLE001 — one broken run must not end the campaign
@@ -148,10 +148,7 @@ def _judged(spec, scenario, index: int, seed: int) -> dict:
     from .loop import Push
     from .simulate import time_to_goal
 
-    texts = campaigns.draw_pushes(spec, index)
-    pushes = tuple(Push.parse(text, 2) for text in texts)
-    drawn = campaigns.draw_randomization(spec, index) if spec.randomize else None
-    plant = {} if drawn is None else {"noise": sensor_noise(drawn, seed), "perturbation": perturbation(drawn)}
+    texts, pushes, drawn, plant = _disturbed(spec, index)
     log = cooperative.run(scenario, spec.duration, pushes=pushes, planner=planner, settle_s=spec.settle, **plant)
     s = cooperative.summary(log, scenario)
     a = log.arrays()
@@ -164,11 +161,39 @@ def _judged(spec, scenario, index: int, seed: int) -> dict:
             "est_min_h_m": min(clearance.minima(estimated, obstacles, eta).values()),
             "margin_max_m": s["estimate_margin_m"]["max"], "nees_mean": e.get("position_nees_mean"),
             "within_3sigma": e.get("within_k_sigma", {}).get("fraction"),
+            "nees_at": json.dumps(_nees_at(a)),
             "push_max_n": max((float(np.hypot(p.force[0], p.force[1])) for p in pushes), default=0.0),
             "payload_kg": None if drawn is None else drawn["payload_kg"],
             "friction": None if drawn is None else drawn["friction"],
             "draw": json.dumps({"pushes": texts, **(drawn or {})}, separators=(",", ":")),
             **_planner_counts(planner)}
+
+
+NEES_TIMES_S = (15.0, 30.0, 45.0)  # one NEES sample per run and time: independent across runs
+
+
+def _nees_at(a: dict) -> dict:
+    """Robot 1's horizontal NEES at each of NEES_TIMES_S the run reached (`consistency`)."""
+    from .consistency import nees
+
+    out = {}
+    for t in NEES_TIMES_S:
+        k = int(np.searchsorted(a["t"], t))
+        if k < len(a["t"]):
+            out[f"{t:g}"] = float(nees((a["base"][k, 0] - a["est_base"][k, 0])[:2], a["est_cov"][k, 0]))
+    return out
+
+
+def _disturbed(spec, index: int) -> tuple:
+    """Run `index`'s pushes (as text and as `Push`es), its [randomize] draw (None without one)
+    and the plant it makes: `cooperative.run`'s `noise` and `perturbation`."""
+    from .loop import Push
+
+    texts = campaigns.draw_pushes(spec, index)
+    drawn = campaigns.draw_randomization(spec, index) if spec.randomize else None
+    plant = {} if drawn is None else {"noise": sensor_noise(drawn, spec.run_seed(index)),
+                                      "perturbation": perturbation(drawn)}
+    return texts, tuple(Push.parse(text, 2) for text in texts), drawn, plant
 
 
 def perturbation(drawn: dict):
@@ -387,21 +412,25 @@ def upper_bound(k: int, n: int, confidence: float = 0.95) -> float:
 def certificate(rows: list[dict]) -> dict:
     """Safety (by truth: an agent or the whole rod inside an obstacle, the rod out of its band,
     a fall, or a run that raised) apart from liveness (not at the goal in time), with the
-    violation rate's 95 % upper bound, and the filters' consistency over the campaign: the mean
-    of the runs' NEES against the χ²(2) band of as many independent samples (each run's own
-    mean averages correlated samples; over runs they are independent), and the share of samples
-    inside the 3σ disc."""
+    violation rate's 95 % upper bound, and the filters' consistency over the campaign: at each
+    of NEES_TIMES_S, the mean over the runs of robot 1's NEES (one sample per run: independent)
+    against the χ²(2R)/R band of R runs, and the share of samples inside the 3σ disc."""
     from .consistency import nees_band
 
     n = len(rows)
     violations = [r for r in rows if r["violation"] or r["error"] is not None]
     live = [r for r in rows if r["error"] is None and not r["violation"]]
-    nees = [r["nees_mean"] for r in rows if r["nees_mean"] is not None]
     within = [r["within_3sigma"] for r in rows if r["within_3sigma"] is not None]
-    band = nees_band(len(nees)) if nees else (None, None)
+    samples = {}  # time → robot 1's NEES in every run that reached it
+    for r in rows:
+        for t, value in json.loads(r["nees_at"] or "{}").items():
+            samples.setdefault(t, []).append(value)
+    nees_at = {t: {"runs": len(v), "mean": float(np.mean(v)), "band_95": list(nees_band(len(v))),
+                   "inside": bool(nees_band(len(v))[0] <= np.mean(v) <= nees_band(len(v))[1])}
+               for t, v in sorted(samples.items(), key=lambda item: float(item[0]))}
     return {"runs": n, "violations": len(violations), "violation_rate_upper_95": upper_bound(len(violations), n),
             "at_goal": sum(bool(r["reached_goal"]) for r in live), "not_at_goal": sum(not r["reached_goal"] for r in live),
-            "nees_mean": float(np.mean(nees)) if nees else None, "nees_band_95": list(band),
+            "nees_at": nees_at,
             "within_3sigma_mean": float(np.mean(within)) if within else None,
             "within_3sigma_worst_run": float(np.min(within)) if within else None,
             "margin_max_m": max((r["margin_max_m"] for r in rows if r["margin_max_m"] is not None), default=None)}
@@ -433,16 +462,12 @@ def rerun(spec: campaigns.CampaignSpec, index: int, out: Path, formulation: str 
     """Run `index` of a randomized campaign again, alone, with everything a single run writes
     (mujoco.csv, the figures, summary.json): its field, its pushes and its plant's draw."""
     from .app import outputs
-    from .loop import Push
 
     scenario = campaigns.draw(spec, index).with_planner(**scenarios.FORMULATIONS[formulation])
-    texts = campaigns.draw_pushes(spec, index)
-    drawn = campaigns.draw_randomization(spec, index) if spec.randomize else None
-    plant = {} if drawn is None else {"noise": sensor_noise(drawn, spec.run_seed(index)),
-                                      "perturbation": perturbation(drawn)}
+    texts, pushes, drawn, plant = _disturbed(spec, index)
     (out / f"run-{index:04d}.toml").write_text(campaigns.to_toml(scenario))
-    summary = outputs.plan_mujoco(scenario, out, spec.duration, progress=progress,
-                                  pushes=tuple(Push.parse(t, 2) for t in texts), settle_s=spec.settle, **plant)
+    summary = outputs.plan_mujoco(scenario, out, spec.duration, progress=progress, pushes=pushes,
+                                  settle_s=spec.settle, **plant)
     return {"scenario": scenario.name, "index": index, "draw": {"pushes": texts, **(drawn or {})}, "mujoco": summary}
 
 
@@ -463,9 +488,11 @@ def why_failed(r: dict) -> str:
 
 def _drawn(text: str) -> str:
     """A row's draw in a few words (its runs.csv `draw` has all of it)."""
+    from .loop import Push
+
     d = json.loads(text)
-    pushes = ", ".join(f"{math.hypot(*map(float, p.split(',')[3:5])):.0f} N for {float(p.split(',')[2]):.2f} s "
-                       f"at {float(p.split(',')[1]):.1f} s" for p in d["pushes"]) or "none"
+    pushes = ", ".join(f"{math.hypot(*p.force[:2]):.0f} N for {p.duration:.2f} s at {p.start:.1f} s"
+                       for p in (Push.parse(t, 2) for t in d["pushes"])) or "none"
     return (f"payload {d['payload_kg']:.2f} kg, friction {d['friction']:.2f}, latency {1000 * d['latency']:.1f} ms, "
             f"mass ×{d['mass_scale'][0]:.2f}/×{d['mass_scale'][1]:.2f}, pushes: {pushes}")
 
@@ -542,9 +569,11 @@ def write_report(spec, out: Path, result: dict) -> list[str]:
                   f"{100 * c['violation_rate_upper_95']:.2f} % (exact one-sided 95 % upper bound).",
                   f"- **Liveness**: {c['at_goal']} of the {c['runs'] - c['violations']} safe runs at the goal "
                   f"within {spec.duration:g} s ({c['not_at_goal']} not).",
-                  f"- **The filters' consistency**: mean NEES {_fmt(c['nees_mean'])} (95 % band for "
-                  f"{c['runs']} runs: [{_fmt(c['nees_band_95'][0])}, {_fmt(c['nees_band_95'][1])}]); "
-                  f"the true error inside the 3σ disc in {_fmt(100 * (c['within_3sigma_mean'] or 0), 2)} % of the "
+                  "- **The filters' consistency** (robot 1's horizontal NEES, one sample per run): "
+                  + "; ".join(f"at {t} s {_fmt(v['mean'])} over {v['runs']} runs, 95 % band "
+                              f"[{_fmt(v['band_95'][0])}, {_fmt(v['band_95'][1])}] "
+                              f"({'inside' if v['inside'] else 'outside'})" for t, v in c["nees_at"].items())
+                  + f"; the true error inside the 3σ disc in {_fmt(100 * (c['within_3sigma_mean'] or 0), 2)} % of the "
                   f"samples (worst run {_fmt(100 * (c['within_3sigma_worst_run'] or 0), 2)} %); the planner's "
                   f"margin reached {_fmt(100 * (c['margin_max_m'] or 0), 1)} cm."]
     lines += ["", *[f"![{name}]({name})" for name in figures], ""]

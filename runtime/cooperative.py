@@ -98,12 +98,18 @@ def run(scenario: Scenario, duration: float = 60.0, gait: Gait = Gait(), progres
         raise ValueError("a perturbation of the plant needs the in-process backend (mujoco)")
     if backend != "mujoco" and on_tick is not None:
         raise ValueError("on_tick needs the in-process backend")
+    if mocap is not None and backend != "mujoco":
+        raise ValueError("--mocap emulates motion capture from the simulator's truth: --backend mujoco")
+    if pose_feed is not None and backend == "mujoco":
+        raise ValueError("--pose-feed needs a run in real time (--backend twin or a1): the in-process "
+                         "simulation runs ahead of the wall clock the fixes are stamped in")
     if backend == "twin":
         return _run_twin(scenario, duration, gait, progress, noise, faults, pushes, open_loop, planner, robots,
-                         rates, scene, starts, bases, team, link_options or {}, async_mpc=async_mpc)
+                         rates, scene, starts, bases, team, link_options or {}, async_mpc=async_mpc,
+                         pose_feed=pose_feed)
     if backend == "a1":
         return _run_a1(scenario, duration, gait, progress, open_loop, planner, robots, rates, bases, team,
-                       addresses, link_options or {}, async_mpc=async_mpc)
+                       addresses, link_options or {}, async_mpc=async_mpc, pose_feed=pose_feed)
     backend = MujocoBackend.from_scene(scene, noise)
     backend.set_state([standing_state(p, robot=r) for p, r in zip(starts, team)])
     ests = [estimators.make(estimator, backend, i, rates.dt, bases[i], robots[i]) for i in range(2)]
@@ -135,14 +141,9 @@ def run(scenario: Scenario, duration: float = 60.0, gait: Gait = Gait(), progres
 
     if on_tick is not None:
         on_tick(backend, stack)
-    try:
-        log.ticks = loop.run(backend, stack, rates, duration, recorder, pushes=pushes, progress=progress,
-                             stop=after_tick)
-    finally:
-        if isinstance(feed, UdpPoseFeed):
-            feed.close()
-    if feed is not None:
-        log.pose_fixes = {**stack.pose_fixes.counts.as_dict(), "source": feed.stats()}
+    log.ticks = loop.run(backend, stack, rates, duration, recorder, pushes=pushes, progress=progress,
+                         stop=after_tick)
+    _pose_fix_log(log, stack, feed)
     log.control_us = control_us[:log.ticks]
     log.wall_s = time.perf_counter() - wall
     log.columns = recorder.arrays()
@@ -176,8 +177,9 @@ class _Settled:
         return k - self._standing_since >= self.ticks and k >= self.quiet_from
 
 
-def _pose_source(stack: TeamStack, backend: MujocoBackend, mocap: dict | None, pose_feed: tuple | None):
-    """The stack's pose fixes: emulated motion capture, a UDP feed, or none."""
+def _pose_source(stack: TeamStack, backend, mocap: dict | None, pose_feed: tuple | None):
+    """The stack's pose fixes: motion capture emulated from the in-process truth, a UDP feed
+    (real time: its stamps are the wall clock's, `UdpPoseFeed`), or none."""
     if mocap is not None and pose_feed is not None:
         raise ValueError("--mocap and --pose-feed: choose one source of pose fixes")
     if mocap is not None:
@@ -185,12 +187,17 @@ def _pose_source(stack: TeamStack, backend: MujocoBackend, mocap: dict | None, p
         stack.use_pose_fixes(source, source.sigma)
         return source
     if pose_feed is not None:
-        # simulated time runs faster than the wall clock: stamps are taken as sent at the
-        # run's start plus the simulated time, which holds for a feed sent in real time only
-        source = UdpPoseFeed(*pose_feed, start_wall=time.time())
+        source = UdpPoseFeed(*pose_feed)
         stack.use_pose_fixes(source)
         return source
     return None
+
+
+def _pose_fix_log(log, stack: TeamStack, source) -> None:
+    if source is not None:
+        log.pose_fixes = {**stack.pose_fixes.counts.as_dict(), "source": source.stats()}
+        if isinstance(source, UdpPoseFeed):
+            source.close()
 
 
 def _clearances(mounts: np.ndarray, obstacles: np.ndarray, eta: int) -> dict:
@@ -227,7 +234,7 @@ def _controller_columns(columns: dict) -> None:
 
 
 def _run_twin(scenario, duration, gait, progress, noise, faults, pushes, open_loop, planner, robots, rates,
-              scene, starts, bases, team, link_options, async_mpc: bool = False) -> CooperativeLog:
+              scene, starts, bases, team, link_options, async_mpc: bool = False, pose_feed=None) -> CooperativeLog:
     """The pair against the UDP twin, in real time; the truth joined from the twin's log."""
     import tempfile
 
@@ -240,6 +247,7 @@ def _run_twin(scenario, duration, gait, progress, noise, faults, pushes, open_lo
             planner.plan_paths_in_background(twin_cpu)  # real time: a path search must not stall the tick
             stack, log, recorder, ticks, control_us = _realtime_parts(planner, rates, bases, gait, open_loop,
                                                                       robots, team, "twin", async_mpc)
+            feed = _pose_source(stack, None, None, pose_feed)
             with tempfile.TemporaryDirectory() as tmp:
                 states = tuple(standing_state(p, robot=r) for p, r in zip(starts, team))
                 spec = TwinSpec(scene=scene, states=states, noise=noise, faults=faults or TwinFaults(),
@@ -254,6 +262,7 @@ def _run_twin(scenario, duration, gait, progress, noise, faults, pushes, open_lo
                     log.link["twin"] = twin.close()
                     log.link["safety"] = with_twin_fault(link.safety, link.t0, log.link["twin"])
                 truth = read_truth(spec.truth_path)
+            _pose_fix_log(log, stack, feed)
         finally:
             planner.close()  # its path worker, whatever happened
     _finish(log, report, recorder, control_us, stack)
@@ -263,7 +272,7 @@ def _run_twin(scenario, duration, gait, progress, noise, faults, pushes, open_lo
 
 
 def _run_a1(scenario, duration, gait, progress, open_loop, planner, robots, rates, bases, team, addresses,
-            link_options, async_mpc: bool = False) -> CooperativeLog:
+            link_options, async_mpc: bool = False, pose_feed=None) -> CooperativeLog:
     """The pair on real A1s at `addresses` (two `RobotAddress`es): stand up, plan, sit down
     (`realtime.drive`). There is no truth: the log's true columns are the estimated mounts and
     bases (the base's velocity stands in for the mount's), and the summary says so (`judged_on`)."""
@@ -274,10 +283,12 @@ def _run_a1(scenario, duration, gait, progress, open_loop, planner, robots, rate
         planner.plan_paths_in_background(None)  # off the control thread; the CPU is the kernel's choice
         stack, log, recorder, _, control_us = _realtime_parts(planner, rates, bases, gait, open_loop, robots,
                                                               team, "a1", async_mpc)
+        feed = _pose_source(stack, None, None, pose_feed)
         with A1PairBackend(addresses, dt=rates.dt, **link_options) as link:
             report = realtime.drive(link, stack, rates, duration, recorder, progress, stand=tuple(team),
                                     after_tick=lambda k: control_us.append(stack.control_us))
         log.link = {**realtime.link_log(link), "safety": link.safety, "posture": report.posture_dict()}
+        _pose_fix_log(log, stack, feed)
     finally:
         planner.close()
     _finish(log, report, recorder, control_us, stack)

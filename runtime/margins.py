@@ -24,8 +24,13 @@ A mount is the base plus R b: its attitude error (≈ 0.6 mrad, `estimation`) mo
     δ = k · max_i √λ_max(Σ_i),
 
 since êᵀ Σ⁻¹ ê ≤ k² implies ‖ê‖ ≤ k √λ_max(Σ). For a consistent filter (P the error's true
-covariance, tested by NEES in `notebooks/estimator.ipynb`) a Gaussian error lies in that
-disc with probability ≥ 1 − e^{−k²/2} (98.9 % at k = 3, in 2-D).
+covariance; measured by NEES, `consistency`) a Gaussian error lies in one endpoint's disc with
+probability ≥ 1 − e^{−k²/2} (98.9 % at k = 3, in 2-D), in both with ≥ 1 − 2e^{−k²/2} (97.8 %).
+
+A margin that grows. The rows keep h − δ ≥ 0 as a CBF, which for a δ that changes needs
+∇hᵀu ≥ −α(h − δ) + δ̇: the planner is given δ + max(δ̇, 0)/α (α the smaller of α_agent and
+α_co; δ̇ by the difference over one planner period, `rows_margin`). A margin that shrinks (a
+pose fix) only loosens the rows.
 
 Sampled-data: the obstacle CBFs are convex in φ, so a velocity satisfying ∇hᵀu ≥ −α(h − δ)
 at φ̂ keeps h − δ ≥ (1 − αΔt)(h − δ) ≥ 0 all along the planned step φ̂ + s u, s ∈ [0, Δt],
@@ -86,3 +91,9 @@ def pair_margin(P1, P2, mount_1, mount_2, length: float, confidence: float) -> f
     if not math.isfinite(largest):
         raise ValueError(f"margins: the filters' position covariance is not finite ({largest})")
     return confidence * math.sqrt(max(largest, 0.0))
+
+
+def rows_margin(delta: float, previous: float, period: float, alpha: float) -> float:
+    """What the obstacle rows keep: δ + max(δ̇, 0)/α [m], δ̇ = (δ − δ_previous)/period (module
+    docstring: a growing margin)."""
+    return delta + max(delta - previous, 0.0) / (period * alpha)

@@ -19,8 +19,8 @@ at 10 ms), and so is its correlation with P: the standard "latency compensation 
 difference" (Bar-Shalom, *Update with out-of-sequence measurements*, the 1-step-lag limit).
 
 What is refused, counted by reason and never fused (nothing here raises on a bad fix):
-`malformed` (a datagram of the wrong length or magic, `decode`), `non_finite`,
-`unknown_robot`, `future` (stamp more than FUTURE_TOLERANCE_S ahead of now), `stale` (older
+`malformed` (a datagram of the wrong length or magic, `decode`), `non_finite`, `invalid` (σ ≤ 0,
+a quaternion not of unit norm within 1e-3), `unknown_robot`, `future` (stamp more than FUTURE_TOLERANCE_S ahead of now), `stale` (older
 than MAX_AGE_S, beyond the ring), `out_of_order` (not newer than the last fix fused for that
 robot), `gated` (an innovation with yᵀS⁻¹y > GATE, χ²(3) at 99.9 %: an outlier, or a fix of
 another body). A feed that stops only lets the covariance, and the planner's margin, grow.
@@ -50,9 +50,12 @@ from __future__ import annotations
 import math
 import socket
 import struct
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from safecoop.models.errors import InputError
 
 MAGIC, VERSION = b"SCPF", 1
 _HEAD = struct.Struct("<4sBBBBd3d4d")  # 72 bytes
@@ -60,7 +63,7 @@ _COVARIANCE = struct.Struct("<2d")  # 16 bytes
 MAX_AGE_S = 0.5  # [s] fixes older than this are stale (and beyond the ring of past positions)
 FUTURE_TOLERANCE_S = 0.005  # [s] clock jitter allowed before a stamp counts as the future
 GATE = 16.27  # χ²(3) at 99.9 %
-REASONS = ("malformed", "non_finite", "unknown_robot", "future", "stale", "out_of_order", "gated")
+REASONS = ("malformed", "non_finite", "invalid", "unknown_robot", "future", "stale", "out_of_order", "gated")
 
 
 @dataclass(frozen=True)
@@ -140,9 +143,12 @@ class PoseFixes:
                 self._reject("malformed")
                 continue
             values = (fix.stamp, *fix.position, *fix.quaternion_wxyz) + ((fix.sigma,) if fix.sigma is not None else ())
-            if not all(math.isfinite(v) for v in values) or (fix.sigma is not None and not fix.sigma > 0) \
-                    or abs(math.sqrt(sum(q * q for q in fix.quaternion_wxyz)) - 1.0) > 1e-3:
+            if not all(math.isfinite(v) for v in values):
                 self._reject("non_finite")
+                continue
+            if (fix.sigma is not None and not fix.sigma > 0) \
+                    or abs(math.sqrt(sum(q * q for q in fix.quaternion_wxyz)) - 1.0) > 1e-3:
+                self._reject("invalid")
                 continue
             if not (isinstance(fix.robot, int) and 1 <= fix.robot <= len(self.filters)):
                 self._reject("unknown_robot")
@@ -177,7 +183,11 @@ class PoseFixes:
         if float(y @ S_inv @ y) > GATE:
             return False
         K = P[:, 0:3] @ S_inv
-        x += K @ y
+        correction = K @ y
+        x += correction
+        # the ring's past positions move with the estimate: a later fix with an earlier stamp
+        # (latency longer than the fixes' period) must not see, and apply, this correction again
+        self._ring[robot - 1] += correction[0:3]
         IKH = np.eye(len(x))
         IKH[:, 0:3] -= K
         P[:] = IKH @ P @ IKH.T + sigma**2 * (K @ K.T)  # in place: C reads this array
@@ -225,13 +235,18 @@ class MocapEmulator:
 class UdpPoseFeed:
     """Fixes from datagrams on a UDP port (`--pose-feed udp:HOST:PORT`, module docstring),
     read without blocking; stamps are taken to run time by `start_wall` [s], the wall clock
-    (time.time()) at the run's t = 0."""
+    (time.time()) at the run's t = 0, or (None) by the wall clock at the first poll minus its t:
+    a run in real time (the twin, real robots), whose clock is the wall's."""
 
     MAX_PER_POLL = 64  # a flood is read over several ticks, never all in one
 
-    def __init__(self, host: str, port: int, start_wall: float):
+    def __init__(self, host: str, port: int, start_wall: float | None = None):
         self.socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.socket.bind((host, port))
+        try:
+            self.socket.bind((host, port))
+        except OSError as exc:
+            self.socket.close()
+            raise InputError("--pose-feed", None, f"udp:{host}:{port}: cannot listen there ({exc.strerror or exc})") from None
         self.socket.setblocking(False)
         self.start_wall = start_wall
         self.received = 0
@@ -241,6 +256,8 @@ class UdpPoseFeed:
         return self.socket.getsockname()
 
     def poll(self, t: float) -> list:
+        if self.start_wall is None:
+            self.start_wall = time.time() - t
         fixes = []
         for _ in range(self.MAX_PER_POLL):
             try:

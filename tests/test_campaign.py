@@ -263,3 +263,61 @@ def test_every_bundled_campaign_parses():
     for path in bundled:
         spec = campaigns.load(str(path))
         assert spec.runs >= 1 and campaigns.draw(spec, 0).obstacles
+
+
+RANDOMIZED = SPEC.replace('layers = "planner"', 'layers = "planner,mpc,wbc"').replace(
+    'compare = ["safecoop", "paper-plain"]', 'settle = 5.0') + """
+[randomize]
+payload_kg = [0.0, 3.0]
+friction = [0.5, 1.0]
+mass_scale = [0.9, 1.1]
+latency = [0.0, 0.003]
+pushes = [1, 2]
+push_force = [10.0, 60.0]
+push_duration = [0.1, 1.0]
+"""
+
+
+def test_randomize_draws_each_run_its_own_plant_within_the_ranges_the_same_every_time():
+    spec = _spec(RANDOMIZED)
+    assert spec.settle == 5.0 and spec.pushes == (1, 2)
+    draws = [campaigns.draw_randomization(spec, i) for i in range(50)]
+    assert draws[7] == campaigns.draw_randomization(_spec(RANDOMIZED), 7)
+    assert all(0.0 <= d["payload_kg"] <= 3.0 and 0.5 <= d["friction"] <= 1.0 and 0.0 <= d["latency"] <= 0.003
+               and all(0.9 <= m <= 1.1 for m in d["mass_scale"]) for d in draws)
+    assert len({d["friction"] for d in draws}) == 50
+    assert all(d["motor_strength"] == [1.0, 1.0] and d["com_offset"] == [[0.0, 0.0], [0.0, 0.0]] for d in draws)
+    for i in range(20):
+        for text in campaigns.draw_pushes(spec, i):
+            _, start, length, fx, fy = map(float, text.split(","))
+            assert 0.1 <= length <= 1.0 and 10.0 - 0.01 <= np.hypot(fx, fy) <= 60.0 + 0.01 and 2.0 <= start <= 58.0
+    plant = campaign.perturbation(draws[0])
+    assert plant.payload_kg == draws[0]["payload_kg"] and plant.friction == draws[0]["friction"]
+
+
+@pytest.mark.parametrize("edit, field", [
+    ("payload_kg = [0.0, 3.0]", "randomize.payload_kg = [3.0, 0.0]"),
+    ("friction = [0.5, 1.0]", "randomize.friction = [0.0, 1.0]"),
+    ("pushes = [1, 2]", "randomize.pushes = [1.5, 2]"),
+    ("latency = [0.0, 0.003]", "randomize.wind = [0.0, 1.0]"),
+])
+def test_randomize_refuses_bad_ranges_with_one_line(edit, field):
+    key, value = field.split(" = ")
+    text = RANDOMIZED.replace(edit, f"{key.split('.')[1]} = {value}")
+    with pytest.raises(InputError, match=key):
+        _spec(text)
+    with pytest.raises(InputError, match="randomize"):
+        _spec(SPEC + "\n[randomize]\nfriction = [0.5, 1.0]\n")  # layers = "planner": nothing to perturb
+
+
+def test_certificate_bound_and_the_split_of_safety_from_liveness():
+    assert campaign.upper_bound(0, 1000) == pytest.approx(1 - 0.05 ** (1 / 1000), rel=1e-9)  # 0.30 %
+    assert campaign.upper_bound(0, 1000) < 0.0030
+    assert campaign.upper_bound(3, 300) == pytest.approx(binomtest(3, 300).proportion_ci(0.90).high, rel=1e-9)
+    row = {"violation": False, "error": None, "reached_goal": True, "within_3sigma": 1.0, "margin_max_m": 0.05,
+           "nees_at": '{"15": 2.0, "30": 1.0}'}
+    rows = [row, {**row, "reached_goal": False}, {**row, "violation": True, "reached_goal": False},
+            {**row, "error": "RuntimeError: x", "nees_at": None}]
+    c = campaign.certificate(rows)
+    assert (c["runs"], c["violations"], c["at_goal"], c["not_at_goal"]) == (4, 2, 1, 1)
+    assert c["nees_at"]["15"]["runs"] == 3 and c["nees_at"]["15"]["mean"] == 2.0 and c["nees_at"]["15"]["inside"]

@@ -118,3 +118,10 @@ def test_rest_policy_stands_after_the_hold_and_trots_above_the_go_speed():
     assert np.allclose(np.diff(due), 150) and due[0] == 150
     with pytest.raises(ValueError):
         RestPolicy(gait, dt, stop_speed=0.02, go_speed=0.01)
+
+
+def test_a_growing_margin_is_kept_ahead_of_its_growth():
+    """rows_margin: δ + max(δ̇, 0)/α (a margin growing 1 mm in a 5 ms tick, at α = 0.1 1/s,
+    is kept 2 m further out); a shrinking one adds nothing."""
+    assert margins.rows_margin(0.05, 0.049, 0.005, 0.1) == pytest.approx(0.05 + 0.001 / 0.0005)
+    assert margins.rows_margin(0.05, 0.06, 0.005, 0.1) == 0.05

@@ -87,8 +87,8 @@ def test_garbage_and_untimely_fixes_are_counted_and_never_fused(rng):
                    PoseFix(1, t, good, (2.0, 0.0, 0.0, 0.0)), PoseFix(3, t, good), PoseFix(0, t, good),
                    PoseFix(1, t + 1.0, good), PoseFix(1, t - 0.6, good), PoseFix(1, t, (5.0, 0.0, 0.3))])
     assert np.array_equal(kf.x, x0) and np.array_equal(kf.P, P0)
-    assert fixes.counts.rejected == {"malformed": 1, "non_finite": 3, "unknown_robot": 2, "future": 1,
-                                     "stale": 1, "out_of_order": 0, "gated": 1}
+    assert fixes.counts.rejected == {"malformed": 1, "non_finite": 1, "invalid": 2, "unknown_robot": 2,
+                                     "future": 1, "stale": 1, "out_of_order": 0, "gated": 1}
     fixes.fuse(t, [PoseFix(1, t - 0.01, good)])
     fixes.fuse(t, [PoseFix(1, t - 0.02, good), PoseFix(1, t - 0.01, good)])  # not newer than the last
     assert fixes.counts.used == 1 and fixes.counts.rejected["out_of_order"] == 2
@@ -149,3 +149,35 @@ def test_a_team_fed_garbage_runs_exactly_as_one_without_a_feed():
     assert fixes.counts.used == 0 and feed.received == 30
     assert sum(fixes.counts.rejected.values()) == 30
     assert fixes.counts.rejected["malformed"] == 10 and fixes.counts.rejected["unknown_robot"] == 5
+
+
+def test_fixes_older_than_the_last_correction_do_not_apply_it_twice(rng):
+    """Latency (20 ms) longer than the fixes' period (5 ms): each tick fuses a fix stamped
+    before the corrections of the fixes fused since. The estimate of a robot at rest, 3 cm
+    off, must close on the truth without overshooting it (a correction applied twice would)."""
+    dt = 0.001
+    kf = _FilterState(rng, (0.03, 0.0, 0.3))
+    kf.P[:] = np.diag(np.r_[np.full(3, 1e-4), np.full(18, 1e-6)])  # position σ 1 cm
+    fixes = PoseFixes([kf], dt, sigma=0.002)
+    truth = np.array([0.0, 0.0, 0.3])
+    pending, errors = [], []
+    for k in range(400):
+        t = k * dt
+        if k % 5 == 0:
+            pending.append((t + 0.02, PoseFix(1, t, tuple(truth))))
+        fixes.fuse(t, [f for at, f in pending if at <= t])
+        pending = [(at, f) for at, f in pending if at > t]
+        fixes.record(t)
+        errors.append(kf.x[0] - truth[0])
+    assert fixes.counts.used > 70 and min(errors) > -1e-4 and abs(errors[-1]) < 1e-3
+
+
+def test_a_port_that_cannot_be_listened_on_is_a_one_line_error():
+    from safecoop.models.errors import InputError
+
+    taken = pose_fix.UdpPoseFeed("127.0.0.1", 0)
+    try:
+        with pytest.raises(InputError, match="cannot listen there"):
+            pose_fix.UdpPoseFeed("127.0.0.1", taken.address[1])
+    finally:
+        taken.close()

@@ -221,6 +221,7 @@ def cmd_plan(args) -> int:
 
         for robot in s.robots:
             check_backend(args.backend, robot, args.estimator, video=args.video)
+    fixes = _pose_fix_options(args)  # checked before anything is written
     out = _prepare_out(Path(args.out), args.force)
     if layers == ["planner"]:
         summary = outputs.plan(s, out, duration=args.duration, noise_db=args.noise_db, seed=args.seed)
@@ -238,7 +239,7 @@ def cmd_plan(args) -> int:
                                                  open_loop=args.open_loop_planner, video=args.video,
                                                  backend=args.backend, faults=faults, addresses=addresses,
                                                  link_options=link_options, async_mpc=args.async_mpc,
-                                                 **_pose_fix_options(args))}
+                                                 **fixes)}
         print(f"{s.name} mujoco: {outputs.one_line_mujoco(summary['mujoco'])}")
         written = ["summary.json", *summary["mujoco"]["files"]]
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -255,9 +256,14 @@ def _pose_fix_options(args) -> dict:
         return {}
     if len(given) == 2:
         raise InputError("--mocap", None, "--mocap and --pose-feed are two sources of pose fixes: choose one")
-    if args.backend != "mujoco" or args.estimator != "kf":
-        raise InputError(given[0], None, "pose fixes are fused into the Kalman filters of an in-process MuJoCo "
-                                         "run: --backend mujoco --estimator kf")
+    if [layer.strip() for layer in args.layers.split(",")] != ["planner", "mpc", "wbc"] or args.estimator != "kf":
+        raise InputError(given[0], None, "pose fixes are fused into the robots' Kalman filters: "
+                                         "--layers planner,mpc,wbc --estimator kf")
+    if args.mocap is not None and args.backend != "mujoco":
+        raise InputError("--mocap", None, "emulates motion capture from the simulator's truth: --backend mujoco")
+    if args.pose_feed is not None and args.backend == "mujoco":
+        raise InputError("--pose-feed", None, "needs a run in real time (--backend twin or a1): the in-process "
+                                              "simulation runs ahead of the wall clock the fixes are stamped in")
     try:
         return {"mocap": parse_mocap(args.mocap)} if args.mocap is not None else {"pose_feed": parse_feed(args.pose_feed)}
     except ValueError as exc:
@@ -520,6 +526,9 @@ def cmd_campaign(args) -> int:
     if workers < 1:
         raise InputError("--workers", None, f"{workers} is not allowed: ≥ 1")
     campaigns.draw(spec, 0)  # an impossible field fails here, before anything runs
+    if args.paper_plain and args.run is None:
+        raise InputError("--paper-plain", None, "chooses the formulation of one --run N (a campaign's "
+                                                "formulations are its [campaign] compare)")
     out = _prepare_out(Path(args.out), args.force)
     if args.run is not None:
         if not 0 <= args.run < spec.runs or spec.layers != "planner,mpc,wbc" or hasattr(spec.base, "rods"):
@@ -620,8 +629,8 @@ def parser() -> argparse.ArgumentParser:
                     help="MuJoCo pair: motion capture emulated from the truth, fused into the filters "
                          "(defaults rate=100,noise=0.002,latency=0.01,dropout=0.05; any subset, e.g. --mocap rate=50)")
     pl.add_argument("--pose-feed", default=None, metavar="udp:HOST:PORT",
-                    help="MuJoCo pair: pose fixes from UDP datagrams (the layout: runtime/pose_fix.py, README "
-                         "\"Pose fixes\"), fused into the filters")
+                    help="twin and a1: pose fixes from UDP datagrams stamped in the wall clock (the layout: "
+                         "runtime/pose_fix.py, README \"Pose fixes\"), fused into the filters")
     pl.add_argument("--open-loop-planner", action="store_true",
                     help="the planner integrates its own plan instead of reading the robots (MuJoCo runs)")
     pl.add_argument("--force", action="store_true", help="write into a non-empty foreign --out")

@@ -212,9 +212,11 @@ class TeamStack:
         if not self.open_loop:
             self.reference.leash(self.measured_phi)
         self.phi = self.reference.phi
-        self.margin = self._estimate_margin()
+        previous, self.margin = self.margin, self._estimate_margin()
         if self.formation is None:
-            self.planner.guard(self.margin)
+            cfg = self.planner.config
+            self.planner.guard(margins.rows_margin(self.margin, previous if k else self.margin,
+                                                   self.planner_period, min(cfg.alpha_agent, cfg.alpha_co)))
         self.u[:] = self.planner.step(self.phi if self.open_loop else self.measured_phi)
         if self.rest is not None:
             pushed = max(float(np.hypot(o.force[0], o.force[1])) for o in self.observers)
