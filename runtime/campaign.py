@@ -486,6 +486,29 @@ def why_failed(r: dict) -> str:
     return "; ".join(reasons) or "?"
 
 
+MAP_BINS = {"push_max_n": ("largest push [N]", (0, 30, 60, 90, 120, 1e9)),
+            "payload_kg": ("payload [kg]", (0, 1.5, 3, 4.5, 1e9)),
+            "friction": ("ground friction", (0, 0.5, 0.7, 0.85, 1e9))}
+
+
+def outcome_map(rows: list[dict]) -> list[str]:
+    """Markdown tables: per bin of the largest push, the payload and the friction, the runs,
+    their violations (with the rate's 95 % upper bound) and how many were not at the goal."""
+    lines = []
+    for key, (label, edges) in MAP_BINS.items():
+        lines += [f"| {label} | runs | violations | violation rate < (95 %) | not at goal |", "|---|---|---|---|---|"]
+        for low, high in zip(edges[:-1], edges[1:]):
+            rs = [r for r in rows if r[key] is not None and low <= r[key] < high]
+            if not rs:
+                continue
+            bad = sum(bool(r["violation"] or r["error"]) for r in rs)
+            late = sum(not r["reached_goal"] for r in rs if not (r["violation"] or r["error"]))
+            span = f"≥ {low:g}" if high >= 1e9 else f"{low:g}–{high:g}"
+            lines.append(f"| {span} | {len(rs)} | {bad} | {100 * upper_bound(bad, len(rs)):.1f} % | {late} |")
+        lines.append("")
+    return lines
+
+
 def _drawn(text: str) -> str:
     """A row's draw in a few words (its runs.csv `draw` has all of it)."""
     from .loop import Push
@@ -576,6 +599,8 @@ def write_report(spec, out: Path, result: dict) -> list[str]:
                   + f"; the true error inside the 3σ disc in {_fmt(100 * (c['within_3sigma_mean'] or 0), 2)} % of the "
                   f"samples (worst run {_fmt(100 * (c['within_3sigma_worst_run'] or 0), 2)} %); the planner's "
                   f"margin reached {_fmt(100 * (c['margin_max_m'] or 0), 1)} cm."]
+    if spec.randomize:
+        lines += ["", "## Where safety ends", "", *outcome_map(rows)]
     lines += ["", *[f"![{name}]({name})" for name in figures], ""]
     lines += [f"## Failures ({len(failures)})", ""]
     if not failures:
