@@ -145,7 +145,6 @@ def _judged(spec, scenario, index: int, seed: int) -> dict:
                 "min_whole_rod_h_m": s["min_whole_rod_h_actual"],
                 "min_coordination_h_m": s["min_coordination_h_actual"], **_planner_counts(planner)}
     from . import cooperative
-    from .loop import Push
     from .simulate import time_to_goal
 
     texts, pushes, drawn, plant = _disturbed(spec, index)
