@@ -16,6 +16,8 @@
     radius = [0.2, 0.45]         # [m] uniform
     region = [[1.2, 3.8], [-1.4, 0.9]]      # [m] centres uniform in x ∈ [1.2, 3.8], y ∈ [-1.4, 0.9]
     clearance = 0.3              # [m] from the agents and the rod at the starts and goals
+    ground_friction = 0.5        # optional (a pair): the floor's friction the controllers assume,
+                                 # the base scenario's [ground] friction replaced (not the drawn one)
     [disturbance]                # optional
     noise_db = -43               # input noise [dB] (layers = "planner" only)
     pushes = [0, 2]              # random pushes a run (planner,mpc,wbc only)
@@ -118,7 +120,7 @@ def parse(data: dict, src: str = "<memory>") -> CampaignSpec:
                                                   f"from {', '.join(scenarios.FORMULATIONS)}")
 
     f = _table(data, "field", src, required=True)
-    _known(f, {"base", "obstacles", "radius", "region", "clearance"}, src, "field.")
+    _known(f, {"base", "obstacles", "radius", "region", "clearance", "ground_friction"}, src, "field.")
     base_name = f.get("base")
     if not isinstance(base_name, str) or not base_name:
         raise InputError(src, "field.base", f"{base_name!r} is not allowed: a scenario name or path")
@@ -138,6 +140,11 @@ def parse(data: dict, src: str = "<memory>") -> CampaignSpec:
         raise InputError(src, "field.region", f"{region!r} is not allowed: [[x_min, x_max], [y_min, y_max]] [m]")
     region = tuple(_range({"region": r}, "region", src) for r in region)
     clearance = _positive(f, "clearance", src, "field.", allow_zero=True)
+    if "ground_friction" in f:
+        if isinstance(base, formations.Formation):
+            raise InputError(src, "field.ground_friction", "is a pair scenario's [ground] friction; a formation "
+                                                           "assumes models.world.GROUND_FRICTION")
+        base = replace(base, ground_friction=_positive(f, "ground_friction", src, "field."))
 
     d = _table(data, "disturbance", src, required=False)
     _known(d, {"noise_db", "pushes"}, src, "disturbance.")

@@ -29,6 +29,7 @@ import numpy as np
 
 from .errors import InputError
 from .robot import available as robot_names
+from .world import GROUND_FRICTION
 
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 ROD_ROWS = ("sampled-data", "paper")
@@ -97,6 +98,9 @@ class Scenario:
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     source: str = "<memory>"
     robots: tuple = ("a1", "a1")  # who carries the rod (MuJoCo runs), agent 1 first
+    # [ground] friction: the μ the MPC and the whole-body QP assume, a lower bound of the floor's
+    # (their friction pyramid, models.world.friction_pyramid) [-]
+    ground_friction: float = GROUND_FRICTION
 
     @property
     def psi(self) -> float:
@@ -142,7 +146,7 @@ def read_toml(path: Path, missing: str | None = None) -> tuple[dict, str]:
 
 def parse(data: dict, src: str = "<memory>") -> Scenario:
     """Validate a scenario's TOML data and build the `Scenario`."""
-    _known(data, {"name", "description", "rod", "agents", "obstacles", "planner"}, src, "")
+    _known(data, {"name", "description", "rod", "agents", "obstacles", "planner", "ground"}, src, "")
     name = _string(data, "name", src, "")
     rod = _table(data, "rod", src, "", required=True)
     _known(rod, {"length"}, src, "rod.")
@@ -154,17 +158,24 @@ def parse(data: dict, src: str = "<memory>") -> Scenario:
     starts, goals, robots = read_agents(agents, src)
     obstacles = read_obstacles(data, src)
     planner = _planner(_table(data, "planner", src, "", required=False), src)
+    ground = _table(data, "ground", src, "", required=False)
+    _known(ground, {"friction"}, src, "ground.")
+    friction = _number(ground, "friction", src, "ground.", positive=True) if "friction" in ground \
+        else GROUND_FRICTION
     scenario = Scenario(name=name, rod_length=length, starts=np.array(starts[0] + starts[1]),
                         goals=np.array(goals[0] + goals[1]), obstacles=tuple(obstacles),
-                        planner=planner, source=src, robots=tuple(robots))
+                        planner=planner, source=src, robots=tuple(robots), ground_friction=friction)
     _check_geometry(scenario, src)
     return scenario
 
 
 def to_toml(s: Scenario) -> str:
     """The scenario as a scenario file (`load` reads it back to an equal Scenario): name, rod,
-    agents, obstacles and the planner settings that differ from PlannerConfig's defaults."""
+    ground friction (when not the default), agents, obstacles and the planner settings that differ
+    from PlannerConfig's defaults."""
     lines = [f'name = "{s.name}"', "", "[rod]", f"length = {toml_number(s.rod_length)}"]
+    if s.ground_friction != GROUND_FRICTION:
+        lines += ["", "[ground]", f"friction = {toml_number(s.ground_friction)}"]
     for k in range(2):
         start, goal = s.starts[2 * k:2 * k + 2], s.goals[2 * k:2 * k + 2]
         lines += ["", "[[agents]]", f"start = [{toml_number(start[0])}, {toml_number(start[1])}]",

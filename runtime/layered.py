@@ -15,7 +15,7 @@ import numpy as np
 from safecoop.models import robot as robot_models
 from safecoop.models.scenario import Scenario
 
-from safecoop.models.world import GOAL_TOLERANCE, GROUND_FRICTION
+from safecoop.models.world import GOAL_TOLERANCE, friction_pyramid
 
 from . import clearance, loop
 from .backends.srb_backend import SrbPairBackend
@@ -60,7 +60,7 @@ def run(scenario: Scenario, duration: float = 60.0, mass: float | None = None,
     srb = load_srb_library()
     params = SrbParams.from_library(load_robot_library("a1"), mass=mass)  # rod 5 cm above each COM (srb.MOUNT)
     planner = planner or Planner(scenario)
-    mpc = SrbMpc(srb, params, 2, dt=rates.period("mpc"), mu=GROUND_FRICTION, weights=weights)
+    mpc = SrbMpc(srb, params, 2, dt=rates.period("mpc"), mu=scenario.ground_friction, weights=weights)
     mount_xy = np.asarray(params.mount)[:2]
     s = scenario.starts
     z0 = robot_models.load("a1").nominal_height
@@ -81,16 +81,15 @@ def run(scenario: Scenario, duration: float = 60.0, mass: float | None = None,
     a = recorder.arrays()
     return LayeredRun(scenario, np.arange(len(a["com"])) * rates.period("record"), a["planned"], a["com"],
                       a["com_ref"], a["rot"], a["f"], a["lam"], a["contact"], a["rod"], a["us"],
-                      mpc.failures, stack.mpc_statuses, planner.stats, GROUND_FRICTION, params.mass,
+                      mpc.failures, stack.mpc_statuses, planner.stats, scenario.ground_friction, params.mass,
                       a["mounts"], planner.library.eta)
 
 
 def friction_violation(f: np.ndarray, contact: np.ndarray, mu: float) -> float:
-    """Largest violation [N] of f_z ≥ 0, |f_x|, |f_y| ≤ μ f_z (stance) and f = 0 (swing)."""
+    """Largest violation [N] of f_z ≥ 0, |f_x| + |f_y| ≤ μ f_z (stance) and f = 0 (swing)."""
     F = f.reshape(len(f), -1, 3)
     stance = contact > 0
-    fz = F[..., 2]
-    cone = np.maximum.reduce([-fz, np.abs(F[..., 0]) - mu * fz, np.abs(F[..., 1]) - mu * fz])
+    cone = np.maximum(-F[..., 2], (F @ friction_pyramid(mu).T).max(axis=-1))
     swing = np.abs(F).max(axis=-1)
     return float(max(np.where(stance, cone, swing).max(), 0.0))
 

@@ -8,7 +8,7 @@ R_op = R_t) and the generated discrete model (codegen/srb_model.py):
     min  Σ_{k=1}^{N−1} ‖x_k − x_k^des‖²_Q + ‖x_N − x_N^des‖²_P + Σ_{k=0}^{N−1} ‖f_k‖²_{R_f} + R_λ λ_k²
     s.t. x_{k+1} = A_k x_k + B_k f_k + C_k λ_k + e_k                 (x_0 = x_t)
          L_{x,k} x_k + L_{f,k} f_k + L_{λ,k} λ_k + β_k = 0           (linearized Λ̈ = 0, per rod)
-         |f_x|, |f_y| ≤ μ f_z,  0 ≤ f_z ≤ f_max on stance feet,  f = 0 on swing feet
+         |f_x| + |f_y| ≤ μ f_z,  f_z ≤ f_max on stance feet (models.world.friction_pyramid),  f = 0 on swing feet
 
 with Q = diag(Q_p, Q_v, Q_ξ, Q_ω) per agent, P = 0.1 Q (paper Sec. V-B). Each step's model
 uses that step's foot positions and contact flags (the gait's schedule and footholds).
@@ -20,7 +20,7 @@ Two solvers, one QP (`solver`):
   its scalar equality (∂Λ̈/∂λ > 0), drops the swing forces (fixed at 0), condenses the states
   away, solves the QP over the stance forces alone (72 variables in a trot of the pair) by a
   dual active set, accepts it at a KKT point and rolls it out through the original equations
-  into z. The friction rows then touch two variables each.
+  into z. The friction rows then touch three variables each.
 * "piqp" (the reference, and the solver of N robots on any other rod graph, whose steps
   `formation_srb.FormationModel` chains from generated per-agent and per-rod terms): the full QP above. It keeps one sparsity pattern: the equality
   matrix is assembled once and its values are rewritten in place each tick (one generated call
@@ -39,7 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from safecoop.models.world import GROUND_FRICTION
+from safecoop.models.world import GROUND_FRICTION, friction_pyramid
 
 from .library import GeneratedLibrary, LibraryError
 from .formation_srb import FormationModel
@@ -268,7 +268,7 @@ class SrbMpc:
         self._z_des = np.zeros(self.nz)
 
         # Friction pyramid on every foot of every step (constant); contacts change bounds only.
-        pyramid = np.array([[1, 0, -self.mu], [-1, 0, -self.mu], [0, 1, -self.mu], [0, -1, -self.mu]])
+        pyramid = friction_pyramid(self.mu)
         g_rows, g_cols, g_vals = [], [], []
         n_feet = 4 * self.n
         for k in range(self.N):

@@ -8,7 +8,7 @@ Decision variables (v̇ ∈ R¹⁸, τ ∈ R¹², f ∈ R¹² (four feet), δ_b 
          v̇_ω = −K_P^R log(R_desᵀ R) − K_D^R (ω − ω_des) + δ_b[3:6]     (trunk orientation)
          J_ℓ v̇ + J̇_ℓ v = p̈_ℓ,des − K_P^ℓ (p_ℓ − p_ℓ,des) − K_D^ℓ (ṗ_ℓ − ṗ_ℓ,des) + δ_ℓ  (swing feet)
          J_ℓ v̇ + J̇_ℓ v = 0 (δ_ℓ = 0)                                      (stance feet: no slip)
-         |τ_j| ≤ τ_max,j (the URDF's, A1 33.5 N m),  |f_x|, |f_y| ≤ μ f_z, f_z ≥ 0 (stance),  f_ℓ = 0 (swing)
+         |τ_j| ≤ τ_max,j (the URDF's, A1 33.5 N m),  |f_x| + |f_y| ≤ μ f_z (stance),  f_ℓ = 0 (swing)
 
 D_a = diag(0₆, I_a), H_a = (0₆, d_a q̇) are the actuators beyond the URDF's links (rotor
 inertia reflected through the gearbox I_a [kg m²], gearbox damping d_a [N m s/rad],
@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from safecoop.models import robot as robots
-from safecoop.models.world import GROUND_FRICTION
+from safecoop.models.world import GROUND_FRICTION, friction_pyramid
 
 from .library import RobotTerms
 from .srb import cross3, log_so3
@@ -184,7 +184,7 @@ class WholeBodyController:
         self._b = np.zeros(18)
         # inequalities: torque limits (12, two-sided) and the friction pyramid (16)
         self._G = np.zeros((28, NZ), order="F")
-        pyramid = np.array([[1, 0, -g.mu], [-1, 0, -g.mu], [0, 1, -g.mu], [0, -1, -g.mu]], dtype=float)
+        pyramid = friction_pyramid(g.mu)
         for leg in range(4):
             self._G[12 + 4 * leg:16 + 4 * leg, 18 + 3 * leg:21 + 3 * leg] = pyramid
         self._h_l = np.full(28, -np.inf)

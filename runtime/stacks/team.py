@@ -53,6 +53,7 @@ import time
 import numpy as np
 
 from safecoop.models import robot as robot_models
+from safecoop.models.world import GROUND_FRICTION
 
 from .. import disturbance, margins
 from ..async_mpc import AsyncMpc
@@ -68,7 +69,7 @@ from ..planner import LEASH, LeashedReference, project_on_rod
 from ..pose_fix import PoseFixes
 from ..rest import RestPolicy
 from ..srb import SrbParams
-from ..wbc import WbcTargets, WholeBodyController
+from ..wbc import WbcGains, WbcTargets, WholeBodyController
 from . import team_tick
 from .team_tick import TeamTick
 
@@ -109,7 +110,9 @@ class TeamStack:
         self.every_planner, self.every_mpc = rates.every("planner"), rates.every("mpc")
         self._planner_due, self._mpc_due = Every(self.every_planner), Every(self.every_mpc)
         self.planner_period = rates.period("planner")
-        self.mpc = SrbMpc(srb, self.params, n, dt=rates.period("mpc"),
+        # the floor's friction the MPC and the whole-body QPs assume (a pair's scenario says it)
+        mu = GROUND_FRICTION if self.formation is not None else planner.scenario.ground_friction
+        self.mpc = SrbMpc(srb, self.params, n, dt=rates.period("mpc"), mu=mu,
                           weights=MpcWeights(position=POSITION_WEIGHTS, rotation=ROBOT_ROTATION_WEIGHT,
                                             multiplier=ROD_MULTIPLIER_WEIGHT),
                           rods=self._rod_ends,
@@ -119,7 +122,7 @@ class TeamStack:
         self._submitted_tick = self._adopted_tick = 0
         self._adopted = False  # has any MPC solution been applied yet
         self.terms = [RobotTerms(lib) for lib in full_order]
-        self.wbc = [WholeBodyController(t, robot=r) for t, r in zip(self.terms, self.robots)]
+        self.wbc = [WholeBodyController(t, WbcGains(mu=mu), robot=r) for t, r in zip(self.terms, self.robots)]
         self.legs = [Legs(gait, p.nominal_feet, r.foot_radius, library=lib)
                      for p, r, lib in zip(self.params, self.robots, full_order)]
         self._applied = [np.zeros(12) for _ in range(n)]  # last tick's ground forces per robot [N]
