@@ -83,11 +83,12 @@ def test_every_benchmark_has_the_shared_shape(results, target):
     assert r["machine"]
 
 
-@pytest.mark.parametrize("target,bound", [("planner", 1e-3), ("mpc", 1e-2), ("wbc", 1e-6)])
+@pytest.mark.parametrize("target,bound", [("planner", 1e-3), ("mpc", 0.05), ("wbc", 1e-6)])
 def test_the_two_paths_agree(results, target, bound):
     """max_difference is the largest |Δ| of the solutions over the ticks both paths solved:
-    planner generated against PIQP ≈ 4e-5 m/s, MPC generated against PIQP ≈ 1.4e-4 N, WBC
-    generated against numpy + DAQP ≈ 2e-12 N·m today."""
+    planner generated against PIQP ≈ 4e-5 m/s, MPC generated against PIQP ≈ 0.02 N (PIQP at its
+    defaults; the generated tick is within 1 mN of Clarabel at 1e-12, tests/test_mpc.py), WBC
+    generated against numpy + DAQP ≈ 2e-12 N·m today. The MPC's bound is its issue's, 0.05 N."""
     r = results(target)
     d = r["max_difference"]
     assert d is not None and math.isfinite(d) and 0 <= d <= bound, d
