@@ -28,9 +28,15 @@ covariance; measured by NEES, `consistency`) a Gaussian error lies in one endpoi
 probability ≥ 1 − e^{−k²/2} (98.9 % at k = 3, in 2-D), in both with ≥ 1 − 2e^{−k²/2} (97.8 %).
 
 A margin that grows. The rows keep h − δ ≥ 0 as a CBF, which for a δ that changes needs
-∇hᵀu ≥ −α(h − δ) + δ̇: the planner is given δ + max(δ̇, 0)/α (α the smaller of α_agent and
-α_co; δ̇ by the difference over one planner period, `rows_margin`). A margin that shrinks (a
-pose fix) only loosens the rows.
+∇hᵀu ≥ −α(h − δ) + δ̇: the planner is given δ_W + max(δ̇_W, 0)/α (`RowsMargin`), with α the
+smaller of α_agent and α_co, δ_W the largest δ of the last W = 0.5 s and δ̇_W its growth over
+those W (the later half's peak against the earlier half's, W/2 apart). Over one planner period instead, a pose feed's sawtooth (δ grows ≈ 0.04 mm in the
+5 ms between two 100 Hz fixes and drops at each) read as δ̇ ≈ 8 mm/s, i.e. an 8 cm guard every
+other tick: the rows chattered, the planner's velocity flipped sign at 100 Hz, and the pair
+never closed the last 3 cm to its goal (bay-5cm with --mocap). A steady growth (no fix) reads
+the same over W as over one period; a feed that stops is read within W/2. A lost fix (δ one
+step higher) adds ≈ 0.3 mm/s, 3 mm at 1/α = 10 s. A margin that shrinks only loosens the rows,
+after W.
 
 Sampled-data: the obstacle CBFs are convex in φ, so a velocity satisfying ∇hᵀu ≥ −α(h − δ)
 at φ̂ keeps h − δ ≥ (1 − αΔt)(h − δ) ≥ 0 all along the planned step φ̂ + s u, s ∈ [0, Δt],
@@ -43,6 +49,7 @@ the rows push the pair away from obstacles: the robots give way instead of trust
 from __future__ import annotations
 
 import math
+from collections import deque
 
 
 def _max_eigenvalue(a: float, b: float, c: float) -> float:
@@ -93,7 +100,25 @@ def pair_margin(P1, P2, mount_1, mount_2, length: float, confidence: float) -> f
     return confidence * math.sqrt(max(largest, 0.0))
 
 
-def rows_margin(delta: float, previous: float, period: float, alpha: float) -> float:
-    """What the obstacle rows keep: δ + max(δ̇, 0)/α [m], δ̇ = (δ − δ_previous)/period (module
-    docstring: a growing margin)."""
-    return delta + max(delta - previous, 0.0) / (period * alpha)
+RATE_WINDOW = 0.5  # [s] W: δ's growth is measured, and its peak held, over this window
+
+
+class RowsMargin:
+    """What the obstacle rows keep [m], one planner tick at a time: δ_W + max(δ̇_W, 0)/α (module
+    docstring), over the last `window` [s] of planner ticks of `period` [s]."""
+
+    def __init__(self, period: float, alpha: float, window: float = RATE_WINDOW):
+        self.period, self.alpha = period, alpha
+        self._deltas = deque(maxlen=max(1, round(window / period)) + 1)
+
+    def __call__(self, delta: float) -> float:
+        d = self._deltas
+        d.append(delta)
+        # growth: the peak of the window's later half against its earlier half's (a sawtooth's
+        # peaks are level, a steady growth's are its last values), over the halves' distance
+        half = (len(d) - 1) // 2
+        if half == 0:
+            return max(d)
+        recent = max(d[i] for i in range(len(d) - half - 1, len(d)))
+        earlier = max(d[i] for i in range(half + 1))
+        return max(recent, earlier) + max(recent - earlier, 0.0) / (half * self.period * self.alpha)

@@ -121,7 +121,22 @@ def test_rest_policy_stands_after_the_hold_and_trots_above_the_go_speed():
 
 
 def test_a_growing_margin_is_kept_ahead_of_its_growth():
-    """rows_margin: δ + max(δ̇, 0)/α (a margin growing 1 mm in a 5 ms tick, at α = 0.1 1/s,
-    is kept 2 m further out); a shrinking one adds nothing."""
-    assert margins.rows_margin(0.05, 0.049, 0.005, 0.1) == pytest.approx(0.05 + 0.001 / 0.0005)
-    assert margins.rows_margin(0.05, 0.06, 0.005, 0.1) == 0.05
+    """RowsMargin: a steady growth δ̇ is kept δ̇/α ahead of (a margin growing 1e-4 m per 5 ms
+    tick, at α = 0.1 1/s, is kept 0.2 m further out), exactly as over one tick; a shrinking one
+    adds nothing once it has left the window; a pose feed's sawtooth adds only its peak."""
+    period, alpha = 0.005, 0.1
+    growing = margins.RowsMargin(period, alpha)
+    for k in range(200):
+        value = growing(0.05 + 1e-4 * k)
+    assert value == pytest.approx(0.05 + 1e-4 * 199 + 0.02 / alpha, rel=1e-9)
+    shrinking = margins.RowsMargin(period, alpha)
+    values = [shrinking(0.05 - 1e-4 * k) for k in range(200)]
+    assert values[0] == 0.05 and values[-1] == pytest.approx(0.05 - 1e-4 * 99)  # the window's peak
+    assert all(b <= a for a, b in zip(values, values[1:]))
+    # bay-5cm's feed at the goal: δ 1.85 mm after a fix, 1.93 mm 5 ms later, fixes at 100 Hz
+    # (a 20th one lost): over one tick that read as 8 mm/s, an 8 cm guard every other tick
+    sawtooth = margins.RowsMargin(period, alpha)
+    deltas = [0.00185 + 0.00008 * ((k % 2) + (k % 40 == 39)) for k in range(400)]
+    values = [sawtooth(d) for d in deltas]
+    assert max(values[100:]) <= 0.00201 + 0.00008 / (50 * period * alpha) + 1e-12  # a lost fix: 3.2 mm
+    assert min(values[100:]) >= 0.00201  # the lost fixes' peak, held

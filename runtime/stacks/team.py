@@ -134,6 +134,9 @@ class TeamStack:
         self.measured_phi = np.array(starts, dtype=float)  # the planner's input
         self.u = np.zeros(2 * n)  # its safe velocity [m/s]
         self.margin = 0.0  # δ the planner's obstacle rows keep on the estimate [m] (`margins`)
+        if self.formation is None:  # what the rows are given: δ kept ahead of while it grows
+            cfg = planner.config
+            self._rows_margin = margins.RowsMargin(self.planner_period, min(cfg.alpha_agent, cfg.alpha_co))
         # stand on four feet when asked not to move (`rest`); the leg filters then stop drifting
         self.rest = RestPolicy(gait, rates.dt) if rest else None
         self.standing, self.rest_switches, self.dt = False, 0, rates.dt
@@ -215,11 +218,9 @@ class TeamStack:
         if not self.open_loop:
             self.reference.leash(self.measured_phi)
         self.phi = self.reference.phi
-        previous, self.margin = self.margin, self._estimate_margin()
+        self.margin = self._estimate_margin()
         if self.formation is None:
-            cfg = self.planner.config
-            self.planner.guard(margins.rows_margin(self.margin, previous if k else self.margin,
-                                                   self.planner_period, min(cfg.alpha_agent, cfg.alpha_co)))
+            self.planner.guard(self._rows_margin(self.margin))
         self.u[:] = self.planner.step(self.phi if self.open_loop else self.measured_phi)
         if self.rest is not None:
             pushed = max(float(np.hypot(o.force[0], o.force[1])) for o in self.observers)
