@@ -12,6 +12,9 @@ A scenario is a TOML file in `models/scenarios/` (referred to by name) or anywhe
     [[obstacles]]
     center = [1.5, 0.7]               # [m]
     radius = 0.3                      # [m]
+    [ground]                          # optional
+    friction = 0.7                    # μ the MPC and the whole-body QP assume, ≤ the floor's
+                                      # (default models.world.GROUND_FRICTION), in (0, 2]
     [planner]                         # optional; keys and defaults: PlannerConfig
     alpha_agent = 0.1
 
@@ -29,7 +32,7 @@ import numpy as np
 
 from .errors import InputError
 from .robot import available as robot_names
-from .world import GROUND_FRICTION
+from .world import FRICTION_MAX, GROUND_FRICTION
 
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 ROD_ROWS = ("sampled-data", "paper")
@@ -162,6 +165,9 @@ def parse(data: dict, src: str = "<memory>") -> Scenario:
     _known(ground, {"friction"}, src, "ground.")
     friction = _number(ground, "friction", src, "ground.", positive=True) if "friction" in ground \
         else GROUND_FRICTION
+    if friction > FRICTION_MAX:
+        raise InputError(src, "ground.friction", f"{friction!r} is not allowed: a friction coefficient in "
+                                                 f"(0, {FRICTION_MAX:g}]")
     scenario = Scenario(name=name, rod_length=length, starts=np.array(starts[0] + starts[1]),
                         goals=np.array(goals[0] + goals[1]), obstacles=tuple(obstacles),
                         planner=planner, source=src, robots=tuple(robots), ground_friction=friction)

@@ -30,13 +30,17 @@ probability ≥ 1 − e^{−k²/2} (98.9 % at k = 3, in 2-D), in both with ≥ 1
 A margin that grows. The rows keep h − δ ≥ 0 as a CBF, which for a δ that changes needs
 ∇hᵀu ≥ −α(h − δ) + δ̇: the planner is given δ_W + max(δ̇_W, 0)/α (`RowsMargin`), with α the
 smaller of α_agent and α_co, δ_W the largest δ of the last W = 0.5 s and δ̇_W its growth over
-those W (the later half's peak against the earlier half's, W/2 apart). Over one planner period instead, a pose feed's sawtooth (δ grows ≈ 0.04 mm in the
-5 ms between two 100 Hz fixes and drops at each) read as δ̇ ≈ 8 mm/s, i.e. an 8 cm guard every
-other tick: the rows chattered, the planner's velocity flipped sign at 100 Hz, and the pair
-never closed the last 3 cm to its goal (bay-5cm with --mocap). A steady growth (no fix) reads
-the same over W as over one period; a feed that stops is read within W/2. A lost fix (δ one
-step higher) adds ≈ 0.3 mm/s, 3 mm at 1/α = 10 s. A margin that shrinks only loosens the rows,
-after W.
+those W (the later half's peak against the earlier half's, W/2 apart). Read over one planner
+period instead, a pose feed's sawtooth chattered: sampled at 200 Hz, δ rises ≈ 0.04 mm in the
+tick after a 100 Hz fix and drops at the next, δ̇ ≈ 8 mm/s, an 8 cm guard every other tick;
+the planner's velocity flipped sign at 100 Hz and the pair never closed the last 3 cm to its
+goal (bay-5cm with --mocap). The trade-offs of W:
+- a steady growth (no fix) reads the same over W as over one period;
+- a lost fix (the peak one step, 0.04 mm, higher) reads as 0.16 mm/s for W/2: 1.6 mm more;
+- a feed that stops is read late: δ̇_W ramps to the true δ̇ over W/2, so h − δ can fall by
+  ≈ δ̇ W/4 before the rows push back (0.5 mm at 4 mm/s), a small part of δ itself;
+- a margin that shrinks only loosens the rows after W: a returning feed's fix is used by the
+  rows 0.5 s late (conservative).
 
 Sampled-data: the obstacle CBFs are convex in φ, so a velocity satisfying ∇hᵀu ≥ −α(h − δ)
 at φ̂ keeps h − δ ≥ (1 − αΔt)(h − δ) ≥ 0 all along the planned step φ̂ + s u, s ∈ [0, Δt],
@@ -109,7 +113,7 @@ class RowsMargin:
 
     def __init__(self, period: float, alpha: float, window: float = RATE_WINDOW):
         self.period, self.alpha = period, alpha
-        self._deltas = deque(maxlen=max(1, round(window / period)) + 1)
+        self._deltas = deque(maxlen=max(2, round(window / period)) + 1)  # ≥ 2 halves of a tick
 
     def __call__(self, delta: float) -> float:
         d = self._deltas

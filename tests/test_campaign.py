@@ -50,6 +50,7 @@ def _spec(text: str = SPEC, path=None):
     ("clearance = 0.3", "clearance = -1", "field.clearance", "≥ 0"),
     ("clearance = 0.3", "clearance = 0.3\nextra = 1", "field.extra", "unknown key"),
     ("[field]", '[disturbance]\npushes = [0, 2]\n[field]', "disturbance.pushes", "planner,mpc,wbc"),
+    ("clearance = 0.3", "clearance = 0.3\nground_friction = 0.5", "field.ground_friction", "layers planner,mpc"),
 ])
 def test_bad_specs_are_one_line_errors_naming_the_field(old, new, where, message):
     assert old in SPEC
@@ -93,7 +94,19 @@ def test_a_drawn_field_survives_its_toml():
     finally:
         path.unlink()
     assert back.obstacles == s.obstacles and back.planner == s.planner
+    assert back.ground_friction == s.ground_friction
     np.testing.assert_array_equal(back.starts, s.starts)
+
+
+@pytest.mark.parametrize("value, message", [("0.0", "a number > 0"), ("3.0", "in (0, 2]"), ('"dry"', "a number > 0")])
+def test_the_floors_friction_of_a_campaign(value, message):
+    """[field] ground_friction replaces the base's [ground] friction in every drawn field (and
+    so in the rows' keys); out of (0, 2] it is a one-line error."""
+    spec = _spec(RANDOMIZED.replace("clearance = 0.3", "clearance = 0.3\nground_friction = 0.5"))
+    assert spec.base.ground_friction == 0.5 and campaigns.draw(spec, 3).ground_friction == 0.5
+    assert spec.as_dict() != _spec(RANDOMIZED).as_dict()
+    with pytest.raises(InputError, match=r"field\.ground_friction.*" + message.replace("(", r"\(").replace(")", r"\)")):
+        _spec(RANDOMIZED.replace("clearance = 0.3", f"clearance = 0.3\nground_friction = {value}"))
 
 
 @pytest.mark.parametrize("k,n", [(0, 10), (10, 10), (3, 40), (37, 40), (180, 200), (1, 1)])

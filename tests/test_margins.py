@@ -133,10 +133,24 @@ def test_a_growing_margin_is_kept_ahead_of_its_growth():
     values = [shrinking(0.05 - 1e-4 * k) for k in range(200)]
     assert values[0] == 0.05 and values[-1] == pytest.approx(0.05 - 1e-4 * 99)  # the window's peak
     assert all(b <= a for a, b in zip(values, values[1:]))
-    # bay-5cm's feed at the goal: δ 1.85 mm after a fix, 1.93 mm 5 ms later, fixes at 100 Hz
-    # (a 20th one lost): over one tick that read as 8 mm/s, an 8 cm guard every other tick
+    # bay-5cm's feed at the goal, sampled by the 200 Hz planner: δ 0.04 mm up in the tick after
+    # a 100 Hz fix, down at the next (one fix in 20 lost: one step higher). Over one tick that
+    # read as 8 mm/s, an 8 cm guard every other tick
     sawtooth = margins.RowsMargin(period, alpha)
-    deltas = [0.00185 + 0.00008 * ((k % 2) + (k % 40 == 39)) for k in range(400)]
+    deltas = [0.00189 + 0.00004 * ((k % 2) + (k % 40 == 39)) for k in range(400)]
     values = [sawtooth(d) for d in deltas]
-    assert max(values[100:]) <= 0.00201 + 0.00008 / (50 * period * alpha) + 1e-12  # a lost fix: 3.2 mm
-    assert min(values[100:]) >= 0.00201  # the lost fixes' peak, held
+    assert max(values[100:]) <= 0.00197 + 0.00004 / (50 * period * alpha) + 1e-12  # a lost fix: 1.6 mm
+    assert min(values[100:]) >= 0.00197  # the lost fixes' peak, held
+    assert all(v >= d for v, d in zip(values, deltas))  # never below δ
+    # a feed that stops: δ grows like √t from its last fix; the rows lead it by δ̇/α once W/2
+    # has passed, and never trail δ
+    outage = margins.RowsMargin(period, alpha)
+    before = [outage(0.002) for _ in range(100)]
+    grown = [0.002 + 0.001 * np.sqrt(k * period) for k in range(1, 200)]
+    after = [outage(d) for d in grown]
+    rate = [0.001 / (2 * np.sqrt(k * period)) for k in range(1, 200)]
+    assert before[-1] == 0.002 and all(a >= d for a, d in zip(after, grown))
+    assert all(a >= d + 0.5 * r / alpha for a, d, r in zip(after[60:], grown[60:], rate[60:]))
+    # a 2 Hz planner (W shorter than two ticks) still leads a growth: 2 mm/s, 2 cm ahead
+    slow = margins.RowsMargin(0.5, alpha)
+    assert [slow(d) for d in (0.010, 0.011, 0.012)][-1] == pytest.approx(0.012 + 0.002 / alpha)

@@ -93,9 +93,9 @@ def _full_qp_objective(mpc, z):
 def test_generated_tick_solves_the_full_qp_like_piqp(srb, params, recorded_pair_qps):
     """Along a recorded sequence (each instance warm, linearized at its own previous solution),
     the generated tick's z satisfies the full 294-variable QP's equalities, bounds and friction
-    rows, its forces equal PIQP's, and its objective is no worse. Every tenth tick is solved once
-    more by Clarabel at 1e-12: PIQP at its defaults lies up to 14 mN from that optimum (the
-    generated tick < 1 mN), so the tight comparison is with Clarabel."""
+    rows, its forces equal PIQP's, and its objective is no worse. Every third tick is solved once
+    more by Clarabel at 1e-12: PIQP at its defaults lies up to 18 mN from that optimum (the
+    generated tick ≈ 4e-5 N), so the tight comparison is with Clarabel."""
     gen, ref = SrbMpc(srb, params, 2), SrbMpc(srb, params, 2, solver="piqp")
     assert gen.solver == "generated"
     worst_force, worst_tight, active = 0.0, 0.0, 0
@@ -112,13 +112,14 @@ def test_generated_tick_solves_the_full_qp_like_piqp(srb, params, recorded_pair_
         np.testing.assert_allclose(a.x_next, b.x_next, atol=1e-5)
         active = max(active, gen._tick.io.active)
         assert gen._tick.io.kkt_residual <= 1e-7
-        if tick % 10 == 0:
+        if tick % 3 == 0:
             z = qpsolvers.solve_qp(ref._P, ref._c, ref._G, ref._h_u, ref._A, ref._b, ref._x_l,
                                    ref._x_u, solver="clarabel", tol_gap_abs=1e-12,
                                    tol_gap_rel=1e-12, tol_feas=1e-12)
+            assert z is not None
             worst_tight = max(worst_tight, np.abs(a.z[:len(a.f)] - z[:len(a.f)]).max())
     assert worst_force <= 0.05  # [N], the issue's bound against the reference
-    assert worst_tight <= 2e-3  # [N]
+    assert worst_tight <= 2e-4  # [N]
     assert active >= 1  # the active-set path was exercised, not only the unconstrained solve
 
 

@@ -59,6 +59,11 @@ BAD = [
     ("bad bool", GOOD + "[planner]\ndeadlock_resolution = 1\n", "planner.deadlock_resolution", "true or false"),
     ("infeasible sampled rows", GOOD + "[planner]\nalpha_hc = 1.0\n", "planner.alpha_hc", "alpha_hc ≥"),
     ("not toml", "name = \n", None, "not valid TOML"),
+    ("zero friction", GOOD + "[ground]\nfriction = 0\n", "ground.friction", "must be > 0"),
+    ("friction text", GOOD + '[ground]\nfriction = "rubber"\n', "ground.friction", "expected a finite number"),
+    ("friction too large", GOOD + "[ground]\nfriction = 1e9\n", "ground.friction", "in (0, 2]"),
+    ("unknown ground key", GOOD + "[ground]\nmu = 0.5\n", "ground.mu", "unknown key"),
+    ("ground not a table", "ground = 0.5\n" + GOOD, "ground", "must be a table"),
 ]
 
 
@@ -72,6 +77,18 @@ def test_bad_scenarios_name_file_field_and_rule(tmp_path, label, text, field, me
     assert str(path) in text and message in text, text
     if field:
         assert info.value.field == field
+
+
+def test_the_floors_friction_is_read_and_written_back(tmp_path):
+    """[ground] friction: what the MPC and the whole-body QP assume (default 0.7); a scenario
+    file written by to_toml reads back to the same."""
+    assert scenarios.load("paper-4").ground_friction == 0.7
+    path = tmp_path / "slippery.toml"
+    path.write_text(GOOD + "[ground]\nfriction = 0.45\n")
+    s = scenarios.load(str(path))
+    assert s.ground_friction == 0.45
+    path.write_text(scenarios.to_toml(s))
+    assert scenarios.load(str(path)).ground_friction == 0.45
 
 
 def test_an_output_directory_named_like_a_scenario_does_not_hide_it(tmp_path, monkeypatch):

@@ -153,6 +153,14 @@ def test_the_c_tick_gives_the_reference_mpc_inputs_and_torques_on_a_chain_of_thr
     np.testing.assert_allclose(c_stack._f_des, reference._f_des, rtol=0, atol=1e-4)
 
 
+def test_the_scenarios_floor_friction_reaches_the_mpc_and_every_whole_body_qp():
+    s, rates, backend, bases = _paper4(obstacles=False)
+    ests = [estimators.make("kf", backend, i, rates.dt, bases[i], "a1") for i in range(2)]
+    stack = TeamStack(Planner(replace(s, ground_friction=0.45)), ests, rates)
+    assert stack.mpc.mu == 0.45 and stack.mpc._tick.io.mu == 0.45
+    assert [w.gains.mu for w in stack.wbc] == [0.45, 0.45] and [w._tick.io.mu for w in stack.wbc] == [0.45, 0.45]
+
+
 def test_the_truth_estimator_runs_the_reference_path():
     s, rates, backend, bases = _paper4(obstacles=False)
     ests = [estimators.make("truth", backend, i, rates.dt, bases[i]) for i in range(2)]

@@ -111,3 +111,22 @@ def test_a_non_finite_target_is_refused_and_the_last_torques_resent():
         assert result.status != "solved" and result.forces is None, (solver, result.status)
         np.testing.assert_array_equal(result.tau, good.tau)
         assert wbc.failures == 1 and np.all(np.isfinite(result.tau))
+
+
+def test_the_generated_tick_is_the_numpy_daqp_qp_with_the_friction_pyramid_active():
+    """At μ = 0.05 the recorded trot's MPC forces leave the pyramid |f_x| + |f_y| ≤ μ f_z: the
+    rows bind on stance feet, and the generated tick still equals numpy + DAQP."""
+    from safecoop.runtime.wbc import WbcGains
+
+    model, library = robot_models.load("a1"), load_robot_library("a1")
+    generated = WholeBodyController(RobotTerms(library), WbcGains(mu=0.05), robot=model)
+    reference = WholeBodyController(RobotTerms(library), WbcGains(mu=0.05, solver="daqp"), robot=model)
+    binding, worst = 0, 0.0
+    for q, v, contact, targets in _recorded_trot("a1")[::10]:
+        a, b = generated.solve(q, v, contact, targets), reference.solve(q, v, contact, targets)
+        assert a.status == b.status == "solved", (a.status, b.status)
+        worst = max(worst, float(np.abs(a.tau - b.tau).max()), float(np.abs(a.forces - b.forces).max()))
+        f = a.forces.reshape(4, 3)[contact > 0]
+        assert np.all(np.abs(f[:, 0]) + np.abs(f[:, 1]) <= 0.05 * f[:, 2] + 1e-6)
+        binding += int(np.sum(np.abs(f[:, 0]) + np.abs(f[:, 1]) >= 0.05 * f[:, 2] - 1e-6))
+    assert binding >= 10 and worst < 1e-8, (binding, worst)
