@@ -177,11 +177,11 @@ def parse(data: dict, src: str = "<memory>") -> Scenario:
 
 def to_toml(s: Scenario) -> str:
     """The scenario as a scenario file (`load` reads it back to an equal Scenario): name, rod,
-    ground friction (when not the default), agents, obstacles and the planner settings that differ
-    from PlannerConfig's defaults."""
-    lines = [f'name = "{s.name}"', "", "[rod]", f"length = {toml_number(s.rod_length)}"]
-    if s.ground_friction != GROUND_FRICTION:
-        lines += ["", "[ground]", f"friction = {toml_number(s.ground_friction)}"]
+    ground friction, agents, obstacles and the planner settings that differ from PlannerConfig's
+    defaults."""
+    # the floor's friction always: a written field keeps its meaning if the default changes
+    lines = [f'name = "{s.name}"', "", "[rod]", f"length = {toml_number(s.rod_length)}",
+             "", "[ground]", f"friction = {toml_number(s.ground_friction)}"]
     for k in range(2):
         start, goal = s.starts[2 * k:2 * k + 2], s.goals[2 * k:2 * k + 2]
         lines += ["", "[[agents]]", f"start = [{toml_number(start[0])}, {toml_number(start[1])}]",
