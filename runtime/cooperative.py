@@ -33,6 +33,7 @@ from .loop import Rates, Recorder
 from .planner import Planner
 from .pose_fix import MocapEmulator, UdpPoseFeed
 from .stacks import estimators
+from .stacks.quiet_ticks import QuietTicks
 from .stacks.team import TeamStack
 
 
@@ -68,7 +69,8 @@ def run(scenario: Scenario, duration: float = 60.0, gait: Gait = Gait(), progres
         planner: Planner | None = None, on_tick=None, robots: tuple | None = None,
         backend: str = "mujoco", faults=None, link_options=None, addresses=None,
         async_mpc: bool = False, mocap: dict | None = None, pose_feed: tuple | None = None,
-        perturbation: Perturbation = Perturbation(), settle_s: float | None = None) -> CooperativeLog:
+        perturbation: Perturbation = Perturbation(), settle_s: float | None = None,
+        quiet_ticks: bool = True) -> CooperativeLog:
     """`robots` (names of `models/robots/`, default the scenario's agents' `robot`) say who
     carries the rod. `on_tick(backend, stack)`, if given, is called before the first tick and
     after every tick (benchmarks time the loop with it). `backend`: "mujoco", "twin"
@@ -80,7 +82,9 @@ def run(scenario: Scenario, duration: float = 60.0, gait: Gait = Gait(), progres
     (`pose_fix.UdpPoseFeed`); both fused into the filters (`pose_fix.PoseFixes`). `perturbation`
     (MuJoCo): what the plant has that the controllers' models do not (`backends.perturbation`).
     `settle_s` (MuJoCo): end the run early once the pair has stood at rest (`rest`) for this
-    long [s] with every push over (`_Settled`; campaigns: nothing moves after that)."""
+    long [s] with every push over (`_Settled`; campaigns: nothing moves after that).
+    `quiet_ticks` (MuJoCo, no `on_tick`): the ticks that run the 1 kHz layer alone in one C call
+    each run (`stacks.quiet_ticks`; the same bits, ≈ 1.5× faster); False: every tick from Python."""
     rates = Rates.for_scenario(scenario)
     robots = tuple(robots or scenario.robots)
     for name in robots:
@@ -141,8 +145,11 @@ def run(scenario: Scenario, duration: float = 60.0, gait: Gait = Gait(), progres
 
     if on_tick is not None:
         on_tick(backend, stack)
+    quiet = None
+    if quiet_ticks and on_tick is None and QuietTicks.supported(backend, stack):
+        quiet = QuietTicks(backend, stack)
     log.ticks = loop.run(backend, stack, rates, duration, recorder, pushes=pushes, progress=progress,
-                         stop=after_tick)
+                         stop=after_tick, quiet=quiet)
     _pose_fix_log(log, stack, feed)
     log.control_us = control_us[:log.ticks]
     log.wall_s = time.perf_counter() - wall

@@ -13,6 +13,11 @@ the benchmarks, a hardware backend — is this loop at the backend's base rate 1
 layer that ticks every n base ticks holds its output for exactly n·dt — the period the
 planner's sampled-data rows and its stall window are derived for.
 
+An in-process run may hand its quiet ticks to `quiet(k, limit)` (`stacks/quiet_ticks`: the
+ticks where the controller runs no layer but its 1 kHz one, all in C): the loop gives it the
+ticks before the next one it records or a push starts or ends on, and books each tick it ran
+(`quiet.report(j)`, progress, `stop(j)`), as if it had run them itself.
+
 A real-time backend (one with `clock_ticks`: the grid points of its sender's 1 kHz clock, sent
 or missed, e.g. `A1UdpBackend`) sets the pace: after each iteration k becomes the tick the robot is at, so t, the gait and the layers
 follow the robot's time, and the ticks an iteration overran are skipped (the backend counts
@@ -127,6 +132,10 @@ class Every:
         due, self._block = block != self._block, block
         return due
 
+    def quiet(self, k: int) -> int:
+        """How many ticks from k on are not due (0: k is), without taking tick k."""
+        return (self._block + 1) * self.n - k if k // self.n == self._block else 0
+
 
 class Recorder:
     """Samples `sample(k, t, y) → dict` every record tick; `arrays()` stacks each field."""
@@ -161,14 +170,29 @@ def collector_paused(pause: bool = True):
         gc.unfreeze()
 
 
+def push_edges(pushes: tuple, dt: float, n: int) -> np.ndarray:
+    """The ticks (sorted) on which a push starts or ends: where `run` touches the backend."""
+    edges = set()
+    for p in pushes:
+        for t_edge in (p.start, p.start + p.duration):
+            for k in range(max(0, math.floor(t_edge / dt) - 2), min(n, math.ceil(t_edge / dt) + 3)):
+                if p.active(k * dt) != (k > 0 and p.active((k - 1) * dt)):
+                    edges.add(k)
+    return np.array(sorted(edges), dtype=int)
+
+
 def run(backend, controller, rates: Rates, duration: float, recorder: Recorder | None = None,
-        pushes: tuple = (), progress=None, stop=None) -> int:
+        pushes: tuple = (), progress=None, stop=None, quiet=None) -> int:
     """Run `duration` seconds; returns the number of iterations run. `progress(k, n)` now and
-    then; `stop(k)` → True ends the run early (e.g. a closed viewer)."""
+    then; `stop(k)` → True ends the run early (e.g. a closed viewer). `quiet`: the in-process
+    quiet ticks (module docstring)."""
     if abs(backend.dt - rates.dt) > 1e-12:
         raise ValueError(f"backend steps {backend.dt} s but the rates say {rates.dt} s")
     n = int(round(duration / rates.dt))
     realtime = hasattr(backend, "clock_ticks")
+    if quiet is not None and realtime:
+        raise ValueError("quiet ticks run ahead of the clock: not on a real-time backend")
+    edges, edge = push_edges(pushes, rates.dt, n).tolist(), 0  # the next push edge: edges[edge]
     start = backend.clock_ticks if realtime else 0
     record = Every(rates.every("record")) if rates.record_hz else None
     active = [False] * len(pushes)
@@ -176,9 +200,29 @@ def run(backend, controller, rates: Rates, duration: float, recorder: Recorder |
     k, iterations = 0, 0
     with collector_paused(realtime):
         while k < n:
+            pending = None
+            if quiet is not None:
+                limit = n if recorder is None or record is None else k + record.quiet(k)
+                while edge < len(edges) and edges[edge] < k:
+                    edge += 1
+                limit = min(limit, int(edges[edge]) if edge < len(edges) else n) - k
+                done, pending = quiet(k, limit)
+                for j in range(k, k + done):
+                    quiet.report(j)
+                    iterations += 1
+                    if progress is not None and j % report == 0:
+                        progress(j, n)
+                    if stop is not None and stop(j):
+                        return iterations
+                k += done
+                if done and pending is None:
+                    continue
             t = k * rates.dt
-            y = backend.read()
-            backend.write(controller.step(k, t, y))
+            if pending is None:
+                y = backend.read()
+                pending = controller.step(k, t, y)
+            # else the quiet tick k's controller ran: no push starts or ends on it, no record
+            backend.write(pending)
             now = [p.active(t) for p in pushes]
             if now != active:  # only touch the backend when a push starts or ends
                 for robot in {p.robot for p, a, b in zip(pushes, now, active) if a != b}:

@@ -339,6 +339,13 @@ class WholeBodyController:
         self._failed_in_row = 0
         return None
 
+    def record_solved(self, count: int, tau: np.ndarray) -> None:
+        """`record` of `count` solved generated ticks, the last of which returned `tau`
+        (`stacks/quiet_ticks`)."""
+        self.ticks += count
+        self.last_tau = tau.copy()
+        self._failed_in_row = 0
+
     def _failed(self, status: str) -> WbcResult:
         """A failed or inaccurate solve is never used: resend the last good torques, then decay
         them towards zero."""

@@ -45,8 +45,9 @@ the baseline the numpy assembly + DAQP path (`WbcGains(solver="daqp")`); the gen
 terms are timed against `casadi.Function` and Pinocchio as extra fields.
 
 loop: both A1s on the rod in MuJoCo under all three layers (`cooperative.run`), every tick
-timed, against the same MuJoCo scene stepped alone for as many ticks (constant zero torques,
-no controller): the real-time factor of each.
+timed (each from Python), against the same MuJoCo scene stepped alone for as many ticks
+(constant zero torques, no controller): the real-time factor of each; and the same run with
+its quiet ticks in C (`stacks/quiet_ticks`, what `plan` and campaigns run), untimed per tick.
 
 CasADi and Pinocchio are imported for the baselines only.
 """
@@ -624,6 +625,7 @@ def pair_loop(duration: float = 5.0, scenario_name: str = "paper-4") -> dict:
     control_us = log.control_us  # the controller's part of every tick
     contacts_mean = float(np.mean(contacts[1:]))
     physics = _physics_only(s, log.ticks)
+    quiet = cooperative.run(s, duration)  # no on_tick: its quiet ticks in C (`stacks/quiet_ticks`)
     control_stats = _stats(control_us)
     return _result(
         "MuJoCo pair loop",
@@ -639,7 +641,8 @@ def pair_loop(duration: float = 5.0, scenario_name: str = "paper-4") -> dict:
         physics_torques="constant zero torques (the robots settle onto the ground)",
         contacts_mean={"ours": contacts_mean, "baseline": physics["contacts_mean"]},
         fell=bool(summary["fell"]), mpc_failures=int(summary["mpc_failures"]),
-        wbc_failures=summary["wbc_failures"])
+        wbc_failures=summary["wbc_failures"],
+        quiet_ticks={"real_time_factor": quiet.ticks * quiet.dt / quiet.wall_s, "wall_s": quiet.wall_s})
 
 
 def format_loop_table(r: dict) -> str:
@@ -652,6 +655,8 @@ def format_loop_table(r: dict) -> str:
         f"{o['real_time_factor']:9.2f}x",
         f"  {'  of which the controller (control_us)':44s} {o['control_median_us']:12.0f} "
         f"{o['control_p99_us']:10.0f}",
+        f"  {'ours, quiet ticks in C (campaigns, plan)':44s} {'':>12s} {'':>10s} "
+        f"{r['quiet_ticks']['real_time_factor']:9.2f}x",
         f"  {'baseline: mj_step only, same scene':44s} {b['median_us']:12.0f} {b['p99_us']:10.0f} "
         f"{b['real_time_factor']:9.2f}x",
         f"  ours/baseline (median) {r['ratio_median']:.1f}; fell {r['fell']}, MPC failures "

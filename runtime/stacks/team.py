@@ -268,6 +268,14 @@ class TeamStack:
         self.control_us = (time.perf_counter_ns() - t0) / 1e3
         return torques
 
+    def quiet_ticks(self, k: int) -> int:
+        """How many ticks from k on are the C tick alone (`_step_generated`'s `tick.tick`): no
+        layer due, no rest switch, no pose fix, no asynchronous MPC (`quiet_ticks.QuietTicks`)."""
+        if (self._tick is None or self.async_mpc is not None or self.pose_fixes is not None
+                or (self.rest is not None and self.rest.wanted != self.standing)):
+            return 0
+        return min(self._planner_due.quiet(k), self._mpc_due.quiet(k))
+
     def _step_generated(self, k: int, t: float, measurements) -> list:
         """The tick of `_step_reference` with its 1 kHz part in C (`team_tick`)."""
         tick = self._tick
