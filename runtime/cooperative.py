@@ -84,7 +84,8 @@ def run(scenario: Scenario, duration: float = 60.0, gait: Gait = Gait(), progres
     `settle_s` (MuJoCo): end the run early once the pair has stood at rest (`rest`) for this
     long [s] with every push over (`_Settled`; campaigns: nothing moves after that).
     `quiet_ticks` (MuJoCo, no `on_tick`): the ticks that run the 1 kHz layer alone in one C call
-    each run (`stacks.quiet_ticks`; the same bits, ≈ 1.5× faster); False: every tick from Python."""
+    each run (`stacks.quiet_ticks`; the same bits, 1.2–1.35× faster; their `control_us` is the C
+    tick's alone); False: every tick from Python."""
     rates = Rates.for_scenario(scenario)
     robots = tuple(robots or scenario.robots)
     for name in robots:
@@ -131,11 +132,14 @@ def run(scenario: Scenario, duration: float = 60.0, gait: Gait = Gait(), progres
         return {"plant": backend.snapshot(), **_controller_sample(stack, planner, t)}
 
     recorder = Recorder(sample)
+    quiet = None  # (built before the clock starts: its first use compiles it)
+    settled = _Settled(pushes, rates.dt, settle_s) if settle_s is not None else None
+    if quiet_ticks and on_tick is None and QuietTicks.supported(backend, stack):
+        quiet = QuietTicks(backend, stack, horizon=None if settled is None else
+                           (lambda k: settled.horizon(k, stack.standing)))
     wall = time.perf_counter()
     # every tick's controller time: the 200 Hz log samples only the MPC's ticks
     control_us = np.zeros(int(round(duration / rates.dt)))
-
-    settled = _Settled(pushes, rates.dt, settle_s) if settle_s is not None else None
 
     def after_tick(k):
         control_us[k] = stack.control_us
@@ -145,9 +149,6 @@ def run(scenario: Scenario, duration: float = 60.0, gait: Gait = Gait(), progres
 
     if on_tick is not None:
         on_tick(backend, stack)
-    quiet = None
-    if quiet_ticks and on_tick is None and QuietTicks.supported(backend, stack):
-        quiet = QuietTicks(backend, stack)
     log.ticks = loop.run(backend, stack, rates, duration, recorder, pushes=pushes, progress=progress,
                          stop=after_tick, quiet=quiet)
     _pose_fix_log(log, stack, feed)
@@ -182,6 +183,14 @@ class _Settled:
         if self._standing_since is None:
             self._standing_since = k
         return k - self._standing_since >= self.ticks and k >= self.quiet_from
+
+    def horizon(self, k: int, standing: bool) -> int:
+        """How many ticks from k on may run, while `standing` stays as it is, before this says
+        stop (on the last of them)."""
+        if not standing:
+            return 2**31 - 1
+        since = k if self._standing_since is None else self._standing_since
+        return max(since + self.ticks, self.quiet_from) - k + 1
 
 
 def _pose_source(stack: TeamStack, backend, mocap: dict | None, pose_feed: tuple | None):

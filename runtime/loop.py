@@ -15,8 +15,9 @@ planner's sampled-data rows and its stall window are derived for.
 
 An in-process run may hand its quiet ticks to `quiet(k, limit)` (`stacks/quiet_ticks`: the
 ticks where the controller runs no layer but its 1 kHz one, all in C): the loop gives it the
-ticks before the next one it records or a push starts or ends on, and books each tick it ran
-(`quiet.report(j)`, progress, `stop(j)`), as if it had run them itself.
+ticks before the next one it records or a push starts or ends on, books each tick it ran
+(`quiet.report(j)`, progress, `stop(j)`) as if it had run them itself, then finishes the tick
+whose controller ran but failed in C (`quiet.finish_pending()`), if any.
 
 A real-time backend (one with `clock_ticks`: the grid points of its sender's 1 kHz clock, sent
 or missed, e.g. `A1UdpBackend`) sets the pace: after each iteration k becomes the tick the robot is at, so t, the gait and the layers
@@ -170,7 +171,7 @@ def collector_paused(pause: bool = True):
         gc.unfreeze()
 
 
-def push_edges(pushes: tuple, dt: float, n: int) -> np.ndarray:
+def push_edges(pushes: tuple, dt: float, n: int) -> list[int]:
     """The ticks (sorted) on which a push starts or ends: where `run` touches the backend."""
     edges = set()
     for p in pushes:
@@ -178,7 +179,7 @@ def push_edges(pushes: tuple, dt: float, n: int) -> np.ndarray:
             for k in range(max(0, math.floor(t_edge / dt) - 2), min(n, math.ceil(t_edge / dt) + 3)):
                 if p.active(k * dt) != (k > 0 and p.active((k - 1) * dt)):
                     edges.add(k)
-    return np.array(sorted(edges), dtype=int)
+    return sorted(edges)
 
 
 def run(backend, controller, rates: Rates, duration: float, recorder: Recorder | None = None,
@@ -192,7 +193,7 @@ def run(backend, controller, rates: Rates, duration: float, recorder: Recorder |
     realtime = hasattr(backend, "clock_ticks")
     if quiet is not None and realtime:
         raise ValueError("quiet ticks run ahead of the clock: not on a real-time backend")
-    edges, edge = push_edges(pushes, rates.dt, n).tolist(), 0  # the next push edge: edges[edge]
+    edges, edge = push_edges(pushes, rates.dt, n), 0  # the next push edge: edges[edge]
     start = backend.clock_ticks if realtime else 0
     record = Every(rates.every("record")) if rates.record_hz else None
     active = [False] * len(pushes)
@@ -200,12 +201,12 @@ def run(backend, controller, rates: Rates, duration: float, recorder: Recorder |
     k, iterations = 0, 0
     with collector_paused(realtime):
         while k < n:
-            pending = None
+            pending = False
             if quiet is not None:
                 limit = n if recorder is None or record is None else k + record.quiet(k)
                 while edge < len(edges) and edges[edge] < k:
                     edge += 1
-                limit = min(limit, int(edges[edge]) if edge < len(edges) else n) - k
+                limit = min(limit, edges[edge] if edge < len(edges) else n) - k
                 done, pending = quiet(k, limit)
                 for j in range(k, k + done):
                     quiet.report(j)
@@ -215,14 +216,14 @@ def run(backend, controller, rates: Rates, duration: float, recorder: Recorder |
                     if stop is not None and stop(j):
                         return iterations
                 k += done
-                if done and pending is None:
+                if done and not pending:
                     continue
             t = k * rates.dt
-            if pending is None:
+            if pending:  # quiet tick k's controller ran; no push starts or ends on it, no record
+                backend.write(quiet.finish_pending())
+            else:
                 y = backend.read()
-                pending = controller.step(k, t, y)
-            # else the quiet tick k's controller ran: no push starts or ends on it, no record
-            backend.write(pending)
+                backend.write(controller.step(k, t, y))
             now = [p.active(t) for p in pushes]
             if now != active:  # only touch the backend when a push starts or ends
                 for robot in {p.robot for p, a, b in zip(pushes, now, active) if a != b}:

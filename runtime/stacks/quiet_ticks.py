@@ -43,11 +43,13 @@ def _library() -> ctypes.CDLL:
     return lib
 
 
+_MUJOCO_LIBRARY = Path(mujoco.__file__).parent / f"libmujoco.so.{mujoco.__version__}"
+
+
 @functools.cache
 def _mujoco_library() -> ctypes.CDLL:
     """The MuJoCo library the Python bindings load (the same copy: its model and data)."""
-    path = Path(mujoco.__file__).parent / f"libmujoco.so.{mujoco.__version__}"
-    return ctypes.CDLL(str(path))
+    return ctypes.CDLL(str(_MUJOCO_LIBRARY))
 
 
 def _address(fn) -> int:
@@ -55,11 +57,14 @@ def _address(fn) -> int:
 
 
 class QuietTicks:
-    """`(k, limit) → (done, torques)`: ticks k … k + done − 1 run whole; `torques` is None, or
-    tick k + done's controller ran (its whole-body QP or its torques failed) and the caller
-    writes these torques and steps. `report(j)` sets the stack's control time of quiet tick j
-    (for the caller's log). A run that `loop.run`'s `stop` ends on a quiet tick leaves the plant
-    up to the call's last tick (≤ 4 ticks on): what the run logged ends where it stopped."""
+    """`(k, limit) → (done, pending)`: ticks k … k + done − 1 ran whole; `pending`: tick k + done's
+    controller ran too but did not finish (a whole-body QP, the filter, the terms or the torques
+    failed), and the caller, once it has booked the done ticks, takes its torques from
+    `finish_pending()`, writes them and steps. `report(j)` sets the stack's control time of quiet
+    tick j (the C tick's alone; a Python tick's `control_us` is its whole `TeamStack.step`).
+    `horizon(k)`, if given, caps the ticks a call runs from k: a `stop` rule that may end the run
+    on one of them (`cooperative._Settled`), so that neither the plant nor the controllers run
+    past the tick the run ends on."""
 
     @staticmethod
     def supported(backend, stack) -> bool:
@@ -67,12 +72,12 @@ class QuietTicks:
         from ..backends.mujoco_backend import MujocoBackend
 
         return (isinstance(backend, MujocoBackend) and stack._tick is not None
-                and (Path(mujoco.__file__).parent / f"libmujoco.so.{mujoco.__version__}").exists())
+                and stack.n == backend.n_robots and _MUJOCO_LIBRARY.exists())
 
-    def __init__(self, backend, stack):
+    def __init__(self, backend, stack, horizon=None):
         if not self.supported(backend, stack):
             raise ValueError("quiet ticks need the team's C tick on the in-process MuJoCo backend")
-        self.backend, self.stack = backend, stack
+        self.backend, self.stack, self.horizon = backend, stack, horizon
         tick, n = stack._tick, stack.n
         mj, io = _mujoco_library(), backend._io_lib
         self._measured = (ctypes.c_void_p * n)(*(kf._measured.ctypes.data for kf, _, _ in tick._per_robot))
@@ -94,13 +99,15 @@ class QuietTicks:
             ctrl_ids=self._ctrl_ids.ctypes.data)
         self._ref, self._fn = ctypes.byref(self._quiet), _library().sc_quiet_ticks
         self._code = _i(0)
-        self._us = np.zeros(0)
-        self._k0 = 0
+        self._us, self._k0, self._done = np.zeros(0), 0, 0
 
-    def __call__(self, k: int, limit: int) -> tuple[int, list | None]:
+    def __call__(self, k: int, limit: int) -> tuple[int, bool]:
         count = min(limit, self.stack.quiet_ticks(k))
-        if count <= 0:
-            return 0, None
+        if self.horizon is not None:
+            count = min(count, self.horizon(k))
+        tick = self.stack._tick
+        if count <= 0 or any(robot.skip_update for robot in tick._robot_views):
+            return 0, False  # (a robot clock's repeated state: Python's tick skips its update)
         backend, stack, delay = self.backend, self.stack, self.backend._delay
         rng = backend._rng
         before = rng.bit_generator.state
@@ -115,22 +122,28 @@ class QuietTicks:
         if done < count:  # the stream as if only ticks k … k + done had drawn their noise
             rng.bit_generator.state = before
             rng.standard_normal((done + 1) * self._per_tick)
-        self._us, self._k0 = us, k
+        self._us, self._k0, self._done = us, k, done
         if done:
             for w, tau in zip(stack.wbc, self._last_tau):
                 w.record_solved(done, tau)
             for est in stack.estimators:
                 est.ticks += done
+            stack.wbc_status[:] = ["solved"] * stack.n
             stack.torques = [tau.copy() for tau in self._last_tau]
-        if done == count:
-            return done, None
+        return done, done < count
+
+    def finish_pending(self) -> list:
+        """The torques of the tick after the last call's quiet ones, whose controller ran in C
+        but did not finish: its failed whole-body QPs booked and answered (`TeamTick.finish`),
+        or its failed filter or terms raised, as the Python tick does."""
+        stack, done = self.stack, self._done
         code = self._code.value
         if NON_FINITE_TORQUE < code < 0:
-            stack._tick._check(code)  # the filter or the terms failed: raises, as the tick would
+            stack._tick._check(code)
         torques = [None] * stack.n
         stack._tick.finish(stack.wbc_status, torques)
-        stack.torques, stack.control_us = torques, float(us[done])
-        return done, torques
+        stack.torques, stack.control_us = torques, float(self._us[done])
+        return torques
 
     def report(self, j: int) -> None:
         self.stack.control_us = float(self._us[j - self._k0])
