@@ -57,7 +57,6 @@ import numpy as np
 from . import formation as formations
 from . import scenario as scenarios
 from .errors import InputError
-from .world import FRICTION_MAX
 
 LAYERS = ("planner", "planner,mpc", "planner,mpc,wbc")
 DRAW_ATTEMPTS = 1000  # redraws of one obstacle before the field is declared impossible
@@ -147,11 +146,7 @@ def parse(data: dict, src: str = "<memory>") -> CampaignSpec:
             raise InputError(src, "field.ground_friction", f"{value!r} is not allowed here: the floor's friction the "
                                                            "MPC and the whole-body QP of a pair assume (layers "
                                                            "planner,mpc or planner,mpc,wbc, a pair scenario as base)")
-        mu = _positive(f, "ground_friction", src, "field.")
-        if mu > FRICTION_MAX:
-            raise InputError(src, "field.ground_friction", f"{value!r} is not allowed: a friction coefficient in "
-                                                           f"(0, {FRICTION_MAX:g}]")
-        base = replace(base, ground_friction=mu)
+        base = replace(base, ground_friction=scenarios.friction_coefficient(f, "ground_friction", src, "field."))
 
     d = _table(data, "disturbance", src, required=False)
     _known(d, {"noise_db", "pushes"}, src, "disturbance.")

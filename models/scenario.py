@@ -163,11 +163,8 @@ def parse(data: dict, src: str = "<memory>") -> Scenario:
     planner = _planner(_table(data, "planner", src, "", required=False), src)
     ground = _table(data, "ground", src, "", required=False)
     _known(ground, {"friction"}, src, "ground.")
-    friction = _number(ground, "friction", src, "ground.", positive=True) if "friction" in ground \
+    friction = friction_coefficient(ground, "friction", src, "ground.") if "friction" in ground \
         else GROUND_FRICTION
-    if friction > FRICTION_MAX:
-        raise InputError(src, "ground.friction", f"{friction!r} is not allowed: a friction coefficient in "
-                                                 f"(0, {FRICTION_MAX:g}]")
     scenario = Scenario(name=name, rod_length=length, starts=np.array(starts[0] + starts[1]),
                         goals=np.array(goals[0] + goals[1]), obstacles=tuple(obstacles),
                         planner=planner, source=src, robots=tuple(robots), ground_friction=friction)
@@ -320,6 +317,17 @@ def _string(data: dict, key: str, src: str, prefix: str) -> str:
     if not isinstance(value, str) or not value:
         raise InputError(src, f"{prefix}{key}", f"{value!r} is not allowed: expected a non-empty string")
     return value
+
+
+def friction_coefficient(table: dict, key: str, src: str, prefix: str) -> float:
+    """table[key] as a friction coefficient μ in (0, FRICTION_MAX] (a scenario's [ground]
+    friction, a campaign's [field] ground_friction), else a one-line error."""
+    value = table.get(key)
+    if (isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value)
+            or not 0 < value <= FRICTION_MAX):
+        raise InputError(src, f"{prefix}{key}", f"{value!r} is not allowed: a friction coefficient in "
+                                                f"(0, {FRICTION_MAX:g}]")
+    return float(value)
 
 
 def _number(data: dict, key: str, src: str, prefix: str, positive: bool = False) -> float:

@@ -54,6 +54,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from itertools import islice
 
 
 def _max_eigenvalue(a: float, b: float, c: float) -> float:
@@ -123,6 +124,6 @@ class RowsMargin:
         half = (len(d) - 1) // 2
         if half == 0:
             return max(d)
-        recent = max(d[i] for i in range(len(d) - half - 1, len(d)))
-        earlier = max(d[i] for i in range(half + 1))
+        recent = max(islice(d, len(d) - half - 1, None))
+        earlier = max(islice(d, 0, half + 1))
         return max(recent, earlier) + max(recent - earlier, 0.0) / (half * self.period * self.alpha)

@@ -98,7 +98,7 @@ def test_a_drawn_field_survives_its_toml():
     np.testing.assert_array_equal(back.starts, s.starts)
 
 
-@pytest.mark.parametrize("value, message", [("0.0", "a number > 0"), ("3.0", "in (0, 2]"), ('"dry"', "a number > 0")])
+@pytest.mark.parametrize("value, message", [("0.0", "in (0, 2]"), ("3.0", "in (0, 2]"), ('"dry"', "in (0, 2]")])
 def test_the_floors_friction_of_a_campaign(value, message):
     """[field] ground_friction replaces the base's [ground] friction in every drawn field (and
     so in the rows' keys); out of (0, 2] it is a one-line error."""
