@@ -117,7 +117,8 @@ def run(scenario: Scenario, duration: float = 60.0, gait: Gait = Gait(), progres
                        addresses, link_options or {}, async_mpc=async_mpc, pose_feed=pose_feed)
     backend = MujocoBackend.from_scene(scene, noise)
     backend.set_state([standing_state(p, robot=r) for p, r in zip(starts, team)])
-    ests = [estimators.make(estimator, backend, i, rates.dt, bases[i], robots[i]) for i in range(2)]
+    ests = [estimators.make(estimator, backend, i, rates.dt, bases[i], robots[i], simulated=True)
+            for i in range(2)]
     planner = planner or Planner(scenario)
     stack = TeamStack(planner, ests, rates, gait, open_loop=open_loop, robots=robots)
     feed = _pose_source(stack, backend, mocap, pose_feed)
@@ -319,7 +320,8 @@ def _run_a1(scenario, duration, gait, progress, open_loop, planner, robots, rate
 def _realtime_parts(planner, rates, bases, gait, open_loop, robots, team, backend: str, async_mpc: bool):
     """The stack (Kalman filters, no plant), its log, a recorder of what the controllers knew,
     the robots' state ticks (to join the twin's truth) and a list for every tick's controller time."""
-    ests = [estimators.make("kf", None, i, rates.dt, bases[i], robots[i]) for i in range(2)]
+    ests = [estimators.make("kf", None, i, rates.dt, bases[i], robots[i], simulated=backend == "twin")
+            for i in range(2)]
     stack = TeamStack(planner, ests, rates, gait, open_loop=open_loop, robots=robots, async_mpc=async_mpc)
     log = CooperativeLog(planner_stats=planner.stats, eta=planner.library.eta, estimator="kf",
                          open_loop=open_loop, dt=rates.dt, robots=robots,

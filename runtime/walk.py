@@ -72,7 +72,7 @@ def run(command: Command = Command(), duration: float = 10.0, pushes: tuple = ()
         return _run_a1(command, duration, gait, settle, progress, rates, base, addresses, link_options or {})
     plant = MujocoBackend.from_scene(scene, noise)
     plant.set_state([standing_state(robot=model)])
-    est = estimators.make(estimator, plant, 0, rates.dt, base, robot)
+    est = estimators.make(estimator, plant, 0, rates.dt, base, robot, simulated=True)
     stack = SingleRobotStack(est, rates, gait, command=lambda t: command if t >= settle else Command(),
                              robot=robot)
     viewer = open_viewer(plant.model, plant.data) if open_viewer else None
@@ -164,7 +164,7 @@ def _run_a1(command, duration, gait, settle, progress, rates, base, addresses, l
 def _realtime_parts(command, gait, settle, rates, base, backend: str):
     """The stack (Kalman filter, no plant), its log and a recorder of what the controller knew,
     with the robot's state ticks (to join the twin's truth)."""
-    est = estimators.make("kf", None, 0, rates.dt, base, "a1")
+    est = estimators.make("kf", None, 0, rates.dt, base, "a1", simulated=backend == "twin")
     stack = SingleRobotStack(est, rates, gait, command=lambda t: command if t >= settle else Command(),
                              robot="a1")
     ticks = []

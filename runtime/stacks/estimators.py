@@ -24,16 +24,24 @@ class TruthEstimator:
         return self.backend.truth()[self.robot]
 
 
-def make(kind: str, backend, robot: int, dt: float, start_position, model: str = "a1"):
+# [m] how well a filter knows where its robot starts: a simulated robot (MuJoCo, the twin) is
+# put exactly at `start_position`, so only its legs' kinematics are uncertain; a real one is
+# placed there by hand (`KfNoise.initial_position`, 1 cm)
+SIMULATED_START_SIGMA = 0.001
+
+
+def make(kind: str, backend, robot: int, dt: float, start_position, model: str = "a1",
+         simulated: bool = False):
     """The estimator `kind` ("kf" or "truth") for robot number `robot` (a `model`, e.g. "go1"),
-    starting at `start_position` [m]."""
+    starting at `start_position` [m]; `simulated`: a simulator put it exactly there."""
     if kind == "truth":
         return TruthEstimator(backend, robot)
     if kind == "kf":
-        from ..estimation import LegKalmanFilter
+        from ..estimation import KfNoise, LegKalmanFilter
         from ..library import RobotTerms, load_robot_library
 
+        noise = KfNoise(initial_position=SIMULATED_START_SIGMA) if simulated else KfNoise()
         # h_c and the rolling radius default to the robot the terms belong to
         return LegKalmanFilter(RobotTerms(load_robot_library(model)), dt,
-                               np.asarray(start_position, dtype=float))
+                               np.asarray(start_position, dtype=float), noise)
     raise InputError("--estimator", None, f"{kind!r} is not allowed: one of {', '.join(ESTIMATORS)}")
