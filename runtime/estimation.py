@@ -36,18 +36,22 @@ u_roll,i = ω_calf,i × (0, 0, ρ_roll), ω_calf,i = R (ω + q̇_hip e_x + (q̇_
 parallel), ρ_roll = the loaded ball's effective rolling radius, its centre's distance to the
 contact point (final horizontal error after 30 s at 0.3 m/s / 15 s at 0.5 m/s in MuJoCo,
 replayed: 0.68/0.58 m without rolling, 0.32/0.28 m at 10 mm; with today's landing, 0.023 m at
-the unloaded 20 mm and 0.005 m at 19.5 mm). ρ_roll scales the odometry, and the pair walks
-slower than that fit: over 60 randomized certificate runs (draws 900–929 of
-`certificate-pair.toml`, mean speed 0.1 m/s) the filter at ρ_roll = h_c = 19.5 mm put the
-robots ahead of the truth by 0.26 % (σ 0.16 %) of the distance walked, all along the direction
-of travel (0.12 % at 19.0 mm, −0.06 % at 18.6 mm, the same draws). The error is not a pure
-scale: a lone A1 walking 25 s at 0.1 m/s ends 0.39 % ahead at 19.5 mm and 0.05 % at 18.7 mm,
-at 0.3 m/s 0.07 % ahead and 0.26 % behind — about 0.5 mm/s of forward drift per second of
-trotting plus a scale. Its cause is not found: MuJoCo's ball sinks only 0.1–0.35 mm at 30–135 N
-(so not the load), and weighting a stance foot's trust by its normal force made it worse
-(0.37 %). ρ_roll = h_c − ROLLING_RADIUS_TRIM = 18.7 mm fits the pair's speeds (on draws 930–959,
-unseen by the fit: +0.02 % ± 0.16 %; on draws 900–929 the rms error after 45 s fell from 1.40 cm
-at 19.5 mm to 0.90 cm at 18.6 mm) and costs a lone A1 at 0.3 m/s 0.26 % of its distance. Process noise per tick,
+the unloaded 20 mm and 0.005 m at 19.5 mm).
+
+ρ_roll scales the odometry, and the pair walks slower than that fit. Over the certificate's
+randomized pair runs (`certificate-pair.toml`, mean speed 0.1 m/s) the filter at ρ_roll = h_c
+put the robots ahead of the truth, along their travel, by 0.26 % (σ 0.16 %) of the distance
+walked (draws 900–929; at 18.6 mm: 0.06 % behind) and by 0.30 % (draws 900–909; at 19.0 mm:
+0.12 %): 0.35–0.37 % per mm of ρ_roll. A stance foot's centre moves ρ_roll Δθ_calf while the
+trunk passes over it, and the calf turns by about the stride over the hip height (0.25 m), so
+the prediction is 0.4 %/mm. The error is not a pure scale: a lone A1 walking 25 s at 0.1 m/s
+ends 0.39 % ahead at 19.5 mm and 0.05 % at 18.7 mm, at 0.3 m/s 0.07 % ahead and 0.26 % behind,
+i.e. a forward drift of about 0.5 mm per second of trotting plus a scale. Its cause is not
+found: MuJoCo's ball sinks only 0.1–0.35 mm at 30–135 N (so it is not the load), and weighting
+a stance foot's trust by its normal force made it worse (0.37 %). A simulated robot's filter
+uses ρ_roll = h_c − 0.8 mm = 18.7 mm, which fits the pair's speeds (on draws 930–959, unseen by
+the fit: 0.02 % ± 0.16 % behind), and costs a lone A1 at 0.3 m/s 0.26 % of its distance
+(`stacks.estimators`, with its other simulated values). Process noise per tick,
 diagonal: Q = Δt diag(σ_p², σ_a², σ_s,i² (per foot), σ_b²) with σ_s,i² = w_i σ_stance² +
 (1 − w_i) σ_swing²: a foot of trust 0 moves freely, a trusted stance foot only creeps.
 
@@ -95,7 +99,14 @@ the sensors (backends.mujoco_backend.SensorNoise: gyro 0.005 rad/s, acceleromete
 the legs, and are widened for what is not white: the accelerometer's bias is a state (with
 the bias MuJoCo draws (σ 0.05 m/s² per axis) it changes nothing measurable; it is there for a real IMU),
 its attitude-error term (0.3 mrad · g) and the 1 ms IMU lag sit in σ_a; contact compliance,
-rolling and slip set the stance-foot rows.
+rolling and slip set the stance-foot rows. Measured for consistency (`consistency`: NEES, the
+3σ disc) over the certificate's randomized pair runs, a simulated robot's filter creeps less
+(σ_stance = 0.002 m/√s: at 0.005, P grew ≈ 6× faster than the error's square) and starts from
+the exact start (1 mm). σ_p stays 2 mm/√s: at 0.9 mm/√s robot 1's NEES sat in its band
+(1.6 / 2.2 / 2.7 at 15 / 30 / 45 s), but 3 runs in 60, all with 2.6–2.9 ms of torque latency,
+drifted 3–4.6 cm while trotting slowly (≈ 1 cm in the others), and their error left the 3σ disc
+40–60 % of the time (97.6 % of all samples inside): the error has a heavy tail that one
+Gaussian noise level cannot fit, and the disc, not the band, is what the planner's margin needs.
 
 Output (`RobotState`, Pinocchio's conventions): q = (p, q, joints), v = (Rᵀ v, ω_gyro, q̇) — the
 linear velocity in the BASE frame, the angular velocity and the joints as measured. Nothing
@@ -126,23 +137,12 @@ ROWS_POS, ROWS_VEL, ROWS_HEIGHT = slice(0, 12), slice(12, 24), slice(24, 28)
 FOOT_SINK = 0.0005
 
 
-# ρ_roll = h_c − this [m]: the odometry's scale fitted on the pair's walks in MuJoCo (module
-# docstring), for the A1, and assumed for the others
-ROLLING_RADIUS_TRIM = 0.0008
-
-
 def stance_foot_height(robot: robots.Robot) -> float:
-    """h_c [m]: a loaded foot's centre above flat ground."""
+    """h_c [m]: a loaded foot's centre above flat ground (the rolling radius ρ_roll by default)."""
     return robot.foot_radius - FOOT_SINK
 
 
-def rolling_radius(robot: robots.Robot) -> float:
-    """ρ_roll [m]: the radius a stance foot's centre rolls on (module docstring)."""
-    return stance_foot_height(robot) - ROLLING_RADIUS_TRIM
-
-
-# for `LegKalmanFilter`, whose arguments have the names
-_stance_foot_height, _rolling_radius = stance_foot_height, rolling_radius
+_stance_foot_height = stance_foot_height  # for `LegKalmanFilter`, whose argument has the name
 
 
 
@@ -154,10 +154,9 @@ class KfNoise:
     position: float = 0.002  # [m/√s]: p beyond ∫v (the ½Δt² a step, the IMU's 1 ms lag)
     accelerometer: float = 0.05  # [m/s²·√s]: white 0.0013 + attitude error (0.3 mrad · g) + lag
     accelerometer_bias_walk: float = 1e-3  # [m/s²/√s]: slow bias drift
-    # [m/√s]: ≈0.8 mm of creep over a 0.15 s stance; with ρ_roll and the simulated start's 1 mm
-    # fitted on certificate draws 900–929 (`consistency`): at 0.005 P grew ≈6× faster than the
-    # error's square, at 0.002 the true error still stays in the 3σ disc in ≥ 99 % of samples
-    stance_foot: float = 0.002
+    # [m/√s]: ≈2 mm of creep over a 0.15 s stance (a simulated robot's filter is given 0.002:
+    # `stacks.estimators`, the module docstring)
+    stance_foot: float = 0.005
     # [m/√s] a foot of a robot standing at rest (`set_standing`): nothing lands, nothing creeps —
     # the zero-velocity update; measured: 60 s standing moved the estimate < 1 mm against the truth
     standing_foot: float = 1e-4
@@ -179,7 +178,7 @@ class KfNoise:
     gate: float | None = 16.3  # χ²(3) at 99.9 %; above it a foot's weight falls as χ²/d² (None: off)
     gate_velocity_z: float = 0.03  # [m/s]: σ of the vertical no-slip residual in the gate
     # initial uncertainty (reset)
-    initial_position: float = 0.01  # [m]: a robot placed at its start by hand (`stacks.estimators`)
+    initial_position: float = 0.01  # [m]: a robot placed at its start by hand (simulated: `stacks.estimators`)
     initial_velocity: float = 0.05  # [m/s]
     initial_accelerometer_bias: float = 0.1  # [m/s²] per axis (2σ of 0.05); 0: no bias estimate
 
@@ -190,8 +189,9 @@ class LegKalmanFilter:
     `terms` must be this filter's own `RobotTerms` (it is overwritten every update), `dt` [s] the
     update period, `position0` [m] the base position (world) at the first update, at rest.
     `stance_foot_height` [m] is a stance foot centre's height above the ground (h_c),
-    `rolling_radius` [m] the effective radius its centre rolls on (default: the robot's h_c and
-    ρ_roll, the robot being the one `terms` belong to). `generated` (default): each
+    `rolling_radius` [m] the effective radius its centre rolls on (both default to the robot's
+    h_c, the robot being the one `terms` belong to; a simulated robot's filter is given 0.8 mm
+    less, `stacks.estimators`). `generated` (default): each
     update is one call into the robot's generated library (`safecoop_<robot>_kf_update`, the
     same model in C, on the same arrays); False: the numpy reference below.
 
@@ -208,9 +208,9 @@ class LegKalmanFilter:
         if not dt > 0:
             raise ValueError(f"dt must be positive, got {dt}")
         self.terms, self.dt, self.noise = terms, float(dt), noise
-        robot = robots.load(terms.library.name.removeprefix("safecoop_"))
-        stance_foot_height = _stance_foot_height(robot) if stance_foot_height is None else stance_foot_height
-        rolling_radius = _rolling_radius(robot) if rolling_radius is None else rolling_radius
+        h_c = _stance_foot_height(robots.load(terms.library.name.removeprefix("safecoop_")))
+        stance_foot_height = h_c if stance_foot_height is None else stance_foot_height
+        rolling_radius = h_c if rolling_radius is None else rolling_radius
         self.stance_foot_height, self.rolling_radius = float(stance_foot_height), float(rolling_radius)
         n = noise
         self.x = np.zeros(NX)

@@ -53,17 +53,17 @@ SPANS = {("sc_state", "values"): "quaternion"}
 def layout_assertions(mirror: type[ctypes.Structure], c_type: str) -> list[str]:
     """C11 static assertions of `mirror`'s ctypes layout against `c_type`."""
     lines = [f'_Static_assert(sizeof({c_type}) == {ctypes.sizeof(mirror)}, '
-             f'"{c_type}: sizeof differs from {mirror.__name__}\'s {ctypes.sizeof(mirror)}");']
+             f'"{c_type}: sizeof is not {ctypes.sizeof(mirror)} as in {mirror.__name__}");']
     for name, *_ in mirror._fields_:
         field = getattr(mirror, name)
         span = SPANS.get((c_type, name))
         name = span or name.removesuffix("_")  # `lambda_`: a Python keyword
         lines.append(f'_Static_assert(offsetof({c_type}, {name}) == {field.offset}, '
-                     f'"{c_type}.{name}: not at {mirror.__name__}\'s offset {field.offset}");')
+                     f'"{c_type}.{name}: offset is not {field.offset} as in {mirror.__name__}");')
         if span:
             continue
         lines.append(f'_Static_assert(sizeof((({c_type} *)0)->{name}) == {field.size}, '
-                     f'"{c_type}.{name}: not {mirror.__name__}\'s size {field.size}");')
+                     f'"{c_type}.{name}: size is not {field.size} as in {mirror.__name__}");')
     return lines
 
 
@@ -97,9 +97,16 @@ def test_a_mirror_out_of_step_with_its_struct_is_caught(tmp_path):
                    {"_fields_": [("gyro_bias_rate" if n == "gyro_bias_gain" else n, t) for n, t in estimation._KfIO._fields_]})
     header = GENERATED_DIR / "safecoop_a1.h"
     failures = check_layouts([(swapped, "safecoop_a1_kf_io", header)], tmp_path)
-    assert len(failures) == 1 and "safecoop_a1_kf_io.dt: not at SwappedKfIO's offset" in failures[0]
+    assert len(failures) == 1 and "safecoop_a1_kf_io.dt: offset is not 56 as in SwappedKfIO" in failures[0]
     failures = check_layouts([(renamed, "safecoop_a1_kf_io", header)], tmp_path)
     assert len(failures) == 1 and "gyro_bias_rate" in failures[0]
+    # a runtime C source's struct, one member widened (the whole size stays 416 by padding):
+    # the member's size and the next member's offset are caught
+    fields = [(n, ctypes.c_uint64 if n == "tick" else t) for n, t in a1_udp._State._fields_]
+    widened = type("WidenedState", (ctypes.Structure,), {"_fields_": fields})
+    failures = check_layouts([(widened, "sc_state", RUNTIME / "backends" / "a1_link.c")], tmp_path)
+    assert len(failures) == 1 and "sc_state.tick: size is not 8 as in WidenedState" in failures[0]
+    assert "sc_state.level: offset is not 408 as in WidenedState" in failures[0]
 
 
 def _codes(header, prefix: str, after: str = "") -> dict[int, str]:
@@ -109,12 +116,14 @@ def _codes(header, prefix: str, after: str = "") -> dict[int, str]:
     if after:
         text = text[text.index(after):].split("\n\n")[0]
     found = re.findall(rf"\b{prefix}(\w+)(?: = | )(\d+)\b", text)
-    return {int(v): name.lower() for name, v in found}
+    codes = {int(v): name.lower() for name, v in found}
+    assert len(codes) == len(found), f"{header.name}: two {prefix}* codes share a value: {found}"
+    return codes
 
 
 @pytest.mark.parametrize("table, header, prefix, after", [
     *((wbc.GeneratedWbcTick.STATUS, f"safecoop_{r}.h", f"SAFECOOP_{r.upper()}_WBC_", "") for r in ROBOTS),
-    (team_tick.TeamTick.STATUS, "safecoop_a1.h", "SAFECOOP_A1_WBC_", ""),
+    (team_tick.TeamTick.STATUS, "safecoop_a1.h", "SAFECOOP_A1_WBC_", ""),  # the team tick's WBC codes
     (mpc.GeneratedMpcTick.STATUS, "safecoop_srb.h", "SAFECOOP_SRB_MPC_", ""),
     (library.PlannerTick.STATUS, "safecoop_planner.h", "SAFECOOP_PLANNER_", "/* Statuses of safecoop_planner_tick"),
 ])

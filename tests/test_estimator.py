@@ -272,3 +272,21 @@ def test_the_generated_update_is_the_numpy_filter(a1_library):
     print(worst)
     assert worst["x"] < 1e-12 and worst["P"] < 1e-14 and worst["q"] < 1e-12 and worst["v"] < 1e-12
     assert generated.ticks == reference.ticks == 2500
+
+
+def test_a_simulated_robot_gets_the_simulated_calibration_and_a_real_one_the_wider_defaults():
+    """MuJoCo and the twin put a robot exactly at its start and were fitted (`stacks.estimators`);
+    a hand-placed real robot starts uncertain by 1 cm, with the wider creep and ρ_roll = h_c."""
+    from safecoop.runtime.estimation import stance_foot_height
+    from safecoop.runtime.stacks import estimators
+
+    start = (0.3, -0.2, A1.start_height)
+    simulated, real = (estimators.make("kf", None, 0, 0.001, start, "a1", simulated=s) for s in (True, False))
+    h_c = stance_foot_height(A1)
+    assert simulated.P[0, 0] == pytest.approx(estimators.SIMULATED_START_SIGMA ** 2)
+    assert real.P[0, 0] == pytest.approx(KfNoise().initial_position ** 2) and KfNoise().initial_position == 0.01
+    assert simulated.rolling_radius == pytest.approx(h_c - estimators.SIMULATED_ROLLING_TRIM) and real.rolling_radius == h_c
+    assert simulated.noise.stance_foot == estimators.SIMULATED_STANCE_CREEP < real.noise.stance_foot
+    assert simulated._generated.io.rolling_radius == simulated.rolling_radius  # what C rolls on
+    with pytest.raises(TypeError):  # every caller says which it is
+        estimators.make("kf", None, 0, 0.001, start, "a1")

@@ -123,7 +123,7 @@ def test_a_team_fed_garbage_runs_exactly_as_one_without_a_feed():
     s, rates, backend, bases = _paper4()
 
     def make():
-        ests = [estimators.make("kf", backend, i, rates.dt, bases[i], "a1") for i in range(2)]
+        ests = [estimators.make("kf", backend, i, rates.dt, bases[i], "a1", simulated=True) for i in range(2)]
         return TeamStack(Planner(s), ests, rates)
 
     plain, fed = make(), make()

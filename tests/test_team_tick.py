@@ -75,7 +75,7 @@ def test_the_c_tick_gives_the_reference_torques_on_the_pair(robots):
     s, rates, backend, bases = _paper4(robots)
 
     def make(generated):
-        ests = [estimators.make("kf", backend, i, rates.dt, bases[i], robots[i]) for i in range(2)]
+        ests = [estimators.make("kf", backend, i, rates.dt, bases[i], robots[i], simulated=True) for i in range(2)]
         return TeamStack(Planner(s), ests, rates, robots=robots, generated_tick=generated)
 
     worst, c_stack, reference = _lockstep(backend, make, 1200)  # 240 planner and MPC ticks, a trot
@@ -93,7 +93,7 @@ def test_standing_at_rest_in_c_is_the_reference_and_stops_the_filters_drift():
     s = replace(s, goals=s.starts.copy())  # nothing to do: stand
 
     def make(generated):
-        ests = [estimators.make("kf", backend, i, rates.dt, bases[i], "a1") for i in range(2)]
+        ests = [estimators.make("kf", backend, i, rates.dt, bases[i], "a1", simulated=True) for i in range(2)]
         return TeamStack(Planner(s), ests, rates, generated_tick=generated)
 
     worst, c_stack, reference = _lockstep(backend, make, 1300)
@@ -138,7 +138,7 @@ def test_the_c_tick_gives_the_reference_mpc_inputs_and_torques_on_a_chain_of_thr
     recorded = []
 
     def make(generated):
-        ests = [estimators.make("kf", backend, i, rates.dt, bases[i], robots[i]) for i in range(3)]
+        ests = [estimators.make("kf", backend, i, rates.dt, bases[i], robots[i], simulated=True) for i in range(3)]
         stack = TeamStack(FormationPlanner(f), ests, rates, robots=robots, generated_tick=generated)
         recorded.append(_recording_mpc_inputs(stack))
         return stack
@@ -155,7 +155,7 @@ def test_the_c_tick_gives_the_reference_mpc_inputs_and_torques_on_a_chain_of_thr
 
 def test_the_scenarios_floor_friction_reaches_the_mpc_and_every_whole_body_qp():
     s, rates, backend, bases = _paper4(obstacles=False)
-    ests = [estimators.make("kf", backend, i, rates.dt, bases[i], "a1") for i in range(2)]
+    ests = [estimators.make("kf", backend, i, rates.dt, bases[i], "a1", simulated=True) for i in range(2)]
     stack = TeamStack(Planner(replace(s, ground_friction=0.45)), ests, rates)
     assert stack.mpc.mu == 0.45 and stack.mpc._tick.io.mu == 0.45
     assert [w.gains.mu for w in stack.wbc] == [0.45, 0.45] and [w._tick.io.mu for w in stack.wbc] == [0.45, 0.45]
@@ -163,7 +163,7 @@ def test_the_scenarios_floor_friction_reaches_the_mpc_and_every_whole_body_qp():
 
 def test_the_truth_estimator_runs_the_reference_path():
     s, rates, backend, bases = _paper4(obstacles=False)
-    ests = [estimators.make("truth", backend, i, rates.dt, bases[i]) for i in range(2)]
+    ests = [estimators.make("truth", backend, i, rates.dt, bases[i], simulated=True) for i in range(2)]
     assert TeamStack(Planner(s), ests, rates)._tick is None
 
 
@@ -218,7 +218,7 @@ def test_the_c_tick_follows_the_robots_clocks_like_the_reference():
             out.append(last[r])
         return out
 
-    c_stack, reference = (TeamStack(Planner(s), [estimators.make("kf", backend, i, rates.dt, bases[i]) for i in range(2)],
+    c_stack, reference = (TeamStack(Planner(s), [estimators.make("kf", backend, i, rates.dt, bases[i], simulated=True) for i in range(2)],
                                     rates, generated_tick=g) for g in (True, False))
     assert c_stack._tick is not None
     worst, intervals = 0.0, set()
@@ -245,7 +245,7 @@ def test_a_failed_filter_update_in_the_c_tick_names_its_robot():
     factorization, the C tick's scalar updates (its code −(1 + 2i) becomes the robot's error)."""
     s, rates, backend, bases = _paper4(obstacles=False)
     for generated, match in ((True, "robot 1: the generated Kalman update failed"), (False, "Kalman update")):
-        stack = TeamStack(Planner(s), [estimators.make("kf", backend, i, rates.dt, bases[i]) for i in range(2)],
+        stack = TeamStack(Planner(s), [estimators.make("kf", backend, i, rates.dt, bases[i], simulated=True) for i in range(2)],
                           rates, generated_tick=generated)
         y = backend.read()
         stack.step(0, 0.0, y)
@@ -260,7 +260,7 @@ def test_a_nan_force_estimate_fails_the_whole_body_qp_in_both_paths():
     s, rates, backend, bases = _paper4(obstacles=False)
     outcomes, y = [], backend.read()
     for generated in (True, False):
-        stack = TeamStack(Planner(s), [estimators.make("kf", backend, i, rates.dt, bases[i]) for i in range(2)],
+        stack = TeamStack(Planner(s), [estimators.make("kf", backend, i, rates.dt, bases[i], simulated=True) for i in range(2)],
                           rates, generated_tick=generated)
         good = stack.step(0, 0.0, y)
         stack.observers[0].force[:] = np.nan

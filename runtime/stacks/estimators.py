@@ -24,24 +24,34 @@ class TruthEstimator:
         return self.backend.truth()[self.robot]
 
 
-# [m] how well a filter knows where its robot starts: a simulated robot (MuJoCo, the twin) is
-# put exactly at `start_position`, so only its legs' kinematics are uncertain; a real one is
-# placed there by hand (`KfNoise.initial_position`, 1 cm)
+# What a simulated robot's filter is told (MuJoCo in-process, the twin), fitted on the pair's
+# randomized MuJoCo runs (`estimation`'s module docstring, notebooks/estimator.ipynb): the robot
+# starts exactly at `start_position` (only its legs' kinematics are uncertain) [m]; a stance foot
+# creeps less [m/√s]; the odometry's scale, ρ_roll = h_c − the trim [m]. A real robot's filter
+# keeps `KfNoise`'s defaults (a start placed by hand to 1 cm, the wider creep) and ρ_roll = h_c:
+# nothing here was fitted on hardware, and the wider values keep its margin wider.
 SIMULATED_START_SIGMA = 0.001
+SIMULATED_STANCE_CREEP = 0.002
+SIMULATED_ROLLING_TRIM = 0.0008
 
 
-def make(kind: str, backend, robot: int, dt: float, start_position, model: str = "a1",
-         simulated: bool = False):
+def make(kind: str, backend, robot: int, dt: float, start_position, model: str = "a1", *, simulated: bool):
     """The estimator `kind` ("kf" or "truth") for robot number `robot` (a `model`, e.g. "go1"),
-    starting at `start_position` [m]; `simulated`: a simulator put it exactly there."""
+    starting at `start_position` [m]; `simulated`: a simulator runs the robot (and put it exactly
+    there), so the filter gets the simulated calibration above."""
     if kind == "truth":
         return TruthEstimator(backend, robot)
     if kind == "kf":
-        from ..estimation import KfNoise, LegKalmanFilter
+        from safecoop.models import robot as robot_models
+
+        from ..estimation import KfNoise, LegKalmanFilter, stance_foot_height
         from ..library import RobotTerms, load_robot_library
 
-        noise = KfNoise(initial_position=SIMULATED_START_SIGMA) if simulated else KfNoise()
-        # h_c and the rolling radius default to the robot the terms belong to
-        return LegKalmanFilter(RobotTerms(load_robot_library(model)), dt,
-                               np.asarray(start_position, dtype=float), noise)
+        start = np.asarray(start_position, dtype=float)
+        terms = RobotTerms(load_robot_library(model))
+        if not simulated:  # h_c and ρ_roll = h_c: the robot the terms belong to
+            return LegKalmanFilter(terms, dt, start)
+        noise = KfNoise(stance_foot=SIMULATED_STANCE_CREEP, initial_position=SIMULATED_START_SIGMA)
+        rolling = stance_foot_height(robot_models.load(model)) - SIMULATED_ROLLING_TRIM
+        return LegKalmanFilter(terms, dt, start, noise, rolling_radius=rolling)
     raise InputError("--estimator", None, f"{kind!r} is not allowed: one of {', '.join(ESTIMATORS)}")
