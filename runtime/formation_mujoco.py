@@ -60,7 +60,8 @@ def run(f: Formation, duration: float = 60.0, gait: Gait = Gait(), progress=None
     backend = MujocoBackend.from_scene(scene, noise)
     backend.set_state([standing_state(p, robot=r) for p, r in zip(f.starts, team)])
     rates = Rates.for_scenario(f)
-    ests = [estimators.make("kf", backend, i, rates.dt, bases[i], robots[i], simulated=True) for i in range(n)]
+    ests = [estimators.make("kf", backend, i, rates.dt, bases[i], robots[i], simulated=True)
+            for i in range(n)]
     planner = planner or formation.FormationPlanner(f)
     stack = TeamStack(planner, ests, rates, gait, robots=robots)
     log = TeamLog(f, robots, dt=rates.dt, planner_stats=planner.stats, eta=planner.library.eta)
