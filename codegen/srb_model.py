@@ -12,12 +12,14 @@ r_i^ℓ [m] (inputs, not constants: the gait moves them), and the rod's Lagrange
 virtual work it pushes agent i with (p_i^m − p_j^m) λ and agent j with the opposite force.
 
     ṗ_i = v_i
-    v̇_i = (Σ_ℓ c^ℓ f^ℓ + (p_i^m − p_j^m) λ) / m + g
+    v̇_i = (Σ_ℓ c^ℓ f^ℓ + (p_i^m − p_j^m) λ + F_i) / m + g
     ξ̇_i = ω_i + ½ ξ_i × ω_i                        (J_r(ξ)⁻¹ ω to first order; = ω at ξ = 0)
     ω̇_i = I⁻¹ (R_iᵀ τ_i − ω_i × I ω_i),  τ_i = Σ_ℓ c^ℓ (r^ℓ − p_i) × f^ℓ + (p_i^m − p_i) × (p_i^m − p_j^m) λ
 
-with mass m [kg], body inertia I [kg m²] about the COM and g = (0, 0, −g). Each agent has its
-own parameters (mass, inertia, mount b): the pair functions take `params` = (agent 1's, agent 2's),
+with mass m [kg], body inertia I [kg m²] about the COM, g = (0, 0, −g) and F_i [N] a known
+external force at the COM (world frame; a push the robot observes, `runtime/disturbance.py`:
+it is constant over the 30 ms horizon, so it is a parameter, 0 unless the runtime sets it).
+Each agent has its own parameters (mass, inertia, mount b, F_i): the pair functions take `params` = (agent 1's, agent 2's),
 so two different robots can share a rod. The holonomic
 constraint is Λ(x) = ‖d‖ = √ψ, d = p_1^m − p_2^m; along solutions Λ̈(x, f, λ) = 0. With
 Ṙ = R[ω]× the mounts move as ṗ^m = v + R(ω × b) and p̈^m = v̇ + R(ω̇ × b + ω × (ω × b)), so
@@ -48,7 +50,8 @@ import casadi as ca
 
 AGENT_STATE = ["px", "py", "pz", "vx", "vy", "vz", "xi_x", "xi_y", "xi_z", "wx", "wy", "wz"]
 LEGS = ["FL", "FR", "RL", "RR"]
-PARAMS = ["mass", "Ixx", "Iyy", "Izz", "Ixy", "Ixz", "Iyz", "gravity", "mount_x", "mount_y", "mount_z"]
+PARAMS = ["mass", "Ixx", "Iyy", "Izz", "Ixy", "Ixz", "Iyz", "gravity", "mount_x", "mount_y", "mount_z",
+          "known_fx", "known_fy", "known_fz"]
 N_PARAMS = len(PARAMS)
 
 
@@ -78,7 +81,7 @@ def agent_rates(x_i, f_i, feet_i, contact_i, R_op_flat, params, extra_force, ext
     m, g = params[0], params[7]
     I = _inertia(params)
     R = _rotation(R_op_flat, xi)
-    force = extra_force
+    force = extra_force + params[11:14]  # the known force acts at the COM: no torque
     torque = ca.cross(extra_point - p, extra_force)
     for leg in range(4):
         f = contact_i[leg] * f_i[3 * leg:3 * leg + 3]

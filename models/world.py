@@ -11,15 +11,19 @@ GOAL_TOLERANCE = 0.05  # a planner agent has arrived within this distance [m]
 ROBOT_GOAL_TOLERANCE = 0.1  # a walking robot's rod mount has arrived within this distance [m]
 
 
-def friction_pyramid(mu: float) -> np.ndarray:
+def friction_pyramid(mu: float, axis=(1.0, 0.0)) -> np.ndarray:
     """The rows S (4 × 3) of S f ≤ 0 that keep a stance foot's force f = (f_x, f_y, f_z) [N] in
-    the friction pyramid |f_x| + |f_y| ≤ μ f_z (which implies f_z ≥ 0).
+    the friction pyramid |f_a| + |f_b| ≤ μ f_z (which implies f_z ≥ 0), where f_a = f · a and
+    f_b = f · b are the force along the unit `axis` a = (cos θ, sin θ) and across it,
+    b = (−sin θ, cos θ).
 
-    The pyramid's four edges are n ± μ t_x and n ± μ t_y, so it is inscribed in the Coulomb cone
-    ‖(f_x, f_y)‖ ≤ μ f_z: a force inside it does not slip on any ground of friction ≥ μ. It is
-    also exactly MuJoCo's default (pyramidal) contact cone, whose tangents are the world's x and
-    y on flat ground. The box |f_x|, |f_y| ≤ μ f_z that circumscribes the cone lets a diagonal
-    force reach √2 μ f_z, twice what MuJoCo's pyramid holds: feet slipped on ground of friction
-    0.5–0.6 and the odometry drifted with them.
+    The pyramid's four edges are n ± μ a and n ± μ b, on the Coulomb cone ‖(f_x, f_y)‖ ≤ μ f_z
+    for every θ, so the pyramid is inscribed in it: a force inside it does not slip on any floor
+    of friction ≥ μ. It holds the full μ f_z along ±a and ±b and μ f_z / √2 halfway between; the
+    controllers turn a onto the push a robot observes (`disturbance.friction_axis`), so that a
+    push across the world's axes gets all of μ instead of 71 % of it. (The box |f_a|, |f_b| ≤ μ f_z
+    that circumscribes the cone lets a force reach √2 μ f_z between its axes: feet slipped on
+    ground of friction 0.5–0.6 and the odometry drifted with them.)
     """
-    return np.array([[sx, sy, -mu] for sx in (1.0, -1.0) for sy in (1.0, -1.0)])
+    c, s = axis
+    return np.array([[sa * c - sb * s, sa * s + sb * c, -mu] for sa in (1.0, -1.0) for sb in (1.0, -1.0)])

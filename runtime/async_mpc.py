@@ -51,6 +51,11 @@ class AsyncMpc:
         self._thread = threading.Thread(target=self._work, name="safecoop-mpc", daemon=True)
         self._thread.start()
 
+    @property
+    def busy(self) -> bool:
+        """A solve is running: the MPC's buffers are the worker's until it is done."""
+        return self._busy
+
     def submit(self, x0, R_op, feet, contact, x_des) -> bool:
         """Hand one tick's inputs over (copied); False (skipped) while the last one is solving."""
         if self._busy:

@@ -25,6 +25,18 @@ F_0 = DEADBAND keeps the footholds where they were for what the MPC carries anyw
 the filtered observer reads 2 ± 3 N (the legs' momentum, the IMU's bias), and leaning into
 that raised the estimator's drift over 30 s at 0.3 m/s from 0.02–0.05 m to 0.04–0.07 m (two
 noise seeds, measured before the estimator's rolling radius and landing delay were re-fitted).
+
+What the MPC and the friction pyramids are told (`push`, `friction_axis`): the push is what the
+observer reads beyond the force the controllers already model (in the pair, the rods' planned
+(p_i − p_j)λ, seen through the same low-pass: `stacks.team`), horizontal and dead-banded like
+the lean, F_push = F_xy (1 − F_0/|F_xy|)⁺. The MPC takes it as a known force at the COM (its
+model's F_i, `codegen/srb_model.py`), so it plans the ground forces that cancel it instead of
+correcting the drift it causes, and both the MPC's and the whole-body QP's friction pyramids
+turn their axis onto it (`models.world.friction_pyramid`): a square pyramid inscribed in the
+Coulomb cone holds all of μ f_z only along its axes, 71 % of it halfway between. With the axes
+fixed on the world's x and y, a 46–58 N push 30–45° off them was beyond what μ = 0.5 let an A1
+carrying a share of the payload resist, and three of the certificate's 1000 runs hit an
+obstacle (README, "Certificate"); turned onto the push, the same three stay 2–11 cm clear.
 """
 
 from __future__ import annotations
@@ -54,6 +66,23 @@ class ExternalForceObserver:
     def lean(self) -> np.ndarray:
         """The foothold offset [m] against the current F̂_ext (`lean`)."""
         return lean(self.force, self.height, self.mass, self.gravity)
+
+
+def push(force: np.ndarray) -> np.ndarray:
+    """The horizontal part of `force` [N] beyond the dead band, F_xy (1 − F_0 / |F_xy|)⁺: what the
+    MPC is told as a known force (`SrbMpc.set_known_forces`)."""
+    magnitude = float(np.hypot(force[0], force[1]))
+    if magnitude <= DEADBAND:
+        return np.zeros(3)
+    return np.array([force[0], force[1], 0.0]) * (1.0 - DEADBAND / magnitude)
+
+
+def friction_axis(push: np.ndarray) -> np.ndarray:
+    """The friction pyramid's axis (cos θ, sin θ) for a robot observing `push` (`push`'s output,
+    [N]): along the push, so that its pyramid (`models.world.friction_pyramid`) holds the whole
+    μ f_z against it; the world's x while nothing is pushing."""
+    magnitude = float(np.hypot(push[0], push[1]))
+    return np.array([push[0] / magnitude, push[1] / magnitude]) if magnitude > 0.0 else np.array([1.0, 0.0])
 
 
 def lean(force: np.ndarray, height: float, mass: float, gravity: float) -> np.ndarray:

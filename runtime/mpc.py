@@ -8,7 +8,10 @@ R_op = R_t) and the generated discrete model (codegen/srb_model.py):
     min  Σ_{k=1}^{N−1} ‖x_k − x_k^des‖²_Q + ‖x_N − x_N^des‖²_P + Σ_{k=0}^{N−1} ‖f_k‖²_{R_f} + R_λ λ_k²
     s.t. x_{k+1} = A_k x_k + B_k f_k + C_k λ_k + e_k                 (x_0 = x_t)
          L_{x,k} x_k + L_{f,k} f_k + L_{λ,k} λ_k + β_k = 0           (linearized Λ̈ = 0, per rod)
-         |f_x| + |f_y| ≤ μ f_z,  f_z ≤ f_max on stance feet (models.world.friction_pyramid),  f = 0 on swing feet
+         |f_a| + |f_b| ≤ μ f_z,  f_z ≤ f_max on stance feet,  f = 0 on swing feet
+
+(the friction pyramid of `models.world.friction_pyramid`: f_a, f_b the force along and across
+each agent's friction axis, `set_friction_axes`)
 
 with Q = diag(Q_p, Q_v, Q_ξ, Q_ω) per agent, P = 0.1 Q (paper Sec. V-B). Each step's model
 uses that step's foot positions and contact flags (the gait's schedule and footholds).
@@ -24,8 +27,8 @@ Two solvers, one QP (`solver`):
 * "piqp" (the reference, and the solver of N robots on any other rod graph, whose steps
   `formation_srb.FormationModel` chains from generated per-agent and per-rod terms): the full QP above. It keeps one sparsity pattern: the equality
   matrix is assembled once and its values are rewritten in place each tick (one generated call
-  linearizes the whole horizon, one `take` scatters the nonzeros); the friction pyramid is
-  constant; contacts only change bounds. PIQP (sparse) is set up once and updated.
+  linearizes the whole horizon, one `take` scatters the nonzeros); the friction pyramid keeps
+  its pattern (its values change with the axes); contacts only change bounds. PIQP (sparse) is set up once and updated.
 
 A failed or inaccurate solve is never used: the MPC then applies the previous solution
 shifted by one step (forces zeroed on feet now in swing), and counts the failure.
@@ -77,7 +80,7 @@ class MpcIO(ctypes.Structure):
 
     _p, _d, _i = ctypes.c_void_p, ctypes.c_double, ctypes.c_int
     _fields_ = [("horizon", _i), ("dt", _d), ("mu", _d), ("f_max", _d), ("x0", _p), ("R_op", _p),
-                ("feet", _p), ("contact", _p), ("x_des", _p), ("params", _p), ("weights", _p),
+                ("feet", _p), ("contact", _p), ("x_des", _p), ("params", _p), ("friction_axis", _p), ("weights", _p),
                 ("f_op", _p), ("lam_op", _p), ("z", _p), ("work", _p), ("iterations", _i),
                 ("active", _i), ("kkt_residual", _d)]
 
@@ -103,6 +106,7 @@ class GeneratedMpcTick:
                         x0=mpc._x_op.ctypes.data, R_op=mpc._R_op.ctypes.data,
                         feet=mpc._feet.ctypes.data, contact=mpc._contact.ctypes.data,
                         x_des=self._x_des.ctypes.data, params=mpc._params.ctypes.data,
+                        friction_axis=mpc._axes.ctypes.data,
                         weights=mpc._w.ctypes.data, f_op=mpc._f_op.ctypes.data,
                         lam_op=mpc._lam_op.ctypes.data, work=self._work.ctypes.data)
         fn = getattr(lib, f"safecoop_srb_{kind}_mpc")
@@ -185,6 +189,7 @@ class SrbMpc:
         self._contact = np.zeros((self.N, 4 * n_agents))
         self._R_op = np.zeros(9 * n_agents)
         self._params = stacked_vector(self.agent_params)
+        self._axes = np.tile([1.0, 0.0], n_agents)  # each agent's friction axis (cos, sin)
 
         self._build_structure(weights)
         self.solver = solver
@@ -267,19 +272,22 @@ class SrbMpc:
         self._c = np.zeros(self.nz)
         self._z_des = np.zeros(self.nz)
 
-        # Friction pyramid on every foot of every step (constant); contacts change bounds only.
-        pyramid = friction_pyramid(self.mu)
-        g_rows, g_cols, g_vals = [], [], []
+        # Friction pyramid on every foot of every step: all 3 entries of each row kept (a zero at
+        # some axes), so that new axes change values only; contacts change bounds only.
         n_feet = 4 * self.n
+        g_rows, g_cols, g_entry = [], [], []
         for k in range(self.N):
             for foot in range(n_feet):
-                r0 = (k * n_feet + foot) * 4
-                c0 = self._f(k) + 3 * foot
+                r0, c0 = (k * n_feet + foot) * 4, self._f(k) + 3 * foot
                 for i in range(4):
                     for j in range(3):
-                        if pyramid[i, j]:
-                            g_rows.append(r0 + i), g_cols.append(c0 + j), g_vals.append(pyramid[i, j])
-        self._G = sp.csc_matrix((g_vals, (g_rows, g_cols)), shape=(self.N * n_feet * 4, self.nz))
+                        g_rows.append(r0 + i), g_cols.append(c0 + j), g_entry.append(((foot // 4) * 4 + i) * 3 + j)
+        order = sp.csc_matrix((np.arange(1.0, len(g_rows) + 1), (g_rows, g_cols)),
+                              shape=(self.N * n_feet * 4, self.nz))
+        self._G = order.copy()
+        self._g_source = np.asarray(g_entry)[order.data.astype(int) - 1]  # G.data ← agents' pyramids
+        self._G_changed = True
+        self._write_pyramids()
         self._h_u = np.zeros(self._G.shape[0])
         self._x_l = np.full(self.nz, -np.inf)
         self._x_u = np.full(self.nz, np.inf)
@@ -288,6 +296,29 @@ class SrbMpc:
                               for foot in range(n_feet) for a in (0, 1)])
 
     # -- one tick ------------------------------------------------------------------------------
+    def set_friction_axes(self, axes: np.ndarray) -> None:
+        """(n, 2) each agent's friction axis (cos θ, sin θ), world frame: its pyramid holds the full
+        μ f_z along ±axis and across it (`models.world.friction_pyramid`), for the solves from now on."""
+        if not np.array_equal(self._axes, np.ravel(axes)):
+            self._axes[:] = np.ravel(axes)
+            self._write_pyramids()
+
+    def _write_pyramids(self) -> None:
+        """The reference QP's friction rows from the axes (the generated tick reads the axes)."""
+        pyramids = np.array([friction_pyramid(self.mu, a) for a in self._axes.reshape(self.n, 2)])
+        np.take(pyramids.ravel(), self._g_source, out=self._G.data)
+        self._G_changed = True
+
+    def set_known_forces(self, forces: np.ndarray) -> None:
+        """(n, 3) known external forces at the agents' COMs, world frame [N] (the model's F_i,
+        `codegen/srb_model.py`), for the solves from now on."""
+        layout = self.library.layouts["params"]
+        start, width = layout.index("known_fx"), len(layout)
+        params = self._params.reshape(self.n, width)
+        params[:, start:start + 3] = forces
+        if self.model is not None:
+            self.model.params[:, start:start + 3] = forces
+
     def gravity_forces(self, contact: np.ndarray) -> np.ndarray:
         """Equal vertical forces on the stance feet carrying the weight (initial operating point)."""
         f = np.zeros(self.nf)
@@ -381,7 +412,9 @@ class SrbMpc:
                                self._x_l, self._x_u)
             self._piqp_solved = piqp.PIQP_SOLVED
         else:
-            self._solver.update(c=self._c, A=self._A, b=self._b, x_l=self._x_l, x_u=self._x_u)
+            self._solver.update(c=self._c, A=self._A, b=self._b, x_l=self._x_l, x_u=self._x_u,
+                                **({"G": self._G} if self._G_changed else {}))
+        self._G_changed = False
         if self._solver.solve() != self._piqp_solved:
             return None, "not solved: " + str(self._solver.result.info.status).split(".")[-1]
         z = self._solver.result.x

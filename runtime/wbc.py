@@ -8,7 +8,7 @@ Decision variables (v̇ ∈ R¹⁸, τ ∈ R¹², f ∈ R¹² (four feet), δ_b 
          v̇_ω = −K_P^R log(R_desᵀ R) − K_D^R (ω − ω_des) + δ_b[3:6]     (trunk orientation)
          J_ℓ v̇ + J̇_ℓ v = p̈_ℓ,des − K_P^ℓ (p_ℓ − p_ℓ,des) − K_D^ℓ (ṗ_ℓ − ṗ_ℓ,des) + δ_ℓ  (swing feet)
          J_ℓ v̇ + J̇_ℓ v = 0 (δ_ℓ = 0)                                      (stance feet: no slip)
-         |τ_j| ≤ τ_max,j (the URDF's, A1 33.5 N m),  |f_x| + |f_y| ≤ μ f_z (stance),  f_ℓ = 0 (swing)
+         |τ_j| ≤ τ_max,j (the URDF's, A1 33.5 N m),  |f_a| + |f_b| ≤ μ f_z (stance),  f_ℓ = 0 (swing)
 
 D_a = diag(0₆, I_a), H_a = (0₆, d_a q̇) are the actuators beyond the URDF's links (rotor
 inertia reflected through the gearbox I_a [kg m²], gearbox damping d_a [N m s/rad],
@@ -36,6 +36,8 @@ import numpy as np
 
 from safecoop.models import robot as robots
 from safecoop.models.world import GROUND_FRICTION, friction_pyramid
+
+WORLD_X = (1.0, 0.0)  # the friction axis without a push: the pyramid of the world's x and y
 
 from .library import RobotTerms
 from .srb import cross3, log_so3
@@ -82,6 +84,9 @@ class WbcTargets:
     # frame, applied at `external_point` in the base frame [m]
     external_force: np.ndarray | None = None
     external_point: np.ndarray | None = None
+    # the friction pyramid's axis (cos θ, sin θ), world frame (`models.world.friction_pyramid`);
+    # None: the world's x
+    friction_axis: np.ndarray | None = None
 
 
 @dataclass
@@ -101,7 +106,7 @@ class WbcIO(ctypes.Structure):
                 ("forces", _p), ("has_external", _i), ("external_force", _p), ("external_point", _p),
                 ("kp_com", _p), ("kd_com", _p), ("kp_rot", _d), ("kd_rot", _d), ("kp_swing", _d),
                 ("kd_swing", _d), ("zeta_tau", _d), ("zeta_force", _d), ("zeta_slack", _d),
-                ("zeta_slack_swing", _d), ("mu", _d), ("tau_max", _p), ("armature", _d),
+                ("zeta_slack_swing", _d), ("mu", _d), ("friction_axis", _p), ("tau_max", _p), ("armature", _d),
                 ("damping", _d), ("tau", _p), ("forces_out", _p), ("vdot", _p), ("iterations", _i),
                 ("terms_given", _i), ("D", _p), ("H", _p), ("p_feet", _p), ("J_feet", _p),
                 ("Jdot_v_feet", _p), ("com", _p), ("J_com", _p), ("Jdot_v_com", _p), ("R_base", _p)]
@@ -116,7 +121,7 @@ class GeneratedWbcTick:
     LAYOUT = (("q", 19), ("v", 18), ("contact", 4), ("c", 3), ("c_dot", 3), ("c_ddot", 3), ("R", 9),
               ("omega", 3), ("feet", 12), ("feet_dot", 12), ("feet_ddot", 12), ("forces", 12),
               ("external_force", 3), ("external_point", 3), ("kp_com", 3), ("kd_com", 3),
-              ("tau_max", 12), ("tau", 12), ("forces_out", 12), ("vdot", 18))
+              ("friction_axis", 2), ("tau_max", 12), ("tau", 12), ("forces_out", 12), ("vdot", 18))
 
     def __init__(self, library, robot, gains: WbcGains, terms=None):
         """`terms` (a `RobotTerms`): where `__call__(…, evaluated=True)` finds the terms at (q, v)."""
@@ -127,6 +132,8 @@ class GeneratedWbcTick:
             start += n
         b = self.views
         b["kp_com"][:], b["kd_com"][:], b["tau_max"][:] = gains.kp_com, gains.kd_com, robot.torque_limits
+        b["friction_axis"][:] = WORLD_X
+        self._axis = b["friction_axis"]
         ptr = {name: view.ctypes.data for name, view in b.items()}
         self.io = WbcIO(**ptr, has_external=0, kp_rot=gains.kp_rot, kd_rot=gains.kd_rot,
                         kp_swing=gains.kp_swing, kd_swing=gains.kd_swing, zeta_tau=gains.zeta_tau,
@@ -162,6 +169,7 @@ class GeneratedWbcTick:
         else:
             self.io.has_external = 1
             np.concatenate((t.external_force, t.external_point), out=self._external)
+        self._axis[:] = WORLD_X if t.friction_axis is None else t.friction_axis
         return self.STATUS[self._fn(self._io)]
 
 
@@ -184,9 +192,8 @@ class WholeBodyController:
         self._b = np.zeros(18)
         # inequalities: torque limits (12, two-sided) and the friction pyramid (16)
         self._G = np.zeros((28, NZ), order="F")
-        pyramid = friction_pyramid(g.mu)
-        for leg in range(4):
-            self._G[12 + 4 * leg:16 + 4 * leg, 18 + 3 * leg:21 + 3 * leg] = pyramid
+        self._pyramid_axis = None
+        self._set_pyramids(WORLD_X)
         self._h_l = np.full(28, -np.inf)
         self._h_u = np.zeros(28)
         self._lb = np.full(NZ, -np.inf)
@@ -212,6 +219,15 @@ class WholeBodyController:
         self.ticks = 0
         self._failed_in_row = 0
 
+    def _set_pyramids(self, axis) -> None:
+        """The reference QP's friction rows about `axis` (cos θ, sin θ), when it changed."""
+        axis = tuple(axis)
+        if axis != self._pyramid_axis:
+            pyramid = friction_pyramid(self.gains.mu, axis)
+            for leg in range(4):
+                self._G[12 + 4 * leg:16 + 4 * leg, 18 + 3 * leg:21 + 3 * leg] = pyramid
+            self._pyramid_axis = axis
+
     def solve(self, q: np.ndarray, v: np.ndarray, contact: np.ndarray, t: WbcTargets,
               evaluated: bool = False) -> WbcResult:
         """One tick; `evaluated` says self.terms already holds the terms at (q, v) (the
@@ -224,6 +240,7 @@ class WholeBodyController:
             result = self._tick.outputs.copy()  # τ, forces, v̇: one copy, then views
             return WbcResult("solved", result[0:12], result[12:24], result[24:42])
         g = self.gains
+        self._set_pyramids(WORLD_X if t.friction_axis is None else t.friction_axis)
         T = self.terms if evaluated else self.terms(q, v)
         A, b, G = self._A, self._b, self._G
         # τ = M_τ (v̇, f) + h_τ

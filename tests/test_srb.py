@@ -31,7 +31,10 @@ def _random_pair_inputs(rng, params):
     feet += rng.normal(0, 0.02, 24)
     contact = rng.integers(0, 2, 8).astype(float)
     R_op = np.concatenate([_random_rotation(rng).ravel(order="F") for _ in range(2)])
-    return [x, f, lam, feet, contact, R_op, np.tile(params.vector(), 2)]
+    p = np.tile(params.vector(), 2).reshape(2, -1)
+    assert srb_model.PARAMS[11:14] == ["known_fx", "known_fy", "known_fz"]
+    p[:, 11:14] = rng.normal(0.0, 30.0, (2, 3))  # a known force at each COM [N] (a push)
+    return [x, f, lam, feet, contact, R_op, p.ravel()]
 
 
 def _single_inputs(pair_inputs):
@@ -141,7 +144,8 @@ def test_discrete_matrices_are_the_jacobians_and_single_mode_matches_fd(srb, par
 
 
 def test_model_matches_independent_newton_euler(srb, params, rng):
-    """At ξ = 0 the model is the rigid-body Newton–Euler equations; write those out in numpy."""
+    """At ξ = 0 the model is the rigid-body Newton–Euler equations (with each agent's known force
+    at its COM: no torque); write those out in numpy."""
     dyn = FunctionCall(srb, "srb_pair_dynamics")
     m, I, g, b = params.mass, params.inertia, params.gravity, np.array(params.mount)
     for _ in range(20):
@@ -155,7 +159,8 @@ def test_model_matches_independent_newton_euler(srb, params, rng):
         mounts = [x[i, 0:3] + R[i] @ b for i in range(2)]
         for i in range(2):
             rod = (mounts[i] - mounts[1 - i]) * lam[0]
-            F = rod + sum(contact[4 * i + l] * f[12 * i + 3 * l:12 * i + 3 * l + 3] for l in range(4))
+            known = p[srb_model.N_PARAMS * i + 11:srb_model.N_PARAMS * i + 14]
+            F = rod + known + sum(contact[4 * i + l] * f[12 * i + 3 * l:12 * i + 3 * l + 3] for l in range(4))
             tau = np.cross(mounts[i] - x[i, 0:3], rod) + sum(
                 contact[4 * i + l] * np.cross(feet[12 * i + 3 * l:12 * i + 3 * l + 3] - x[i, 0:3],
                                               f[12 * i + 3 * l:12 * i + 3 * l + 3]) for l in range(4))

@@ -1,5 +1,7 @@
 """The whole-body QP's dynamics are the simulator's: what it plans is what MuJoCo does."""
 
+import dataclasses
+
 import mujoco
 import pytest
 import numpy as np
@@ -66,8 +68,6 @@ def test_the_generated_tick_is_the_numpy_daqp_qp(robot, rng):
     """On a recorded trot (stance changes, swing feet, the MPC's forces), with and without a
     known external force on the trunk, with the terms evaluated in C or given: the generated C
     tick's torques, forces and v̇ are the numpy + DAQP path's (the reference) to 1e-9."""
-    import dataclasses
-
     from safecoop.runtime.wbc import WbcGains
 
     model = robot_models.load(robot)
@@ -96,8 +96,6 @@ def test_the_generated_tick_is_the_numpy_daqp_qp(robot, rng):
 def test_a_non_finite_target_is_refused_and_the_last_torques_resent():
     """A NaN in the COM target (a broken upstream layer): the generated tick refuses it, as the
     reference path does, and the controller resends its last good torques."""
-    import dataclasses
-
     from safecoop.runtime.wbc import WbcGains
 
     library = load_robot_library("a1")
@@ -113,20 +111,26 @@ def test_a_non_finite_target_is_refused_and_the_last_torques_resent():
         assert wbc.failures == 1 and np.all(np.isfinite(result.tau))
 
 
-def test_the_generated_tick_is_the_numpy_daqp_qp_with_the_friction_pyramid_active():
-    """At μ = 0.05 the recorded trot's MPC forces leave the pyramid |f_x| + |f_y| ≤ μ f_z: the
-    rows bind on stance feet, and the generated tick still equals numpy + DAQP."""
+@pytest.mark.parametrize("theta", [None, 0.7])
+def test_the_generated_tick_is_the_numpy_daqp_qp_with_the_friction_pyramid_active(theta):
+    """At μ = 0.05 the recorded trot's MPC forces leave the pyramid |f_a| + |f_b| ≤ μ f_z (about
+    the world's x, or about an axis at θ as under a push): the rows bind on stance feet, and the
+    generated tick still equals numpy + DAQP."""
     from safecoop.runtime.wbc import WbcGains
 
     model, library = robot_models.load("a1"), load_robot_library("a1")
     generated = WholeBodyController(RobotTerms(library), WbcGains(mu=0.05), robot=model)
     reference = WholeBodyController(RobotTerms(library), WbcGains(mu=0.05, solver="daqp"), robot=model)
+    axis = (1.0, 0.0) if theta is None else (np.cos(theta), np.sin(theta))
     binding, worst = 0, 0.0
     for q, v, contact, targets in _recorded_trot("a1")[::10]:
+        if theta is not None:
+            targets = dataclasses.replace(targets, friction_axis=np.array(axis))
         a, b = generated.solve(q, v, contact, targets), reference.solve(q, v, contact, targets)
         assert a.status == b.status == "solved", (a.status, b.status)
         worst = max(worst, float(np.abs(a.tau - b.tau).max()), float(np.abs(a.forces - b.forces).max()))
         f = a.forces.reshape(4, 3)[contact > 0]
-        assert np.all(np.abs(f[:, 0]) + np.abs(f[:, 1]) <= 0.05 * f[:, 2] + 1e-6)
-        binding += int(np.sum(np.abs(f[:, 0]) + np.abs(f[:, 1]) >= 0.05 * f[:, 2] - 1e-6))
+        along, across = f[:, 0] * axis[0] + f[:, 1] * axis[1], f[:, 1] * axis[0] - f[:, 0] * axis[1]
+        assert np.all(np.abs(along) + np.abs(across) <= 0.05 * f[:, 2] + 1e-6)
+        binding += int(np.sum(np.abs(along) + np.abs(across) >= 0.05 * f[:, 2] - 1e-6))
     assert binding >= 10 and worst < 1e-8, (binding, worst)

@@ -8,7 +8,7 @@ rubber-like friction, a near-rigid ground contact (values below) and a touch sen
 A1's foot force sensors: the normal force [N] inside a site 20 % larger than the ball), and the trunk IMU (the
 URDF's imu_link sits at the trunk origin): a site `imu` with an orientation (framequat), a gyro
 and an accelerometer sensor (at the trunk origin for every robot, not the URDF's own IMU link), noise-free here (the backend adds the noise a real IMU has). The
-world: a ground plane, a 1 ms physics step (the 1 kHz control rate), optional obstacles as
+world: a ground plane with Coulomb's friction cone (`CONE`), a 1 ms physics step (the 1 kHz control rate), optional obstacles as
 cylinders, and optionally rods: each a capsule body on a ball joint at robot i's mount, tied to
 robot j's mount by a `connect` equality. The pair's rod (robots 0 and 1, `rod_length`) is named
 `rod`; any rod graph (`rods`: chains, trees, closed loops, whose extra equalities MuJoCo solves
@@ -30,6 +30,11 @@ from .perturbation import Perturbation
 
 TIMESTEP = 0.001  # [s]
 FOOT_FRICTION = (1.0, 0.02, 0.01)  # sliding, torsional, rolling
+# Coulomb's friction cone ‖f_t‖ ≤ μ f_n, as a real floor has it (and MuJoCo Menagerie's quadruped
+# scenes), not MuJoCo's default pyramid |f_x| + |f_y| ≤ μ f_n in the world's axes, which holds
+# only 71 % of μ f_n diagonally: a floor that holds less when pushed diagonally is the
+# simulator's, not the world's (`tests/test_friction_pyramid.py`).
+CONE = mujoco.mjtCone.mjCONE_ELLIPTIC
 # Foot–ground contact: a rubber foot on a hard floor sinks about a millimetre. MuJoCo's default
 # (20 ms time constant, impedance 0.9–0.95) lets the 20 mm ball sink 4–12 mm under a trotting A1
 # and creep backwards by 2–4 cm/s while it rises out again, which no leg odometry can tell from
@@ -117,6 +122,7 @@ def build(scene: SceneSpec) -> mujoco.MjModel:
     world = mujoco.MjSpec()
     world.option.timestep = TIMESTEP
     world.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    world.option.cone = CONE
     world.worldbody.add_geom(name="ground", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[0, 0, 0.05],
                              friction=FOOT_FRICTION, solref=FOOT_SOLREF,
                              solimp=[*FOOT_SOLIMP, 0.5, 2.0], rgba=[0.85, 0.85, 0.8, 1])

@@ -53,6 +53,7 @@ class SingleRobotStack:
         self.com_height = self.robot.nominal_height + full_order.entry["robot"]["com_in_base"][2]
         self.observer = disturbance.ExternalForceObserver(self.params.mass, rates.dt, self.com_height,
                                                           self.params.gravity)
+        self.friction_axis = np.array([1.0, 0.0])  # the friction pyramids' axis (`disturbance`)
         self._ref = None
         self._f_des = np.zeros(12)
         self._x_des = np.zeros((self.mpc.N, 12))
@@ -84,7 +85,11 @@ class SingleRobotStack:
         applied = self._f_des if self.last is None or self.last.forces is None else self.last.forces
         self.observer.update(m.accelerometer, R, applied)
         self.legs.update(t, feet_now, com, com_vel, v_ref, yaw, com - ref["p"], self.observer.lean())
-        if self._mpc_due(k):
+        if self._mpc_due(k):  # the push as a known force, the pyramids turned onto it (`stacks.team`)
+            push = disturbance.push(self.observer.force)
+            self.friction_axis[:] = disturbance.friction_axis(push)
+            self.mpc.set_known_forces(push[None])
+            self.mpc.set_friction_axes(self.friction_axis[None])
             feet, contacts = self.legs.horizon(t, self.mpc.dt, self.mpc.N, feet_now)
             horizon_reference(self._x_des, 0, ref["p"], v_ref, R, self.mpc.dt, ref["yaw"], cmd.wz)
             x0 = np.concatenate([com, com_vel, np.zeros(3), v[3:6]])
@@ -96,7 +101,7 @@ class SingleRobotStack:
         targets = WbcTargets(c=ref["p"].copy(), c_dot=v_ref,
                              c_ddot=com_acceleration(self._f_des, self.params.mass, self.params.gravity),
                              R=rot_z(ref["yaw"]), omega=np.array([0.0, 0.0, cmd.wz]), feet=pos,
-                             feet_dot=vel, feet_ddot=acc, forces=self._f_des)
+                             feet_dot=vel, feet_ddot=acc, forces=self._f_des, friction_axis=self.friction_axis)
         self.last_inputs = (contact, targets)  # for replay benchmarks
         self.last = self.wbc.solve(q, v, contact, targets, evaluated=True)
         self.control_us = (time.perf_counter_ns() - t0) / 1e3

@@ -16,7 +16,9 @@ error is the planner's input disturbance. The robots track the plan leashed to t
 measurement (`planner.LeashedReference`, δ = LEASH). The two Kalman filters share the rod as
 a measurement every tick (`estimation.fuse_rod_length`), so their mounts stay a rod apart.
 Contacts come from the foot force sensors (`locomotion.Legs`); each robot's footholds lean
-into the sustained external force it measures (`disturbance`: a push, and the rod's pull).
+into the sustained external force it measures (`disturbance`: a push, and the rod's pull), and
+what it measures beyond the rods' planned force is its push: the MPC takes it as a known force
+and both QPs turn their friction pyramids onto it (`_observe_pushes`).
 `open_loop=True` instead plans from the planner's own integrated φ (what the earlier releases
 did); an explicit option, not a fallback.
 
@@ -144,6 +146,10 @@ class TeamStack:
         self.com_height = np.array([r.nominal_height for r in self.robots]) + com_in_base[:, 2]
         self.observers = [disturbance.ExternalForceObserver(p.mass, rates.dt, h, p.gravity)
                           for p, h in zip(self.params, self.com_height)]
+        self._rod_seen = np.zeros((n, 3))  # the rods' planned force through the observer's low-pass [N]
+        self.pushes = np.zeros((n, 3))  # each robot's observed push [N] (`_observe_pushes`)
+        self.friction_axes = np.tile([1.0, 0.0], (n, 1))  # each robot's friction pyramid axis
+        self._rod_gain = min(1.0, rates.period("mpc") / disturbance.TAU)
         self._x_des = np.zeros((self.mpc.N, 12 * n))
         self._f_des = np.zeros(12 * n)
         self._lam = np.zeros(len(self.rods))
@@ -300,6 +306,7 @@ class TeamStack:
         if self.async_mpc is not None:
             self._poll_mpc()  # before any new hand-over: a solution now is from the inputs last submitted
         if due:
+            self._observe_pushes()
             if self.async_mpc is None:
                 self._adopt(self.mpc.solve(*inputs()), k)
             elif self.async_mpc.submit(*inputs()):
@@ -310,6 +317,19 @@ class TeamStack:
                     time.sleep(0)
         if self.async_mpc is not None and k - self._adopted_tick > MPC_STALE_TICKS:
             self.mpc_ok = False  # the worker is late: count it as failed
+
+    def _observe_pushes(self) -> None:
+        """Each robot's push: what its observer reads beyond the rods' planned force (which the
+        MPC models through λ), seen through the observer's own low-pass, horizontal and
+        dead-banded (`disturbance.push`). The MPC is told it as a known force, and the MPC's and
+        the whole-body QP's friction pyramids turn their axis onto it (`disturbance.friction_axis`)."""
+        self._rod_seen += self._rod_gain * (self.rod_forces() - self._rod_seen)
+        for i, (o, rod) in enumerate(zip(self.observers, self._rod_seen)):
+            self.pushes[i] = disturbance.push(o.force - rod)
+            self.friction_axes[i] = disturbance.friction_axis(self.pushes[i])
+        if self.async_mpc is None or not self.async_mpc.busy:  # never under a running solve
+            self.mpc.set_known_forces(self.pushes)
+            self.mpc.set_friction_axes(self.friction_axes)
 
     def _mpc_inputs(self, t: float, com, com_vel, R, feet_now, ref, v_des) -> tuple:
         """The MPC's (x0, R_op, feet, contacts, x_des) from this tick's estimates and references."""
@@ -355,7 +375,8 @@ class TeamStack:
             targets = WbcTargets(c=ref[i], c_dot=v_des[i],
                                  c_ddot=com_acceleration(f_i, self.params[i].mass, self.params[i].gravity, rod[i]),
                                  R=self._identity, omega=self._zero, feet=pos, feet_dot=vel, feet_ddot=acc,
-                                 forces=f_i, external_force=rod[i], external_point=self._rod_mount[i])
+                                 forces=f_i, external_force=rod[i], external_point=self._rod_mount[i],
+                                 friction_axis=self.friction_axes[i])
             result = self.wbc[i].solve(self.states[i].q, self.states[i].v, contacts_now[i], targets,
                                        evaluated=True)
             self.wbc_status[i] = result.status

@@ -137,7 +137,8 @@ class TeamTick:
                              ("R", stack._identity), ("omega", stack._zero), ("feet", targets[0]),
                              ("feet_dot", targets[1]), ("feet_ddot", targets[2]),
                              ("forces", stack._f_des[12 * i:12 * i + 12]), ("external_force", self.rod_force[i]),
-                             ("external_point", stack._rod_mount[i]), ("tau", self.tau[i]),
+                             ("external_point", stack._rod_mount[i]),
+                             ("friction_axis", stack.friction_axes[i]), ("tau", self.tau[i]),
                              ("forces_out", self._forces_out[i]), ("vdot", self._vdot[i])):
             setattr(io, field, ptr(array))
         io.has_external, io.terms_given = 1, 1
