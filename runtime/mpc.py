@@ -190,6 +190,9 @@ class SrbMpc:
         self._R_op = np.zeros(9 * n_agents)
         self._params = stacked_vector(self.agent_params)
         self._axes = np.tile([1.0, 0.0], n_agents)  # each agent's friction axis (cos, sin)
+        layout = library.layouts["params"]  # each agent's known force F_i, a view into the params
+        self._known_columns = slice(layout.index("known_fx"), layout.index("known_fx") + 3)
+        self._known = self._params.reshape(n_agents, len(layout))[:, self._known_columns]
 
         self._build_structure(weights)
         self.solver = solver
@@ -301,7 +304,8 @@ class SrbMpc:
         μ f_z along ±axis and across it (`models.world.friction_pyramid`), for the solves from now on."""
         if not np.array_equal(self._axes, np.ravel(axes)):
             self._axes[:] = np.ravel(axes)
-            self._write_pyramids()
+            if self._tick is None:  # the generated tick builds its rows from the axes itself
+                self._write_pyramids()
 
     def _write_pyramids(self) -> None:
         """The reference QP's friction rows from the axes (the generated tick reads the axes)."""
@@ -312,12 +316,9 @@ class SrbMpc:
     def set_known_forces(self, forces: np.ndarray) -> None:
         """(n, 3) known external forces at the agents' COMs, world frame [N] (the model's F_i,
         `codegen/srb_model.py`), for the solves from now on."""
-        layout = self.library.layouts["params"]
-        start, width = layout.index("known_fx"), len(layout)
-        params = self._params.reshape(self.n, width)
-        params[:, start:start + 3] = forces
-        if self.model is not None:
-            self.model.params[:, start:start + 3] = forces
+        self._known[:] = forces
+        if self.model is not None:  # N agents: the formation model keeps its own copy
+            self.model.params[:, self._known_columns] = self._known
 
     def gravity_forces(self, contact: np.ndarray) -> np.ndarray:
         """Equal vertical forces on the stance feet carrying the weight (initial operating point)."""

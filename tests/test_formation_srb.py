@@ -59,8 +59,9 @@ def test_one_rod_is_the_generated_pair_model(srb, params):
 
 @pytest.mark.parametrize("topology", ["chain-3", "triangle", "star-4"])
 def test_chain_of_terms_equals_the_symbolic_n_body_model(srb, params, topology):
-    """Γ, Λ̈ and every Jacobian against CasADi's `formation_dynamics` of the same graph, and every
-    nonzero inside the structural pattern the MPC's QP is built on."""
+    """Γ, Λ̈ and every Jacobian against CasADi's `formation_dynamics` of the same graph (each
+    agent pushed by a known force), and every nonzero inside the structural pattern the MPC's QP
+    is built on."""
     n, rods = TOPOLOGIES[topology]
     m = len(rods)
     model = FormationModel(srb, params[:n], rods)
@@ -70,9 +71,12 @@ def test_chain_of_terms_equals_the_symbolic_n_body_model(srb, params, topology):
     gamma, Lddot = srb_model.formation_dynamics(x, f, lam, feet, contact, R_op, p, rods)
     symbolic = ca.Function("n_body", [x, f, lam, feet, contact, R_op, p],
                            [gamma, Lddot, *(ca.jacobian(g, v) for g in (gamma, Lddot) for v in (x, f, lam))])
+    k = srb_model.PARAMS.index("known_fx")
     for seed in range(3):
         point = _point(n, m, seed)
-        ref = [np.array(v) for v in symbolic(*point, stacked_vector(params[:n]))]
+        p_value = stacked_vector(params[:n]).reshape(n, -1)
+        p_value[:, k:k + 3] = model.params[:, k:k + 3] = np.random.default_rng(seed).normal(0, 30, (n, 3))
+        ref = [np.array(v) for v in symbolic(*point, p_value.ravel())]
         ours = model.continuous(*point)
         names = ["xdot", "Lddot", "Gx", "Gf", "Gl", "Lx", "Lf", "Ll"]
         for name, value in zip(names, ref):

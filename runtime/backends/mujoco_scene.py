@@ -30,8 +30,8 @@ from .perturbation import Perturbation
 
 TIMESTEP = 0.001  # [s]
 FOOT_FRICTION = (1.0, 0.02, 0.01)  # sliding, torsional, rolling
-# Coulomb's friction cone ‖f_t‖ ≤ μ f_n, as a real floor has it (and MuJoCo Menagerie's quadruped
-# scenes), not MuJoCo's default pyramid |f_x| + |f_y| ≤ μ f_n in the world's axes, which holds
+# Coulomb's friction cone ‖f_t‖ ≤ μ f_n, as a real floor has it (and MuJoCo Menagerie's A1 model,
+# without its impratio = 100), not MuJoCo's default pyramid |f_x| + |f_y| ≤ μ f_n in the world's axes, which holds
 # only 71 % of μ f_n diagonally: a floor that holds less when pushed diagonally is the
 # simulator's, not the world's (`tests/test_friction_pyramid.py`).
 CONE = mujoco.mjtCone.mjCONE_ELLIPTIC
