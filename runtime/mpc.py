@@ -289,7 +289,6 @@ class SrbMpc:
                               shape=(self.N * n_feet * 4, self.nz))
         self._G = order.copy()
         self._g_source = np.asarray(g_entry)[order.data.astype(int) - 1]  # G.data ← agents' pyramids
-        self._G_changed = True
         self._write_pyramids()
         self._h_u = np.zeros(self._G.shape[0])
         self._x_l = np.full(self.nz, -np.inf)
@@ -304,11 +303,11 @@ class SrbMpc:
         μ f_z along ±axis and across it (`models.world.friction_pyramid`), for the solves from now on."""
         if not np.array_equal(self._axes, np.ravel(axes)):
             self._axes[:] = np.ravel(axes)
-            if self._tick is None:  # the generated tick builds its rows from the axes itself
-                self._write_pyramids()
+            self._write_pyramids()  # the generated tick builds its rows from the axes; G stays true too
 
     def _write_pyramids(self) -> None:
-        """The reference QP's friction rows from the axes (the generated tick reads the axes)."""
+        """The full QP's friction rows (G) from the axes: the reference solves with them, and
+        they check any solution (the generated tick builds its own from the axes)."""
         pyramids = np.array([friction_pyramid(self.mu, a) for a in self._axes.reshape(self.n, 2)])
         np.take(pyramids.ravel(), self._g_source, out=self._G.data)
         self._G_changed = True

@@ -37,10 +37,10 @@ import numpy as np
 from safecoop.models import robot as robots
 from safecoop.models.world import GROUND_FRICTION, friction_pyramid
 
-WORLD_X = (1.0, 0.0)  # the friction axis without a push: the pyramid of the world's x and y
-
 from .library import RobotTerms
 from .srb import cross3, log_so3
+
+WORLD_X = (1.0, 0.0)  # the friction axis without a push: the pyramid of the world's x and y
 
 NV, NJ, NF = 18, 12, 12
 # z = (v̇, f, δ_ℓ): τ = S((D + D_a) v̇ + H + H_a − Jᵀ f) and the COM/orientation slack δ_b = J_b v̇ − r_b are

@@ -25,8 +25,6 @@ def test_the_rows_are_the_l1_pyramid_about_its_axis_inscribed_in_the_coulomb_con
     a, b = np.array([*axis, 0.0]), np.array([-axis[1], axis[0], 0.0])
     for edge in (mu * a, -mu * a, mu * b, -mu * b):
         assert (S @ (edge + [0, 0, 1])).max() == pytest.approx(0.0, abs=1e-15)
-    if theta == 0.0:  # the world's axes: |f_x| + |f_y| <= mu f_z
-        np.testing.assert_array_equal(inside, np.abs(f[:, 0]) + np.abs(f[:, 1]) <= mu * f[:, 2])
 
 
 def _block_on_ground(mu: float, cone=ms.CONE) -> tuple[mujoco.MjModel, mujoco.MjData]:

@@ -130,24 +130,27 @@ def test_generated_tick_with_friction_active_equals_clarabel(srb, params, pushed
     turned onto a known push (`set_friction_axes`, `set_known_forces`)."""
     mpc = SrbMpc(srb, params, 2, mu=0.05)
     ref = SrbMpc(srb, params, 2, mu=0.05, solver="piqp")
-    if pushed:
+    plant, feet, pos = _pair(srb, params)
+    plant.v[:] = [[0.3, -0.2, 0.0], [0.3, -0.2, 0.0]]
+    problem = _standing_problem(mpc, plant, feet, 0.07, np.array([0.0, 0.3, 0.0]), pos)
+    if pushed:  # after a first solve on the world's axes: PIQP is then updated, not set up
+        ref.solve(*problem)
+        ref._previous, ref._lam_op[:] = None, 0.0  # the generated tick's operating point (gravity forces)
         axes = np.array([[np.cos(0.6), np.sin(0.6)], [np.cos(-2.3), np.sin(-2.3)]])
         forces = np.array([[20.0 * np.cos(0.6), 20.0 * np.sin(0.6), 0.0], [-9.0, -10.0, 0.0]])
         for m in (mpc, ref):
             m.set_friction_axes(axes)
             m.set_known_forces(forces)
-    plant, feet, pos = _pair(srb, params)
-    plant.v[:] = [[0.3, -0.2, 0.0], [0.3, -0.2, 0.0]]
-    problem = _standing_problem(mpc, plant, feet, 0.07, np.array([0.0, 0.3, 0.0]), pos)
     sol = mpc.solve(*problem)
     assert sol.ok and mpc._tick.io.active >= 8, (sol.status, mpc._tick.io.active)
-    ref.solve(*problem)  # fills its QP data at the same operating point (gravity forces)
-    if pushed:  # the reference's rows are the pyramids about the axes, and the solution is in them
-        f = sol.z[:24].reshape(8, 3)
-        for leg in np.flatnonzero(problem[3][0]):
-            a = axes[leg // 4]
-            along, across = f[leg, :2] @ a, f[leg, 1] * a[0] - f[leg, 0] * a[1]
-            assert abs(along) + abs(across) <= 0.05 * f[leg, 2] + 1e-6
+    b = ref.solve(*problem)  # fills its QP data at the same operating point (gravity forces)
+    if pushed:  # both solutions keep each stance force in its agent's turned pyramid
+        for z in (sol.z, b.z):
+            f = z[:24].reshape(8, 3)
+            for leg in np.flatnonzero(problem[3][0]):
+                a = axes[leg // 4]
+                along, across = f[leg, :2] @ a, f[leg, 1] * a[0] - f[leg, 0] * a[1]
+                assert abs(along) + abs(across) <= 0.05 * f[leg, 2] + 1e-6
     z = qpsolvers.solve_qp(ref._P, ref._c, ref._G, ref._h_u, ref._A, ref._b, ref._x_l, ref._x_u,
                            solver="clarabel", tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12)
     assert z is not None
