@@ -68,8 +68,6 @@ class SrbParams:
     gravity: float = GRAVITY
     mount: tuple = MOUNT  # [m]
     nominal_feet: np.ndarray = field(default_factory=lambda: np.zeros((4, 3)))  # from the COM [m]
-    known_force: tuple = (0.0, 0.0, 0.0)  # F_i at the COM, world frame [N] (a model input: the
-    # runtime writes the observed push into the MPC's copy, `SrbMpc.set_known_forces`)
 
     @classmethod
     def from_library(cls, library: GeneratedLibrary, mass: float | None = None,
@@ -90,7 +88,8 @@ class SrbParams:
     def vector(self) -> np.ndarray:
         I = self.inertia
         return np.array([self.mass, I[0, 0], I[1, 1], I[2, 2], I[0, 1], I[0, 2], I[1, 2],
-                         self.gravity, *self.mount, *self.known_force])
+                         self.gravity, *self.mount, 0.0, 0.0, 0.0])  # the known force F_i: none
+        # (an input, not a property of the robot: `SrbMpc.set_known_forces` writes the MPC's copy)
 
 
 def stacked_vector(params) -> np.ndarray:
