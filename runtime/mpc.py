@@ -289,7 +289,8 @@ class SrbMpc:
                               shape=(self.N * n_feet * 4, self.nz))
         self._G = order.copy()
         self._g_source = np.asarray(g_entry)[order.data.astype(int) - 1]  # G.data ← agents' pyramids
-        self._write_pyramids()
+        self._write_pyramids()  # the reference's rows: rewritten from the axes at its solves only
+        self._G_changed = False
         self._h_u = np.zeros(self._G.shape[0])
         self._x_l = np.full(self.nz, -np.inf)
         self._x_u = np.full(self.nz, np.inf)
@@ -303,14 +304,13 @@ class SrbMpc:
         μ f_z along ±axis and across it (`models.world.friction_pyramid`), for the solves from now on."""
         if not np.array_equal(self._axes, np.ravel(axes)):
             self._axes[:] = np.ravel(axes)
-            self._write_pyramids()  # the generated tick builds its rows from the axes; G stays true too
+            self._G_changed = True  # the reference's rows follow at its next solve (`_solve_qp`); the
+            # generated tick builds its own from the axes, so a push costs the C path nothing here
 
     def _write_pyramids(self) -> None:
-        """The full QP's friction rows (G) from the axes: the reference solves with them, and
-        they check any solution (the generated tick builds its own from the axes)."""
+        """The full QP's friction rows (G) from the axes, for the reference's solve."""
         pyramids = np.array([friction_pyramid(self.mu, a) for a in self._axes.reshape(self.n, 2)])
         np.take(pyramids.ravel(), self._g_source, out=self._G.data)
-        self._G_changed = True
 
     def set_known_forces(self, forces: np.ndarray) -> None:
         """(n, 3) known external forces at the agents' COMs, world frame [N] (the model's F_i,
@@ -399,6 +399,8 @@ class SrbMpc:
     def _solve_qp(self):
         import piqp
 
+        if self._G_changed:
+            self._write_pyramids()
         if self._solver is None:
             self._solver = piqp.SparseSolver()
             s = self._solver.settings
