@@ -9,12 +9,15 @@ R_op = R_t) and the generated discrete model (codegen/srb_model.py):
     s.t. x_{k+1} = A_k x_k + B_k f_k + C_k λ_k + e_k                 (x_0 = x_t)
          L_{x,k} x_k + L_{f,k} f_k + L_{λ,k} λ_k + β_k = 0           (linearized Λ̈ = 0, per rod)
          |f_a| + |f_b| ≤ μ f_z,  f_z ≤ f_max on stance feet,  f = 0 on swing feet
+         Σ_feet f_z ≤ load_max · m g per agent                         (the load bound)
 
 (the friction pyramid of `models.world.friction_pyramid`: f_a, f_b the force along and across
-each agent's friction axis, `set_friction_axes`)
-
-with Q = diag(Q_p, Q_v, Q_ξ, Q_ω) per agent, P = 0.1 Q (paper Sec. V-B). Each step's model
-uses that step's foot positions and contact flags (the gait's schedule and footholds).
+each agent's friction axis, `set_friction_axes`) with Q = diag(Q_p, Q_v, Q_ξ, Q_ω) per agent,
+P = 0.1 Q (paper Sec. V-B). Each step's model uses that step's foot positions and contact flags
+(the gait's schedule and footholds). The load bound (not in the paper; m g each agent's weight
+[N]) keeps the MPC from buying horizontal force with normal force: friction-limited against a
+push, without it the MPC asked for 2–3 m g over its 30 ms horizon and threw the trunk 13 cm up
+(a fall in the certificate).
 
 Two solvers, one QP (`solver`):
 
@@ -80,7 +83,8 @@ class MpcIO(ctypes.Structure):
 
     _p, _d, _i = ctypes.c_void_p, ctypes.c_double, ctypes.c_int
     _fields_ = [("horizon", _i), ("dt", _d), ("mu", _d), ("f_max", _d), ("x0", _p), ("R_op", _p),
-                ("feet", _p), ("contact", _p), ("x_des", _p), ("params", _p), ("friction_axis", _p), ("weights", _p),
+                ("feet", _p), ("contact", _p), ("x_des", _p), ("params", _p), ("friction_axis", _p),
+                ("fz_sum_max", _p), ("weights", _p),
                 ("f_op", _p), ("lam_op", _p), ("z", _p), ("work", _p), ("iterations", _i),
                 ("active", _i), ("kkt_residual", _d)]
 
@@ -106,7 +110,7 @@ class GeneratedMpcTick:
                         x0=mpc._x_op.ctypes.data, R_op=mpc._R_op.ctypes.data,
                         feet=mpc._feet.ctypes.data, contact=mpc._contact.ctypes.data,
                         x_des=self._x_des.ctypes.data, params=mpc._params.ctypes.data,
-                        friction_axis=mpc._axes.ctypes.data,
+                        friction_axis=mpc._axes.ctypes.data, fz_sum_max=mpc._fz_sum_max.ctypes.data,
                         weights=mpc._w.ctypes.data, f_op=mpc._f_op.ctypes.data,
                         lam_op=mpc._lam_op.ctypes.data, work=self._work.ctypes.data)
         fn = getattr(lib, f"safecoop_srb_{kind}_mpc")
@@ -144,7 +148,7 @@ class SrbMpc:
 
     def __init__(self, library: GeneratedLibrary, params: SrbParams | tuple, n_agents: int,
                  horizon: int = 6, dt: float = 0.005, mu: float = GROUND_FRICTION, f_max: float = 250.0,
-                 weights: MpcWeights = MpcWeights(), solver: str = "generated", rods: tuple | None = None):
+                 load_max: float = 1.5, weights: MpcWeights = MpcWeights(), solver: str = "generated", rods: tuple | None = None):
         rods = tuple(map(tuple, rods)) if rods is not None else (((0, 1),) if n_agents == 2 else ())
         kind = {(1, ()): "single", (2, ((0, 1),)): "pair"}.get((n_agents, rods), "formation")
         if solver not in ("generated", "piqp"):
@@ -157,7 +161,8 @@ class SrbMpc:
         self.library, self.n = library, n_agents
         self.agent_params = per_agent(params, n_agents)  # per agent: the robots may differ
         self.params = self.agent_params[0]
-        self.N, self.dt, self.mu, self.f_max = horizon, dt, mu, f_max
+        self.N, self.dt, self.mu, self.f_max, self.load_max = horizon, dt, mu, f_max, load_max
+        self._fz_sum_max = load_max * np.array([p.mass * p.gravity for p in self.agent_params])  # [N]
         self.nx = self.nf = 12 * n_agents
         self.nl = len(rods)  # one multiplier per rod
         self.nb = self.nf + self.nl + self.nx  # variables per step
@@ -278,6 +283,7 @@ class SrbMpc:
         # Friction pyramid on every foot of every step: all 3 entries of each row kept (a zero at
         # some axes), so that new axes change values only; contacts change bounds only.
         n_feet = 4 * self.n
+        one = 12 * self.n  # the entry of `_g_values` that holds 1.0 (the load rows' coefficients)
         g_rows, g_cols, g_entry = [], [], []
         for k in range(self.N):
             for foot in range(n_feet):
@@ -285,13 +291,23 @@ class SrbMpc:
                 for i in range(4):
                     for j in range(3):
                         g_rows.append(r0 + i), g_cols.append(c0 + j), g_entry.append(((foot // 4) * 4 + i) * 3 + j)
+        n_pyramid_rows = self.N * n_feet * 4
+        for k in range(self.N):  # Σ f_z over each agent's feet ≤ load_max · m g
+            for i in range(self.n):
+                for foot in range(4):
+                    g_rows.append(n_pyramid_rows + k * self.n + i)
+                    g_cols.append(self._f(k) + 12 * i + 3 * foot + 2), g_entry.append(one)
         order = sp.csc_matrix((np.arange(1.0, len(g_rows) + 1), (g_rows, g_cols)),
-                              shape=(self.N * n_feet * 4, self.nz))
+                              shape=(n_pyramid_rows + self.N * self.n, self.nz))
         self._G = order.copy()
-        self._g_source = np.asarray(g_entry)[order.data.astype(int) - 1]  # G.data ← agents' pyramids
+        self._g_source = np.asarray(g_entry)[order.data.astype(int) - 1]  # G.data ← `_g_values`
+        self._g_values = np.zeros(one + 1)
+        self._g_values[one] = 1.0
         self._write_pyramids()  # the reference's rows: rewritten from the axes at its solves only
         self._G_changed = False
         self._h_u = np.zeros(self._G.shape[0])
+        self._load_rows = slice(n_pyramid_rows, None)  # G's rows of Σ f_z, after the pyramids'
+        self._h_u[self._load_rows] = np.tile(self._fz_sum_max, self.N)
         self._x_l = np.full(self.nz, -np.inf)
         self._x_u = np.full(self.nz, np.inf)
         self._fz = np.array([self._f(k) + 3 * foot + 2 for k in range(self.N) for foot in range(n_feet)])
@@ -309,8 +325,8 @@ class SrbMpc:
 
     def _write_pyramids(self) -> None:
         """The full QP's friction rows (G) from the axes, for the reference's solve."""
-        pyramids = np.array([friction_pyramid(self.mu, a) for a in self._axes.reshape(self.n, 2)])
-        np.take(pyramids.ravel(), self._g_source, out=self._G.data)
+        self._g_values[:-1] = np.ravel([friction_pyramid(self.mu, a) for a in self._axes.reshape(self.n, 2)])
+        np.take(self._g_values, self._g_source, out=self._G.data)
 
     def set_known_forces(self, forces: np.ndarray) -> None:
         """(n, 3) known external forces at the agents' COMs, world frame [N] (the model's F_i,
@@ -421,7 +437,7 @@ class SrbMpc:
             return None, "not solved: " + str(self._solver.result.info.status).split(".")[-1]
         z = self._solver.result.x
         if not (np.abs(self._A @ z - self._b).max() <= EQ_TOLERANCE
-                and (self._G @ z).max() <= INEQ_TOLERANCE
+                and (self._G @ z - self._h_u).max() <= INEQ_TOLERANCE
                 and (self._x_l - z).max() <= INEQ_TOLERANCE
                 and (z - self._x_u).max() <= INEQ_TOLERANCE):
             return None, "inaccurate"

@@ -136,7 +136,7 @@ def test_n_body_mpc_solves_a_qp_that_holds_its_constraints(srb, params, topology
     assert sol.ok, sol.status
     z = sol.z
     assert np.abs(mpc._A @ z - mpc._b).max() <= 1e-6
-    assert (mpc._G @ z).max() <= 1e-6 and (mpc._x_l - z).max() <= 1e-6 and (z - mpc._x_u).max() <= 1e-6
+    assert (mpc._G @ z - mpc._h_u).max() <= 1e-6 and (mpc._x_l - z).max() <= 1e-6 and (z - mpc._x_u).max() <= 1e-6
     assert sol.lam.shape == (len(rods),)
     ref = qpsolvers.solve_qp(mpc._P, mpc._c, mpc._G, mpc._h_u, mpc._A, mpc._b, mpc._x_l, mpc._x_u,
                              solver="clarabel", tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)

@@ -90,6 +90,22 @@ def _full_qp_objective(mpc, z):
     return float(0.5 * z @ (mpc._P @ z) + mpc._c @ z)
 
 
+def _clarabel(mpc):
+    """The full QP's optimum by Clarabel at 1e-12. The Σ f_z rows are first left out: at 1e-12
+    Clarabel's forces lie up to 2 mN off the optimum with them in while they are slack (the
+    cost is nearly flat in the forces), and a relaxation's optimum that satisfies the rows left
+    out is the full QP's optimum (convexity); only when it does not are they put back."""
+    pyramids = slice(0, mpc._load_rows.start)
+    for rows in (pyramids, slice(None)):
+        z = qpsolvers.solve_qp(mpc._P, mpc._c, mpc._G[rows], mpc._h_u[rows], mpc._A, mpc._b, mpc._x_l,
+                               mpc._x_u, solver="clarabel", tol_gap_abs=1e-12, tol_gap_rel=1e-12,
+                               tol_feas=1e-12)
+        assert z is not None
+        if (mpc._G @ z - mpc._h_u).max() <= 1e-9:
+            return z
+    raise AssertionError("Clarabel's solution leaves the QP's rows")
+
+
 def test_generated_tick_solves_the_full_qp_like_piqp(srb, params, recorded_pair_qps):
     """Along a recorded sequence (each instance warm, linearized at its own previous solution),
     the generated tick's z satisfies the full 294-variable QP's equalities, bounds and friction
@@ -104,7 +120,7 @@ def test_generated_tick_solves_the_full_qp_like_piqp(srb, params, recorded_pair_
         assert a.ok and b.ok, (a.status, b.status)
         # ref's matrices hold this tick's QP (same operating point: both took the same steps)
         assert np.abs(ref._A @ a.z - ref._b).max() <= 1e-6
-        assert (ref._G @ a.z).max() <= 1e-6
+        assert (ref._G @ a.z - ref._h_u).max() <= 1e-6
         assert (ref._x_l - a.z).max() <= 1e-9 and (a.z - ref._x_u).max() <= 1e-9
         assert _full_qp_objective(ref, a.z) <= _full_qp_objective(ref, b.z) + 1e-7 * (
             1.0 + abs(_full_qp_objective(ref, b.z)))
@@ -113,10 +129,7 @@ def test_generated_tick_solves_the_full_qp_like_piqp(srb, params, recorded_pair_
         active = max(active, gen._tick.io.active)
         assert gen._tick.io.kkt_residual <= 1e-7
         if tick % 3 == 0:
-            z = qpsolvers.solve_qp(ref._P, ref._c, ref._G, ref._h_u, ref._A, ref._b, ref._x_l,
-                                   ref._x_u, solver="clarabel", tol_gap_abs=1e-12,
-                                   tol_gap_rel=1e-12, tol_feas=1e-12)
-            assert z is not None
+            z = _clarabel(ref)
             worst_tight = max(worst_tight, np.abs(a.z[:len(a.f)] - z[:len(a.f)]).max())
     assert worst_force <= 0.05  # [N], the issue's bound against the reference
     assert worst_tight <= 2e-4  # [N]
@@ -151,12 +164,32 @@ def test_generated_tick_with_friction_active_equals_clarabel(srb, params, pushed
                 a = axes[leg // 4]
                 along, across = f[leg, :2] @ a, f[leg, 1] * a[0] - f[leg, 0] * a[1]
                 assert abs(along) + abs(across) <= 0.05 * f[leg, 2] + 1e-6
-    z = qpsolvers.solve_qp(ref._P, ref._c, ref._G, ref._h_u, ref._A, ref._b, ref._x_l, ref._x_u,
-                           solver="clarabel", tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12)
-    assert z is not None
+    z = _clarabel(ref)
     np.testing.assert_allclose(sol.z[:24], z[:24], atol=1e-3)
     assert _full_qp_objective(ref, sol.z) <= _full_qp_objective(ref, z) + 1e-6 * (
         1.0 + abs(_full_qp_objective(ref, z)))
+
+
+def test_generated_tick_with_the_load_bound_active_equals_clarabel(srb, params):
+    """A target 3 cm above the stance asks for more than 1.05 m g of normal force: the rows
+    Σ f_z ≤ load_max m g of each agent bind, and the generated solution is Clarabel's optimum."""
+    mpc = SrbMpc(srb, params, 2, load_max=1.05)
+    ref = SrbMpc(srb, params, 2, load_max=1.05, solver="piqp")
+    plant, feet, pos = _pair(srb, params)
+    problem = list(_standing_problem(mpc, plant, feet, 0.0, np.zeros(3), pos))
+    problem[4] = problem[4].copy()
+    problem[4][:, [2, 14]] += 0.03
+    sol = mpc.solve(*problem)
+    assert sol.ok, sol.status
+    ref.solve(*problem)  # fills its QP data at the same operating point (gravity forces)
+    z = _clarabel(ref)
+    weight = params.mass * params.gravity
+    for k in range(mpc.N):
+        for i in range(2):
+            load = sol.z[mpc._f(k) + 12 * i + 2:mpc._f(k) + 12 * i + 12:3].sum()
+            assert load <= 1.05 * weight + 1e-6
+    assert np.isclose(sol.z[2:12:3].sum(), 1.05 * weight, atol=1e-6)  # binding at step 0
+    np.testing.assert_allclose(sol.z[:24], z[:24], atol=1e-3)
 
 
 def test_generated_tick_failure_applies_the_previous_solution_shifted(srb, params):
