@@ -9,15 +9,17 @@ R_op = R_t) and the generated discrete model (codegen/srb_model.py):
     s.t. x_{k+1} = A_k x_k + B_k f_k + C_k λ_k + e_k                 (x_0 = x_t)
          L_{x,k} x_k + L_{f,k} f_k + L_{λ,k} λ_k + β_k = 0           (linearized Λ̈ = 0, per rod)
          |f_a| + |f_b| ≤ μ f_z,  f_z ≤ f_max on stance feet,  f = 0 on swing feet
-         Σ_feet f_z ≤ load_max · m g per agent                         (the load bound)
+         Σ_feet f_z ≤ load_max · max(m g, m g − F̂_z) per agent          (the load bound)
 
 (the friction pyramid of `models.world.friction_pyramid`: f_a, f_b the force along and across
 each agent's friction axis, `set_friction_axes`) with Q = diag(Q_p, Q_v, Q_ξ, Q_ω) per agent,
 P = 0.1 Q (paper Sec. V-B). Each step's model uses that step's foot positions and contact flags
 (the gait's schedule and footholds). The load bound (not in the paper; m g each agent's weight
-[N]) keeps the MPC from buying horizontal force with normal force: friction-limited against a
-push, without it the MPC asked for 2–3 m g over its 30 ms horizon and threw the trunk 13 cm up
-(a fall in the certificate).
+[N], F̂_z the vertical force its observer reads, `set_observed_vertical_forces`: an unmodelled
+payload is carried too) keeps the MPC from buying horizontal force with normal force:
+friction-limited against a push, without it the MPC asked for 2–3 m g over its 30 ms horizon
+and threw the trunk 13 cm up (a fall in the certificate). On m g alone it let a robot carrying
+most of a 2.9 kg payload fall.
 
 Two solvers, one QP (`solver`):
 
@@ -162,7 +164,8 @@ class SrbMpc:
         self.agent_params = per_agent(params, n_agents)  # per agent: the robots may differ
         self.params = self.agent_params[0]
         self.N, self.dt, self.mu, self.f_max, self.load_max = horizon, dt, mu, f_max, load_max
-        self._fz_sum_max = load_max * np.array([p.mass * p.gravity for p in self.agent_params])  # [N]
+        self._weights = np.array([p.mass * p.gravity for p in self.agent_params])  # each m g [N]
+        self._fz_sum_max = load_max * self._weights  # the load bound's right-hand side [N]
         self.nx = self.nf = 12 * n_agents
         self.nl = len(rods)  # one multiplier per rod
         self.nb = self.nf + self.nl + self.nx  # variables per step
@@ -335,6 +338,13 @@ class SrbMpc:
         if self.model is not None:  # N agents: the formation model keeps its own copy
             self.model.params[:, self._known_columns] = self._known
 
+    def set_observed_vertical_forces(self, forces_z: np.ndarray) -> None:
+        """(n,) the vertical external force each agent's observer reads beyond the modelled [N]
+        (negative where an unmodelled payload presses down): the load bound becomes load_max times
+        the weight the legs carry, m g − F_z, never less than m g, for the solves from now on."""
+        np.multiply(self.load_max, np.maximum(self._weights - forces_z, self._weights), out=self._fz_sum_max)
+        self._h_u[self._load_rows] = np.tile(self._fz_sum_max, self.N)
+
     def gravity_forces(self, contact: np.ndarray) -> np.ndarray:
         """Equal vertical forces on the stance feet carrying the weight (initial operating point)."""
         f = np.zeros(self.nf)
@@ -430,7 +440,7 @@ class SrbMpc:
                                self._x_l, self._x_u)
             self._piqp_solved = piqp.PIQP_SOLVED
         else:
-            self._solver.update(c=self._c, A=self._A, b=self._b, x_l=self._x_l, x_u=self._x_u,
+            self._solver.update(c=self._c, A=self._A, b=self._b, h_u=self._h_u, x_l=self._x_l, x_u=self._x_u,
                                 **({"G": self._G} if self._G_changed else {}))
         self._G_changed = False
         if self._solver.solve() != self._piqp_solved:

@@ -170,25 +170,36 @@ def test_generated_tick_with_friction_active_equals_clarabel(srb, params, pushed
         1.0 + abs(_full_qp_objective(ref, z)))
 
 
-def test_generated_tick_with_the_load_bound_active_equals_clarabel(srb, params):
+@pytest.mark.parametrize("pressed", [0.0, -30.0])
+def test_generated_tick_with_the_load_bound_active_equals_clarabel(srb, params, pressed):
     """A target 3 cm above the stance asks for more than 1.05 m g of normal force: the rows
-    Σ f_z ≤ load_max m g of each agent bind, and the generated solution is Clarabel's optimum."""
+    Σ f_z ≤ load_max · max(m g, m g − F̂_z) of each agent bind, and the generated solution is
+    Clarabel's optimum; `pressed`: agent 1's observer reads F̂_z [N] (a payload pressing down,
+    set after a first solve, so that PIQP is updated, not set up), agent 2's +20 N (lifting: its
+    bound stays 1.05 m g)."""
     mpc = SrbMpc(srb, params, 2, load_max=1.05)
     ref = SrbMpc(srb, params, 2, load_max=1.05, solver="piqp")
     plant, feet, pos = _pair(srb, params)
     problem = list(_standing_problem(mpc, plant, feet, 0.0, np.zeros(3), pos))
     problem[4] = problem[4].copy()
     problem[4][:, [2, 14]] += 0.03
+    weight = params.mass * params.gravity
+    bounds = 1.05 * np.array([weight - pressed, weight])
+    if pressed:
+        ref.solve(*problem)
+        ref._previous, ref._lam_op[:] = None, 0.0  # the generated tick's operating point (gravity forces)
+        for m in (mpc, ref):
+            m.set_observed_vertical_forces(np.array([pressed, 20.0]))
     sol = mpc.solve(*problem)
     assert sol.ok, sol.status
     ref.solve(*problem)  # fills its QP data at the same operating point (gravity forces)
     z = _clarabel(ref)
-    weight = params.mass * params.gravity
     for k in range(mpc.N):
         for i in range(2):
             load = sol.z[mpc._f(k) + 12 * i + 2:mpc._f(k) + 12 * i + 12:3].sum()
-            assert load <= 1.05 * weight + 1e-6
-    assert np.isclose(sol.z[2:12:3].sum(), 1.05 * weight, atol=1e-6)  # binding at step 0
+            assert load <= bounds[i] + 1e-6
+    for i in range(2):  # binding at step 0
+        assert np.isclose(sol.z[12 * i + 2:12 * i + 12:3].sum(), bounds[i], atol=1e-6)
     np.testing.assert_allclose(sol.z[:24], z[:24], atol=1e-3)
 
 

@@ -90,6 +90,7 @@ class SingleRobotStack:
             self.friction_axis[:] = disturbance.friction_axis(push)
             self.mpc.set_known_forces(push[None])
             self.mpc.set_friction_axes(self.friction_axis[None])
+            self.mpc.set_observed_vertical_forces(self.observer.force[2:])
             feet, contacts = self.legs.horizon(t, self.mpc.dt, self.mpc.N, feet_now)
             horizon_reference(self._x_des, 0, ref["p"], v_ref, R, self.mpc.dt, ref["yaw"], cmd.wz)
             x0 = np.concatenate([com, com_vel, np.zeros(3), v[3:6]])

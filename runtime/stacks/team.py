@@ -148,6 +148,7 @@ class TeamStack:
                           for p, h in zip(self.params, self.com_height)]
         self._rod_seen = np.zeros((n, 3))  # the rods' planned force through the observer's low-pass [N]
         self.pushes = np.zeros((n, 3))  # each robot's observed push [N] (`_observe_pushes`)
+        self._unmodelled = np.zeros((n, 3))  # what each observer reads beyond the rods' force [N]
         self.friction_axes = np.tile([1.0, 0.0], (n, 1))  # each robot's friction pyramid axis
         self._rod_gain = min(1.0, rates.period("mpc") / disturbance.TAU)
         self._x_des = np.zeros((self.mpc.N, 12 * n))
@@ -322,14 +323,17 @@ class TeamStack:
         """Each robot's push: what its observer reads beyond the rods' planned force (which the
         MPC models through λ), seen through the observer's own low-pass, horizontal and
         dead-banded (`disturbance.push`). The MPC is told it as a known force, and the MPC's and
-        the whole-body QP's friction pyramids turn their axis onto it (`disturbance.friction_axis`)."""
+        the whole-body QP's friction pyramids turn their axis onto it (`disturbance.friction_axis`);
+        the vertical part sets the MPC's load bound (`SrbMpc.set_observed_vertical_forces`)."""
         self._rod_seen += self._rod_gain * (self.rod_forces() - self._rod_seen)
         for i, (o, rod) in enumerate(zip(self.observers, self._rod_seen)):
-            self.pushes[i] = disturbance.push(o.force - rod)
+            self._unmodelled[i] = o.force - rod
+            self.pushes[i] = disturbance.push(self._unmodelled[i])
             self.friction_axes[i] = disturbance.friction_axis(self.pushes[i])
         if self.async_mpc is None or not self.async_mpc.busy:  # never under a running solve
             self.mpc.set_known_forces(self.pushes)
             self.mpc.set_friction_axes(self.friction_axes)
+            self.mpc.set_observed_vertical_forces(self._unmodelled[:, 2])
 
     def _mpc_inputs(self, t: float, com, com_vel, R, feet_now, ref, v_des) -> tuple:
         """The MPC's (x0, R_op, feet, contacts, x_des) from this tick's estimates and references."""
