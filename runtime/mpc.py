@@ -295,7 +295,7 @@ class SrbMpc:
                     for j in range(3):
                         g_rows.append(r0 + i), g_cols.append(c0 + j), g_entry.append(((foot // 4) * 4 + i) * 3 + j)
         n_pyramid_rows = self.N * n_feet * 4
-        for k in range(self.N):  # Σ f_z over each agent's feet ≤ load_max · m g
+        for k in range(self.N):  # Σ f_z over each agent's feet ≤ its bound (`_fz_sum_max`)
             for i in range(self.n):
                 for foot in range(4):
                     g_rows.append(n_pyramid_rows + k * self.n + i)
@@ -342,8 +342,11 @@ class SrbMpc:
         """(n,) the vertical external force each agent's observer reads beyond the modelled [N]
         (negative where an unmodelled payload presses down): the load bound becomes load_max times
         the weight the legs carry, m g − F_z, never less than m g, for the solves from now on."""
-        np.multiply(self.load_max, np.maximum(self._weights - forces_z, self._weights), out=self._fz_sum_max)
-        self._h_u[self._load_rows] = np.tile(self._fz_sum_max, self.N)
+        bound = self._fz_sum_max  # in place: the generated tick reads this buffer
+        np.subtract(self._weights, forces_z, out=bound)
+        np.maximum(bound, self._weights, out=bound)
+        bound *= self.load_max
+        self._h_u[self._load_rows].reshape(self.N, self.n)[:] = bound
 
     def gravity_forces(self, contact: np.ndarray) -> np.ndarray:
         """Equal vertical forces on the stance feet carrying the weight (initial operating point)."""
