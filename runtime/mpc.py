@@ -354,8 +354,7 @@ class SrbMpc:
         for i in range(self.n):
             c = contact[4 * i:4 * i + 4]
             if c.sum():
-                weight = self.agent_params[i].mass * self.agent_params[i].gravity
-                f[12 * i + 2:12 * i + 12:3] = c * weight / c.sum()
+                f[12 * i + 2:12 * i + 12:3] = c * self._weights[i] / c.sum()
         return f
 
     def solve(self, x0: np.ndarray, R_op: np.ndarray, feet: np.ndarray, contact: np.ndarray,
