@@ -19,6 +19,11 @@ from safecoop.runtime.backends.twin import TwinFaults, TwinProcess, TwinSpec, fr
 
 A1 = robot_models.load("a1")
 CLI = [sys.executable, "-m", "safecoop.runtime.app.cli"]
+# The in-process sequences are judged on posture, not timing: their link gets 250 ms of state
+# timeout, as test_twin's protocol tests do (this shared VM stalls a process for 15+ ms now and
+# then; a stand-up on a just-booted machine latched after 17.8 ms without a state). The
+# CLI runs below keep the real 15 ms, their twin on a core of its own.
+PATIENT = {"timeout": 0.25}
 
 
 def test_the_minimum_jerk_path_starts_and_ends_at_rest_and_its_rate_is_its_derivative():
@@ -43,7 +48,7 @@ def test_stand_up_and_sit_down_in_the_twin(tmp_path):
     its stance height and comes down again, the joints end within 0.1 rad of each pose."""
     spec, process = _lying_twin(tmp_path)
     with process as twin:
-        with A1UdpBackend(robot=(spec.host, twin.ports[0]), local_port=0) as link:
+        with A1UdpBackend(robot=(spec.host, twin.ports[0]), local_port=0, **PATIENT) as link:
             wait_for_state(link)
             lying = link.read()[0].joint_q
             stand_error = posture.stand_up(link, [A1])
@@ -64,7 +69,7 @@ def test_stand_up_and_sit_down_in_the_twin(tmp_path):
 def test_a_latch_stops_the_stand_up_and_only_damping_follows(tmp_path):
     spec, process = _lying_twin(tmp_path, TwinFaults(nan_at=0.5))
     with process as twin:
-        with A1UdpBackend(robot=(spec.host, twin.ports[0]), local_port=0) as link:
+        with A1UdpBackend(robot=(spec.host, twin.ports[0]), local_port=0, **PATIENT) as link:
             wait_for_state(link)
             with pytest.raises(posture.PostureError, match="the robot.s link latched: non-finite"):
                 posture.stand_up(link, [A1])
@@ -175,7 +180,7 @@ def test_a_stand_up_that_misses_the_pose_hands_over_to_no_controller(tmp_path, m
 
     spec, process = _lying_twin(tmp_path)
     with process as twin:
-        with A1UdpBackend(robot=(spec.host, twin.ports[0]), local_port=0) as link:
+        with A1UdpBackend(robot=(spec.host, twin.ports[0]), local_port=0, **PATIENT) as link:
             report = realtime.drive(link, NeverCalled(), None, 1.0, None, stand=(A1,))
             assert not link.latched, link.latch_reason
         twin.close()
