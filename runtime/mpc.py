@@ -146,7 +146,9 @@ class MpcSolution:
 
 class SrbMpc:
     """`rods` ((i, j), 0-based) joins the agents; by default one agent has none and two share one
-    rod. Any other graph (N agents, `formation_srb.FormationModel`) is solved by "piqp"."""
+    rod. Any other graph (N agents, `formation_srb.FormationModel`) is solved by "piqp".
+    `load_max` (dimensionless, ≥ 1): the load bound's multiple of the weight the legs carry, per
+    agent and horizon step (module docstring); `f_max` [N] per stance foot; `mu` the told friction."""
 
     def __init__(self, library: GeneratedLibrary, params: SrbParams | tuple, n_agents: int,
                  horizon: int = 6, dt: float = 0.005, mu: float = GROUND_FRICTION, f_max: float = 250.0,
@@ -160,12 +162,14 @@ class SrbMpc:
                              f"{n_agents} agents on rods {rods} need solver='piqp'")
         if not 1 <= horizon <= library.entry["horizon_max"]:
             raise ValueError(f"horizon must be in 1..{library.entry['horizon_max']}")
+        if not (np.isfinite(load_max) and load_max >= 1.0):  # below 1 the legs cannot carry the weight
+            raise ValueError(f"load_max must be a finite multiple of the weight ≥ 1, not {load_max!r}")
         self.library, self.n = library, n_agents
         self.agent_params = per_agent(params, n_agents)  # per agent: the robots may differ
         self.params = self.agent_params[0]
         self.N, self.dt, self.mu, self.f_max, self.load_max = horizon, dt, mu, f_max, load_max
-        self._weights = np.array([p.mass * p.gravity for p in self.agent_params])  # each m g [N]
-        self._fz_sum_max = load_max * self._weights  # the load bound's right-hand side [N]
+        self._mg = np.array([p.mass * p.gravity for p in self.agent_params])  # each agent's weight [N]
+        self._fz_sum_max = load_max * self._mg  # the load bound's right-hand side [N]
         self.nx = self.nf = 12 * n_agents
         self.nl = len(rods)  # one multiplier per rod
         self.nb = self.nf + self.nl + self.nx  # variables per step
@@ -310,7 +314,9 @@ class SrbMpc:
         self._G_changed = False
         self._h_u = np.zeros(self._G.shape[0])
         self._load_rows = slice(n_pyramid_rows, None)  # G's rows of Σ f_z, after the pyramids'
-        self._h_u[self._load_rows] = np.tile(self._fz_sum_max, self.N)
+        self._h_u_load = self._h_u[self._load_rows].reshape(self.N, self.n)  # a view: (step, agent)
+        assert np.shares_memory(self._h_u_load, self._h_u)
+        self._h_u_load[:] = self._fz_sum_max
         self._x_l = np.full(self.nz, -np.inf)
         self._x_u = np.full(self.nz, np.inf)
         self._fz = np.array([self._f(k) + 3 * foot + 2 for k in range(self.N) for foot in range(n_feet)])
@@ -343,10 +349,10 @@ class SrbMpc:
         (negative where an unmodelled payload presses down): the load bound becomes load_max times
         the weight the legs carry, m g − F_z, never less than m g, for the solves from now on."""
         bound = self._fz_sum_max  # in place: the generated tick reads this buffer
-        np.subtract(self._weights, forces_z, out=bound)
-        np.maximum(bound, self._weights, out=bound)
+        np.subtract(self._mg, forces_z, out=bound)
+        np.maximum(bound, self._mg, out=bound)
         bound *= self.load_max
-        self._h_u[self._load_rows].reshape(self.N, self.n)[:] = bound
+        self._h_u_load[:] = bound  # the reference's rows
 
     def gravity_forces(self, contact: np.ndarray) -> np.ndarray:
         """Equal vertical forces on the stance feet carrying the weight (initial operating point)."""
@@ -354,7 +360,7 @@ class SrbMpc:
         for i in range(self.n):
             c = contact[4 * i:4 * i + 4]
             if c.sum():
-                f[12 * i + 2:12 * i + 12:3] = c * self._weights[i] / c.sum()
+                f[12 * i + 2:12 * i + 12:3] = c * self._mg[i] / c.sum()
         return f
 
     def solve(self, x0: np.ndarray, R_op: np.ndarray, feet: np.ndarray, contact: np.ndarray,

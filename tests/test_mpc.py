@@ -192,14 +192,17 @@ def test_generated_tick_with_the_load_bound_active_equals_clarabel(srb, params, 
             m.set_observed_vertical_forces(np.array([pressed, 20.0]))
     sol = mpc.solve(*problem)
     assert sol.ok, sol.status
-    ref.solve(*problem)  # fills its QP data at the same operating point (gravity forces)
+    piqp = ref.solve(*problem)  # the reference at the same operating point (gravity forces)
+    assert piqp.ok, piqp.status
     z = _clarabel(ref)
     for k in range(mpc.N):
-        for i in range(2):
+        for i in range(2):  # both solvers keep the bound (PIQP's rows updated, not set up again)
             load = sol.z[mpc._f(k) + 12 * i + 2:mpc._f(k) + 12 * i + 12:3].sum()
             assert load <= bounds[i] + 1e-6
-    for i in range(2):  # binding at step 0
+            assert piqp.z[mpc._f(k) + 12 * i + 2:mpc._f(k) + 12 * i + 12:3].sum() <= bounds[i] + 1e-3
+    for i in range(2):  # binding at step 0, in both: PIQP saw the raised bound, not the set-up one
         assert np.isclose(sol.z[12 * i + 2:12 * i + 12:3].sum(), bounds[i], atol=1e-6)
+        assert np.isclose(piqp.z[12 * i + 2:12 * i + 12:3].sum(), bounds[i], atol=1e-3)
     np.testing.assert_allclose(sol.z[:24], z[:24], atol=1e-3)
 
 
@@ -237,6 +240,12 @@ def test_single_agent_generated_tick_equals_piqp(srb, params):
 def test_mpc_solver_name_is_checked(srb, params):
     with pytest.raises(ValueError, match="generated"):
         SrbMpc(srb, params, 2, solver="osqp")
+
+
+@pytest.mark.parametrize("load_max", [0.9, float("nan"), float("inf")])
+def test_load_bound_below_the_weight_or_not_finite_is_refused(srb, params, load_max):
+    with pytest.raises(ValueError, match="load_max must be a finite multiple of the weight ≥ 1"):
+        SrbMpc(srb, params, 2, load_max=load_max)
 
 
 def test_single_agent_mode_trots_in_place_and_walks(srb, params):
