@@ -21,7 +21,7 @@ import math
 import numpy as np
 
 from . import rod_path
-from .rod_path import MARGIN, N_THETA, PENALTY, RESOLUTION, ROD_SAMPLES
+from .rod_path import N_THETA, PENALTY, RESOLUTION, ROD_SAMPLES
 
 
 def shape_of(phi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -62,15 +62,15 @@ def clearance(cx, cy, theta, offsets: np.ndarray, rods, obstacles: np.ndarray) -
 
 def plan(phi: np.ndarray, goal: np.ndarray, rods, obstacles: np.ndarray,
          preferred_clearance: float) -> np.ndarray | None:
-    """Waypoints (K × 2N, agent positions) from φ to the goals, or None if none exists."""
+    """Waypoints (K × 2N, agent positions) from φ to the goals, or None if none exists; over
+    the lattice of the obstacles near the formation (`rod_path.search_region`, reach ρ)."""
     c0, offsets = shape_of(phi)
     cg, goal_offsets = shape_of(goal)
     theta0 = 0.0
     theta_goal = fitted_heading(offsets, goal_offsets)
     rho = float(np.linalg.norm(offsets, axis=1).max())
-    pts = np.vstack([phi.reshape(-1, 2), goal.reshape(-1, 2), obstacles[:, :2]])
-    lo = pts.min(axis=0) - MARGIN - obstacles[:, 2].max(initial=0.0)
-    hi = pts.max(axis=0) + MARGIN + obstacles[:, 2].max(initial=0.0)
+    lo, hi, obstacles = rod_path.search_region(np.vstack([phi.reshape(-1, 2), goal.reshape(-1, 2)]), obstacles,
+                                               rho, preferred_clearance)
     xs = np.arange(lo[0], hi[0] + RESOLUTION, RESOLUTION)
     ys = np.arange(lo[1], hi[1] + RESOLUTION, RESOLUTION)
     ths = np.arange(N_THETA) * (2 * math.pi / N_THETA)

@@ -8,6 +8,18 @@ the rod's clearance (minimum over points along it of ‖point − q‖ − r) fa
 preferred clearance; configurations whose clearance is ≤ 0 are blocked. The heuristic is the
 same metric without obstacles, so it is admissible.
 
+The lattice spans the starts, the goals and the obstacles near them (`search_region`), so the
+search scales with the obstacles near the team, not with all of them. An obstacle whose disc
+stays farther than reach + the preferred clearance from the lattice's box cannot change a step
+factor inside it: every rod point of a node lies within `reach` of the node's centre, so its
+clearance to that obstacle is at least the preferred one, where the factor is 1. Leaving it out
+changes nothing the search sees: the lattice, the factors and the path are those of the field
+without it, bit for bit. A larger box would not find a path this one misses either: its
+boundary lies MARGIN (> reach) beyond every kept disc and farther than reach from every other,
+so the boundary's nodes are all free and join each other; a start and a goal that both reach
+the boundary are joined through it, and one that does not is enclosed by obstacles inside.
+(For a formation whose reach exceeds MARGIN the boundary may be blocked, as it was before.)
+
 The path only replaces the nominal velocity; the CBF-QP still filters every step.
 """
 
@@ -50,13 +62,36 @@ def clearance(cx, cy, theta, obstacles: np.ndarray, length: float) -> np.ndarray
     return best
 
 
+def box(points: np.ndarray, obstacles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi) [m]: the box of `points` (K, 2) and the obstacles' centres, widened by MARGIN
+    and the largest radius."""
+    pts, radius = np.vstack([points, obstacles[:, :2]]), obstacles[:, 2].max(initial=0.0)
+    return pts.min(axis=0) - MARGIN - radius, pts.max(axis=0) + MARGIN + radius
+
+
+def search_region(points: np.ndarray, obstacles: np.ndarray, reach: float,
+                  preferred_clearance: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The lattice's box (lo, hi) [m] and the obstacles (rows of `obstacles`, in order) that can
+    matter in it (module docstring): the `box` of `points` (the agents' starts and goals) and of
+    the kept obstacles, keeping every obstacle whose disc comes within `reach` +
+    `preferred_clearance` of it, until no more come in."""
+    centres, radii = obstacles[:, :2], obstacles[:, 2]
+    kept = np.zeros(len(obstacles), dtype=bool)
+    while True:
+        lo, hi = box(points, obstacles[kept])
+        outside = np.maximum(np.maximum(lo - centres, centres - hi), 0.0)  # per axis, to the box [m]
+        near = np.hypot(outside[:, 0], outside[:, 1]) - radii < reach + preferred_clearance
+        if not (near & ~kept).any():
+            return lo, hi, obstacles[kept]
+        kept |= near
+
+
 def plan(phi: np.ndarray, goal: np.ndarray, obstacles: np.ndarray, length: float,
          preferred_clearance: float) -> np.ndarray | None:
     """Waypoints (K × 4, agent positions) from φ to the goal, or None if none exists."""
     start, target = config_of(phi), config_of(goal)
-    pts = np.vstack([phi.reshape(2, 2), goal.reshape(2, 2), obstacles[:, :2]])
-    lo = pts.min(axis=0) - MARGIN - obstacles[:, 2].max(initial=0.0)
-    hi = pts.max(axis=0) + MARGIN + obstacles[:, 2].max(initial=0.0)
+    lo, hi, obstacles = search_region(np.vstack([phi.reshape(2, 2), goal.reshape(2, 2)]), obstacles,
+                                      0.5 * length, preferred_clearance)
     xs = np.arange(lo[0], hi[0] + RESOLUTION, RESOLUTION)
     ys = np.arange(lo[1], hi[1] + RESOLUTION, RESOLUTION)
     ths = np.arange(N_THETA) * (2 * math.pi / N_THETA)

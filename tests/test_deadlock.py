@@ -37,11 +37,52 @@ def test_paths_are_rigid_collision_free_and_end_at_the_goal(paper_scenarios):
 
 
 def test_no_path_into_a_closed_ring():
+    """None; beside a far obstacle too, which the search leaves out, its lattice the ring's own
+    (`rod_path` docstring: the goal is enclosed inside it, so no larger lattice reaches it)."""
     angles = np.arange(0, 2 * np.pi, 0.15)
     ring = np.column_stack([5 + 2 * np.cos(angles), 2 * np.sin(angles), np.full(angles.size, 0.3)])
     start = np.array([0.0, 0.5, 0.0, -0.5])
     goal = np.array([5.0, 0.5, 5.0, -0.5])  # inside the ring
     assert rod_path.plan(start, goal, ring, 1.0, 0.1) is None
+    points = np.vstack([start.reshape(2, 2), goal.reshape(2, 2)])
+    lo, hi, near = rod_path.search_region(points, np.vstack([ring, [[5.0, 14.0, 0.3]]]), 0.5, 0.1)
+    np.testing.assert_array_equal(near, ring)
+    np.testing.assert_array_equal((lo, hi), rod_path.box(points, ring))
+
+
+def _far_field(n: int, seed: int = 1) -> np.ndarray:
+    """n obstacles of radius 0.3 m, 8–40 m from (2, 0)."""
+    rng = np.random.default_rng(seed)
+    angle, distance = rng.uniform(0, 2 * np.pi, n), rng.uniform(8.0, 40.0, n)
+    return np.column_stack([2 + distance * np.cos(angle), distance * np.sin(angle), np.full(n, 0.3)])
+
+
+def test_the_search_spans_the_obstacles_near_the_pair_and_finds_the_same_path(paper_scenarios):
+    """paper-4 with 300 more obstacles 8–40 m away: the region keeps paper-4's four, and the
+    path is bit for bit paper-4's own (before, the lattice spanned all of them: an 80 m box
+    whose search did not end in 10 minutes)."""
+    s = paper_scenarios["paper-4"]
+    phi = np.array([0.8, 0.2, 0.6, -0.78])
+    phi[2:] = phi[:2] - np.array([np.cos(1.37), np.sin(1.37)])
+    crowded = np.vstack([s.obstacle_array(), _far_field(300)])
+    points = np.vstack([phi.reshape(2, 2), s.goals.reshape(2, 2)])
+    lo, hi, near = rod_path.search_region(points, crowded, 0.5 * s.rod_length, s.planner.path_clearance)
+    np.testing.assert_array_equal(near, s.obstacle_array())
+    np.testing.assert_array_equal((lo, hi), rod_path.box(points, s.obstacle_array()))
+    alone = rod_path.plan(phi, s.goals, s.obstacle_array(), s.rod_length, s.planner.path_clearance)
+    np.testing.assert_array_equal(rod_path.plan(phi, s.goals, crowded, s.rod_length, s.planner.path_clearance),
+                                  alone)
+
+
+def test_an_obstacle_near_the_region_comes_in_and_brings_its_neighbours():
+    """A chain of obstacles 0.5 m apart leading away from the pair is kept whole: each one comes
+    within reach + clearance of the box the previous ones widened; one beyond the chain's end
+    by more than that stays out."""
+    chain = np.array([[3.0 + 0.5 * k, 0.0, 0.2] for k in range(12)] + [[3.0 + 0.5 * 11 + 4.0, 0.0, 0.2]])
+    points = np.array([[0.0, 0.5], [0.0, -0.5], [1.0, 0.5], [1.0, -0.5]])
+    lo, hi, near = rod_path.search_region(points, chain, 0.5, 0.12)
+    np.testing.assert_array_equal(near, chain[:12])
+    assert hi[0] == chain[11, 0] + rod_path.MARGIN + 0.2
 
 
 def test_resolution_gets_the_pair_past_the_big_obstacle_sooner(paper_scenarios):

@@ -232,6 +232,9 @@ def test_the_rigid_shape_is_fitted_and_rebuilt_exactly():
         rebuilt = formation_path.positions(np.array(1.0), np.array(-2.0), np.array(theta), offsets)
         np.testing.assert_allclose(rebuilt.reshape(-1, 2), np.array([1.0, -2.0]) + offsets @ R.T, atol=1e-15)
     path = formation_path.plan(f.starts.ravel(), f.goals.ravel(), f.rods, f.obstacle_array(), 0.12)
+    far = np.array([[2.0 + d * np.cos(a), d * np.sin(a), 0.3] for a, d in zip(np.linspace(0, 6, 50), np.linspace(8, 40, 50))])
+    crowded = np.vstack([f.obstacle_array(), far])  # far obstacles leave the search unchanged (`rod_path.search_region`)
+    np.testing.assert_array_equal(formation_path.plan(f.starts.ravel(), f.goals.ravel(), f.rods, crowded, 0.12), path)
     np.testing.assert_array_equal(path[0], f.starts.ravel())
     np.testing.assert_array_equal(path[-1], f.goals.ravel())
     for rod in f.rods:  # every waypoint keeps every rod its length and clear of every obstacle
