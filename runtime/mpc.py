@@ -9,7 +9,7 @@ R_op = R_t) and the generated discrete model (codegen/srb_model.py):
     s.t. x_{k+1} = A_k x_k + B_k f_k + C_k λ_k + e_k                 (x_0 = x_t)
          L_{x,k} x_k + L_{f,k} f_k + L_{λ,k} λ_k + β_k = 0           (linearized Λ̈ = 0, per rod)
          |f_a| + |f_b| ≤ μ f_z,  f_z ≤ f_max on stance feet,  f = 0 on swing feet
-         Σ_feet f_z ≤ load_max · max(m g, m g − F̂_z) per agent          (the load bound)
+         Σ_feet f_z ≤ load_max · clip(m g − F̂_z, m g, carried_max · m g) per agent  (the load bound)
 
 (the friction pyramid of `models.world.friction_pyramid`: f_a, f_b the force along and across
 each agent's friction axis, `set_friction_axes`) with Q = diag(Q_p, Q_v, Q_ξ, Q_ω) per agent,
@@ -19,7 +19,10 @@ P = 0.1 Q (paper Sec. V-B). Each step's model uses that step's foot positions an
 payload is carried too) keeps the MPC from buying horizontal force with normal force:
 friction-limited against a push, without it the MPC asked for 2–3 m g over its 30 ms horizon
 and threw the trunk 13 cm up (a fall in the certificate). On m g alone it let a robot carrying
-most of a 2.9 kg payload fall.
+most of a 2.9 kg payload fall. The weight it follows is capped at carried_max · m g (1.5: a 6 kg
+payload on one A1, beyond its rated 5 kg): F̂_z subtracts the forces the whole-body QP commanded,
+so in a slip or a lift-off it tends to −Σ f_cmd, and an uncapped bound would rise with it
+toward the ≈ 3 m g that threw the trunk up.
 
 Two solvers, one QP (`solver`):
 
@@ -148,11 +151,12 @@ class SrbMpc:
     """`rods` ((i, j), 0-based) joins the agents; by default one agent has none and two share one
     rod. Any other graph (N agents, `formation_srb.FormationModel`) is solved by "piqp".
     `load_max` (dimensionless, ≥ 1): the load bound's multiple of the weight the legs carry, per
-    agent and horizon step (module docstring); `f_max` [N] per stance foot; `mu` the told friction."""
+    agent and horizon step, and `carried_max` (≥ 1) the most weight, in m g, that the bound follows
+    (module docstring); `f_max` [N] per stance foot; `mu` the told friction."""
 
     def __init__(self, library: GeneratedLibrary, params: SrbParams | tuple, n_agents: int,
                  horizon: int = 6, dt: float = 0.005, mu: float = GROUND_FRICTION, f_max: float = 250.0,
-                 load_max: float = 1.5, weights: MpcWeights = MpcWeights(), solver: str = "generated", rods: tuple | None = None):
+                 load_max: float = 1.5, carried_max: float = 1.5, weights: MpcWeights = MpcWeights(), solver: str = "generated", rods: tuple | None = None):
         rods = tuple(map(tuple, rods)) if rods is not None else (((0, 1),) if n_agents == 2 else ())
         kind = {(1, ()): "single", (2, ((0, 1),)): "pair"}.get((n_agents, rods), "formation")
         if solver not in ("generated", "piqp"):
@@ -162,13 +166,16 @@ class SrbMpc:
                              f"{n_agents} agents on rods {rods} need solver='piqp'")
         if not 1 <= horizon <= library.entry["horizon_max"]:
             raise ValueError(f"horizon must be in 1..{library.entry['horizon_max']}")
-        if not (np.isfinite(load_max) and load_max >= 1.0):  # below 1 the legs cannot carry the weight
-            raise ValueError(f"load_max must be a finite multiple of the weight ≥ 1, not {load_max!r}")
+        for name, value in (("load_max", load_max), ("carried_max", carried_max)):
+            if not (np.isfinite(value) and value >= 1.0):  # below 1 the legs cannot carry the weight
+                raise ValueError(f"{name} must be a finite multiple of the weight ≥ 1, not {value!r}")
         self.library, self.n = library, n_agents
         self.agent_params = per_agent(params, n_agents)  # per agent: the robots may differ
         self.params = self.agent_params[0]
         self.N, self.dt, self.mu, self.f_max, self.load_max = horizon, dt, mu, f_max, load_max
+        self.carried_max = carried_max
         self._mg = np.array([p.mass * p.gravity for p in self.agent_params])  # each agent's weight [N]
+        self._mg_carried_max = carried_max * self._mg  # the most weight the bound follows [N]
         self._fz_sum_max = load_max * self._mg  # the load bound's right-hand side [N]
         self.nx = self.nf = 12 * n_agents
         self.nl = len(rods)  # one multiplier per rod
@@ -347,10 +354,11 @@ class SrbMpc:
     def set_observed_vertical_forces(self, forces_z: np.ndarray) -> None:
         """(n,) the vertical external force each agent's observer reads beyond the modelled [N]
         (negative where an unmodelled payload presses down): the load bound becomes load_max times
-        the weight the legs carry, m g − F_z, never less than m g, for the solves from now on."""
+        the weight the legs carry, m g − F_z, never less than m g nor more than carried_max · m g,
+        for the solves from now on."""
         bound = self._fz_sum_max  # in place: the generated tick reads this buffer
         np.subtract(self._mg, forces_z, out=bound)
-        np.maximum(bound, self._mg, out=bound)
+        np.clip(bound, self._mg, self._mg_carried_max, out=bound)
         bound *= self.load_max
         self._h_u_load[:] = bound  # the reference's rows
 

@@ -170,21 +170,22 @@ def test_generated_tick_with_friction_active_equals_clarabel(srb, params, pushed
         1.0 + abs(_full_qp_objective(ref, z)))
 
 
-@pytest.mark.parametrize("pressed", [0.0, -30.0])
-def test_generated_tick_with_the_load_bound_active_equals_clarabel(srb, params, pressed):
+@pytest.mark.parametrize("pressed, carried_max", [(0.0, 1.5), (-30.0, 1.5), (-60.0, 1.1)])
+def test_generated_tick_with_the_load_bound_active_equals_clarabel(srb, params, pressed, carried_max):
     """A target 3 cm above the stance asks for more than 1.05 m g of normal force: the rows
-    Σ f_z ≤ load_max · max(m g, m g − F̂_z) of each agent bind, and the generated solution is
-    Clarabel's optimum; `pressed`: agent 1's observer reads F̂_z [N] (a payload pressing down,
-    set after a first solve, so that PIQP is updated, not set up), agent 2's +20 N (lifting: its
-    bound stays 1.05 m g)."""
-    mpc = SrbMpc(srb, params, 2, load_max=1.05)
-    ref = SrbMpc(srb, params, 2, load_max=1.05, solver="piqp")
+    Σ f_z ≤ load_max · clip(m g − F̂_z, m g, carried_max · m g) of each agent bind, and the
+    generated solution is Clarabel's optimum; `pressed`: agent 1's observer reads F̂_z [N] (a
+    payload pressing down, set after a first solve, so that PIQP is updated, not set up; −60 N
+    is beyond carried_max = 1.1, so its bound is capped), agent 2's +20 N (lifting: its bound
+    stays 1.05 m g)."""
+    mpc = SrbMpc(srb, params, 2, load_max=1.05, carried_max=carried_max)
+    ref = SrbMpc(srb, params, 2, load_max=1.05, carried_max=carried_max, solver="piqp")
     plant, feet, pos = _pair(srb, params)
     problem = list(_standing_problem(mpc, plant, feet, 0.0, np.zeros(3), pos))
     problem[4] = problem[4].copy()
     problem[4][:, [2, 14]] += 0.03
     weight = params.mass * params.gravity
-    bounds = 1.05 * np.array([weight - pressed, weight])
+    bounds = 1.05 * np.array([min(weight - pressed, carried_max * weight), weight])
     if pressed:
         ref.solve(*problem)
         ref._previous, ref._lam_op[:] = None, 0.0  # the generated tick's operating point (gravity forces)
@@ -242,10 +243,11 @@ def test_mpc_solver_name_is_checked(srb, params):
         SrbMpc(srb, params, 2, solver="osqp")
 
 
-@pytest.mark.parametrize("load_max", [0.9, float("nan"), float("inf")])
-def test_load_bound_below_the_weight_or_not_finite_is_refused(srb, params, load_max):
-    with pytest.raises(ValueError, match="load_max must be a finite multiple of the weight ≥ 1"):
-        SrbMpc(srb, params, 2, load_max=load_max)
+@pytest.mark.parametrize("name", ["load_max", "carried_max"])
+@pytest.mark.parametrize("value", [0.9, float("nan"), float("inf")])
+def test_load_bound_below_the_weight_or_not_finite_is_refused(srb, params, name, value):
+    with pytest.raises(ValueError, match=f"{name} must be a finite multiple of the weight ≥ 1"):
+        SrbMpc(srb, params, 2, **{name: value})
 
 
 def test_single_agent_mode_trots_in_place_and_walks(srb, params):
