@@ -97,7 +97,7 @@ class AsyncMpc:
 
     def stats(self) -> dict:
         """Hand-over to adoption [ms] (median, p99, max) and the ticks skipped while busy."""
-        from .backends.a1_udp import spread
+        from .timing import spread
 
         return {"latency_ms": spread(np.asarray(self.latencies_ms)), "skipped": self.skipped,
                 "solved": len(self.latencies_ms)}

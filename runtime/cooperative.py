@@ -27,7 +27,7 @@ from .backends import mujoco_scene
 from .backends.base import rotation_matrices
 from .backends.perturbation import Perturbation
 from .backends.mujoco_backend import MujocoBackend, SensorNoise, standing_state
-from .backends.twin import check_backend, deadlines
+from .backends.twin import check_backend
 from .gait import Gait
 from .loop import Rates, Recorder
 from .planner import Planner
@@ -35,6 +35,7 @@ from .pose_fix import MocapEmulator, UdpPoseFeed
 from .stacks import estimators
 from .stacks.quiet_ticks import QuietTicks
 from .stacks.team import TeamStack
+from .timing import deadlines
 
 
 @dataclass

@@ -24,11 +24,12 @@ from safecoop.models import robot as robot_models
 from . import loop, realtime
 from .backends import mujoco_scene
 from .backends.mujoco_backend import MujocoBackend, SensorNoise, standing_state
-from .backends.twin import check_backend, deadlines
+from .backends.twin import check_backend
 from .gait import Gait
 from .loop import Push, Rates, Recorder
 from .stacks import estimators
 from .stacks.single import Command, SingleRobotStack
+from .timing import deadlines
 
 __all__ = ["Command", "Push", "run", "summary", "write_csv"]
 

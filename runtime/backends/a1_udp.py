@@ -121,6 +121,7 @@ from safecoop.models.errors import SafecoopError
 from .a1_wire import (IMU, KD_MAX, KP_MAX, LOW_CMD_WIRE, LOW_STATE_WIRE, MOTOR_CMD_WIRE, MOTOR_STATE_WIRE, STATE_SIZE,
                       TAU_MAX, LowCmdCodec, LowStateCodec, WireCrcError, WireLengthError, crc32)
 from .base import Backend, Measurement, RobotState
+from ..timing import spread
 
 LOWLEVEL = 0xFF
 MOTOR_MODE_SERVO = 0x0A
@@ -435,14 +436,6 @@ def _low_state_of(state: _State) -> LowState:
     v = np.array(state.values)
     return LowState(v[0:4], v[4:7], v[7:10], v[10:22], v[22:34], v[34:46], v[46:50], int(state.tick),
                     int(state.level), int(state.buttons))
-
-
-def spread(x: np.ndarray, suffix: str = "") -> dict:
-    """{median, p99, max}`suffix` of x, or {} when x is empty (timing reports)."""
-    if x.size == 0:
-        return {}
-    return {f"median{suffix}": float(np.median(x)), f"p99{suffix}": float(np.percentile(x, 99)),
-            f"max{suffix}": float(x.max())}
 
 
 def button_mask(buttons) -> int:

@@ -58,10 +58,11 @@ from safecoop.models.errors import InputError, SafecoopError
 
 from . import mujoco_scene
 from .a1_udp import (ESTOP_BUTTONS, POS_STOP_F, VEL_STOP_F, CommandReader, LinkError, LowState, StatePacker,
-                     button_mask, spread)
+                     button_mask)
 from .a1_wire import WireError
 from .base import rotation_matrices
 from ..loop import collector_paused
+from ..timing import spread
 from .mujoco_backend import MujocoBackend, SensorNoise
 
 PERIOD = 0.001  # [s] the twin's physics step and state rate
@@ -89,19 +90,6 @@ def check_backend(backend: str, robot: str, estimator: str, video: bool = False)
     if video:
         raise InputError("--backend", None, f"{backend} is not allowed with --video or --viewer: the "
                                             "physics does not run in this process")
-
-
-def deadlines(loop_period: dict, packet_periods: list[dict], overruns: int, control_us) -> dict:
-    """A real-time run's timing: the control loop's period [ms] (`loop_period_stats`), the
-    intervals between packets on the wire of the worst link (`period_stats` of each), the grid
-    points missed plus the loop iterations that spanned more than one tick, and the
-    controller's latency [µs] per iteration."""
-    control_us = np.asarray(control_us, dtype=float)
-    keys = ("median_ms", "p99_ms", "max_ms")
-    return {"control_period_ms": {k: loop_period.get(k) for k in keys},
-            "packet_interval_ms": {k: max((p[k] for p in packet_periods if k in p), default=None) for k in keys},
-            "missed_deadlines": int(max(p.get("missed_ticks", 0) for p in packet_periods) + overruns),
-            "controller_latency_us": spread(control_us)}
 
 
 def with_twin_fault(safety: dict, link_t0: float, twin_summary: dict) -> dict:
