@@ -52,8 +52,22 @@ a stance foot's trust by its normal force made it worse (0.37 %). A simulated ro
 uses ρ_roll = h_c − 0.8 mm = 18.7 mm, which fits the pair's speeds (on draws 930–959, unseen by
 the fit: 0.02 % ± 0.16 % behind), and costs a lone A1 at 0.3 m/s 0.26 % of its distance
 (`stacks.estimators`, with its other simulated values). Process noise per tick,
-diagonal: Q = Δt diag(σ_p², σ_a², σ_s,i² (per foot), σ_b²) with σ_s,i² = w_i σ_stance² +
-(1 − w_i) σ_swing²: a foot of trust 0 moves freely, a trusted stance foot only creeps.
+diagonal: Q = Δt diag(σ_p² + σ_t² ‖v̂_xy‖ (x, y; σ_p² in z), σ_a², σ_s,i² (per foot), σ_b²) with
+σ_s,i² = w_i σ_stance² + (1 − w_i) σ_swing²: a foot of trust 0 moves freely, a trusted stance
+foot only creeps.
+
+The odometry's error comes with the steps (slips, landings, the rolling feet), not with the
+time: over the certificate's randomized pair runs the error grew with the distance walked s,
+as a scale error over the first metre or two (rms ∝ s) and more slowly after. Modelled as a
+velocity error that is a Gauss–Markov process over the distance (σ_o of the speed, correlated
+over λ metres), its position error has the variance
+
+    V(s) = 2 σ_o² λ² (s/λ − 1 + e^{−s/λ})   (≈ σ_o² s² for s ≪ λ, ≈ 2 σ_o² λ s for s ≫ λ)
+
+per horizontal axis. The filter adds its increment dV = 2 σ_o² λ (1 − e^{−s/λ}) ds to P_xx and
+P_yy each tick, ds = ‖v̂_xy‖ Δt, s counted from the reset or the last pose fix (`travelled`):
+the variance the error has, not its correlation with the velocity (no state is added), and
+nothing while standing.
 
 Measurements per foot i, from the legs at base position 0 (`RobotTerms` with q = (0, q, joints),
 v = (0, ω_gyro, q̇)): r_i = R r_i^B (foot from base, world axes) and u_i = R(ω × r_i^B + ṙ_i^B)
@@ -102,11 +116,14 @@ its attitude-error term (0.3 mrad · g) and the 1 ms IMU lag sit in σ_a; contac
 rolling and slip set the stance-foot rows. Measured for consistency (`consistency`: NEES, the
 3σ disc) over the certificate's randomized pair runs, a simulated robot's filter creeps less
 (σ_stance = 0.002 m/√s: at 0.005, P grew ≈ 6× faster than the error's square) and starts from
-the exact start (1 mm). σ_p stays 2 mm/√s: at 0.9 mm/√s robot 1's NEES sat in its band
-(1.6 / 2.2 / 2.7 at 15 / 30 / 45 s), but 3 runs in 60, all with 2.6–2.9 ms of torque latency,
-drifted 3–4.6 cm while trotting slowly (≈ 1 cm in the others), and their error left the 3σ disc
-40–60 % of the time (97.6 % of all samples inside): the error has a heavy tail that one
-Gaussian noise level cannot fit, and the disc, not the band, is what the planner's margin needs.
+the exact start (1 mm). With σ_p = 2 mm/√s alone P grew with the time while the error grew
+with the distance (NEES 0.5–0.8 of 2, rising from 15 to 30 s); a simulated robot's filter takes
+the odometry's error over the distance above instead (σ_o = 0.26 %, λ = 1 m) and keeps
+σ_p = 0.3 mm/√s (`stacks.estimators`; fitted and checked on draws of the certificate's envelope
+under another seed, notebooks/estimator.ipynb). The error has a heavy tail (runs with 2.5–3 ms
+of torque latency drift more) that no Gaussian noise level fits: the disc, not the band, is what
+the planner's margin needs. A real robot keeps σ_p = 2 mm/√s and no odometry term: nothing here
+was fitted on hardware.
 
 Output (`RobotState`, Pinocchio's conventions): q = (p, q, joints), v = (Rᵀ v, ω_gyro, q̇) — the
 linear velocity in the BASE frame, the angular velocity and the joints as measured. Nothing
@@ -152,6 +169,10 @@ class KfNoise:
 
     # process
     position: float = 0.002  # [m/√s]: p beyond ∫v (the ½Δt² a step, the IMU's 1 ms lag)
+    # the odometry's velocity error over the distance walked (module docstring): σ_o, a
+    # fraction of the speed per axis (0: none), correlated over odometry_length [m]
+    odometry: float = 0.0
+    odometry_length: float = 1.0
     accelerometer: float = 0.05  # [m/s²·√s]: white 0.0013 + attitude error (0.3 mrad · g) + lag
     accelerometer_bias_walk: float = 1e-3  # [m/s²/√s]: slow bias drift
     # [m/√s]: ≈2 mm of creep over a 0.15 s stance (a simulated robot's filter is given 0.002:
@@ -248,6 +269,9 @@ class LegKalmanFilter:
         self.R = np.eye(3)  # attitude of the last update, world ← trunk
         self._quat = np.array([0.0, 0.0, 0.0, 1.0])
         self.gyro_bias = np.zeros(3)  # b_g, trunk frame [rad/s] (module docstring)
+        if not n.odometry_length > 0:
+            raise ValueError(f"odometry_length must be positive [m], got {n.odometry_length}")
+        self.travelled = np.zeros(1)  # s [m] since the reset or the last pose fix (C writes it too)
         self._gyro_bias_gain = (1.0 / (n.attitude_time_constant * n.gyro_bias_time_constant)
                                 if n.attitude_time_constant > 0 and n.gyro_bias_time_constant > 0 else 0.0)
         self.ticks = 0
@@ -275,6 +299,7 @@ class LegKalmanFilter:
         self._since[:] = 0.0
         self.trust[:] = 0.0
         self.gyro_bias[:] = 0.0
+        self.travelled[:] = 0.0
         self._placed = False
         self._attitude_ready = False
         if self._generated is not None:
@@ -378,6 +403,9 @@ class LegKalmanFilter:
         np.dot(self._FP, F.T, out=P)
         d = self._P_diag
         d[0:6] += self._q_base
+        ds = dt * np.hypot(x[3], x[4])  # the odometry's error over the distance (module docstring)
+        d[0:2] += 2.0 * n.odometry**2 * n.odometry_length * (1.0 - np.exp(-self.travelled[0] / n.odometry_length)) * ds
+        self.travelled[0] += ds
         d[IDX_FEET] += np.repeat(w * self._q_stance + (1.0 - w) * self._q_swing, 3)
         d[IDX_B] += self._q_bias
         # measurements and their weights √w/σ
@@ -475,7 +503,8 @@ class _KfIO(ctypes.Structure):
                 ("ramp_ticks", _d), ("gate", _d), ("var_gate", _p), ("q_base", _p), ("q_stance", _d),
                 ("q_swing", _d), ("q_bias", _d), ("inv_sigma", _p), ("x", _p), ("P", _p), ("quat", _p),
                 ("since", _p), ("trust", _p), ("R", _p), ("placed", _i), ("attitude_ready", _i),
-                ("gyro_bias", _p), ("gyro_bias_gain", _d)]
+                ("gyro_bias", _p), ("gyro_bias_gain", _d), ("odometry_var", _d), ("odometry_length", _d),
+                ("travelled", _p)]
 
 
 class _GeneratedUpdate:
@@ -490,7 +519,8 @@ class _GeneratedUpdate:
         self._measured = self._inputs[0:34]  # all but the contacts
         self._params = [kf._var_gate, kf._q_base, kf._inv_sigma]  # kept alive: C reads them
         for name, array in (("x", kf.x), ("P", kf.P), ("_quat", kf._quat), ("_since", kf._since),
-                            ("trust", kf.trust), ("R", kf.R), ("gyro_bias", kf.gyro_bias)):
+                            ("trust", kf.trust), ("R", kf.R), ("gyro_bias", kf.gyro_bias),
+                            ("travelled", kf.travelled)):
             if not (array.flags.c_contiguous and array.dtype == np.float64):
                 raise ValueError(f"the filter's {name} must be C-contiguous float64")
         self.io = _KfIO(*(v.ctypes.data for v in views), kf.dt, kf.stance_foot_height, kf.rolling_radius,
@@ -499,7 +529,8 @@ class _GeneratedUpdate:
                         kf._q_base.ctypes.data, kf._q_stance, kf._q_swing, kf._q_bias,
                         kf._inv_sigma.ctypes.data, kf.x.ctypes.data, kf.P.ctypes.data,
                         kf._quat.ctypes.data, kf._since.ctypes.data, kf.trust.ctypes.data,
-                        kf.R.ctypes.data, 0, 0, kf.gyro_bias.ctypes.data, kf._gyro_bias_gain)
+                        kf.R.ctypes.data, 0, 0, kf.gyro_bias.ctypes.data, kf._gyro_bias_gain,
+                        n.odometry**2, n.odometry_length, kf.travelled.ctypes.data)
         self._io = ctypes.byref(self.io)
         fn = getattr(library.lib, f"{library.name}_kf_update")
         fn.restype, fn.argtypes = ctypes.c_int, [ctypes.POINTER(_KfIO)]

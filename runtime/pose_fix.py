@@ -191,6 +191,7 @@ class PoseFixes:
         IKH = np.eye(len(x))
         IKH[:, 0:3] -= K
         P[:] = IKH @ P @ IKH.T + sigma**2 * (K @ K.T)  # in place: C reads this array
+        kf.travelled[:] = 0.0  # the odometry's error grows again from here (`estimation`)
         self.innovations.append((t, robot, float(np.sqrt(y @ y))))
         return True
 

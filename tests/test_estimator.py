@@ -241,7 +241,8 @@ def test_rod_fusion_is_the_joint_kalman_update_of_the_means(a1_library, generate
 def test_the_generated_update_is_the_numpy_filter(a1_library):
     """The filter's update in C (`safecoop_a1_kf_update`, the default) against the numpy
     reference on the same measurements — a trot that turns, with sensor noise, contact from
-    the schedule: the state to 1e-12 m, the covariance to 1e-14, the trust to 1e-12."""
+    the schedule, and the odometry's noise over the distance walked: the state to 1e-12 m, the covariance
+    to 1e-14, the trust to 1e-12."""
     from safecoop.runtime import loop, walk
     from safecoop.runtime.stacks.estimators import TruthEstimator
     from safecoop.runtime.stacks.single import SingleRobotStack
@@ -251,8 +252,9 @@ def test_the_generated_update_is_the_numpy_filter(a1_library):
     rates = loop.Rates(loop.BASE_RATE_HZ, mpc_hz=loop.MPC_RATE_HZ, record_hz=loop.BASE_RATE_HZ)
     stack = SingleRobotStack(TruthEstimator(backend, 0), rates,
                              command=lambda t: walk.Command(vx=0.3, wz=0.3) if t >= 0.5 else walk.Command())
-    generated = LegKalmanFilter(RobotTerms(a1_library), backend.dt, np.array([0.0, 0.0, A1.start_height]))
-    reference = LegKalmanFilter(RobotTerms(a1_library), backend.dt, np.array([0.0, 0.0, A1.start_height]),
+    noise = KfNoise(odometry=0.01, odometry_length=0.2)
+    generated = LegKalmanFilter(RobotTerms(a1_library), backend.dt, np.array([0.0, 0.0, A1.start_height]), noise)
+    reference = LegKalmanFilter(RobotTerms(a1_library), backend.dt, np.array([0.0, 0.0, A1.start_height]), noise,
                                 generated=False)
     assert generated._generated is not None and reference._generated is None
     worst = {"x": 0.0, "P": 0.0, "q": 0.0, "v": 0.0}

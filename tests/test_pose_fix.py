@@ -18,9 +18,11 @@ from test_team_tick import _paper4
 
 
 class _FilterState:
-    """The two arrays of a leg filter the fusion reads and writes (x [21], P [21 × 21])."""
+    """The arrays of a leg filter the fusion reads and writes (x [21], P [21 × 21], the distance
+    walked since the last fix)."""
 
     def __init__(self, rng, position):
+        self.travelled = np.array([3.0])
         self.x = np.zeros(21)
         self.x[0:3] = position
         A = rng.normal(size=(21, 21)) * 3e-3
@@ -53,6 +55,7 @@ def test_a_fix_is_the_kalman_update_of_the_position_and_shrinks_the_covariance(r
     np.testing.assert_allclose(kf.P, P0 - K @ H @ P0, atol=1e-12)  # = the Joseph form for the optimal K
     assert np.trace(kf.P[0:3, 0:3]) < np.trace(P0[0:3, 0:3])
     assert fixes.counts.used == 1
+    assert kf.travelled[0] == 0.0  # the odometry's error grows again from the fix
 
 
 def test_a_delayed_fix_is_moved_forward_by_the_estimated_motion(rng):

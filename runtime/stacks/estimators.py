@@ -33,6 +33,13 @@ class TruthEstimator:
 SIMULATED_START_SIGMA = 0.001
 SIMULATED_STANCE_CREEP = 0.002
 SIMULATED_ROLLING_TRIM = 0.0008
+# The odometry's error over the distance walked (`estimation`: σ_o of the speed, correlated over
+# λ [m]) and what is left of the position's random walk in time [m/√s]: fitted on 31 draws of
+# the certificate's envelope under another seed (2023), σ_o refitted on 40 more (0.30 → 0.26 %:
+# NEES 1.55 there), checked on 20 more (notebooks/estimator.ipynb).
+SIMULATED_ODOMETRY = 0.0026
+SIMULATED_ODOMETRY_LENGTH = 1.0
+SIMULATED_POSITION_WALK = 0.0003
 
 
 def make(kind: str, backend, robot: int, dt: float, start_position, model: str = "a1", *, simulated: bool):
@@ -51,7 +58,9 @@ def make(kind: str, backend, robot: int, dt: float, start_position, model: str =
         terms = RobotTerms(load_robot_library(model))
         if not simulated:  # h_c and ρ_roll = h_c: the robot the terms belong to
             return LegKalmanFilter(terms, dt, start)
-        noise = KfNoise(stance_foot=SIMULATED_STANCE_CREEP, initial_position=SIMULATED_START_SIGMA)
+        noise = KfNoise(stance_foot=SIMULATED_STANCE_CREEP, initial_position=SIMULATED_START_SIGMA,
+                        position=SIMULATED_POSITION_WALK, odometry=SIMULATED_ODOMETRY,
+                        odometry_length=SIMULATED_ODOMETRY_LENGTH)
         rolling = stance_foot_height(robot_models.load(model)) - SIMULATED_ROLLING_TRIM
         return LegKalmanFilter(terms, dt, start, noise, rolling_radius=rolling)
     raise InputError("--estimator", None, f"{kind!r} is not allowed: one of {', '.join(ESTIMATORS)}")
