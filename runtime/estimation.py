@@ -52,8 +52,8 @@ a stance foot's trust by its normal force made it worse (0.37 %). A simulated ro
 uses ρ_roll = h_c − 0.8 mm = 18.7 mm, which fits the pair's speeds (on draws 930–959, unseen by
 the fit: 0.02 % ± 0.16 % behind), and costs a lone A1 at 0.3 m/s 0.26 % of its distance
 (`stacks.estimators`, with its other simulated values). Process noise per tick,
-diagonal: Q = Δt diag(σ_p² + σ_t² ‖v̂_xy‖ (x, y; σ_p² in z), σ_a², σ_s,i² (per foot), σ_b²) with
-σ_s,i² = w_i σ_stance² + (1 − w_i) σ_swing²: a foot of trust 0 moves freely, a trusted stance
+diagonal: Q = Δt diag(σ_p², σ_a², σ_s,i² (per foot), σ_b²) with
+σ_s,i² = w_i σ_stance² + (1 − w_i) σ_swing², plus the odometry's dV below on x and y: a foot of trust 0 moves freely, a trusted stance
 foot only creeps.
 
 The odometry's error comes with the steps (slips, landings, the rolling feet), not with the
@@ -269,8 +269,10 @@ class LegKalmanFilter:
         self.R = np.eye(3)  # attitude of the last update, world ← trunk
         self._quat = np.array([0.0, 0.0, 0.0, 1.0])
         self.gyro_bias = np.zeros(3)  # b_g, trunk frame [rad/s] (module docstring)
-        if not n.odometry_length > 0:
-            raise ValueError(f"odometry_length must be positive [m], got {n.odometry_length}")
+        if not (np.isfinite(n.odometry_length) and n.odometry_length > 0):  # inf: 0 · inf = NaN in P
+            raise ValueError(f"odometry_length must be a finite length > 0 [m], got {n.odometry_length}")
+        if not (np.isfinite(n.odometry) and n.odometry >= 0):
+            raise ValueError(f"odometry must be a finite fraction of the speed ≥ 0, got {n.odometry}")
         self.travelled = np.zeros(1)  # s [m] since the reset or the last pose fix (C writes it too)
         self._gyro_bias_gain = (1.0 / (n.attitude_time_constant * n.gyro_bias_time_constant)
                                 if n.attitude_time_constant > 0 and n.gyro_bias_time_constant > 0 else 0.0)

@@ -22,7 +22,9 @@ and threw the trunk 13 cm up (a fall in the certificate). On m g alone it let a 
 most of a 2.9 kg payload fall. The weight it follows is capped at carried_max · m g (1.5: a 6 kg
 payload on one A1, beyond its rated 5 kg): F̂_z subtracts the forces the whole-body QP commanded,
 so in a slip or a lift-off it tends to −Σ f_cmd, and an uncapped bound would rise with it
-toward the ≈ 3 m g that threw the trunk up.
+toward ≈ 3 m g. Capped, the bound tops out at load_max · carried_max = 2.25 m g: below that
+feedback, not below the 2–3 m g that lifted the trunk (freezing F̂_z while a robot has fewer
+than two feet down would close that; not done).
 
 Two solvers, one QP (`solver`):
 

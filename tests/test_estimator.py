@@ -292,3 +292,12 @@ def test_a_simulated_robot_gets_the_simulated_calibration_and_a_real_one_the_wid
     assert simulated._generated.io.rolling_radius == simulated.rolling_radius  # what C rolls on
     with pytest.raises(TypeError):  # every caller says which it is
         estimators.make("kf", None, 0, 0.001, start, "a1")
+
+
+@pytest.mark.parametrize("field, value", [("odometry_length", 0.0), ("odometry_length", float("inf")),
+                                          ("odometry", -0.001), ("odometry", float("nan"))])
+def test_an_odometry_noise_that_would_make_P_nan_is_refused(a1_library, field, value):
+    """λ = ∞ (a pure scale error) would put 0 · ∞ = NaN into P every tick: refused, as are a
+    negative or NaN σ_o."""
+    with pytest.raises(ValueError, match=field):
+        LegKalmanFilter(RobotTerms(a1_library), 0.001, np.zeros(3), KfNoise(**{field: value}))

@@ -36,7 +36,7 @@ SIMULATED_ROLLING_TRIM = 0.0008
 # The odometry's error over the distance walked (`estimation`: σ_o of the speed, correlated over
 # λ [m]) and what is left of the position's random walk in time [m/√s]: fitted on 31 draws of
 # the certificate's envelope under another seed (2023), σ_o refitted on 40 more (0.30 → 0.26 %:
-# NEES 1.55 there), checked on 20 more (notebooks/estimator.ipynb).
+# NEES 1.55 there, both robots; robot 1 1.42), checked on 20 more (notebooks/estimator.ipynb).
 SIMULATED_ODOMETRY = 0.0026
 SIMULATED_ODOMETRY_LENGTH = 1.0
 SIMULATED_POSITION_WALK = 0.0003
