@@ -52,9 +52,9 @@ a stance foot's trust by its normal force made it worse (0.37 %). A simulated ro
 uses ρ_roll = h_c − 0.8 mm = 18.7 mm, which fits the pair's speeds (on draws 930–959, unseen by
 the fit: 0.02 % ± 0.16 % behind), and costs a lone A1 at 0.3 m/s 0.26 % of its distance
 (`stacks.estimators`, with its other simulated values). Process noise per tick,
-diagonal: Q = Δt diag(σ_p², σ_a², σ_s,i² (per foot), σ_b²) with
-σ_s,i² = w_i σ_stance² + (1 − w_i) σ_swing², plus the odometry's dV below on x and y: a foot of trust 0 moves freely, a trusted stance
-foot only creeps.
+diagonal: Q = Δt diag(σ_p², σ_a², σ_s,i² (per foot), σ_b²) with σ_s,i² = w_i σ_stance² +
+(1 − w_i) σ_swing², plus the odometry's dV below on x and y: a foot of trust 0 moves freely, a
+trusted stance foot only creeps.
 
 The odometry's error comes with the steps (slips, landings, the rolling feet), not with the
 time: over the certificate's randomized pair runs the error grew with the distance walked s,
