@@ -175,7 +175,6 @@ class SrbMpc:
         self.agent_params = per_agent(params, n_agents)  # per agent: the robots may differ
         self.params = self.agent_params[0]
         self.N, self.dt, self.mu, self.f_max, self.load_max = horizon, dt, mu, f_max, load_max
-        self.carried_max = carried_max
         self._mg = np.array([p.mass * p.gravity for p in self.agent_params])  # each agent's weight [N]
         self._mg_carried_max = carried_max * self._mg  # the most weight the bound follows [N]
         self._fz_sum_max = load_max * self._mg  # the load bound's right-hand side [N]

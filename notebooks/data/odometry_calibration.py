@@ -17,10 +17,15 @@ TIMES = range(5, 55, 5)  # [s]
 FIELDS = ["filter", "run", "robot", "t", "travelled_m", "err_x_m", "err_y_m", "P_xx", "P_xy", "P_yy", "standing"]
 
 
+def run_index(path: Path) -> int:
+    """N of DIR/runN/mujoco.csv."""
+    return int(re.findall(r"\d+", path.parent.name)[-1])
+
+
 def rows(path: Path, label: str):
     d = np.genfromtxt(path, delimiter=",", names=True)
     t = d["t"]
-    run = int(re.findall(r"\d+", path.parent.name)[-1])
+    run = run_index(path)
     for robot in (1, 2):
         speed = np.hypot(d[f"est_v{robot}_x"], d[f"est_v{robot}_y"])
         travelled = np.cumsum(speed * np.diff(t, prepend=t[0]))  # what the filter's ds sums
@@ -38,7 +43,7 @@ def main(folder: str, table: str, label: str) -> None:
         out = csv.writer(f)
         if new:
             out.writerow(FIELDS)
-        runs = sorted(Path(folder).glob("run*/mujoco.csv"), key=lambda p: int(re.findall(r"\d+", p.parent.name)[-1]))
+        runs = sorted(Path(folder).glob("run*/mujoco.csv"), key=run_index)
         for path in runs:
             out.writerows(rows(path, label))
         print(f"{len(runs)} runs → {table}")
