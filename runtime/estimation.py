@@ -118,9 +118,10 @@ rolling and slip set the stance-foot rows. Measured for consistency (`consistenc
 (σ_stance = 0.002 m/√s: at 0.005, P grew ≈ 6× faster than the error's square) and starts from
 the exact start (1 mm). With σ_p = 2 mm/√s alone P grew with the time while the error grew
 with the distance (NEES 0.5–0.8 of 2, rising from 15 to 30 s); a simulated robot's filter takes
-the odometry's error over the distance above instead (σ_o = 0.26 %, λ = 1 m) and keeps
-σ_p = 0.3 mm/√s (`stacks.estimators`; fitted and checked on draws of the certificate's envelope
-under another seed, notebooks/estimator.ipynb). The error has a heavy tail (runs with 2.5–3 ms
+the odometry's error over the distance above instead (σ_o = 0.21 %, λ = 1.5 m) and keeps
+σ_p = 0.3 mm/√s (`stacks.estimators`; chosen and checked on draws of the certificate's envelope
+under another seed, notebooks/estimator.ipynb). The model's shape is not quite the error's: its
+best fit leaves NEES ≈ 15 % higher at 30 s than at 15 and 45 s. The error has a heavy tail (runs with 2.5–3 ms
 of torque latency drift more) that no Gaussian noise level fits: the disc, not the band, is what
 the planner's margin needs. A real robot keeps σ_p = 2 mm/√s and no odometry term: nothing here
 was fitted on hardware.
