@@ -138,6 +138,21 @@ def test_cli_plan_writes_the_contract(tmp_path):
     assert run_cli("plan", "paper-3", "--out", out, "--duration", "1").returncode == 0
 
 
+def test_cli_plan_with_the_mpc_writes_the_planners_trajectory_too(tmp_path):
+    out = tmp_path / "run"
+    r = run_cli("plan", "paper-2", "--layers", "planner,mpc", "--out", out, "--duration", "1")
+    assert r.returncode == 0, r.stderr
+    with open(out / "trajectory.csv") as f:
+        rows = list(csv.reader(f))
+    with open(out / "mpc.csv") as f:
+        mpc_t = [row["t"] for row in csv.DictReader(f)]
+    assert rows[0] == ["t", "x1", "y1", "x2", "y2"]
+    assert [row[0] for row in rows[1:]] == mpc_t  # one planner sample per MPC tick (200 Hz)
+    start = [float(v) for v in rows[1][1:]]
+    assert start == pytest.approx(list(scenarios.load("paper-2").starts), abs=0.01)
+    assert float(rows[-1][1]) > start[0]  # the agents moved toward the goal
+
+
 def test_cli_generate_check_passes_on_the_committed_tree():
     r = run_cli("generate", "--check")
     assert r.returncode == 0, r.stderr

@@ -12,6 +12,7 @@ import json
 import math
 import os
 import sys
+import time
 from pathlib import Path
 
 from safecoop.models import robot as robot_models
@@ -333,10 +334,11 @@ def cmd_reproduce(args) -> int:
     from . import outputs
 
     out = _prepare_out(Path(args.out), args.force)
+    started = time.time()
     outputs.reproduce(out, duration=args.duration, seed=args.seed, log=print)
-    print(f"wrote {out}/summary.md, summary.json, fig8_trajectories.png, fig9_rod_length.png, "
-          "rod_length_paper_vs_sampled.png, mpc_com_tracking.png, fig10_trajectories.png, "
-          "fig11_velocities.png, fig12_cbf.png, fig7_snapshots.png, paper-N_mujoco.csv")
+    written = sorted(p.name for p in out.iterdir()  # what this run wrote, snapshots or not
+                     if not p.name.startswith(".") and p.stat().st_mtime >= started - 1.0)
+    print(f"wrote {out}/" + ", ".join(written))
     return 0
 
 

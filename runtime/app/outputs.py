@@ -18,8 +18,9 @@ PAPER_NOISE_DB = -43.0
 PAPER_SCENARIOS = ("paper-2", "paper-3", "paper-4")
 
 
-def write_trajectory_csv(path: Path, run: simulate.Run) -> None:
-    np.savetxt(path, np.column_stack([run.t, run.phi]), delimiter=",", fmt="%.9g",
+def write_trajectory_csv(path: Path, t: np.ndarray, phi: np.ndarray) -> None:
+    """The planner's agents (T, 4) [m] at times t (T,) [s]: trajectory.csv, `t,x1,y1,x2,y2`."""
+    np.savetxt(path, np.column_stack([t, phi]), delimiter=",", fmt="%.9g",
                header="t,x1,y1,x2,y2", comments="")
 
 
@@ -38,7 +39,7 @@ def plan(s: scenarios.Scenario, out: Path, duration: float, noise_db: float | No
     summary = simulate.summary(main)
     summary["seed"] = seed
     summary["rod_length_comparison"] = _rod_band(other)
-    write_trajectory_csv(out / "trajectory.csv", main)
+    write_trajectory_csv(out / "trajectory.csv", main.t, main.phi)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     plots.save_trajectory(out / "trajectory.png", main)
     noisy, clean = (main, other) if noise_db is not None else (other, main)
@@ -64,10 +65,12 @@ def write_mpc_csv(path: Path, run) -> None:
 
 
 def plan_layered(s: scenarios.Scenario, out: Path, duration: float, progress=None) -> dict:
-    """Planner + MPC on the SRB plant: mpc.csv, com_tracking.png, grf.png, lambda.png."""
+    """Planner + MPC on the SRB plant: trajectory.csv (the planner's agents at the MPC's ticks),
+    mpc.csv, com_tracking.png, grf.png, lambda.png."""
     from .. import layered
 
     run = layered.run(s, duration, progress=progress)
+    write_trajectory_csv(out / "trajectory.csv", run.t, run.planned)
     write_mpc_csv(out / "mpc.csv", run)
     plots.save_mpc(out, run)
     return layered.summary(run)
