@@ -3,7 +3,7 @@
 One sequence for `walk` and `plan` on `--backend twin` and `--backend a1`:
 
     1. wait for every robot's first valid state (a slow start's latch is left by the link's
-       reset rule, `twin.wait_for_state`);
+       reset rule, `A1UdpBackend.wait_for_state`);
     2. real robots only: stand up from lying (`posture.stand_up`, the motors' own PD);
     3. the control loop (`loop.run`) paced by the link, the fault policy checked every tick
        (`fault_policy.watched`); an exception latches every robot and is reported, not raised;
@@ -52,11 +52,9 @@ def drive(link, stack, rates, duration: float, recorder, progress=None, after_ti
 
 
 def _drive(link, stack, rates, duration, recorder, progress, after_tick, stand, wait_timeout) -> RunReport:
-    from .backends.twin import wait_for_state
-
     report = RunReport()
     for robot in links_of(link):
-        wait_for_state(robot, timeout=wait_timeout)
+        robot.wait_for_state(timeout=wait_timeout)
     if stand is not None:
         try:
             report.stand_error_rad = posture.stand_up(link, stand)

@@ -30,7 +30,6 @@ KNOWN = {  # (importing module, imported module): against the rules today
     ("safecoop.runtime.campaign", "safecoop.runtime.app.outputs"),
     ("safecoop.runtime.campaign", "safecoop.runtime.app.plots"),
     ("safecoop.runtime.stacks.team", "safecoop.runtime.formation"),
-    ("safecoop.runtime.realtime", "safecoop.runtime.backends.twin"),
     ("safecoop.runtime.stacks.quiet_ticks", "safecoop.runtime.backends.mujoco_backend"),
 }
 

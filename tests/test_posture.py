@@ -15,7 +15,7 @@ from safecoop.runtime import posture
 from safecoop.runtime.backends import mujoco_scene
 from safecoop.runtime.backends.a1_udp import A1UdpBackend
 from safecoop.runtime.backends.mujoco_backend import standing_state
-from safecoop.runtime.backends.twin import TwinFaults, TwinProcess, TwinSpec, free_udp_ports, read_truth, wait_for_state
+from safecoop.runtime.backends.twin import TwinFaults, TwinProcess, TwinSpec, free_udp_ports, read_truth
 
 A1 = robot_models.load("a1")
 CLI = [sys.executable, "-m", "safecoop.runtime.app.cli"]
@@ -49,7 +49,7 @@ def test_stand_up_and_sit_down_in_the_twin(tmp_path):
     spec, process = _lying_twin(tmp_path)
     with process as twin:
         with A1UdpBackend(robot=(spec.host, twin.ports[0]), local_port=0, **PATIENT) as link:
-            wait_for_state(link)
+            link.wait_for_state()
             lying = link.read()[0].joint_q
             stand_error = posture.stand_up(link, [A1])
             stood_at = link.last.tick
@@ -70,7 +70,7 @@ def test_a_latch_stops_the_stand_up_and_only_damping_follows(tmp_path):
     spec, process = _lying_twin(tmp_path, TwinFaults(nan_at=0.5))
     with process as twin:
         with A1UdpBackend(robot=(spec.host, twin.ports[0]), local_port=0, **PATIENT) as link:
-            wait_for_state(link)
+            link.wait_for_state()
             with pytest.raises(posture.PostureError, match="the robot.s link latched: non-finite"):
                 posture.stand_up(link, [A1])
             assert link.latched and link.sent_commands > 0

@@ -12,7 +12,7 @@ from safecoop.models.errors import InputError, SafecoopError
 from safecoop.runtime.backends import mujoco_scene
 from safecoop.runtime.backends.a1_udp import LATCH_BOUND, A1UdpBackend
 from safecoop.runtime.backends.mujoco_backend import standing_state
-from safecoop.runtime.backends.twin import TwinFaults, TwinProcess, TwinSpec, read_truth, wait_for_state
+from safecoop.runtime.backends.twin import TwinFaults, TwinProcess, TwinSpec, read_truth
 
 STAND = standing_state().q[7:19]
 # Tests about the protocol and the faults give the link 250 ms, not 15 ms, of state timeout: this
@@ -29,7 +29,7 @@ def _stand(tmp_path, ticks: int, faults=TwinFaults(), link_options=PATIENT):
     with TwinProcess(spec) as twin:
         link = A1UdpBackend(robot=(spec.host, twin.ports[0]), local_port=0, **link_options)
         try:
-            wait_for_state(link)
+            link.wait_for_state()
             for _ in range(ticks):
                 m = link.read()[0]
                 states.append(m)
@@ -244,7 +244,7 @@ def test_safecoop_twin_serves_on_its_ports_until_its_duration(tmp_path):
         assert f"robot 1 (A1) at 127.0.0.1:{port}" in proc.stdout.readline()
         link = A1UdpBackend(robot=("127.0.0.1", port), local_port=0)
         try:
-            wait_for_state(link)
+            link.wait_for_state()
             for _ in range(200):
                 m = link.read()[0]
                 link.write([80.0 * (STAND - m.joint_q) - 2.0 * m.joint_v])
@@ -287,7 +287,7 @@ def test_safecoop_twin_keeps_an_existing_truth_file(tmp_path):
 
 def test_a_slow_start_is_left_once_the_twin_answers():
     """The link starts before the twin listens: no state within 15 ms of its start, so it
-    latches (only damping went out). `wait_for_state` leaves that latch, by the link's reset
+    latches (only damping went out). `A1UdpBackend.wait_for_state` leaves that latch, by the link's reset
     rule, once the twin answers."""
     from safecoop.runtime.backends.twin import free_udp_ports
 
@@ -301,7 +301,7 @@ def test_a_slow_start_is_left_once_the_twin_answers():
         spec = TwinSpec(scene=mujoco_scene.SceneSpec(bases=((0.0, 0.0, 0.27),)), states=(standing_state(),),
                         ports=(port,))
         with TwinProcess(spec):
-            wait_for_state(link)
+            link.wait_for_state()
             assert not link.latched and link.resets == 1
     finally:
         link.close()

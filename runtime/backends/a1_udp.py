@@ -770,6 +770,25 @@ class A1UdpBackend(Backend):
         if refused is not None:
             raise LinkError(why)
 
+    def wait_for_state(self, timeout: float = 2.0) -> None:
+        """Return once the link holds a valid state: the robot (or the twin) answered. A latch for
+        a slow start (no state within the link's timeout of its start, e.g. the twin's process still
+        busy; before a state only damping goes out) is left by the link's own reset rule, once a
+        fresh, valid, in-limit state allows it. Any other latch stays."""
+        give_up = time.perf_counter() + timeout
+        while self.last is None:
+            if time.perf_counter() > give_up:
+                raise SafecoopError(f"no LowState from {self.robot[0]}:{self.robot[1]} within {timeout:.0f} s")
+            time.sleep(0.001)
+        while self.latched and self.latch_reason.startswith("no valid LowState from") \
+                and "of the start" in self.latch_reason:
+            try:
+                self.reset_safety()
+            except LinkError:
+                if time.perf_counter() > give_up:
+                    raise
+                time.sleep(0.002)
+
     @property
     def time(self) -> float:
         return time.perf_counter() - self.t0

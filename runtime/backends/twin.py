@@ -57,7 +57,7 @@ import numpy as np
 from safecoop.models.errors import InputError, SafecoopError
 
 from . import mujoco_scene
-from .a1_udp import (ESTOP_BUTTONS, POS_STOP_F, VEL_STOP_F, CommandReader, LinkError, LowState, StatePacker,
+from .a1_udp import (ESTOP_BUTTONS, POS_STOP_F, VEL_STOP_F, CommandReader, LowState, StatePacker,
                      button_mask)
 from .a1_wire import WireError
 from .base import rotation_matrices
@@ -510,26 +510,6 @@ def _main() -> None:
         print(json.dumps({"error": f"{type(exc).__name__}: {exc}"}), flush=True)
         sys.exit(1)
     print(json.dumps({"done": summary}), flush=True)
-
-
-def wait_for_state(link, timeout: float = 2.0) -> None:
-    """Return once `link` (an `A1UdpBackend`) holds a valid state: the twin answered. A latch for
-    a slow start (no state within the link's timeout of its start, e.g. the twin's process still
-    busy; before a state only damping goes out) is left by the link's own reset rule, once a
-    fresh, valid, in-limit state allows it. Any other latch stays."""
-    give_up = time.perf_counter() + timeout
-    while link.last is None:
-        if time.perf_counter() > give_up:
-            raise SafecoopError(f"no LowState from {link.robot[0]}:{link.robot[1]} within {timeout:.0f} s")
-        time.sleep(0.001)
-    while link.latched and link.latch_reason.startswith("no valid LowState from") \
-            and "of the start" in link.latch_reason:
-        try:
-            link.reset_safety()
-        except LinkError:
-            if time.perf_counter() > give_up:
-                raise
-            time.sleep(0.002)
 
 
 class TruthRows(dict):
