@@ -220,7 +220,7 @@ def sensor_noise(drawn: dict, seed: int):
 def _judged_formation(spec, f, index: int, seed: int) -> dict:
     """A formation's planner run (`runtime/formation.py`): every rod's band and clearance; or its
     robots in MuJoCo (`runtime/formation_mujoco.py`), judged on their true mounts and bases."""
-    from . import formation
+    from . import formation, formation_planner
 
     if spec.layers == "planner,mpc,wbc":
         from . import formation_mujoco
@@ -229,7 +229,7 @@ def _judged_formation(spec, f, index: int, seed: int) -> dict:
 
         pushes = tuple(Push.parse(text, f.n_agents) for text in campaigns.draw_pushes(spec, index))
         log = formation_mujoco.run(f, spec.duration, pushes=pushes,
-                                   planner=formation.FormationPlanner(f, library=_planner_library()))
+                                   planner=formation_planner.FormationPlanner(f, library=_planner_library()))
         s = formation_mujoco.summary(log)
         xy = log.columns["mounts"][:, :, :2]
         error = np.linalg.norm(xy - f.goals, axis=2).max(axis=1)
@@ -240,7 +240,7 @@ def _judged_formation(spec, f, index: int, seed: int) -> dict:
                 "qp_failures": s["qp_failures"], "deadlocks_detected": s["deadlocks_detected"],
                 "deadlocks_resolved": s["deadlocks_resolved"]}
     run = formation.run(f, spec.duration, noise_db=spec.noise_db, seed=seed % 2**32,
-                        planner=formation.FormationPlanner(f, library=_planner_library()))
+                        planner=formation_planner.FormationPlanner(f, library=_planner_library()))
     s = formation.summary(run)
     excess = [max(r["band_m"][0] - r["distance_min_m"], r["distance_max_m"] - r["band_m"][1], 0.0) for r in s["rods"]]
     in_band = all(e <= band_tolerance(rod.length) for e, rod in zip(excess, f.rods))  # each rod to its own

@@ -21,7 +21,7 @@ from safecoop.models import robot as robot_models
 from safecoop.models.formation import Formation
 from safecoop.models.world import ROBOT_GOAL_TOLERANCE
 
-from . import formation, loop
+from . import formation, formation_planner, loop
 from .backends import mujoco_scene
 from .backends.mujoco_backend import MujocoBackend, SensorNoise, standing_state
 from .gait import Gait
@@ -47,7 +47,7 @@ class TeamLog:
 
 def run(f: Formation, duration: float = 60.0, gait: Gait = Gait(), progress=None, robots: tuple | None = None,
         pushes: tuple = (), noise: SensorNoise = SensorNoise(),
-        planner: formation.FormationPlanner | None = None) -> TeamLog:
+        planner: formation_planner.FormationPlanner | None = None) -> TeamLog:
     """`duration` seconds of the formation's robots (`robots`, default its agents' or A1s) in MuJoCo."""
     n = f.n_agents
     robots = tuple(robots or f.robots or ("a1",) * n)
@@ -62,7 +62,7 @@ def run(f: Formation, duration: float = 60.0, gait: Gait = Gait(), progress=None
     rates = Rates.for_scenario(f)
     ests = [estimators.make("kf", backend, i, rates.dt, bases[i], robots[i], simulated=True)
             for i in range(n)]
-    planner = planner or formation.FormationPlanner(f)
+    planner = planner or formation_planner.FormationPlanner(f)
     stack = TeamStack(planner, ests, rates, gait, robots=robots)
     log = TeamLog(f, robots, dt=rates.dt, planner_stats=planner.stats, eta=planner.library.eta)
 

@@ -17,7 +17,7 @@ import pytest
 from safecoop.models import formation as formations
 from safecoop.models import scenario as scenarios
 from safecoop.models.errors import InputError
-from safecoop.runtime import formation
+from safecoop.runtime import formation, formation_planner
 from safecoop.runtime.planner import Planner
 
 CLI = [sys.executable, "-m", "safecoop.runtime.app.cli"]
@@ -65,7 +65,7 @@ def test_the_inflated_points_keep_the_whole_rod_clear():
     and R is the least such radius (q on the bisector at √(R² − s²/4) = r)."""
     rng = np.random.default_rng(1)
     s, r = 0.2, 0.3
-    R = formation.inflated(np.array([[0.0, 0.0, r]]), 5 * s, 4)[0, 2]
+    R = formation_planner.inflated(np.array([[0.0, 0.0, r]]), 5 * s, 4)[0, 2]
     assert R == pytest.approx(np.hypot(r, s / 2))
     worst = np.inf
     for _ in range(20000):
@@ -88,8 +88,8 @@ def test_one_rod_is_the_pair_planner_on_the_inflated_obstacles():
     generated rows) is the same inflation: the same velocity at every φ of a run."""
     pair = scenarios.load("paper-3").with_planner(solver="daqp", deadlock_resolution=False)
     f = formations.of_pair(pair)
-    planner = formation.FormationPlanner(f)
-    grown = formation.inflated(pair.obstacle_array(), pair.rod_length, planner.library.eta)
+    planner = formation_planner.FormationPlanner(f)
+    grown = formation_planner.inflated(pair.obstacle_array(), pair.rod_length, planner.library.eta)
     points_only = replace(pair.with_planner(guard_whole_rod=False),
                           obstacles=tuple(scenarios.Obstacle((x, y), r) for x, y, r in grown))
     reference, guarded = Planner(points_only, cull=False), Planner(pair, cull=False)
@@ -102,7 +102,7 @@ def test_one_rod_is_the_pair_planner_on_the_inflated_obstacles():
 
 def test_rows_of_a_chain_sit_on_their_rods_and_an_agents_obstacle_rows_come_once():
     f = formations.load("chain-3")
-    p = formation.FormationPlanner(f)
+    p = formation_planner.FormationPlanner(f)
     p.step(f.starts.ravel())
     per, n_obs = p.library.rows_per_obstacle, len(f.obstacles)
     rod_rows = p.rows[0].m - n_obs * per
@@ -194,12 +194,12 @@ def test_an_agent_on_rods_of_two_lengths_keeps_the_longer_rods_inflation():
     text = _chain3(**{"start = [0.0, -2.0]": "start = [0.0, -3.0]", "goal = [4.0, -1.5]": "goal = [4.0, -2.5]",
                       "agents = [2, 3]\nlength = 1.0": "agents = [2, 3]\nlength = 2.0"})
     f = formations.parse(tomllib.loads(text), "x")
-    p = formation.FormationPlanner(f)
+    p = formation_planner.FormationPlanner(f)
     per, n_obs = p.library.rows_per_obstacle, len(f.obstacles)
     agent_rows = lambda end: set(range(end, n_obs * per, per))  # noqa: E731
     assert not agent_rows(1) & set(p._keep[0]) and agent_rows(0) <= set(p._keep[0])  # rod 1: agent 1's, not 2's
     assert agent_rows(0) <= set(p._keep[1]) and agent_rows(1) <= set(p._keep[1])  # rod 2: agents 2 and 3
-    r1, r2 = (formation.inflated(f.obstacle_array(), rod.length, p.library.eta)[:, 2] for rod in f.rods)
+    r1, r2 = (formation_planner.inflated(f.obstacle_array(), rod.length, p.library.eta)[:, 2] for rod in f.rods)
     assert (r2 > r1).all()
     run = formation.run(f, 60.0, planner=p)
     assert formation.summary(run)["min_whole_rod_h"] > 0
@@ -253,19 +253,19 @@ def test_measured_positions_are_projected_onto_every_rod():
     pair = formations.load("paper-4")
     for _ in range(20):
         m = pair.starts.ravel() + rng.normal(0, 0.003, 4)
-        np.testing.assert_allclose(formation.project_on_rods(m, pair), project_on_rod(m[:2], m[2:], 1.0), atol=1e-9)
+        np.testing.assert_allclose(formation_planner.project_on_rods(m, pair), project_on_rod(m[:2], m[2:], 1.0), atol=1e-9)
     for name in ("chain-3", "chain-4", "triangle-3"):
         f = formations.load(name)
         for _ in range(20):
             noise = rng.normal(0, 0.003, 2 * f.n_agents)
-            x = formation.project_on_rods(f.starts.ravel() + noise, f)
+            x = formation_planner.project_on_rods(f.starts.ravel() + noise, f)
             for rod in f.rods:
                 pair_xy = f.rod_pair(rod, x)
                 assert abs(np.linalg.norm(pair_xy[:2] - pair_xy[2:]) - rod.length) <= 1e-12
             assert np.abs(x - f.starts.ravel() - noise).max() < 4 * np.abs(noise).max()
     with pytest.raises(ValueError, match="no rigid formation"):
         f = formations.load("triangle-3")
-        formation.project_on_rods(np.array([0.0, 0.0, 0.0, 0.0, 5.0, 5.0]), f)
+        formation_planner.project_on_rods(np.array([0.0, 0.0, 0.0, 0.0, 5.0, 5.0]), f)
 
 
 def _rigid(points, angle, shift):

@@ -29,7 +29,6 @@ C_BUILD = {"safecoop.codegen", "safecoop.codegen.build", "safecoop.codegen.paths
 KNOWN = {  # (importing module, imported module): against the rules today
     ("safecoop.runtime.campaign", "safecoop.runtime.app.outputs"),
     ("safecoop.runtime.campaign", "safecoop.runtime.app.plots"),
-    ("safecoop.runtime.stacks.team", "safecoop.runtime.formation"),
     ("safecoop.runtime.stacks.quiet_ticks", "safecoop.runtime.backends.mujoco_backend"),
 }
 

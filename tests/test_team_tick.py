@@ -14,7 +14,7 @@ from safecoop.models import robot as robot_models
 from safecoop.models import scenario as scenarios
 from safecoop.runtime.backends import mujoco_scene
 from safecoop.runtime.backends.mujoco_backend import MujocoBackend, SensorNoise, standing_state
-from safecoop.runtime.formation import FormationPlanner
+from safecoop.runtime.formation_planner import FormationPlanner
 from safecoop.runtime.loop import Rates
 from safecoop.runtime.planner import Planner
 from safecoop.runtime.stacks import estimators

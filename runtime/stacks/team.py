@@ -2,14 +2,14 @@
 of `models/robots/`): estimators → planner → interconnected-SRB MPC → one whole-body QP each.
 
 The pair runs the paper's planner (`planner.Planner`) and the generated pair MPC tick; N robots
-run the formation planner (`formation.FormationPlanner`: the pair's rows rod by rod) and the
+run the formation planner (`formation_planner.FormationPlanner`: the pair's rows rod by rod) and the
 N-body MPC (`formation_srb.FormationModel`, PIQP), with every rod's force (m_i − m_j)λ_r at
 its robots' mounts. What follows is said of the pair and holds rod by rod.
 
 Rates (`loop.Rates`): estimators and WBCs every base tick (1 kHz), the planner at the scenario's
 rate, the interconnected-SRB MPC at 200 Hz. Each planner tick takes the estimated rod mounts
 m_i = p_i + R_i b_i (p_i the base, b_i the robot's `rod_mount`), projects them on the
-rod (`planner.project_on_rod`: why, in its docstring; `formation.project_on_rods` for
+rod (`planner.project_on_rod`: why, in its docstring; `formation_planner.project_on_rods` for
 N) and plans from there, so a push or a
 tracking error is seen by the CBFs — the paper's ISSf setting, in which the robots' tracking
 error is the planner's input disturbance. The robots track the plan leashed to the
@@ -60,7 +60,7 @@ from safecoop.models.world import GROUND_FRICTION
 from .. import disturbance, margins
 from ..async_mpc import AsyncMpc
 from ..estimation import LegKalmanFilter, fuse_rod_length
-from ..formation import project_on_rods
+from ..formation_planner import project_on_rods
 from ..formation_srb import rod_forces
 from ..gait import Gait
 from ..library import RobotTerms, load_robot_library, load_srb_library
@@ -210,7 +210,7 @@ class TeamStack:
 
     def _estimate_margin(self) -> float:
         """δ [m] the obstacle rows keep on the estimated pair (`margins`); 0 on truth, open loop,
-        or for N robots (not derived yet: their projection is `formation.project_on_rods`)."""
+        or for N robots (not derived yet: their projection is `formation_planner.project_on_rods`)."""
         k = self.planner.config.estimate_confidence
         if self.formation is not None or self.open_loop or not self._fuse_rod or k == 0.0:
             return 0.0
