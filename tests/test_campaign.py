@@ -1,4 +1,4 @@
-"""Campaigns (`models/campaign.py`, `runtime/campaign.py`): the spec and its one-line errors,
+"""Campaigns (`models/campaign.py`, `runtime/app/campaign.py`): the spec and its one-line errors,
 the random fields, the exact interval, and `safecoop campaign` end to end on Dask: rows, resume,
 a reproducible failure, an existing scheduler."""
 
@@ -17,7 +17,7 @@ from scipy.stats import binomtest
 from safecoop.models import campaign as campaigns
 from safecoop.models import scenario as scenarios
 from safecoop.models.errors import InputError
-from safecoop.runtime import campaign
+from safecoop.runtime.app import campaign
 
 CLI = [sys.executable, "-m", "safecoop.runtime.app.cli"]
 SPEC = """

@@ -22,13 +22,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = {"codegen": "safecoop.codegen", "runtime": "safecoop.runtime", "models": "safecoop.models"}
 RUN_MODULES = {f"safecoop.runtime.{m}" for m in
-               ("cooperative", "formation_mujoco", "walk", "layered", "simulate", "formation", "campaign")}
+               ("cooperative", "formation_mujoco", "walk", "layered", "simulate", "formation")}
 STDLIB = set(sys.stdlib_module_names)
 C_BUILD = {"safecoop.codegen", "safecoop.codegen.build", "safecoop.codegen.paths"}  # no CasADi in them
 
 KNOWN = {  # (importing module, imported module): against the rules today
-    ("safecoop.runtime.campaign", "safecoop.runtime.app.outputs"),
-    ("safecoop.runtime.campaign", "safecoop.runtime.app.plots"),
     ("safecoop.runtime.stacks.quiet_ticks", "safecoop.runtime.backends.mujoco_backend"),
 }
 

@@ -515,10 +515,10 @@ def cmd_twin(args) -> int:
 
 
 def cmd_campaign(args) -> int:
-    """Randomized runs on Dask (runtime/campaign.py): runs.csv, report.md, figures."""
+    """Randomized runs on Dask (runtime/app/campaign.py): runs.csv, report.md, figures."""
     from safecoop.models import campaign as campaigns
 
-    from .. import campaign
+    from . import campaign
     from . import outputs
 
     spec = campaigns.load(args.spec)

@@ -57,7 +57,7 @@ def commit() -> str:
     """The checkout's commit, with "+" and a hash of `git diff HEAD` when there are uncommitted
     changes (two different edits are two different codes), or "unknown" outside git. With
     `--scheduler` it is the client's checkout: the workers must run the same one."""
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     try:
         head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
                               timeout=10, check=True).stdout.strip()
@@ -74,7 +74,7 @@ def row_key(spec: campaigns.CampaignSpec, index: int, formulation: str, code: st
 
 @functools.cache
 def _planner_library():
-    from .library import load_planner_library
+    from ..library import load_planner_library
 
     return load_planner_library()
 
@@ -115,8 +115,8 @@ def _judged(spec, scenario, index: int, seed: int) -> dict:
     """The layers' run and what the row records of it, judged on the sampled trajectory."""
     from safecoop.models.formation import Formation
 
-    from . import clearance
-    from .planner import Planner
+    from .. import clearance
+    from ..planner import Planner
 
     if isinstance(scenario, Formation):
         return _judged_formation(spec, scenario, index, seed)
@@ -124,7 +124,7 @@ def _judged(spec, scenario, index: int, seed: int) -> dict:
     planner = Planner(scenario, library=_planner_library())
     obstacles, eta = scenario.obstacle_array(), planner.library.eta
     if spec.layers == "planner":
-        from . import simulate
+        from .. import simulate
 
         run = simulate.run(scenario, spec.duration, noise_db=spec.noise_db, seed=seed % 2**32, planner=planner)
         s = simulate.summary(run)
@@ -136,7 +136,7 @@ def _judged(spec, scenario, index: int, seed: int) -> dict:
                 "rod_in_band": bool(excess <= band_tolerance(scenario.rod_length)), "fell": False,
                 **_h(h), **_planner_counts(planner)}
     if spec.layers == "planner,mpc":
-        from . import layered
+        from .. import layered
 
         run = layered.run(scenario, spec.duration, planner=planner)
         s = layered.summary(run)
@@ -144,8 +144,8 @@ def _judged(spec, scenario, index: int, seed: int) -> dict:
                 "rod_in_band": None, "fell": False, "min_agent_h_m": s["min_agent_h_actual"],
                 "min_whole_rod_h_m": s["min_whole_rod_h_actual"],
                 "min_coordination_h_m": s["min_coordination_h_actual"], **_planner_counts(planner)}
-    from . import cooperative
-    from .simulate import time_to_goal
+    from .. import cooperative
+    from ..simulate import time_to_goal
 
     texts, pushes, drawn, plant = _disturbed(spec, index)
     log = cooperative.run(scenario, spec.duration, pushes=pushes, planner=planner, settle_s=spec.settle, **plant)
@@ -173,7 +173,7 @@ NEES_TIMES_S = (15.0, 30.0, 45.0)  # one NEES sample per run and time: independe
 
 def _nees_at(a: dict) -> dict:
     """Robot 1's horizontal NEES at each of NEES_TIMES_S the run reached (`consistency`)."""
-    from .consistency import nees
+    from ..consistency import nees
 
     out = {}
     for t in NEES_TIMES_S:
@@ -186,7 +186,7 @@ def _nees_at(a: dict) -> dict:
 def _disturbed(spec, index: int) -> tuple:
     """Run `index`'s pushes (as text and as `Push`es), its [randomize] draw (None without one)
     and the plant it makes: `cooperative.run`'s `noise` and `perturbation`."""
-    from .loop import Push
+    from ..loop import Push
 
     texts = campaigns.draw_pushes(spec, index)
     drawn = campaigns.draw_randomization(spec, index) if spec.randomize else None
@@ -197,7 +197,7 @@ def _disturbed(spec, index: int) -> tuple:
 
 def perturbation(drawn: dict):
     """The plant's `Perturbation` of a [randomize] draw (`campaign.draw_randomization`)."""
-    from .backends.perturbation import Perturbation
+    from ..backends.perturbation import Perturbation
 
     return Perturbation(payload_kg=drawn["payload_kg"], payload_offset=drawn["payload_offset"],
                         mass_scale=tuple(drawn["mass_scale"]),
@@ -209,7 +209,7 @@ def perturbation(drawn: dict):
 def sensor_noise(drawn: dict, seed: int):
     """The sensors of a [randomize] draw: SensorNoise's biases × imu_bias, its white noises ×
     sensor_noise, drawn from the run's seed."""
-    from .backends.mujoco_backend import SensorNoise
+    from ..backends.mujoco_backend import SensorNoise
 
     n, b, w = SensorNoise(), drawn["imu_bias"], drawn["sensor_noise"]
     return SensorNoise(gyro=w * n.gyro, gyro_bias=b * n.gyro_bias, accelerometer=w * n.accelerometer,
@@ -220,12 +220,12 @@ def sensor_noise(drawn: dict, seed: int):
 def _judged_formation(spec, f, index: int, seed: int) -> dict:
     """A formation's planner run (`runtime/formation.py`): every rod's band and clearance; or its
     robots in MuJoCo (`runtime/formation_mujoco.py`), judged on their true mounts and bases."""
-    from . import formation, formation_planner
+    from .. import formation, formation_planner
 
     if spec.layers == "planner,mpc,wbc":
-        from . import formation_mujoco
-        from .loop import Push
-        from .simulate import time_to_goal
+        from .. import formation_mujoco
+        from ..loop import Push
+        from ..simulate import time_to_goal
 
         pushes = tuple(Push.parse(text, f.n_agents) for text in campaigns.draw_pushes(spec, index))
         log = formation_mujoco.run(f, spec.duration, pushes=pushes,
@@ -254,7 +254,7 @@ def _judged_formation(spec, f, index: int, seed: int) -> dict:
 
 def band_tolerance(rod_length: float) -> float:
     """[m] the rod length's accuracy at the planner QP's accepted residual (module doc)."""
-    from .qp import PRIMAL_TOLERANCE
+    from ..qp import PRIMAL_TOLERANCE
 
     return PRIMAL_TOLERANCE / (2.0 * rod_length)
 
@@ -414,7 +414,7 @@ def certificate(rows: list[dict]) -> dict:
     violation rate's 95 % upper bound, and the filters' consistency over the campaign: at each
     of NEES_TIMES_S, the mean over the runs of robot 1's NEES (one sample per run: independent)
     against the χ²(2R)/R band of R runs, and the share of samples inside the 3σ disc."""
-    from .consistency import nees_band
+    from ..consistency import nees_band
 
     n = len(rows)
     violations = [r for r in rows if r["violation"] or r["error"] is not None]
@@ -460,7 +460,7 @@ def statistics(rows: list[dict], formulations) -> dict:
 def rerun(spec: campaigns.CampaignSpec, index: int, out: Path, formulation: str = "safecoop", progress=None) -> dict:
     """Run `index` of a randomized campaign again, alone, with everything a single run writes
     (mujoco.csv, the figures, summary.json): its field, its pushes and its plant's draw."""
-    from .app import outputs
+    from . import outputs
 
     scenario = campaigns.draw(spec, index).with_planner(**scenarios.FORMULATIONS[formulation])
     texts, pushes, drawn, plant = _disturbed(spec, index)
@@ -510,7 +510,7 @@ def outcome_map(rows: list[dict]) -> list[str]:
 
 def _drawn(text: str) -> str:
     """A row's draw in a few words (its runs.csv `draw` has all of it)."""
-    from .loop import Push
+    from ..loop import Push
 
     d = json.loads(text)
     pushes = ", ".join(f"{math.hypot(*p.force[:2]):.0f} N for {p.duration:.2f} s at {p.start:.1f} s"
@@ -541,7 +541,7 @@ def reproduce_command(spec, r: dict, toml: Path) -> str:
 
 def write_report(spec, out: Path, result: dict) -> list[str]:
     """report.md, summary.json and the figures; the failing fields under failures/."""
-    from .app import plots
+    from . import plots
 
     rows = result["rows"]
     stats = statistics(rows, spec.compare)
