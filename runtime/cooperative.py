@@ -33,7 +33,7 @@ from .loop import Rates, Recorder
 from .planner import Planner
 from .pose_fix import MocapEmulator, UdpPoseFeed
 from .stacks import estimators
-from .stacks.quiet_ticks import QuietTicks
+from .quiet_ticks import QuietTicks
 from .stacks.team import TeamStack
 from .timing import deadlines
 
@@ -85,7 +85,7 @@ def run(scenario: Scenario, duration: float = 60.0, gait: Gait = Gait(), progres
     `settle_s` (MuJoCo): end the run early once the pair has stood at rest (`rest`) for this
     long [s] with every push over (`_Settled`; campaigns: nothing moves after that).
     `quiet_ticks` (MuJoCo, no `on_tick`): the ticks that run the 1 kHz layer alone in one C call
-    each run (`stacks.quiet_ticks`; the same bits, 1.2–1.4× faster; their `control_us` is the C
+    each run (`quiet_ticks`; the same bits, 1.2–1.4× faster; their `control_us` is the C
     tick's alone); False: every tick from Python."""
     rates = Rates.for_scenario(scenario)
     robots = tuple(robots or scenario.robots)

@@ -13,7 +13,7 @@ the benchmarks, a hardware backend — is this loop at the backend's base rate 1
 layer that ticks every n base ticks holds its output for exactly n·dt — the period the
 planner's sampled-data rows and its stall window are derived for.
 
-An in-process run may hand its quiet ticks to `quiet(k, limit)` (`stacks/quiet_ticks`: the
+An in-process run may hand its quiet ticks to `quiet(k, limit)` (`quiet_ticks`: the
 ticks where the controller runs no layer but its 1 kHz one, all in C): the loop gives it the
 ticks before the next one it records or a push starts or ends on, books each tick it ran
 (`quiet.report(j)`, progress, `stop(j)`) as if it had run them itself, then finishes the tick

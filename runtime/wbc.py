@@ -358,7 +358,7 @@ class WholeBodyController:
 
     def record_solved(self, count: int, tau: np.ndarray) -> None:
         """`record` of `count` solved generated ticks, the last of which returned `tau`
-        (`stacks/quiet_ticks`)."""
+        (`quiet_ticks`)."""
         self.ticks += count
         self.last_tau = tau.copy()
         self._failed_in_row = 0

@@ -22,7 +22,8 @@ from safecoop.codegen import build
 from safecoop.codegen.paths import GENERATED_DIR, REPO_ROOT
 from safecoop.runtime import estimation, library, locomotion, mpc, wbc
 from safecoop.runtime.backends import a1_udp, mujoco_backend
-from safecoop.runtime.stacks import quiet_ticks, team_tick
+from safecoop.runtime import quiet_ticks
+from safecoop.runtime.stacks import team_tick
 
 ROBOTS = ("a1", "go1", "go2")
 RUNTIME = REPO_ROOT / "runtime"
@@ -35,7 +36,7 @@ MIRRORS = [
     (library.TickIO, "safecoop_planner_tick_io", GENERATED_DIR / "safecoop_planner.h"),
     (mpc.MpcIO, "safecoop_srb_mpc_io", GENERATED_DIR / "safecoop_srb.h"),
     (mujoco_backend._MujocoIO, "sc_mujoco_io", RUNTIME / "backends" / "mujoco_io.c"),
-    (quiet_ticks._Quiet, "sc_quiet", RUNTIME / "stacks" / "quiet_ticks.c"),
+    (quiet_ticks._Quiet, "sc_quiet", RUNTIME / "quiet_ticks.c"),
     (team_tick._Robot, "sc_robot", RUNTIME / "stacks" / "team_tick.c"),
     (team_tick._Team, "sc_team", RUNTIME / "stacks" / "team_tick.c"),
     (a1_udp._Layout, "sc_layout", RUNTIME / "backends" / "a1_link.c"),

@@ -12,8 +12,8 @@ ones inside functions too), so that a sideways import fails here rather than in 
   backend never imports a stack; the robots' path never imports the twin;
 * layers, stacks and backends never import a run module (a whole run of some plant).
 
-`KNOWN` lists the imports against these rules that are in the code today (issue 24 removes
-them); an entry that no longer exists fails the test too, so the list only shrinks."""
+`KNOWN` would list imports against these rules that the code still has (none today: issue 24
+removed the last); an entry that no longer exists fails the test too, so the list only shrinks."""
 
 import ast
 import sys
@@ -26,9 +26,7 @@ RUN_MODULES = {f"safecoop.runtime.{m}" for m in
 STDLIB = set(sys.stdlib_module_names)
 C_BUILD = {"safecoop.codegen", "safecoop.codegen.build", "safecoop.codegen.paths"}  # no CasADi in them
 
-KNOWN = {  # (importing module, imported module): against the rules today
-    ("safecoop.runtime.stacks.quiet_ticks", "safecoop.runtime.backends.mujoco_backend"),
-}
+KNOWN: set[tuple[str, str]] = set()  # (importing module, imported module) against the rules today: none
 
 
 def modules():

@@ -1,4 +1,4 @@
-"""The quiet ticks in one C call (`stacks/quiet_ticks`) are the Python loop's ticks, to the bit."""
+"""The quiet ticks in one C call (`runtime/quiet_ticks`) are the Python loop's ticks, to the bit."""
 
 from dataclasses import replace
 
@@ -9,7 +9,7 @@ from safecoop.runtime import cooperative
 from safecoop.runtime.backends.mujoco_backend import MujocoBackend
 from safecoop.runtime.backends.perturbation import Perturbation
 from safecoop.runtime.loop import Every, Push, push_edges
-from safecoop.runtime.stacks.quiet_ticks import QuietTicks
+from safecoop.runtime.quiet_ticks import QuietTicks
 from safecoop.runtime.stacks.team import TeamStack
 
 

@@ -47,7 +47,7 @@ terms are timed against `casadi.Function` and Pinocchio as extra fields.
 loop: both A1s on the rod in MuJoCo under all three layers (`cooperative.run`), every tick
 timed (each from Python), against the same MuJoCo scene stepped alone for as many ticks
 (constant zero torques, no controller): the real-time factor of each; and the same run with
-its quiet ticks in C (`stacks/quiet_ticks`, what `plan` and campaigns run), untimed per tick.
+its quiet ticks in C (`runtime/quiet_ticks`, what `plan` and campaigns run), untimed per tick.
 
 CasADi and Pinocchio are imported for the baselines only.
 """
@@ -625,7 +625,7 @@ def pair_loop(duration: float = 5.0, scenario_name: str = "paper-4") -> dict:
     control_us = log.control_us  # the controller's part of every tick
     contacts_mean = float(np.mean(contacts[1:]))
     physics = _physics_only(s, log.ticks)
-    quiet = cooperative.run(s, duration)  # no on_tick: its quiet ticks in C (`stacks/quiet_ticks`)
+    quiet = cooperative.run(s, duration)  # no on_tick: its quiet ticks in C (`runtime/quiet_ticks`)
     control_stats = _stats(control_us)
     return _result(
         "MuJoCo pair loop",

@@ -1,4 +1,6 @@
-"""The team's quiet ticks in MuJoCo as one C call (`quiet_ticks.c`, built on first use, with the why).
+"""The loop's quiet ticks of the team in the in-process MuJoCo, as one C call (`quiet_ticks.c`, built on
+first use, with the why): beside `loop.run`, which hands them over, as it binds a stack's C tick to
+the backend's C reads and writes (neither a stack nor a backend of its own).
 
 A tick is quiet when neither the planner nor the MPC is due, the rest policy does not switch,
 no pose fix is fused and no asynchronous MPC is polled (`TeamStack`), and `loop.run` neither
@@ -69,7 +71,7 @@ class QuietTicks:
     @staticmethod
     def supported(backend, stack) -> bool:
         """Can `stack` on `backend` take quiet ticks in C: the team's C tick on an in-process MuJoCo?"""
-        from ..backends.mujoco_backend import MujocoBackend
+        from .backends.mujoco_backend import MujocoBackend
 
         return (isinstance(backend, MujocoBackend) and stack._tick is not None
                 and stack.n == backend.n_robots and _MUJOCO_LIBRARY.exists())
