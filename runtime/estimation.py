@@ -120,8 +120,8 @@ the exact start (1 mm). With σ_p = 2 mm/√s alone P grew with the time while t
 with the distance (NEES 0.5–0.8 of 2, rising from 15 to 30 s); a simulated robot's filter takes
 the odometry's error over the distance above instead (σ_o = 0.21 %, λ = 1.5 m) and keeps
 σ_p = 0.3 mm/√s (`stacks.estimators`; chosen and checked on draws of the certificate's envelope
-under another seed, notebooks/estimator.ipynb). The model's shape is not quite the error's: its
-best fit leaves NEES ≈ 15 % higher at 30 s than at 15 and 45 s. The error has a heavy tail (runs with 2.5–3 ms
+under another seed, notebooks/estimator.ipynb). The model's shape is not quite the error's: on
+the choosing draws its best fit leaves robot 1's NEES 16–18 % higher at 30 s than at 15 and 45 s. The error has a heavy tail (runs with 2.5–3 ms
 of torque latency drift more) that no Gaussian noise level fits: the disc, not the band, is what
 the planner's margin needs. A real robot keeps σ_p = 2 mm/√s and no odometry term: nothing here
 was fitted on hardware.

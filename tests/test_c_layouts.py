@@ -20,9 +20,8 @@ import pytest
 
 from safecoop.codegen import build
 from safecoop.codegen.paths import GENERATED_DIR, REPO_ROOT
-from safecoop.runtime import estimation, library, locomotion, mpc, wbc
+from safecoop.runtime import estimation, library, locomotion, mpc, quiet_ticks, wbc
 from safecoop.runtime.backends import a1_udp, mujoco_backend
-from safecoop.runtime import quiet_ticks
 from safecoop.runtime.stacks import team_tick
 
 ROBOTS = ("a1", "go1", "go2")

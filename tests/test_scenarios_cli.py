@@ -142,6 +142,8 @@ def test_cli_plan_with_the_mpc_writes_the_planners_trajectory_too(tmp_path):
     out = tmp_path / "run"
     r = run_cli("plan", "paper-2", "--layers", "planner,mpc", "--out", out, "--duration", "1")
     assert r.returncode == 0, r.stderr
+    said = r.stdout.strip().splitlines()[-1].removeprefix(f"wrote {out}/").split(", ")
+    assert "trajectory.csv" in said and all((out / name).exists() for name in said)
     with open(out / "trajectory.csv") as f:
         rows = list(csv.reader(f))
     with open(out / "mpc.csv") as f:

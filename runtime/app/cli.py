@@ -232,7 +232,7 @@ def cmd_plan(args) -> int:
         summary = {"scenario": s.name, "layers": "planner,mpc",
                    "mpc": outputs.plan_layered(s, out, args.duration, progress=_progress_bar("planner,mpc"))}
         print(f"{s.name} mpc: {outputs.one_line_mpc(summary['mpc'])}")
-        written = ["summary.json", "mpc.csv", "com_tracking.png", "grf.png", "lambda.png"]
+        written = ["summary.json", "trajectory.csv", "mpc.csv", "com_tracking.png", "grf.png", "lambda.png"]
     else:
         summary = {"scenario": s.name, "layers": "planner,mpc,wbc",
                    "mujoco": outputs.plan_mujoco(s, out, args.duration, progress=_progress_bar("MuJoCo pair"),

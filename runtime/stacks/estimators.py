@@ -35,9 +35,8 @@ SIMULATED_STANCE_CREEP = 0.002
 SIMULATED_ROLLING_TRIM = 0.0008
 # The odometry's error over the distance walked (`estimation`: σ_o of the speed, correlated over
 # λ [m]) and what is left of the position's random walk in time [m/√s]: chosen on 200 draws of
-# the certificate's envelope under another seed (2023, draws 100–299: robot 1's NEES at 15 / 30 /
-# 45 s 1.84 / 2.18 / 1.88, no value of the model puts all three nearer 2), checked on 60 more
-# (40–99: 2.17 / 2.01 / 1.76); notebooks/estimator.ipynb.
+# the certificate's envelope under another seed (2023) and checked on 60 more; the figures, per
+# robot, are in notebooks/estimator.ipynb ("The odometry's error over the distance walked").
 SIMULATED_ODOMETRY = 0.0021
 SIMULATED_ODOMETRY_LENGTH = 1.5
 SIMULATED_POSITION_WALK = 0.0003
