@@ -17,6 +17,8 @@ from safecoop.runtime.backends import a1_udp as u
 
 from test_a1_udp import _decoded, _is_damping, _received, _resets, _wait
 
+from mock_a1 import MockA1
+
 BOUND = u.LATCH_BOUND  # 20 ms from a fault's onset to the latch
 
 
@@ -39,7 +41,7 @@ def _addresses(mocks, ports, interfaces=(None, None)):
 @contextlib.contextmanager
 def _pair(ports=None):
     """Two started MockA1s and the pair backend talking to them, a first state from each."""
-    mocks = [u.MockA1().start() for _ in range(2)]
+    mocks = [MockA1().start() for _ in range(2)]
     pair = p.A1PairBackend(_addresses(mocks, ports or _free_ports(2)), local_host="127.0.0.1")
     try:
         assert _wait(lambda: all(r.last is not None for r in pair.robots)), "no state from a mock"
@@ -244,7 +246,7 @@ def test_close_releases_every_socket():
 
 
 def test_a_failed_open_leaves_no_socket_behind():
-    mocks = [u.MockA1() for _ in range(2)]
+    mocks = [MockA1() for _ in range(2)]
     ports = _free_ports(2)
     try:
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:
@@ -274,7 +276,7 @@ def test_an_interface_binds_the_robots_socket_to_its_address():
     if other is None:
         pytest.skip("no network interface besides loopback")
     name, address = other
-    mocks = [u.MockA1().start() for _ in range(2)]
+    mocks = [MockA1().start() for _ in range(2)]
     pair = p.A1PairBackend(_addresses(mocks, _free_ports(2), (name, None)))  # robot 2 on the default 0.0.0.0
     try:
         # connect()ed to 127.0.0.1, robot 2's socket takes the loopback address; robot 1's keeps its interface's
@@ -287,7 +289,7 @@ def test_an_interface_binds_the_robots_socket_to_its_address():
 
 
 def test_an_unknown_interface_is_a_clear_error():
-    mocks = [u.MockA1() for _ in range(2)]
+    mocks = [MockA1() for _ in range(2)]
     try:
         with pytest.raises(u.LinkError, match=r"robot 2 \(2=.*%nosuch0\): network interface 'nosuch0' has no IPv4"):
             p.A1PairBackend(_addresses(mocks, _free_ports(2), (None, "nosuch0")))

@@ -20,6 +20,8 @@ from safecoop.runtime.backends import a1_udp as u
 from safecoop.runtime.backends import a1_wire as wire
 from safecoop.runtime.backends.base import Measurement, RobotState
 
+from mock_a1 import MockA1
+
 A1_TORQUE_LIMIT = 33.5  # [N m], the A1 URDF's effort limit
 
 BOUND = u.LATCH_BOUND  # 20 ms from a fault's onset to the latch
@@ -62,7 +64,7 @@ def _resets(backend) -> bool:
 @contextlib.contextmanager
 def _link(tick: int = 0, **kwargs):
     """A started MockA1 and a backend talking to it, with a first state received."""
-    robot = u.MockA1()
+    robot = MockA1()
     robot.tick = tick
     robot.start()
     backend = u.A1UdpBackend(robot=robot.address, local_port=0, local_host="127.0.0.1", **kwargs)
@@ -131,7 +133,7 @@ def test_leg_order_is_mapped_between_model_and_sdk():
     slot_tau = [_motor_cmd(packet, k)[3] for k in range(12)]
     # SDK slot 0 is FR_0 = model joint 3; slot 3 is FL_0 = model joint 0
     assert slot_tau[0] == 3.0 and slot_tau[3] == 0.0 and slot_tau[6] == 9.0 and slot_tau[9] == 6.0
-    state = u.MockA1().state()
+    state = MockA1().state()
     state.q = np.arange(12) * 0.01
     state.tau_est = np.arange(12) * 0.5  # int16 /256 on the wire: exact for halves
     state.foot_force = np.array([1.0, 2.0, 3.0, 4.0])
@@ -146,7 +148,7 @@ def test_leg_order_is_mapped_between_model_and_sdk():
 
 
 def test_corrupted_state_is_rejected():
-    packet = bytearray(u.pack_low_state(u.MockA1().state()))
+    packet = bytearray(u.pack_low_state(MockA1().state()))
     packet[100] ^= 0x01
     with pytest.raises(ValueError, match="CRC"):
         u.unpack_low_state(bytes(packet))
@@ -157,7 +159,7 @@ def test_corrupted_state_is_rejected():
 
 
 def test_mock_robot_rejects_a_command_that_is_not_the_wire_format():
-    robot = u.MockA1()
+    robot = MockA1()
     sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sender.settimeout(0.5)
     try:
@@ -215,7 +217,7 @@ def test_two_backends_coexist_on_different_local_ports():
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
             probe.bind(("0.0.0.0", 0))
             ports.append(probe.getsockname()[1])
-    robots = [u.MockA1().start() for _ in ports]
+    robots = [MockA1().start() for _ in ports]
     backends = [u.A1UdpBackend(robot=r.address, local_port=p) for r, p in zip(robots, ports)]
     try:
         assert _wait(lambda: all(b.last is not None for b in backends))
