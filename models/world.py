@@ -6,6 +6,10 @@ GRAVITY = 9.81  # [m/s²]
 # μ the MPC and the whole-body QP assume unless a scenario says its floor's ([ground] friction):
 # the scene's rubber is 1.0, this leaves 30 % [-]
 GROUND_FRICTION = 0.7
+# the legged plants' step: physics, estimator, whole-body QP, and the robots' low-level link
+# (the A1's SDK runs its LowCmd/LowState exchange at 1 kHz)
+BASE_RATE_HZ = 1000.0  # [Hz]
+BASE_PERIOD = 1.0 / BASE_RATE_HZ  # [s]
 FRICTION_MAX = 2.0  # a friction coefficient a floor can be told to have is in (0, FRICTION_MAX] [-]
 GOAL_TOLERANCE = 0.05  # a planner agent has arrived within this distance [m]
 ROBOT_GOAL_TOLERANCE = 0.1  # a walking robot's rod mount has arrived within this distance [m]

@@ -20,7 +20,7 @@ import numpy as np
 
 from safecoop.models import robot as robot_models
 from safecoop.models.scenario import Scenario
-from safecoop.models.world import ROBOT_GOAL_TOLERANCE
+from safecoop.models.world import BASE_PERIOD, ROBOT_GOAL_TOLERANCE
 
 from . import clearance, consistency, loop, realtime
 from .backends import mujoco_scene
@@ -47,7 +47,7 @@ class CooperativeLog:
     eta: int = 4
     wall_s: float = 0.0
     ticks: int = 0
-    dt: float = 0.001  # base period [s]
+    dt: float = BASE_PERIOD  # [s]
     estimator: str = "kf"
     open_loop: bool = False
     robots: tuple = ("a1", "a1")

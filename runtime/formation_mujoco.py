@@ -19,7 +19,7 @@ import numpy as np
 
 from safecoop.models import robot as robot_models
 from safecoop.models.formation import Formation
-from safecoop.models.world import ROBOT_GOAL_TOLERANCE
+from safecoop.models.world import BASE_PERIOD, ROBOT_GOAL_TOLERANCE
 
 from . import formation, formation_planner, loop
 from .backends import mujoco_scene
@@ -38,7 +38,7 @@ class TeamLog:
     control_us: np.ndarray | None = None  # every tick's controller time [µs]
     ticks: int = 0
     wall_s: float = 0.0
-    dt: float = 0.001
+    dt: float = BASE_PERIOD  # [s]
     mpc_failures: int = 0
     wbc_failures: tuple = ()
     planner_stats: object = None

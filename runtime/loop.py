@@ -37,8 +37,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from safecoop.models.errors import InputError
+from safecoop.models.world import BASE_RATE_HZ
 
-BASE_RATE_HZ = 1000.0  # legged plants: physics, estimator, whole-body QP [Hz]
 MPC_RATE_HZ = 200.0  # [Hz], the paper's
 RECORD_RATE_HZ = 200.0  # logs (mujoco.csv, mpc.csv) [Hz]
 

@@ -5,7 +5,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from safecoop.models.world import GRAVITY, friction_pyramid
+from safecoop.models.world import BASE_PERIOD, GRAVITY, friction_pyramid
 from safecoop.runtime.backends import mujoco_scene as ms
 
 
@@ -30,7 +30,7 @@ def test_the_rows_are_the_l1_pyramid_about_its_axis_inscribed_in_the_coulomb_con
 def _block_on_ground(mu: float, cone=ms.CONE) -> tuple[mujoco.MjModel, mujoco.MjData]:
     """A 2 kg flat block on the scene's ground (its cone and contact parameters), friction mu."""
     spec = mujoco.MjSpec()
-    spec.option.timestep = ms.TIMESTEP
+    spec.option.timestep = BASE_PERIOD
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
     spec.option.cone = cone
     spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_PLANE, size=[0, 0, 0.05], friction=[mu, 0.02, 0.01],

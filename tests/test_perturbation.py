@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from safecoop.models import robot as robot_models
+from safecoop.models.world import BASE_PERIOD
 from safecoop.runtime.backends import mujoco_scene as ms
 from safecoop.runtime.backends.mujoco_backend import MujocoBackend, SensorNoise, standing_pd, standing_state
 from safecoop.runtime.backends.perturbation import (PAYLOAD_BODY, CommandDelay, Perturbation, PerturbationError,
@@ -141,7 +142,7 @@ def test_motor_strength_scales_the_produced_torque_after_the_clamp():
 
 
 def test_latency_rounds_to_whole_ticks():
-    dt = ms.TIMESTEP
+    dt = BASE_PERIOD
     assert [latency_ticks(x, dt) for x in (0.0, 0.0004, 0.0006, 0.003, 0.0024, 0.0026, 0.02)] == [0, 0, 1, 3, 2, 3, 20]
     assert MujocoBackend.from_scene(single(Perturbation(latency_s=0.005))).latency_ticks == 5
 

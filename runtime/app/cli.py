@@ -18,6 +18,7 @@ from pathlib import Path
 from safecoop.models import robot as robot_models
 from safecoop.models import scenario as scenarios
 from safecoop.models.errors import InputError, SafecoopError
+from safecoop.models.world import BASE_RATE_HZ
 
 OUTPUT_MARKER = ".safecoop-output"
 
@@ -375,7 +376,7 @@ def cmd_walk(args) -> int:
         open_viewer = mujoco.viewer.launch_passive
     fps = 25.0
     log = walk.run(walk.Command(args.vx, args.vy, args.wz), args.duration, pushes=pushes,
-                   progress=_progress_bar("walk"), record_every=int(1000 / fps) if args.video else 0,
+                   progress=_progress_bar("walk"), record_every=int(BASE_RATE_HZ / fps) if args.video else 0,
                    open_viewer=open_viewer, estimator=args.estimator, robot=robot, backend=args.backend,
                    faults=faults, addresses=addresses, link_options=link_options)
     summary = walk.summary(log)

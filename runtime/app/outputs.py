@@ -10,6 +10,7 @@ import numpy as np
 from safecoop.models import robot as robot_models
 from safecoop.models import scenario as scenarios
 from safecoop.models.errors import SafecoopError
+from safecoop.models.world import BASE_RATE_HZ
 
 from .. import simulate
 from . import plots
@@ -89,7 +90,7 @@ def plan_mujoco(s: scenarios.Scenario, out: Path, duration: float, progress=None
     `plant`: `cooperative.run`'s `noise` and `perturbation` (a campaign's draw)."""
     from .. import cooperative
 
-    every = int(round(1000 / VIDEO_FPS)) if video else 0
+    every = int(round(BASE_RATE_HZ / VIDEO_FPS)) if video else 0
     log = cooperative.run(s, duration, progress=progress, estimator=estimator, pushes=pushes,
                           open_loop=open_loop, record_every=every, backend=backend, faults=faults,
                           addresses=addresses, link_options=link_options, async_mpc=async_mpc,
@@ -190,7 +191,7 @@ def _reproduce_mujoco(out: Path, duration: float, log, progress=None) -> dict:
     results, runs = {}, []
     for name in PAPER_SCENARIOS:
         s = scenarios.load(name)
-        run = cooperative.run(s, duration, progress=progress, record_every=int(1000 / VIDEO_FPS))
+        run = cooperative.run(s, duration, progress=progress, record_every=int(BASE_RATE_HZ / VIDEO_FPS))
         m = cooperative.summary(run, s)
         cooperative.write_csv(out / f"{name}_mujoco.csv", run, s)
         results[f"{name}/mujoco"] = m

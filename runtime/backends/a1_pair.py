@@ -40,6 +40,7 @@ from typing import Sequence
 
 
 from safecoop.models.errors import InputError
+from safecoop.models.world import BASE_PERIOD
 
 from .a1_udp import A1UdpBackend, CommandError, LinkError, Sender, checked_torques
 from .base import Backend
@@ -159,7 +160,7 @@ class A1PairBackend(Backend):
     `local_host` is the bind address of robots without an interface. Use `close()` or `with`.
     """
 
-    def __init__(self, robots: Sequence[RobotAddress], dt: float = 0.001, estimators: Sequence | None = None,
+    def __init__(self, robots: Sequence[RobotAddress], dt: float = BASE_PERIOD, estimators: Sequence | None = None,
                  *, local_host: str = "0.0.0.0", **link_options):
         addresses = check_robots(robots)
         if estimators is not None and len(estimators) != len(addresses):

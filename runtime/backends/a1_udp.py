@@ -116,6 +116,7 @@ import numpy as np
 from safecoop.codegen import build as c_build
 from safecoop.models import robot as robot_models
 from safecoop.models.errors import SafecoopError
+from safecoop.models.world import BASE_PERIOD
 
 from .a1_wire import (IMU, KD_MAX, KP_MAX, LOW_CMD_WIRE, LOW_STATE_WIRE, MOTOR_CMD_WIRE, MOTOR_STATE_WIRE, STATE_SIZE,
                       TAU_MAX, LowCmdCodec, LowStateCodec, WireCrcError, WireLengthError, crc32)
@@ -553,7 +554,7 @@ class A1UdpBackend(Backend):
 
     n_robots = 1
 
-    def __init__(self, robot=DEFAULT_ROBOT, local_port: int = DEFAULT_LOCAL_PORT, dt: float = 0.001,
+    def __init__(self, robot=DEFAULT_ROBOT, local_port: int = DEFAULT_LOCAL_PORT, dt: float = BASE_PERIOD,
                  estimator=None, timeout: float = STATE_TIMEOUT, *, local_host: str = "0.0.0.0",
                  command_timeout: float = COMMAND_TIMEOUT, power_budget: float = POWER_BUDGET,
                  power_window: float = POWER_WINDOW, damping_kd: float = DAMPING_KD, realtime: bool = True,

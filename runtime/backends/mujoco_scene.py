@@ -25,10 +25,10 @@ import mujoco
 import numpy as np
 
 from safecoop.models import robot as robots
+from safecoop.models.world import BASE_PERIOD
 
 from .perturbation import Perturbation
 
-TIMESTEP = 0.001  # [s]
 FOOT_FRICTION = (1.0, 0.02, 0.01)  # sliding, torsional, rolling
 # Coulomb's friction cone ‖f_t‖ ≤ μ f_n, as a real floor has it (and MuJoCo Menagerie's A1 model,
 # without its impratio = 100), not MuJoCo's default pyramid |f_x| + |f_y| ≤ μ f_n in the world's axes, which holds
@@ -120,7 +120,7 @@ def robot_spec(robot: robots.Robot | None = None) -> mujoco.MjSpec:
 
 def build(scene: SceneSpec) -> mujoco.MjModel:
     world = mujoco.MjSpec()
-    world.option.timestep = TIMESTEP
+    world.option.timestep = BASE_PERIOD
     world.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
     world.option.cone = CONE
     world.worldbody.add_geom(name="ground", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[0, 0, 0.05],

@@ -55,6 +55,7 @@ from pathlib import Path
 import numpy as np
 
 from safecoop.models.errors import InputError, SafecoopError
+from safecoop.models.world import BASE_PERIOD
 
 from . import mujoco_scene
 from .a1_udp import (ESTOP_BUTTONS, POS_STOP_F, VEL_STOP_F, CommandReader, LowState, StatePacker,
@@ -65,8 +66,8 @@ from ..loop import collector_paused
 from ..timing import spread
 from .mujoco_backend import MujocoBackend, SensorNoise
 
-PERIOD = 0.001  # [s] the twin's physics step and state rate
 READY_TIMEOUT = 60.0  # [s] for the twin process to import, build its scene and listen
+TICK_US = round(BASE_PERIOD * 1e6)  # [µs] the robots' clock (LowState.tick) advances this much a state
 
 
 BACKENDS = ("mujoco", "twin", "a1")
@@ -226,7 +227,7 @@ class _Twin:
             b.data.qpos[b._joint_q[r]] = LYING_JOINTS
             b.data.qpos[b._root_q[r] + 2] = 0.15
         b.data.qvel[:] = 0.0
-        for _ in range(int(round(seconds / PERIOD))):
+        for _ in range(int(round(seconds / BASE_PERIOD))):
             b.write([gains.kp * (LYING_JOINTS - b.data.qpos[b._joint_q[r]]) - gains.kd * b.data.qvel[b._joint_v[r]]
                      for r in range(self.n)])
             b.step()
@@ -307,7 +308,7 @@ class _Twin:
         the truth logged and every robot's state out, both stamped with this tick."""
         self._drain()
         self._flush_pending(now)
-        t = self.steps * PERIOD
+        t = self.steps * BASE_PERIOD
         tau = [np.zeros(12) for _ in range(self.n)]
         if all(self.commanded):  # else on the stand: time runs, the physics does not
             self.backend.write(self._torques())
@@ -318,9 +319,9 @@ class _Twin:
             tau = [self.backend.data.ctrl[ids].copy() for ids in self.backend._ctrl]  # as applied
             self.backend.step()
             self.steps += 1
-            t = self.steps * PERIOD
+            t = self.steps * BASE_PERIOD
         self.ticks += 1
-        tick = (self.ticks * 1000) % 2**32
+        tick = (self.ticks * TICK_US) % 2**32
         qpos, qvel = self.backend.data.qpos, self.backend.data.qvel
         row = [np.array([t, tick])]
         for r in range(self.n):  # base position, quaternion (w, x, y, z), world v, body ω: MuJoCo's own
@@ -416,11 +417,11 @@ def serve(spec: TwinSpec, ready=None, stop=None, duration: float | None = None) 
     with collector_paused():
         try:
             while not (stop is not None and stop.is_set()):
-                if duration is not None and twin.ticks * PERIOD >= duration:
+                if duration is not None and twin.ticks * BASE_PERIOD >= duration:
                     break
                 k += 1
-                due = start + k * PERIOD
-                if time.perf_counter() > due + PERIOD:  # a late grid point: go on from now, never a burst
+                due = start + k * BASE_PERIOD
+                if time.perf_counter() > due + BASE_PERIOD:  # a late grid point: go on from now, never a burst
                     late += 1
                     start, k = time.perf_counter(), 0
                 while time.perf_counter() < due:
