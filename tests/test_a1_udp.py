@@ -610,9 +610,10 @@ def test_step_waits_for_the_senders_tick_instead_of_sleeping_dt():
             backend.step()
         # one sender tick per iteration, unless the loop missed one (counted) …
         assert backend.step_tick - start_tick == n + backend.overruns - overruns
-        # … which it rarely does, even on a loaded machine: sleeping dt after the send would make
-        # every iteration span two
-        assert backend.overruns - overruns < n // 2
+        # … which an idle machine rarely does; sleeping dt after the send would make every iteration
+        # span two (≈ n overruns). With both cores busy beside it (a 2-worker campaign) 112–118 of
+        # 200 overran, so the bound sits between that and n
+        assert backend.overruns - overruns < 3 * n // 4
 
 
 def test_the_remotes_estop_latches_and_holds_the_latch_while_pressed():
