@@ -87,9 +87,10 @@ def _drive(link, stack, rates, duration, recorder, progress, after_tick, stand, 
 
 def link_log(link) -> dict:
     """The link's timing and counters after a run: every robot's packet periods, the loop's
-    period (the last robot's `step` paces it), overruns, the latch."""
+    period (the last robot's `step` paces it), overruns, the latch, and the limits it ran under."""
     robots = links_of(link)
-    return {"period_ms": [r.period_stats() for r in robots], "loop_period_ms": robots[-1].loop_period_stats(),
+    return {"state_timeout_ms": robots[0].timeout * 1e3, "power_budget_w": robots[0].power_budget,
+            "period_ms": [r.period_stats() for r in robots], "loop_period_ms": robots[-1].loop_period_stats(),
             "overruns": max(r.overruns for r in robots), "latched": link.latched,
             "latch_reason": next((r.latch_reason for r in robots if r.latched), None),
             "bad_crc": sum(r.bad_crc for r in robots), "bad_length": sum(r.bad_length for r in robots),

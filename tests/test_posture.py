@@ -93,7 +93,9 @@ def _run_against_a_lying_twin(tmp_path, robots: int, command: list[str]) -> tupl
         for _ in range(robots + 1):
             twin.stdout.readline()  # "robot i at …", then "serving"
         links = [arg for i in range(robots) for arg in ("--link", f"{i + 1}=127.0.0.1:{ports[i]}@{local[i]}")]
-        run = subprocess.run([*CLI, *command, "--backend", "a1", *links], capture_output=True, text=True,
+        # 50 ms, not the robot's 15: on this shared 2-core machine the twin's process was once silent
+        # for 15.3 ms mid-walk (CI); the latch itself is tested against TwinFaults in test_a1_udp.
+        run = subprocess.run([*CLI, *command, "--backend", "a1", *links, "--state-timeout", "50"], capture_output=True, text=True,
                              timeout=300, preexec_fn=lambda: os.sched_setaffinity(0, own_cpus))
     finally:
         twin.send_signal(2)  # Ctrl-C: it writes its truth and stops
@@ -110,6 +112,7 @@ def test_walk_backend_a1_stands_walks_and_sits_down(tmp_path):
     assert s["backend"] == "a1" and s["ran"] and s["judged_on"] == "estimate" and s["estimator_error"] is None
     assert not s["safety"]["latched"] and not s["fell"]
     assert s["link"]["posture"]["stand_error_rad"] < 0.1 and s["link"]["posture"]["sit_error_rad"] < 0.1
+    assert s["link"]["state_timeout_ms"] == pytest.approx(50) and s["link"]["power_budget_w"] == 400
     z, x = truth["r1_z"], truth["r1_x"]
     assert z[0] < 0.12 and z[-1] < 0.12 and z.max() > 0.23  # lying, standing, lying again
     assert x[-1] > 0.2  # it walked forward (0.3 m/s for 1.5 s, after 0.5 s in place)
@@ -141,6 +144,7 @@ def test_plan_backend_a1_stands_the_pair_up_plans_and_sits_it_down(tmp_path):
      "--push: is not allowed with --backend a1"),
     (["--backend", "a1", "--link", "1=10.0.0.1:8007@8080", "--faults", "loss=0.1"], "needs --backend twin"),
     (["--power-budget", "300"], "--power-budget: needs --backend twin or a1"),
+    (["--state-timeout", "50"], "--state-timeout: needs --backend twin or a1"),
     (["--backend", "a1", "--link", "1=10.0.0.1:8007@8080", "--robot", "go1"],
      "--robot: 'go1' is not allowed with --backend a1"),
 ])

@@ -146,7 +146,8 @@ def cmd_plan_formation(args) -> int:
     robots_only = (("--push", args.push), ("--robots", args.robots))
     unsupported = (("--open-loop-planner", args.open_loop_planner), ("--video", args.video),
                    ("--backend", args.backend != "mujoco"), ("--faults", args.faults), ("--link", args.link),
-                   ("--power-budget", args.power_budget), ("--estimator", args.estimator != "kf"),
+                   ("--power-budget", args.power_budget), ("--state-timeout", args.state_timeout),
+                   ("--estimator", args.estimator != "kf"),
                    ("--async-mpc", args.async_mpc))
     for flag, given in robots_only + unsupported if layers == "planner" else unsupported:
         if given:
@@ -202,7 +203,8 @@ def cmd_plan(args) -> int:
                          f"{args.layers!r} is not allowed: planner, planner,mpc or planner,mpc,wbc")
     for flag, given in (("--push", args.push), ("--video", args.video), ("--robots", args.robots),
                         ("--backend", args.backend != "mujoco"), ("--faults", args.faults), ("--link", args.link),
-                        ("--power-budget", args.power_budget), ("--async-mpc", args.async_mpc)):
+                        ("--power-budget", args.power_budget), ("--state-timeout", args.state_timeout),
+                        ("--async-mpc", args.async_mpc)):
         if given and "wbc" not in layers:
             raise InputError(flag, None, "needs the robots: use --layers planner,mpc,wbc")
     pushes = _pushes(args)
@@ -292,12 +294,13 @@ def _addresses(args, n_robots: int):
 
 
 def _link_options(args) -> dict:
-    """The link's limits from the command line (--power-budget), for twin and a1 runs."""
-    if args.power_budget is None:
-        return {}
-    if args.backend == "mujoco":
-        raise InputError("--power-budget", None, "needs --backend twin or a1 (the link's limit)")
-    return {"power_budget": args.power_budget}
+    """The link's limits from the command line (--power-budget, --state-timeout), for twin and a1 runs."""
+    given = {"power_budget": args.power_budget,
+             "timeout": None if args.state_timeout is None else args.state_timeout * 1e-3}
+    for flag, value in (("--power-budget", args.power_budget), ("--state-timeout", args.state_timeout)):
+        if value is not None and args.backend == "mujoco":
+            raise InputError(flag, None, "needs --backend twin or a1 (the link's limit)")
+    return {name: value for name, value in given.items() if value is not None}
 
 
 def _faults(args):
@@ -588,6 +591,9 @@ def _backend_options(p) -> None:
     p.add_argument("--power-budget", type=_positive("--power-budget"), default=None, metavar="W",
                    help="twin and a1: latch when Σ|τ·q̇| stays above W watts for 10 ms (default 1000, the "
                         "SDK's highest PowerProtect; 100–300 for a first bring-up)")
+    p.add_argument("--state-timeout", type=_positive("--state-timeout"), default=None, metavar="MS",
+                   help="twin and a1: latch when no fresh state arrived for MS milliseconds (default 15; "
+                        "a rehearsal against the twin on a shared machine may need 50)")
     p.add_argument("--link", action="append", default=None, metavar="N=IP:PORT@LOCALPORT[%%IFACE]",
                    help="a1 only, one per robot: robot N's low-level endpoint and this machine's UDP port "
                         "for it, e.g. 1=192.168.123.10:8007@8080 (%%eth1: bind to that interface)")
