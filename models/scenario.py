@@ -104,6 +104,10 @@ class Scenario:
     # [ground] friction: the μ the MPC and the whole-body QP assume, a lower bound of the floor's
     # (their friction pyramid, models.world.friction_pyramid) [-]
     ground_friction: float = GROUND_FRICTION
+    # [ground] friction_min: the lowest friction the floor may have, ≤ ground_friction: a stance
+    # foot pressed sideways beyond it may slip, and the filters do not take it as standing still
+    # (`estimation.within_friction`); None: the floor has ground_friction everywhere [-]
+    ground_friction_min: float | None = None
 
     @property
     def psi(self) -> float:
@@ -162,12 +166,14 @@ def parse(data: dict, src: str = "<memory>") -> Scenario:
     obstacles = read_obstacles(data, src)
     planner = _planner(_table(data, "planner", src, "", required=False), src)
     ground = _table(data, "ground", src, "", required=False)
-    _known(ground, {"friction"}, src, "ground.")
+    _known(ground, {"friction", "friction_min"}, src, "ground.")
     friction = friction_coefficient(ground, "friction", src, "ground.") if "friction" in ground \
         else GROUND_FRICTION
+    lowest = friction_minimum(ground, "friction_min", friction, src, "ground.")
     scenario = Scenario(name=name, rod_length=length, starts=np.array(starts[0] + starts[1]),
                         goals=np.array(goals[0] + goals[1]), obstacles=tuple(obstacles),
-                        planner=planner, source=src, robots=tuple(robots), ground_friction=friction)
+                        planner=planner, source=src, robots=tuple(robots), ground_friction=friction,
+                        ground_friction_min=lowest)
     _check_geometry(scenario, src)
     return scenario
 
@@ -179,6 +185,8 @@ def to_toml(s: Scenario) -> str:
     # the floor's friction always: a written field keeps its meaning if the default changes
     lines = [f'name = "{s.name}"', "", "[rod]", f"length = {toml_number(s.rod_length)}",
              "", "[ground]", f"friction = {toml_number(s.ground_friction)}"]
+    if s.ground_friction_min is not None:
+        lines.append(f"friction_min = {toml_number(s.ground_friction_min)}")
     for k in range(2):
         start, goal = s.starts[2 * k:2 * k + 2], s.goals[2 * k:2 * k + 2]
         lines += ["", "[[agents]]", f"start = [{toml_number(start[0])}, {toml_number(start[1])}]",
@@ -328,6 +336,18 @@ def friction_coefficient(table: dict, key: str, src: str, prefix: str) -> float:
         raise InputError(src, f"{prefix}{key}", f"{value!r} is not allowed: a friction coefficient in "
                                                 f"(0, {FRICTION_MAX:g}]")
     return float(value)
+
+
+def friction_minimum(table: dict, key: str, friction: float, src: str, prefix: str) -> float | None:
+    """table[key], the floor's lowest friction, in (0, friction] (None if absent), else a
+    one-line error."""
+    if key not in table:
+        return None
+    value = friction_coefficient(table, key, src, prefix)
+    if value > friction:
+        raise InputError(src, f"{prefix}{key}", f"{table[key]!r} is not allowed: the floor's lowest friction, "
+                                                f"at most the friction the controllers assume ({friction:g})")
+    return value
 
 
 def _number(data: dict, key: str, src: str, prefix: str, positive: bool = False) -> float:

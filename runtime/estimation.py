@@ -84,7 +84,8 @@ are weighted by the trust w_i ∈ [0, 1] (0 drops them):
     w_i = c_i · clip((τ_i − T_land) / T_ramp, 0, 1) · min(1, χ²/d_i²),  d_i² = Σ_j e_ij² / (P_vv,jj + σ_g,j²)
 
 with c_i the contact flag (sensed: `locomotion.Legs.sense`; a robot without foot sensors
-passes the schedule), τ_i the time since it rose [s], e_i = (−u_i + u_roll,i) − v⁻ the
+passes the schedule; a pair on a floor that may be more slippery than its controllers assume
+drops the feet pressed beyond the floor's lowest friction: `within_friction`), τ_i the time since it rose [s], e_i = (−u_i + u_roll,i) − v⁻ the
 no-slip residual and σ_g = (σ_v, σ_v, σ_g,z). The ramp T_ramp = 50 ms lets a landing foot in
 gradually while it settles. The delay T_land waits for a landing the flag cannot see: with the
 schedule as the flag and the earlier swing (feet landing ≈12 ms late at ≈1.5 m/s, recoiling
@@ -578,6 +579,20 @@ class _GeneratedUpdate:
         if status != 0:
             raise np.linalg.LinAlgError(f"generated Kalman update failed with status {status}")
         return True
+
+
+def within_friction(contact, forces, friction_min: float | None):
+    """The contact flags the filter takes as standing still: `contact` (4) without the feet whose
+    last ground force f = `forces` (12, [N], the whole-body QP's) left the Coulomb cone of the
+    floor's lowest friction μ_min, ‖f_xy‖ > μ_min f_z. Such a foot may have slipped (the
+    controllers plan with a larger μ than the floor guarantees), so its no-slip rows would feed
+    the slip into the odometry; without them the filter carries the base on the IMU, and its
+    covariance grows as that model says. None: every contact (the floor is as the controllers
+    assume). The team's C tick does the same (`within_friction` in team_tick.c)."""
+    if friction_min is None:
+        return contact
+    f = np.asarray(forces, dtype=float).reshape(4, 3)
+    return np.asarray(contact, dtype=float) * (np.hypot(f[:, 0], f[:, 1]) <= friction_min * f[:, 2])
 
 
 ROD_LENGTH_SIGMA = 0.002  # [m]: the rod's stretch (0.1 mm) and both legs' kinematics (2 mm)

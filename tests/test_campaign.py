@@ -109,6 +109,17 @@ def test_the_floors_friction_of_a_campaign(value, message):
         _spec(RANDOMIZED.replace("clearance = 0.3", f"clearance = 0.3\nground_friction = {value}"))
 
 
+def test_the_floors_lowest_friction_of_a_campaign():
+    """[field] ground_friction_min reaches every drawn field (and the rows' keys); above the
+    friction the controllers assume it is a one-line error."""
+    field = "clearance = 0.3\nground_friction = 0.7\nground_friction_min = 0.5"
+    spec = _spec(RANDOMIZED.replace("clearance = 0.3", field))
+    assert campaigns.draw(spec, 3).ground_friction_min == 0.5
+    assert spec.as_dict() != _spec(RANDOMIZED.replace("clearance = 0.3", "clearance = 0.3\nground_friction = 0.7")).as_dict()
+    with pytest.raises(InputError, match=r"field\.ground_friction_min.*at most the friction the controllers assume \(0\.7\)"):
+        _spec(RANDOMIZED.replace("clearance = 0.3", field.replace("min = 0.5", "min = 0.8")))
+
+
 @pytest.mark.parametrize("k,n", [(0, 10), (10, 10), (3, 40), (37, 40), (180, 200), (1, 1)])
 def test_the_interval_is_the_exact_clopper_pearson_one(k, n):
     low, high = campaign.clopper_pearson(k, n)

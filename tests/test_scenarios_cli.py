@@ -62,6 +62,9 @@ BAD = [
     ("zero friction", GOOD + "[ground]\nfriction = 0\n", "ground.friction", "in (0, 2]"),
     ("friction text", GOOD + '[ground]\nfriction = "rubber"\n', "ground.friction", "in (0, 2]"),
     ("friction too large", GOOD + "[ground]\nfriction = 1e9\n", "ground.friction", "in (0, 2]"),
+    ("lowest friction above", GOOD + "[ground]\nfriction = 0.6\nfriction_min = 0.7\n", "ground.friction_min",
+     "at most the friction the controllers assume (0.6)"),
+    ("lowest friction zero", GOOD + "[ground]\nfriction_min = 0\n", "ground.friction_min", "in (0, 2]"),
     ("unknown ground key", GOOD + "[ground]\nmu = 0.5\n", "ground.mu", "unknown key"),
     ("ground not a table", "ground = 0.5\n" + GOOD, "ground", "must be a table"),
 ]
@@ -88,7 +91,12 @@ def test_the_floors_friction_is_read_and_written_back(tmp_path):
     s = scenarios.load(str(path))
     assert s.ground_friction == 0.45
     path.write_text(scenarios.to_toml(s))
-    assert scenarios.load(str(path)).ground_friction == 0.45
+    assert scenarios.load(str(path)).ground_friction == 0.45 and s.ground_friction_min is None
+    path.write_text(GOOD + "[ground]\nfriction = 0.7\nfriction_min = 0.5\n")  # the floor may be more slippery
+    s = scenarios.load(str(path))
+    assert (s.ground_friction, s.ground_friction_min) == (0.7, 0.5)
+    path.write_text(scenarios.to_toml(s))
+    assert scenarios.load(str(path)).ground_friction_min == 0.5
 
 
 def test_an_output_directory_named_like_a_scenario_does_not_hide_it(tmp_path, monkeypatch):

@@ -85,6 +85,46 @@ def test_the_c_tick_gives_the_reference_torques_on_the_pair(robots):
     assert np.abs(c_stack.u).max() > 0.05  # the pair walks: the comparison covers a moving plan
 
 
+def test_feet_beyond_the_floors_lowest_friction_leave_the_filter_in_c_as_in_the_reference():
+    """With the floor's lowest friction below what the controllers assume, a foot whose last
+    ground force leaned beyond it is not a contact for the filter (`estimation.within_friction`),
+    in C as in Python. At μ_min = 0.05 a trot's own forces lean past it, so the rule acts here."""
+    from safecoop.runtime.estimation import within_friction
+
+    s, rates, backend, bases = _paper4()
+    s = replace(s, ground_friction_min=0.05)
+    dropped = []
+
+    def make(generated):
+        ests = [estimators.make("kf", backend, i, rates.dt, bases[i], "a1", simulated=True) for i in range(2)]
+        stack = TeamStack(Planner(s), ests, rates, generated_tick=generated)
+        if generated:  # count the sensed contacts the rule drops, at the forces it reads
+            step = stack.step
+
+            def counted(k, t, y):
+                legs = [np.array(f) for f in stack._applied]
+                out = step(k, t, y)
+                dropped.append(sum(int((l.contact - within_friction(l.contact, f, 0.05)).sum())
+                                   for l, f in zip(stack.legs, legs)))
+                return out
+            stack.step = counted
+        return stack
+
+    worst, c_stack, reference = _lockstep(backend, make, 600)
+    assert worst < 1e-9
+    _compare(c_stack, reference)
+    assert c_stack.friction_min == 0.05 and sum(dropped) > 100
+
+
+def test_within_friction_keeps_the_feet_inside_the_floors_cone():
+    from safecoop.runtime.estimation import within_friction
+
+    contact = np.array([1.0, 1.0, 0.0, 1.0])
+    forces = np.array([[30.0, 40.0, 100.0], [30.0, 40.0, 99.0], [0.0, 0.0, 0.0], [0.0, 0.0, 50.0]]).ravel()
+    np.testing.assert_array_equal(within_friction(contact, forces, 0.5), [1.0, 0.0, 0.0, 1.0])  # |f_xy| = 50
+    assert within_friction(contact, forces, None) is contact
+
+
 def test_standing_at_rest_in_c_is_the_reference_and_stops_the_filters_drift():
     """A pair asked to stay where it is stands after the rest policy's hold, at a trot
     boundary, in C as in Python; standing, every foot is down and loaded and the estimate

@@ -59,7 +59,7 @@ from safecoop.models.world import GROUND_FRICTION
 
 from .. import disturbance, margins
 from ..async_mpc import AsyncMpc
-from ..estimation import LegKalmanFilter, fuse_rod_length
+from ..estimation import LegKalmanFilter, fuse_rod_length, within_friction
 from ..formation_planner import project_on_rods
 from ..formation_srb import rod_forces
 from ..gait import Gait
@@ -114,6 +114,9 @@ class TeamStack:
         self.planner_period = rates.period("planner")
         # the floor's friction the MPC and the whole-body QPs assume (a pair's scenario says it)
         mu = GROUND_FRICTION if self.formation is not None else planner.scenario.ground_friction
+        # the floor's lowest friction, below μ: a foot pressed sideways beyond it may slip, and the
+        # filters do not take it as standing still (`estimation.within_friction`); None: off
+        self.friction_min = None if self.formation is not None else planner.scenario.ground_friction_min
         self.mpc = SrbMpc(srb, self.params, n, dt=rates.period("mpc"), mu=mu,
                           weights=MpcWeights(position=POSITION_WEIGHTS, rotation=ROBOT_ROTATION_WEIGHT,
                                             multiplier=ROD_MULTIPLIER_WEIGHT),
@@ -349,7 +352,8 @@ class TeamStack:
     def _step_reference(self, k: int, t: float, measurements) -> list:
         """One tick in Python: estimators, the planner if due, the feet, the MPC if due, WBCs."""
         contacts_now = [legs.sense(t, m.foot_force) for legs, m in zip(self.legs, measurements)]
-        self.states = [est.update(m, c) for est, m, c in zip(self.estimators, measurements, contacts_now)]
+        self.states = [est.update(m, within_friction(c, f, self.friction_min))
+                       for est, m, c, f in zip(self.estimators, measurements, contacts_now, self._applied)]
         if self._fuse_rod:
             for i, j, length in self.rods:
                 fuse_rod_length(self.estimators[i], self.estimators[j], self._rod_mount[[i, j]], length)

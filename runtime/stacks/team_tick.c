@@ -69,8 +69,17 @@ typedef struct {
   const double *rod_mount;  /* [3] the rod's mount, trunk frame from the base [m] */
   const double *mount_com;  /* [3] the same from the COM (the SRB model's) [m] */
   double mass, gravity, com_height, observer_gain; /* [kg], [m/s^2], [m], dt/tau */
+  double friction_min;      /* the floor's lowest friction (0: off): a foot whose last ground force
+                             * leaned beyond it may have slipped, and the filter drops its contact */
   int status;               /* the last WBC's status (0 solved) */
 } sc_robot;
+
+/* 1 if the ground force f [3] stays in the Coulomb cone of the floor's lowest friction mu
+ * (|f_xy| <= mu f_z, so the foot cannot have slipped) or mu is 0 (off), else 0
+ * (estimation.may_have_slipped) */
+static double within_friction(const double *f, double mu) {
+  return !(mu > 0.0) || hypot(f[0], f[1]) <= mu * f[2] ? 1.0 : 0.0;
+}
 
 typedef struct {
   int n;
@@ -94,7 +103,7 @@ int sc_team_estimate(sc_team *T, double t) {
   for (i = 0; i < T->n; ++i) {
     sc_robot *r = &T->robot[i];
     r->legs_sense(r->legs, t, r->foot_force);
-    for (k = 0; k < 4; ++k) r->kf_in[34 + k] = r->contact[k];
+    for (k = 0; k < 4; ++k) r->kf_in[34 + k] = r->contact[k] * within_friction(r->applied + 3 * k, r->friction_min);
     if (!r->skip_update && r->kf_update(r->kf_io) != 0) return -(1 + 2 * i);
   }
   if (T->fuse)

@@ -41,7 +41,7 @@ class _Robot(ctypes.Structure):
         "wbc_io", "kf_in", "x", "P", "R_kf", "quat", "foot_force")] + [("skip_update", _i)] + [(name, _p) for name in (
         "q", "v", "D", "H", "p_feet", "J_feet", "Jdot_v_feet", "c", "J_c", "Jdot_v_c", "R", "com_vel", "contact",
         "legs_in", "targets", "horizon", "c_ddot", "tau", "forces_out", "applied", "observed", "rod_mount", "mount_com")] + [
-        (name, _d) for name in ("mass", "gravity", "com_height", "observer_gain")] + [("status", _i)]
+        (name, _d) for name in ("mass", "gravity", "com_height", "observer_gain", "friction_min")] + [("status", _i)]
 
 
 class _Team(ctypes.Structure):
@@ -160,7 +160,8 @@ class TeamTick:
             forces_out=ptr(self._forces_out[i]),
             applied=ptr(applied), observed=ptr(obs.force), rod_mount=ptr(stack._rod_mount[i]),
             mount_com=ptr(stack.mount[i]), mass=stack.params[i].mass, gravity=stack.params[i].gravity,
-            com_height=float(stack.com_height[i]), observer_gain=obs._gain, status=0)
+            com_height=float(stack.com_height[i]), observer_gain=obs._gain,
+            friction_min=stack.friction_min or 0.0, status=0)
 
     # -- one tick --------------------------------------------------------------------------
     def read(self, measurements) -> None:
