@@ -18,8 +18,8 @@
     clearance = 0.3              # [m] from the agents and the rod at the starts and goals
     ground_friction = 0.5        # optional (a pair): the floor's friction the controllers assume,
                                  # the base scenario's [ground] friction replaced (not the drawn one)
-    ground_friction_min = 0.5    # optional (a pair): the floor's lowest friction, which the filters
-                                 # know ([ground] friction_min, `estimation.within_friction`)
+    ground_friction_min = 0.4    # optional (a pair, planner,mpc,wbc): the floor's lowest friction,
+                                 # which the filters know ([ground] friction_min, `estimation.within_friction`)
     [disturbance]                # optional
     noise_db = -43               # input noise [dB] (layers = "planner" only)
     pushes = [0, 2]              # random pushes a run (planner,mpc,wbc only)
@@ -143,16 +143,22 @@ def parse(data: dict, src: str = "<memory>") -> CampaignSpec:
         raise InputError(src, "field.region", f"{region!r} is not allowed: [[x_min, x_max], [y_min, y_max]] [m]")
     region = tuple(_range({"region": r}, "region", src) for r in region)
     clearance = _positive(f, "clearance", src, "field.", allow_zero=True)
-    for key in ("ground_friction", "ground_friction_min"):
-        if key in f and (isinstance(base, formations.Formation) or layers == "planner"):
-            raise InputError(src, f"field.{key}", f"{f[key]!r} is not allowed here: the floor's friction the MPC, "
-                                                  "the whole-body QP and the filters of a pair assume (layers "
-                                                  "planner,mpc or planner,mpc,wbc, a pair scenario as base)")
+    # who reads each: the MPC and the whole-body QP plan with the friction, the filters take the lowest
+    for key, needs, readers in (("ground_friction", ("planner,mpc", "planner,mpc,wbc"), "MPC and the whole-body QP"),
+                                ("ground_friction_min", ("planner,mpc,wbc",), "filters")):
+        if key in f and (isinstance(base, formations.Formation) or layers not in needs):
+            raise InputError(src, f"field.{key}", f"{f[key]!r} is not allowed here: the floor's friction the {readers} "
+                                                  f"of a pair assume (layers {' or '.join(needs)}, a pair scenario "
+                                                  "as base)")
     if "ground_friction" in f:
         base = replace(base, ground_friction=scenarios.friction_coefficient(f, "ground_friction", src, "field."))
     if "ground_friction_min" in f:
         base = replace(base, ground_friction_min=scenarios.friction_minimum(
             f, "ground_friction_min", base.ground_friction, src, "field."))
+    elif base.ground_friction_min is not None and base.ground_friction_min > base.ground_friction:
+        raise InputError(src, "field.ground_friction", f"{base.ground_friction:g} is not allowed: below the base "
+                                                       f"scenario's lowest friction ({base.ground_friction_min:g}); "
+                                                       "set field.ground_friction_min too")
 
     d = _table(data, "disturbance", src, required=False)
     _known(d, {"noise_db", "pushes"}, src, "disturbance.")

@@ -587,9 +587,11 @@ def within_friction(contact, forces, friction_min: float | None):
     floor's lowest friction μ_min, ‖f_xy‖ > μ_min f_z. Such a foot may have slipped (the
     controllers plan with a larger μ than the floor guarantees), so its no-slip rows would feed
     the slip into the odometry; without them the filter carries the base on the IMU, and its
-    covariance grows as that model says. None: every contact (the floor is as the controllers
-    assume). The team's C tick does the same (`within_friction` in team_tick.c)."""
-    if friction_min is None:
+    covariance grows as that model says. Back inside the cone, the foot re-enters the filter as
+    a landed foot does, over the landing ramp (`KfNoise.touchdown_ramp`, 50 ms). None (or not
+    > 0): every contact (the floor is as the controllers assume). The team's C tick does the
+    same (`within_friction` in team_tick.c)."""
+    if friction_min is None or not friction_min > 0:
         return contact
     f = np.asarray(forces, dtype=float).reshape(4, 3)
     return np.asarray(contact, dtype=float) * (np.hypot(f[:, 0], f[:, 1]) <= friction_min * f[:, 2])

@@ -8,6 +8,7 @@ import socket
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -51,6 +52,8 @@ def _spec(text: str = SPEC, path=None):
     ("clearance = 0.3", "clearance = 0.3\nextra = 1", "field.extra", "unknown key"),
     ("[field]", '[disturbance]\npushes = [0, 2]\n[field]', "disturbance.pushes", "planner,mpc,wbc"),
     ("clearance = 0.3", "clearance = 0.3\nground_friction = 0.5", "field.ground_friction", "layers planner,mpc"),
+    ("clearance = 0.3", "clearance = 0.3\nground_friction_min = 0.5", "field.ground_friction_min",
+     "filters of a pair assume (layers planner,mpc,wbc"),
 ])
 def test_bad_specs_are_one_line_errors_naming_the_field(old, new, where, message):
     assert old in SPEC
@@ -118,6 +121,18 @@ def test_the_floors_lowest_friction_of_a_campaign():
     assert spec.as_dict() != _spec(RANDOMIZED.replace("clearance = 0.3", "clearance = 0.3\nground_friction = 0.7")).as_dict()
     with pytest.raises(InputError, match=r"field\.ground_friction_min.*at most the friction the controllers assume \(0\.7\)"):
         _spec(RANDOMIZED.replace("clearance = 0.3", field.replace("min = 0.5", "min = 0.8")))
+    with pytest.raises(InputError, match=r"field\.ground_friction_min.*layers planner,mpc,wbc"):
+        _spec(RANDOMIZED.replace("clearance = 0.3", field).replace('layers = "planner,mpc,wbc"', 'layers = "planner,mpc"'))
+
+
+def test_a_campaign_cannot_lower_the_friction_below_its_bases_lowest(tmp_path):
+    base = tmp_path / "base.toml"
+    base.write_text(scenarios.to_toml(replace(scenarios.load("paper-4"), ground_friction_min=0.5)))
+    spec = RANDOMIZED.replace('base = "paper-4"', f'base = "{base}"')
+    assert _spec(spec).base.ground_friction_min == 0.5
+    with pytest.raises(InputError, match=r"field\.ground_friction: 0\.4 is not allowed: below the base scenario's "
+                                         r"lowest friction \(0\.5\)"):
+        _spec(spec.replace("clearance = 0.3", "clearance = 0.3\nground_friction = 0.4"))
 
 
 @pytest.mark.parametrize("k,n", [(0, 10), (10, 10), (3, 40), (37, 40), (180, 200), (1, 1)])

@@ -145,6 +145,8 @@ def test_plan_backend_a1_stands_the_pair_up_plans_and_sits_it_down(tmp_path):
     (["--backend", "a1", "--link", "1=10.0.0.1:8007@8080", "--faults", "loss=0.1"], "needs --backend twin"),
     (["--power-budget", "300"], "--power-budget: needs --backend twin or a1"),
     (["--state-timeout", "50"], "--state-timeout: needs --backend twin or a1"),
+    (["--backend", "a1", "--link", "1=10.0.0.1:8007@8080", "--state-timeout", "500"],
+     "--state-timeout: 500 ms is not allowed: at most 100 ms"),
     (["--backend", "a1", "--link", "1=10.0.0.1:8007@8080", "--robot", "go1"],
      "--robot: 'go1' is not allowed with --backend a1"),
 ])

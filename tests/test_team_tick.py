@@ -89,31 +89,27 @@ def test_feet_beyond_the_floors_lowest_friction_leave_the_filter_in_c_as_in_the_
     """With the floor's lowest friction below what the controllers assume, a foot whose last
     ground force leaned beyond it is not a contact for the filter (`estimation.within_friction`),
     in C as in Python. At μ_min = 0.05 a trot's own forces lean past it, so the rule acts here."""
-    from safecoop.runtime.estimation import within_friction
-
     s, rates, backend, bases = _paper4()
     s = replace(s, ground_friction_min=0.05)
-    dropped = []
+    dropped = {True: 0, False: 0}  # sensed contacts the filter was not given, C and reference
 
     def make(generated):
         ests = [estimators.make("kf", backend, i, rates.dt, bases[i], "a1", simulated=True) for i in range(2)]
         stack = TeamStack(Planner(s), ests, rates, generated_tick=generated)
-        if generated:  # count the sensed contacts the rule drops, at the forces it reads
-            step = stack.step
+        step = stack.step
 
-            def counted(k, t, y):
-                legs = [np.array(f) for f in stack._applied]
-                out = step(k, t, y)
-                dropped.append(sum(int((l.contact - within_friction(l.contact, f, 0.05)).sum())
-                                   for l, f in zip(stack.legs, legs)))
-                return out
-            stack.step = counted
+        def counted(k, t, y):  # what each filter's update read as its contacts (its inputs 34–37)
+            out = step(k, t, y)
+            dropped[generated] += sum(int((legs.contact - e._generated._inputs[34:38]).sum())
+                                      for legs, e in zip(stack.legs, stack.estimators))
+            return out
+        stack.step = counted
         return stack
 
     worst, c_stack, reference = _lockstep(backend, make, 600)
     assert worst < 1e-9
     _compare(c_stack, reference)
-    assert c_stack.friction_min == 0.05 and sum(dropped) > 100
+    assert dropped[True] == dropped[False] > 100
 
 
 def test_within_friction_keeps_the_feet_inside_the_floors_cone():
@@ -122,7 +118,10 @@ def test_within_friction_keeps_the_feet_inside_the_floors_cone():
     contact = np.array([1.0, 1.0, 0.0, 1.0])
     forces = np.array([[30.0, 40.0, 100.0], [30.0, 40.0, 99.0], [0.0, 0.0, 0.0], [0.0, 0.0, 50.0]]).ravel()
     np.testing.assert_array_equal(within_friction(contact, forces, 0.5), [1.0, 0.0, 0.0, 1.0])  # |f_xy| = 50
-    assert within_friction(contact, forces, None) is contact
+    odd = np.array([[np.nan, 0.0, 100.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 1.0, -5.0]]).ravel()
+    np.testing.assert_array_equal(within_friction(np.ones(4), odd, 0.5), [0.0, 0.0, 1.0, 0.0])  # NaN, f_z ≤ 0
+    for off in (None, 0.0):
+        assert within_friction(contact, forces, off) is contact
 
 
 def test_standing_at_rest_in_c_is_the_reference_and_stops_the_filters_drift():

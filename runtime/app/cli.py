@@ -275,6 +275,7 @@ def _pose_fix_options(args) -> dict:
 
 
 LATCHED_EXIT = 3  # a real-time run whose link latched (the robots were damped)
+STATE_TIMEOUT_MAX_MS = 100.0  # --state-timeout's ceiling: a lost link must still latch in time
 
 
 def _addresses(args, n_robots: int):
@@ -300,6 +301,9 @@ def _link_options(args) -> dict:
     for flag, value in (("--power-budget", args.power_budget), ("--state-timeout", args.state_timeout)):
         if value is not None and args.backend == "mujoco":
             raise InputError(flag, None, "needs --backend twin or a1 (the link's limit)")
+    if args.state_timeout is not None and args.state_timeout > STATE_TIMEOUT_MAX_MS:
+        raise InputError("--state-timeout", None, f"{args.state_timeout:g} ms is not allowed: at most "
+                                                  f"{STATE_TIMEOUT_MAX_MS:g} ms (a robot falls in less without commands)")
     return {name: value for name, value in given.items() if value is not None}
 
 
@@ -592,8 +596,8 @@ def _backend_options(p) -> None:
                    help="twin and a1: latch when Σ|τ·q̇| stays above W watts for 10 ms (default 1000, the "
                         "SDK's highest PowerProtect; 100–300 for a first bring-up)")
     p.add_argument("--state-timeout", type=_positive("--state-timeout"), default=None, metavar="MS",
-                   help="twin and a1: latch when no fresh state arrived for MS milliseconds (default 15; "
-                        "a rehearsal against the twin on a shared machine may need 50)")
+                   help="twin and a1: latch when no fresh state arrived for MS milliseconds (default 15, "
+                        "at most 100; a rehearsal against the twin on a shared machine may need 50)")
     p.add_argument("--link", action="append", default=None, metavar="N=IP:PORT@LOCALPORT[%%IFACE]",
                    help="a1 only, one per robot: robot N's low-level endpoint and this machine's UDP port "
                         "for it, e.g. 1=192.168.123.10:8007@8080 (%%eth1: bind to that interface)")

@@ -69,14 +69,14 @@ typedef struct {
   const double *rod_mount;  /* [3] the rod's mount, trunk frame from the base [m] */
   const double *mount_com;  /* [3] the same from the COM (the SRB model's) [m] */
   double mass, gravity, com_height, observer_gain; /* [kg], [m/s^2], [m], dt/tau */
-  double friction_min;      /* the floor's lowest friction (0: off): a foot whose last ground force
-                             * leaned beyond it may have slipped, and the filter drops its contact */
+  double friction_min;      /* the floor's lowest friction (<= 0: off): a foot whose last ground
+                             * force leaned beyond it may have slipped, and the filter drops its contact */
   int status;               /* the last WBC's status (0 solved) */
 } sc_robot;
 
 /* 1 if the ground force f [3] stays in the Coulomb cone of the floor's lowest friction mu
  * (|f_xy| <= mu f_z, so the foot cannot have slipped) or mu is 0 (off), else 0
- * (estimation.may_have_slipped) */
+ * (estimation.within_friction) */
 static double within_friction(const double *f, double mu) {
   return !(mu > 0.0) || hypot(f[0], f[1]) <= mu * f[2] ? 1.0 : 0.0;
 }
