@@ -155,7 +155,7 @@ def parse(data: dict, src: str = "<memory>") -> CampaignSpec:
     if "ground_friction_min" in f:
         base = replace(base, ground_friction_min=scenarios.friction_minimum(
             f, "ground_friction_min", base.ground_friction, src, "field."))
-    elif base.ground_friction_min is not None and base.ground_friction_min > base.ground_friction:
+    elif getattr(base, "ground_friction_min", None) is not None and base.ground_friction_min > base.ground_friction:
         raise InputError(src, "field.ground_friction", f"{base.ground_friction:g} is not allowed: below the base "
                                                        f"scenario's lowest friction ({base.ground_friction_min:g}); "
                                                        "set field.ground_friction_min too")
