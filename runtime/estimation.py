@@ -85,8 +85,8 @@ are weighted by the trust w_i ∈ [0, 1] (0 drops them):
 
 with c_i the contact flag (sensed: `locomotion.Legs.sense`; a robot without foot sensors
 passes the schedule; a pair on a floor that may be more slippery than its controllers assume
-drops the feet pressed beyond the floor's lowest friction: `within_friction`), τ_i the time since it rose [s], e_i = (−u_i + u_roll,i) − v⁻ the
-no-slip residual and σ_g = (σ_v, σ_v, σ_g,z). The ramp T_ramp = 50 ms lets a landing foot in
+drops the feet pressed beyond the floor's lowest friction: `within_friction`), τ_i the time
+since it rose [s], e_i = (−u_i + u_roll,i) − v⁻ the no-slip residual and σ_g = (σ_v, σ_v, σ_g,z). The ramp T_ramp = 50 ms lets a landing foot in
 gradually while it settles. The delay T_land waits for a landing the flag cannot see: with the
 schedule as the flag and the earlier swing (feet landing ≈12 ms late at ≈1.5 m/s, recoiling
 for ≈30 ms) 20 ms was best; with sensed contact and feet arriving at 0.3 m/s it is 0
